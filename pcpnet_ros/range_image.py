@@ -1,0 +1,282 @@
+"""Spherical projection of LiDAR scans to range images and back, as PCPNet does it.
+
+Conventions (see PCPNet's reference implementation): yaw = -atan2(y, x), pitch = asin(z / r),
+column = floor(0.5 * (yaw / pi + 1) * W), row = floor((1 - (pitch + |fov_down|) / fov) * H), both
+clamped to the image; the nearest point wins a pixel; empty pixels hold -1. Points are not filtered
+by range (min/max range only scale the network output), but r = 0 and non-finite points are dropped.
+Arithmetic is float32 in the reference's order so that pixel assignments match it bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+__all__ = [
+    "EMPTY",
+    "KITTI_HDL64",
+    "NUSCENES_HDL32",
+    "PRESETS",
+    "Projection",
+    "RangeImageError",
+    "SensorGeometry",
+    "project",
+    "project_batch",
+    "reproject",
+    "reprojection_factors",
+]
+
+EMPTY = -1.0
+"""Value of a range-image pixel that no point hit."""
+
+
+class RangeImageError(ValueError):
+    """Input that cannot be projected or re-projected (wrong shape or geometry)."""
+
+
+@dataclass(frozen=True)
+class SensorGeometry:
+    """Range-image geometry of a spinning LiDAR: image size, vertical field of view, ranges."""
+
+    height: int
+    width: int
+    fov_up_deg: float
+    fov_down_deg: float
+    min_range: float
+    max_range: float
+
+    def __post_init__(self) -> None:
+        if self.height <= 0 or self.width <= 0:
+            raise RangeImageError(f"image size must be positive, got {self.height} x {self.width}")
+        if self.fov_up_deg <= self.fov_down_deg:
+            raise RangeImageError(
+                f"fov_up_deg ({self.fov_up_deg}) must be above fov_down_deg ({self.fov_down_deg})"
+            )
+        if not 0 <= self.min_range < self.max_range:
+            raise RangeImageError(
+                f"need 0 <= min_range < max_range, got {self.min_range} and {self.max_range}"
+            )
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(height, width) of the range image."""
+        return (self.height, self.width)
+
+    @property
+    def fov_up(self) -> float:
+        """Upper field-of-view limit in radians."""
+        return self.fov_up_deg / 180.0 * math.pi
+
+    @property
+    def fov_down(self) -> float:
+        """Lower field-of-view limit in radians."""
+        return self.fov_down_deg / 180.0 * math.pi
+
+    @property
+    def fov(self) -> float:
+        """Vertical field of view in radians, |fov_up| + |fov_down| as in the reference."""
+        return abs(self.fov_up) + abs(self.fov_down)
+
+    def to_dict(self) -> dict[str, float | int]:
+        """Plain-JSON form, used in model-file metadata."""
+        return {
+            "height": self.height,
+            "width": self.width,
+            "fov_up_deg": self.fov_up_deg,
+            "fov_down_deg": self.fov_down_deg,
+            "min_range": self.min_range,
+            "max_range": self.max_range,
+        }
+
+    @classmethod
+    def from_dict(cls, values: dict[str, float | int]) -> SensorGeometry:
+        """Inverse of to_dict; raises RangeImageError naming a missing key."""
+        try:
+            return cls(
+                height=int(values["height"]),
+                width=int(values["width"]),
+                fov_up_deg=float(values["fov_up_deg"]),
+                fov_down_deg=float(values["fov_down_deg"]),
+                min_range=float(values["min_range"]),
+                max_range=float(values["max_range"]),
+            )
+        except KeyError as error:
+            raise RangeImageError(f"sensor geometry lacks {error.args[0]!r}") from None
+
+
+KITTI_HDL64 = SensorGeometry(64, 2048, 3.0, -25.0, 1.0, 85.0)
+"""Velodyne HDL-64E as in KITTI and PCPNet."""
+
+NUSCENES_HDL32 = SensorGeometry(32, 1024, 10.0, -30.0, 1.0, 85.0)
+"""Velodyne HDL-32E as in nuScenes."""
+
+PRESETS: dict[str, SensorGeometry] = {"kitti_hdl64": KITTI_HDL64, "nuscenes_hdl32": NUSCENES_HDL32}
+
+
+@dataclass(frozen=True)
+class Projection:
+    """One scan as a range image: range [H, W] (-1 empty), xyz [H, W, 3] and index [H, W] (-1 empty)
+    of the point that won each pixel."""
+
+    range: npt.NDArray[np.float32]
+    xyz: npt.NDArray[np.float32]
+    index: npt.NDArray[np.int64]
+
+    @property
+    def valid(self) -> npt.NDArray[np.bool_]:
+        """Pixels that hold a point."""
+        return self.index >= 0
+
+    def points(self) -> npt.NDArray[np.float32]:
+        """Original x, y, z of the winning points, one per valid pixel (row-major): the ground truth
+        that PCPNet's metrics compare against."""
+        return self.xyz[self.valid]
+
+
+def _check_points(points: npt.ArrayLike) -> npt.NDArray[np.float32]:
+    array = np.asarray(points)
+    if array.ndim != 2 or array.shape[1] < 3:
+        raise RangeImageError(f"points must be an (N, >=3) array, got shape {array.shape}")
+    return array[:, :3].astype(np.float32, copy=False)
+
+
+def _depth(
+    x: npt.NDArray[np.float32], y: npt.NDArray[np.float32], z: npt.NDArray[np.float32]
+) -> npt.NDArray[np.float32]:
+    """Euclidean norm summed as ((x^2 + y^2) + z^2), bit-identical to np.linalg.norm(axis=1)."""
+    depth = x * x
+    depth += y * y
+    depth += z * z
+    root: npt.NDArray[np.float32] = np.sqrt(depth, out=depth)
+    return root
+
+
+def project(points: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64) -> Projection:
+    """Project one scan ((N, >=3) array, x, y, z first) to a range image; the nearest point wins.
+
+    Instead of the reference's full argsort by depth, each pixel's minimum depth is found with one
+    unbuffered scatter-min, and the winners are the points whose depth equals their pixel's minimum.
+    """
+    xyz = _check_points(points)
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    depth = _depth(x, y, z)
+    kept_index: npt.NDArray[np.intp] | None = None
+    if not (depth > 0).all() or not np.isfinite(depth).all():
+        (kept_index,) = np.nonzero(np.isfinite(depth) & (depth > 0))
+        x, y, z, depth = x[kept_index], y[kept_index], z[kept_index], depth[kept_index]
+    height, width = geometry.shape
+
+    column = np.arctan2(y, x)
+    column *= np.float32(-1.0)
+    column /= np.float32(math.pi)
+    column += np.float32(1.0)
+    column *= np.float32(0.5)
+    column *= np.float32(width)
+    row = np.arcsin(z / depth)
+    row += np.float32(abs(geometry.fov_down))
+    row /= np.float32(geometry.fov)
+    np.subtract(np.float32(1.0), row, out=row)
+    row *= np.float32(height)
+    pixel = np.clip(np.floor(row, out=row), 0, height - 1).astype(np.intp)
+    pixel *= width
+    pixel += np.clip(np.floor(column, out=column), 0, width - 1).astype(np.intp)
+
+    nearest = np.full(height * width, np.inf, dtype=np.float32)
+    np.minimum.at(nearest, pixel, depth)
+    (winners,) = np.nonzero(depth == nearest[pixel])
+    winner = np.full(height * width, -1, dtype=np.int64)
+    winner[pixel[winners]] = winners
+    valid = winner >= 0
+
+    range_image = np.where(valid, nearest, np.float32(EMPTY))
+    xyz_image = np.full((height * width, 3), EMPTY, dtype=np.float32)
+    local = winner[valid]
+    xyz_image[valid, 0] = x[local]
+    xyz_image[valid, 1] = y[local]
+    xyz_image[valid, 2] = z[local]
+    if kept_index is not None:
+        winner[valid] = kept_index[local]
+    return Projection(
+        range=range_image.reshape(height, width),
+        xyz=xyz_image.reshape(height, width, 3),
+        index=winner.reshape(height, width),
+    )
+
+
+def project_batch(
+    points: torch.Tensor, geometry: SensorGeometry = KITTI_HDL64, counts: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Range images [B, H, W] (-1 empty) of a batch of scans, with torch on the points' device.
+
+    points is [B, N, >=3]; counts [B], if given, is the number of real points of each scan (the rest
+    is padding). Agrees with `project` except at the few pixel borders where torch's atan2/asin
+    differ from numpy's by one ulp.
+    """
+    if points.dim() != 3 or points.shape[-1] < 3:
+        raise RangeImageError(f"points must be a [B, N, >=3] tensor, got {tuple(points.shape)}")
+    batch, length = points.shape[:2]
+    xyz = points[..., :3].to(torch.float32)
+    squared = xyz[..., 0] * xyz[..., 0] + xyz[..., 1] * xyz[..., 1] + xyz[..., 2] * xyz[..., 2]
+    # torch's CPU float32 sqrt is not correctly rounded; via float64 it is, as numpy's is.
+    depth = torch.sqrt(squared.double()).float()
+    keep = torch.isfinite(depth) & (depth > 0)
+    if counts is not None:
+        keep &= torch.arange(length, device=points.device)[None, :] < counts[:, None]
+    safe_depth = torch.where(keep, depth, torch.ones_like(depth))
+    yaw = -torch.atan2(xyz[..., 1], xyz[..., 0])
+    pitch = torch.asin(torch.nan_to_num(xyz[..., 2]) / safe_depth)
+    column = 0.5 * (yaw / math.pi + 1.0) * geometry.width
+    row = (1.0 - (pitch + abs(geometry.fov_down)) / geometry.fov) * geometry.height
+    columns = torch.nan_to_num(torch.floor(column)).clamp(0, geometry.width - 1).long()
+    rows = torch.nan_to_num(torch.floor(row)).clamp(0, geometry.height - 1).long()
+    pixels = geometry.height * geometry.width
+    flat = (
+        rows * geometry.width
+        + columns
+        + torch.arange(batch, device=points.device)[:, None] * pixels
+    )
+    values = torch.where(keep, depth, torch.full_like(depth, math.inf))
+    nearest = torch.full((batch * pixels,), math.inf, dtype=torch.float32, device=points.device)
+    nearest.scatter_reduce_(0, flat.reshape(-1), values.reshape(-1), reduce="amin")
+    nearest = torch.where(torch.isinf(nearest), torch.full_like(nearest, EMPTY), nearest)
+    return nearest.reshape(batch, geometry.height, geometry.width)
+
+
+@lru_cache(maxsize=8)
+def _factors(geometry: SensorGeometry) -> npt.NDArray[np.float32]:
+    height, width = geometry.shape
+    yaw = math.pi * (1.0 - 2.0 * np.arange(width, dtype=np.float32) / width)
+    elevation = (1.0 - np.arange(height, dtype=np.float32) / height) * geometry.fov
+    pitch = elevation - abs(geometry.fov_down)
+    cos_pitch = np.cos(pitch)[:, None]
+    factors = np.stack(
+        [
+            cos_pitch * np.cos(yaw)[None, :],
+            cos_pitch * np.sin(yaw)[None, :],
+            np.broadcast_to(np.sin(pitch)[:, None], (height, width)),
+        ],
+        axis=-1,
+    ).astype(np.float32)
+    factors.setflags(write=False)
+    return factors
+
+
+def reprojection_factors(geometry: SensorGeometry = KITTI_HDL64) -> npt.NDArray[np.float32]:
+    """Unit direction [H, W, 3] of each pixel's corner (read-only, cached): xyz = range * factor."""
+    return _factors(geometry)
+
+
+def reproject(
+    range_image: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64
+) -> npt.NDArray[np.float32]:
+    """Points (M, 3) of the pixels of a range image [H, W] with range > 0, row-major order."""
+    ranges = np.asarray(range_image, dtype=np.float32)
+    if ranges.shape != geometry.shape:
+        raise RangeImageError(f"range image must be {geometry.shape}, got {ranges.shape}")
+    valid = ranges > 0
+    return (_factors(geometry)[valid] * ranges[valid][:, None]).astype(np.float32, copy=False)

@@ -1,0 +1,1 @@
+"""Data sources of scans (KITTI folder, bag, simulator, live topic), one file each."""

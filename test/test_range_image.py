@@ -1,0 +1,178 @@
+"""Projection and re-projection against the reference implementation's output on real scans."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pcpnet_ros.range_image import (
+    EMPTY,
+    KITTI_HDL64,
+    NUSCENES_HDL32,
+    PRESETS,
+    RangeImageError,
+    SensorGeometry,
+    project,
+    project_batch,
+    reproject,
+    reprojection_factors,
+)
+from pcpnet_ros.sources.kitti import KittiSequence
+
+
+@pytest.fixture(scope="module")
+def official(shared_dir: Path) -> dict[str, np.ndarray]:
+    return dict(np.load(shared_dir / "fixtures" / "projection_official.npz"))
+
+
+@pytest.fixture(scope="module")
+def sample(shared_dir: Path) -> KittiSequence:
+    return KittiSequence(shared_dir / "data" / "kitti_sample", "91")
+
+
+@pytest.mark.parametrize("scan_number", [0, 9])
+def test_projection_matches_reference(official, sample, scan_number):
+    scan = sample.scan(scan_number)
+    projection = project(scan.points)
+    reference_range = official[f"range_{scan_number}"]
+    reference_index = official[f"index_{scan_number}"]
+    np.testing.assert_allclose(projection.range, reference_range, atol=1e-6, rtol=0)
+    assert np.array_equal(projection.valid, reference_range > 0)
+
+    depth = np.linalg.norm(scan.points[:, :3], axis=1)
+    same = projection.index == reference_index
+    # Where the winners differ, both are points at exactly the pixel's range: a tie the
+    # reference breaks by its (unstable) sort order, so the nearest point is not unique there.
+    for row, column in np.argwhere(~same):
+        ours, theirs = projection.index[row, column], reference_index[row, column]
+        assert depth[ours] == depth[theirs] == projection.range[row, column]
+    assert same.mean() > 0.9999
+    np.testing.assert_allclose(
+        projection.xyz[same], official[f"xyz_{scan_number}"][same], atol=1e-6, rtol=0
+    )
+    np.testing.assert_array_equal(projection.xyz[~projection.valid], EMPTY)
+
+
+def test_reprojection_factors_match_reference(official):
+    factors = reprojection_factors(KITTI_HDL64)
+    for axis, name in enumerate("xyz"):
+        np.testing.assert_allclose(
+            factors[..., axis], official[f"reproject_{name}_factor"], atol=1e-6, rtol=0
+        )
+    assert not factors.flags.writeable
+
+
+def test_reproject_gives_points_at_the_pixel_ranges(official):
+    ranges = official["range_0"]
+    points = reproject(ranges, KITTI_HDL64)
+    valid = ranges > 0
+    assert points.shape == (valid.sum(), 3)
+    np.testing.assert_allclose(np.linalg.norm(points, axis=1), ranges[valid], rtol=1e-5)
+    # Re-projected pixel corners land within one pixel's angle of the original points.
+    original = official["xyz_0"][valid]
+    angle = np.arccos(
+        np.clip(np.sum(points * original, axis=1) / ranges[valid] ** 2, -1.0, 1.0)
+    )
+    pixel_diagonal = np.hypot(KITTI_HDL64.fov / 64, 2 * np.pi / 2048)
+    assert np.percentile(angle, 99) <= pixel_diagonal * 1.01
+
+
+def test_projection_drops_zero_and_non_finite_points(sample):
+    points = sample.scan(0).points.copy()
+    reference = project(points)
+    corrupted = np.concatenate(
+        [
+            points,
+            np.array(
+                [[0, 0, 0, 0], [np.nan, 1, 1, 0], [np.inf, 0, 0, 0], [1, -np.inf, 2, 0]],
+                dtype=np.float32,
+            ),
+        ]
+    )
+    projection = project(corrupted)
+    assert np.isfinite(projection.range).all()
+    np.testing.assert_array_equal(projection.range, reference.range)
+    np.testing.assert_array_equal(projection.index, reference.index)
+
+
+def test_projection_keeps_indices_of_the_input_after_dropping_points(sample):
+    points = sample.scan(3).points
+    shuffled_in = np.concatenate([np.full((5, 4), np.nan, np.float32), points])
+    projection = project(shuffled_in)
+    valid = projection.valid
+    np.testing.assert_array_equal(shuffled_in[projection.index[valid], :3], projection.xyz[valid])
+
+
+def test_out_of_fov_points_are_clamped_into_the_border_rows():
+    points = np.array([[10.0, 0.0, 10.0], [10.0, 0.0, -10.0], [-5.0, 0.1, 0.0]], np.float32)
+    projection = project(points)
+    rows = np.argwhere(projection.valid)[:, 0]
+    assert sorted(rows.tolist()) == [0, 6, 63]  # pitch 0 -> (3 / 28) * 64 = 6.86
+
+
+def test_batch_projection_equals_single_scan_projection(sample):
+    scans = [sample.scan(i).points for i in (0, 5)]
+    length = max(len(s) for s in scans)
+    batch = torch.zeros((2, length, 4))
+    for number, points in enumerate(scans):
+        batch[number, : len(points)] = torch.from_numpy(points)
+    counts = torch.tensor([len(s) for s in scans])
+    images = project_batch(batch, KITTI_HDL64, counts).numpy()
+    for number, points in enumerate(scans):
+        expected = project(points).range
+        equal = images[number] == expected
+        # torch's atan2 differs from numpy's by an ulp on a few points at a pixel border
+        assert equal.mean() > 0.9999
+        assert (images[number] > 0).sum() == pytest.approx((expected > 0).sum(), abs=10)
+
+
+def test_presets():
+    assert KITTI_HDL64.shape == (64, 2048)
+    assert (KITTI_HDL64.fov_up_deg, KITTI_HDL64.fov_down_deg) == (3.0, -25.0)
+    assert (KITTI_HDL64.min_range, KITTI_HDL64.max_range) == (1.0, 85.0)
+    assert NUSCENES_HDL32.shape == (32, 1024)
+    assert (NUSCENES_HDL32.fov_up_deg, NUSCENES_HDL32.fov_down_deg) == (10.0, -30.0)
+    assert PRESETS["kitti_hdl64"] is KITTI_HDL64
+    assert SensorGeometry.from_dict(KITTI_HDL64.to_dict()) == KITTI_HDL64
+
+
+def test_projection_on_another_geometry():
+    points = np.random.default_rng(0).normal(size=(5000, 3)).astype(np.float32) * 10
+    projection = project(points, NUSCENES_HDL32)
+    assert projection.range.shape == (32, 1024)
+    assert projection.valid.sum() > 0
+    np.testing.assert_allclose(
+        np.linalg.norm(projection.xyz[projection.valid], axis=1), projection.range[projection.valid]
+    )
+
+
+@pytest.mark.parametrize(
+    ("bad", "message"),
+    [
+        (np.zeros((10, 2)), "points must be an"),
+        (np.zeros(10), "points must be an"),
+    ],
+)
+def test_bad_points_are_rejected(bad, message):
+    with pytest.raises(RangeImageError, match=message):
+        project(bad)
+
+
+def test_bad_geometry_and_reprojection_shape_are_rejected():
+    with pytest.raises(RangeImageError, match="fov_up_deg"):
+        SensorGeometry(64, 2048, -30.0, 3.0, 1.0, 85.0)
+    with pytest.raises(RangeImageError, match="min_range"):
+        SensorGeometry(64, 2048, 3.0, -25.0, 90.0, 85.0)
+    with pytest.raises(RangeImageError, match="lacks 'width'"):
+        SensorGeometry.from_dict({"height": 64})
+    with pytest.raises(RangeImageError, match="range image must be"):
+        reproject(np.zeros((32, 1024)), KITTI_HDL64)
+
+
+def test_empty_scan_gives_empty_image():
+    projection = project(np.zeros((0, 4), np.float32))
+    assert (projection.range == EMPTY).all()
+    assert not projection.valid.any()

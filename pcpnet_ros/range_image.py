@@ -10,6 +10,7 @@ Arithmetic is float32 in the reference's order so that pixel assignments match i
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -125,7 +126,7 @@ class Projection:
 
     range: npt.NDArray[np.float32]
     xyz: npt.NDArray[np.float32]
-    index: npt.NDArray[np.int64]
+    index: npt.NDArray[np.int32]
 
     @property
     def valid(self) -> npt.NDArray[np.bool_]:
@@ -145,15 +146,30 @@ def _check_points(points: npt.ArrayLike) -> npt.NDArray[np.float32]:
     return array[:, :3].astype(np.float32, copy=False)
 
 
-def _depth(
-    x: npt.NDArray[np.float32], y: npt.NDArray[np.float32], z: npt.NDArray[np.float32]
-) -> npt.NDArray[np.float32]:
-    """Euclidean norm summed as ((x^2 + y^2) + z^2), bit-identical to np.linalg.norm(axis=1)."""
-    depth = x * x
-    depth += y * y
-    depth += z * z
-    root: npt.NDArray[np.float32] = np.sqrt(depth, out=depth)
-    return root
+class _Scratch:
+    """Reusable temporaries of `project` for one thread: fresh multi-megabyte arrays per scan cost
+    more in page faults than the arithmetic itself."""
+
+    def __init__(self, capacity: int, pixels: int) -> None:
+        self.capacity = capacity
+        self.coordinates = np.empty((4, capacity + 1), dtype=np.float32)
+        self.rows = np.empty((capacity + 1, 3), dtype=np.float32)
+        self.angles = np.empty((2, capacity), dtype=np.float32)
+        self.pixel = np.empty(capacity, dtype=np.int32)
+        self.column = np.empty(capacity, dtype=np.int32)
+        self.nearest = np.empty(pixels, dtype=np.float32)
+        self.winner = np.empty(pixels, dtype=np.int32)
+
+
+_scratch = threading.local()
+
+
+def _scratch_for(count: int, pixels: int) -> _Scratch:
+    scratch: _Scratch | None = getattr(_scratch, "value", None)
+    if scratch is None or scratch.capacity < count or len(scratch.nearest) != pixels:
+        scratch = _Scratch(max(count, 131072), pixels)
+        _scratch.value = scratch
+    return scratch
 
 
 def project(points: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64) -> Projection:
@@ -161,51 +177,68 @@ def project(points: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64) -> Pr
 
     Instead of the reference's full argsort by depth, each pixel's minimum depth is found with one
     unbuffered scatter-min, and the winners are the points whose depth equals their pixel's minimum.
+    Arithmetic is float32 in the reference's order ((x^2 + y^2) + z^2 as np.linalg.norm sums it).
     """
     xyz = _check_points(points)
-    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    depth = _depth(x, y, z)
-    kept_index: npt.NDArray[np.intp] | None = None
+    height, width = geometry.shape
+    scratch = _scratch_for(len(xyz), height * width)
+    coordinates = scratch.coordinates[:, : len(xyz)]
+    np.copyto(coordinates[:3], xyz.T)
+    x, y, z, depth = coordinates
+    np.multiply(x, x, out=depth)
+    depth += y * y
+    depth += z * z
+    np.sqrt(depth, out=depth)
     if not (depth > 0).all() or not np.isfinite(depth).all():
         (kept_index,) = np.nonzero(np.isfinite(depth) & (depth > 0))
-        x, y, z, depth = x[kept_index], y[kept_index], z[kept_index], depth[kept_index]
-    height, width = geometry.shape
+        xyz = xyz[kept_index]
+        coordinates[:, : len(kept_index)] = coordinates[:, kept_index]
+        coordinates = coordinates[:, : len(kept_index)]
+        x, y, z, depth = coordinates
+    else:
+        kept_index = None
+    count = len(depth)
+    column, row = scratch.angles[:, :count]
 
-    column = np.arctan2(y, x)
+    np.arctan2(y, x, out=column)
     column *= np.float32(-1.0)
     column /= np.float32(math.pi)
     column += np.float32(1.0)
     column *= np.float32(0.5)
     column *= np.float32(width)
-    row = np.arcsin(z / depth)
+    np.divide(z, depth, out=row)
+    np.arcsin(row, out=row)
     row += np.float32(abs(geometry.fov_down))
     row /= np.float32(geometry.fov)
     np.subtract(np.float32(1.0), row, out=row)
     row *= np.float32(height)
-    pixel = np.clip(np.floor(row, out=row), 0, height - 1).astype(np.intp)
+    # clamp(floor(v), 0, size - 1): truncation equals floor once negatives are clamped to 0
+    pixel, column_index = scratch.pixel[:count], scratch.column[:count]
+    np.clip(row, 0, height - 1, out=pixel, casting="unsafe")
     pixel *= width
-    pixel += np.clip(np.floor(column, out=column), 0, width - 1).astype(np.intp)
+    np.clip(column, 0, width - 1, out=column_index, casting="unsafe")
+    pixel += column_index
 
-    nearest = np.full(height * width, np.inf, dtype=np.float32)
+    nearest, winner = scratch.nearest, scratch.winner
+    nearest.fill(np.inf)
     np.minimum.at(nearest, pixel, depth)
     (winners,) = np.nonzero(depth == nearest[pixel])
-    winner = np.full(height * width, -1, dtype=np.int64)
+    # Winner of each pixel; `count` indexes a sentinel entry holding EMPTY where no point landed.
+    winner.fill(count)
     winner[pixel[winners]] = winners
-    valid = winner >= 0
 
-    range_image = np.where(valid, nearest, np.float32(EMPTY))
-    xyz_image = np.full((height * width, 3), EMPTY, dtype=np.float32)
-    local = winner[valid]
-    xyz_image[valid, 0] = x[local]
-    xyz_image[valid, 1] = y[local]
-    xyz_image[valid, 2] = z[local]
-    if kept_index is not None:
-        winner[valid] = kept_index[local]
-    return Projection(
-        range=range_image.reshape(height, width),
-        xyz=xyz_image.reshape(height, width, 3),
-        index=winner.reshape(height, width),
-    )
+    ranges = scratch.coordinates[3, : count + 1]
+    ranges[count] = EMPTY
+    rows = scratch.rows[: count + 1]
+    rows[:count], rows[count] = xyz, EMPTY
+    range_image = np.take(ranges, winner).reshape(height, width)
+    xyz_image = np.take(rows, winner, axis=0).reshape(height, width, 3)
+    if kept_index is None:
+        index = winner.copy()
+    else:
+        index = np.append(kept_index.astype(np.int32), np.int32(-1))[winner]
+    index[winner == count] = -1
+    return Projection(range=range_image, xyz=xyz_image, index=index.reshape(height, width))
 
 
 def project_batch(

@@ -1,4 +1,4 @@
-"""Shared test fixtures: the third-party data of ../shared, required in CI and optional elsewhere."""
+"""Shared test fixtures: the third-party data of ../shared, required in CI, optional elsewhere."""
 
 from __future__ import annotations
 

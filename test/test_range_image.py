@@ -73,9 +73,7 @@ def test_reproject_gives_points_at_the_pixel_ranges(official):
     np.testing.assert_allclose(np.linalg.norm(points, axis=1), ranges[valid], rtol=1e-5)
     # Re-projected pixel corners land within one pixel's angle of the original points.
     original = official["xyz_0"][valid]
-    angle = np.arccos(
-        np.clip(np.sum(points * original, axis=1) / ranges[valid] ** 2, -1.0, 1.0)
-    )
+    angle = np.arccos(np.clip(np.sum(points * original, axis=1) / ranges[valid] ** 2, -1.0, 1.0))
     pixel_diagonal = np.hypot(KITTI_HDL64.fov / 64, 2 * np.pi / 2048)
     assert np.percentile(angle, 99) <= pixel_diagonal * 1.01
 
@@ -176,3 +174,10 @@ def test_empty_scan_gives_empty_image():
     projection = project(np.zeros((0, 4), np.float32))
     assert (projection.range == EMPTY).all()
     assert not projection.valid.any()
+
+
+def test_scan_of_only_invalid_points_gives_empty_image():
+    points = np.array([[np.nan, 0, 0], [0, 0, 0]], np.float32)
+    projection = project(points)
+    assert not projection.valid.any()
+    assert (projection.index == -1).all()

@@ -1,0 +1,95 @@
+"""Chamfer distance against the reference value on real scans; losses on hand-computed cases."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pcpnet_ros.metrics import (
+    MetricError,
+    chamfer,
+    chamfer_distance,
+    mask_loss,
+    range_loss,
+    semantic_loss,
+    semantic_similarity,
+)
+
+
+def test_chamfer_distance_matches_reference_on_real_scans(shared_dir: Path):
+    official = np.load(shared_dir / "fixtures" / "projection_official.npz")
+    reference = json.loads((shared_dir / "fixtures" / "chamfer_reference.json").read_text())
+    first = official["xyz_0"][official["range_0"] > 0]
+    last = official["xyz_9"][official["range_9"] > 0]
+    assert (len(first), len(last)) == (reference["n_a"], reference["n_b"])
+    result = chamfer(first, last)
+    assert result.distance == pytest.approx(reference["chamfer_distance_m2"], rel=1e-5)
+    assert result.predicted_to_target == pytest.approx(reference["mean_sq_a_to_b"], rel=1e-5)
+    assert result.target_to_predicted == pytest.approx(reference["mean_sq_b_to_a"], rel=1e-5)
+
+
+def test_chamfer_distance_by_hand():
+    predicted = np.array([[0.0, 0, 0], [2, 0, 0]])
+    target = np.array([[0.0, 1, 0]])
+    # predicted -> target: (1 + 5) / 2 = 3; target -> predicted: 1
+    assert chamfer_distance(predicted, target) == pytest.approx(4.0)
+    assert chamfer_distance(target, target) == 0.0
+
+
+def test_sampled_chamfer_is_seeded_and_close_to_exact():
+    rng = np.random.default_rng(1)
+    first, second = rng.uniform(-20, 20, (90000, 3)), rng.uniform(-20, 20, (80000, 3))
+    sampled = chamfer_distance(first, second, samples=65536, seed=3)
+    assert sampled == chamfer_distance(first, second, samples=65536, seed=3)
+    assert sampled != chamfer_distance(first, second, samples=65536, seed=4)
+    assert sampled == pytest.approx(chamfer_distance(first, second), rel=0.2)
+
+
+def test_chamfer_rejects_bad_clouds():
+    with pytest.raises(MetricError, match="empty"):
+        chamfer_distance(np.zeros((0, 3)), np.zeros((4, 3)))
+    with pytest.raises(MetricError, match=r"\(N, 3\)"):
+        chamfer_distance(np.zeros((4, 2)), np.zeros((4, 3)))
+    with pytest.raises(MetricError, match="fewer than"):
+        chamfer_distance(np.zeros((10, 3)), np.zeros((10, 3)), samples=65536)
+
+
+def test_range_loss_counts_only_pixels_with_a_target_point():
+    predicted = torch.tensor([[10.0, 20.0], [30.0, 40.0]])
+    target = torch.tensor([[11.0, -1.0], [27.0, -1.0]])
+    # |10 - 11| + |30 - 27| over all four pixels, empty target pixels contributing zero
+    assert range_loss(predicted, target).item() == pytest.approx(1.0)
+    predicted.requires_grad_(True)
+    range_loss(predicted, target).backward()
+    assert predicted.grad[0, 1] == 0
+
+
+def test_mask_loss_is_binary_cross_entropy_on_validity():
+    logits = torch.tensor([0.0, 2.0, -1.0])
+    target = np.array([5.0, -1.0, -1.0])
+    expected = (math.log(2) + math.log(1 + math.e**2) + math.log(1 + math.e**-1)) / 3
+    assert mask_loss(logits, target).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_semantic_loss_ignores_empty_target_pixels():
+    predicted = torch.tensor([[[[0.2, 0.9]], [[0.8, 0.1]]]])  # [1, 2 classes, 1, 2]
+    target = torch.tensor([[[[0.6, 0.0]], [[0.4, 1.0]]]])
+    ranges = torch.tensor([[[5.0, -1.0]]])
+    # only pixel 0 counts: (|0.2 - 0.6| + |0.8 - 0.4|) / 4 values
+    assert semantic_loss(predicted, target, ranges).item() == pytest.approx(0.2)
+    with pytest.raises(MetricError, match="does not match"):
+        semantic_loss(predicted, target, torch.zeros(1, 2, 2))
+
+
+def test_semantic_similarity_is_classes_over_cross_entropy():
+    probabilities = torch.tensor([[[[0.5, 0.25]], [[0.5, 0.75]]]])
+    labels = torch.tensor([[[0, 1]]])
+    cross_entropy = (-math.log(0.5) - math.log(0.75)) / 2
+    assert semantic_similarity(probabilities, labels) == pytest.approx(2 / cross_entropy)
+    with pytest.raises(MetricError, match="need probabilities"):
+        semantic_similarity(probabilities[0], labels)

@@ -1,0 +1,109 @@
+"""The colcon / apt-Jazzy path: `colcon build` installs what `ros2 run pcpnet_ros <exe>` resolves."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import sysconfig
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+EXECUTABLES = ("predictor", "export_model", "benchmark", "simulate", "demo")
+COLCON = Path(sys.executable).with_name("colcon")
+
+
+@pytest.fixture(scope="module")
+def install_base(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    if not COLCON.exists():
+        pytest.skip(f"colcon is not installed beside {sys.executable} (requirements-dev.txt)")
+    workspace = tmp_path_factory.mktemp("colcon")
+    result = subprocess.run(
+        [
+            str(COLCON),
+            "--log-base",
+            "log",
+            "build",
+            "--base-paths",
+            str(REPO),
+            "--build-base",
+            "build",
+            "--install-base",
+            "install",
+        ],
+        cwd=workspace,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    return workspace / "install"
+
+
+def _ros2_run_environment(install_base: Path) -> dict[str, str]:
+    """What sourcing install/setup.sh sets for this package: the ament prefix and its Python path."""
+    prefix = install_base / "pcpnet_ros"
+    version = sysconfig.get_python_version()
+    environment = dict(os.environ)
+    environment["AMENT_PREFIX_PATH"] = str(prefix)
+    environment["PYTHONPATH"] = str(prefix / "lib" / f"python{version}" / "site-packages")
+    return environment
+
+
+def _resolve_like_ros2_run(package: str, executable: str, environment: dict[str, str]) -> Path:
+    """ros2run's lookup: the package prefix from the ament index, then <prefix>/lib/<package>/<exe>."""
+    code = (
+        "from ament_index_python.packages import get_package_prefix;"
+        f"print(get_package_prefix({package!r}))"
+    )
+    prefix = subprocess.run(
+        [sys.executable, "-c", code], env=environment, capture_output=True, text=True, check=True
+    ).stdout.strip()
+    return Path(prefix) / "lib" / package / executable
+
+
+def test_colcon_install_layout(install_base: Path):
+    prefix = install_base / "pcpnet_ros"
+    assert (
+        prefix / "share" / "ament_index" / "resource_index" / "packages" / "pcpnet_ros"
+    ).is_file()
+    assert (prefix / "share" / "pcpnet_ros" / "package.xml").is_file()
+    assert (prefix / "share" / "pcpnet_ros" / "config" / "predictor.yaml").is_file()
+    assert (prefix / "share" / "pcpnet_ros" / "launch" / "predictor.launch.py").is_file()
+
+
+@pytest.mark.parametrize("executable", EXECUTABLES)
+def test_ros2_run_resolves_every_executable(install_base: Path, executable: str):
+    environment = _ros2_run_environment(install_base)
+    path = _resolve_like_ros2_run("pcpnet_ros", executable, environment)
+    assert path == install_base / "pcpnet_ros" / "lib" / "pcpnet_ros" / executable
+    assert path.is_file()
+    assert os.access(path, os.X_OK)
+
+
+def test_installed_executable_runs_from_the_install_space(install_base: Path):
+    environment = _ros2_run_environment(install_base)
+    path = _resolve_like_ros2_run("pcpnet_ros", "demo", environment)
+    result = subprocess.run(
+        [str(path), "--help"],
+        env=environment,
+        cwd=install_base,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "usage: demo" in result.stdout
+    check = subprocess.run(
+        [sys.executable, "-c", "import pcpnet_ros; print(pcpnet_ros.__file__)"],
+        env=environment,
+        cwd=install_base,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert check.stdout.startswith(str(install_base))

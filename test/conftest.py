@@ -7,6 +7,11 @@ from pathlib import Path
 
 import pytest
 
+# DDS traffic of the tests stays on this machine and in a domain of its own, so parallel test
+# runs (and other ROS 2 users of the machine) do not see each other's topics.
+os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
 SHARED_DIR = Path(__file__).resolve().parents[1].parent / "shared"
 
 
@@ -19,3 +24,22 @@ def shared_dir() -> Path:
     if os.environ.get("CI", "").lower() in {"1", "true", "yes"}:
         pytest.fail(f"CI needs {reason}")
     pytest.skip(reason)
+
+
+@pytest.fixture(scope="session")
+def visible_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small seeded random PCPNet export whose mask keeps most pixels, so predicted clouds have
+    points (the packaged placeholder may predict empty masks)."""
+    import torch
+
+    from pcpnet_ros.model.config import SMALL
+    from pcpnet_ros.model.export import export_model
+    from pcpnet_ros.model.pcpnet import PCPNet
+
+    torch.manual_seed(0)
+    model = PCPNet(SMALL).eval()
+    with torch.no_grad():
+        model.output_layer.conv.bias[1] += 3.0
+    path = tmp_path_factory.mktemp("models") / "visible_small.pt"
+    export_model(model, {"source": "random", "seed": 0, "trained": False}, path, log=lambda _: None)
+    return path

@@ -1,0 +1,424 @@
+"""`predictor`: the rclpy node that turns a live LiDAR stream into F predicted future clouds.
+
+A thin shell around the core: the subscription callback decodes and projects each scan once into
+the ScanWindow; a worker thread runs the model on the newest full window (a single-slot mailbox, so
+a slow model skips windows instead of queueing them) and publishes clouds and range images; a timer
+publishes diagnostics. Bad input is counted and warned about, never raised into the executor.
+"""
+
+from __future__ import annotations
+
+import collections
+import statistics
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import Image, PointCloud2
+
+from pcpnet_ros.pipeline import Predictor, ResetReason, ScanWindow, Window
+from pcpnet_ros.pointcloud2 import PointCloudError, read_xyz
+from pcpnet_ros.range_image import RangeImageError, project
+from pcpnet_ros.ros import messages
+
+__all__ = ["PredictorNode", "PredictorSettings", "main"]
+
+STAMP_MODES = ("future", "input")
+PRECISIONS = ("fp32", "bf16", "fp16")
+DEFAULT_TOPIC = "/kitti/velo/pointcloud"
+WARN_PERIOD_S = 5.0
+
+
+class SettingsError(ValueError):
+    """A parameter value the node cannot run with; the message names the parameter."""
+
+
+@dataclass(frozen=True)
+class PredictorSettings:
+    """The node's parameters, validated (see config/predictor.yaml for each one's meaning)."""
+
+    model_path: str = ""
+    semantic_model_path: str = ""
+    device: str = "cpu"
+    precision: str = "fp32"
+    input_topic: str = DEFAULT_TOPIC
+    stamp_mode: str = "future"
+    scan_period: float = 0.1
+    max_gap_factor: float = 3.0
+    output_qos_depth: int = 2
+    publish_clouds: bool = True
+    publish_range_images: bool = True
+    publish_semantics: bool = True
+    publish_labels: bool = True
+    diagnostics_period: float = 1.0
+
+    def check(self) -> PredictorSettings:
+        """Raise SettingsError naming the first parameter with an invalid value."""
+        if self.stamp_mode not in STAMP_MODES:
+            raise SettingsError(f"stamp_mode must be one of {STAMP_MODES}, got {self.stamp_mode!r}")
+        if self.precision not in PRECISIONS:
+            raise SettingsError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if not self.input_topic:
+            raise SettingsError("input_topic must not be empty")
+        if self.model_path and not Path(self.model_path).is_file():
+            raise SettingsError(f"model_path {self.model_path!r}: no such file")
+        if self.semantic_model_path:
+            raise SettingsError(
+                "semantic_model_path: semantic models are not supported by this version yet; "
+                "leave it empty"
+            )
+        return self
+
+
+# name -> (description, read_only, range (min, max) or None)
+_PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
+    "model_path": ("TorchScript model file; empty = the packaged model", True, None),
+    "semantic_model_path": ("semantic segmentation model; empty = none", True, None),
+    "device": ("cpu, cuda or cuda:N", True, None),
+    "precision": ("fp32, bf16 (CPU with AMX or CUDA) or fp16 (CUDA)", True, None),
+    "input_topic": ("PointCloud2 topic to predict from (remappable)", True, None),
+    "stamp_mode": (
+        "future: step k at last stamp + k * scan_period; input: last stamp",
+        False,
+        None,
+    ),
+    "scan_period": ("seconds between scans until measured from the stamps", False, (0.01, 1.0)),
+    "max_gap_factor": ("reset the window after a gap > factor * scan_period", False, (1.0, 100.0)),
+    "output_qos_depth": ("history depth of the reliable output publishers", True, (1, 5)),
+    "publish_clouds": ("publish /pcpnet/future_cloud_t<k>", False, None),
+    "publish_range_images": ("publish /pcpnet/future_range_t<k> (32FC1)", False, None),
+    "publish_semantics": ("publish /pcpnet/future_semantics_t<k> (semantic model)", False, None),
+    "publish_labels": ("publish /pcpnet/future_labels_t<k> (rgb8, semantic model)", False, None),
+    "diagnostics_period": ("seconds between /diagnostics messages", True, (0.1, 10.0)),
+}
+
+
+def _descriptor(name: str, default: Any) -> ParameterDescriptor:
+    description, read_only, limits = _PARAMETERS[name]
+    descriptor = ParameterDescriptor(name=name, description=description, read_only=read_only)
+    if limits is not None and isinstance(default, int) and not isinstance(default, bool):
+        descriptor.integer_range = [
+            IntegerRange(from_value=int(limits[0]), to_value=int(limits[1]))
+        ]
+    elif limits is not None:
+        descriptor.floating_point_range = [
+            FloatingPointRange(from_value=limits[0], to_value=limits[1])
+        ]
+    return descriptor
+
+
+class _LatestWindow:
+    """Single-slot mailbox: the worker always gets the newest window; replaced ones are counted."""
+
+    def __init__(self) -> None:
+        self._condition = threading.Condition()
+        self._item: tuple[Window, float] | None = None
+        self.replaced = 0
+
+    def put(self, window: Window, arrival: float) -> None:
+        with self._condition:
+            if self._item is not None:
+                self.replaced += 1
+            self._item = (window, arrival)
+            self._condition.notify()
+
+    def take(self, timeout: float) -> tuple[Window, float] | None:
+        with self._condition:
+            if self._item is None:
+                self._condition.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+    def wake(self) -> None:
+        with self._condition:
+            self._condition.notify_all()
+
+
+class _Timings:
+    """Rolling medians of the last few latencies, in milliseconds."""
+
+    def __init__(self, size: int = 50) -> None:
+        self._values: dict[str, collections.deque[float]] = collections.defaultdict(
+            lambda: collections.deque(maxlen=size)
+        )
+        self._lock = threading.Lock()
+
+    def add(self, name: str, milliseconds: float) -> None:
+        with self._lock:
+            self._values[name].append(milliseconds)
+
+    def medians(self) -> dict[str, float]:
+        with self._lock:
+            return {name: statistics.median(v) for name, v in self._values.items() if v}
+
+
+class PredictorNode(Node):
+    """Subscribes to a PointCloud2 stream and publishes PCPNet's predicted future clouds."""
+
+    def __init__(self, **node_options: Any) -> None:
+        super().__init__("pcpnet_predictor", **node_options)
+        defaults = PredictorSettings()
+        for name in _PARAMETERS:
+            default = getattr(defaults, name)
+            self.declare_parameter(name, default, _descriptor(name, default))
+        self.settings = self._read_settings().check()
+
+        from pcpnet_ros.model.runtime import ModelRuntime, default_model_path
+
+        path = self.settings.model_path or str(default_model_path())
+        self.runtime = ModelRuntime(path, self.settings.device, self.settings.precision)
+        metadata = self.runtime.metadata
+        self.geometry = metadata.geometry
+        self.predictor = Predictor(self.runtime, self.geometry, metadata.mask_threshold)
+        self.window = ScanWindow(
+            metadata.past_steps, self.settings.scan_period, self.settings.max_gap_factor
+        )
+        self.future_steps = metadata.future_steps
+        if metadata.is_placeholder:
+            self.get_logger().warning(
+                f"model {path} is an UNTRAINED placeholder: predictions are not meaningful; "
+                "set model_path to a trained export (see README: export_model)"
+            )
+        self.get_logger().info(
+            f"model {path}: P={metadata.past_steps} F={metadata.future_steps} "
+            f"{self.geometry.height}x{self.geometry.width} on {self.runtime.device} "
+            f"({self.runtime.precision})"
+        )
+
+        self._lock = threading.Lock()
+        self._mailbox = _LatestWindow()
+        self._timings = _Timings()
+        self._stop = threading.Event()
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.rejections: collections.Counter[str] = collections.Counter()
+        self.resets: collections.Counter[str] = collections.Counter()
+        self._last_window_number = 0
+
+        output_qos = QoSProfile(
+            depth=self.settings.output_qos_depth, reliability=ReliabilityPolicy.RELIABLE
+        )
+        steps = range(1, self.future_steps + 1)
+        self.cloud_publishers = [
+            self.create_publisher(PointCloud2, f"/pcpnet/future_cloud_t{k}", output_qos)
+            for k in steps
+        ]
+        self.range_publishers = [
+            self.create_publisher(Image, f"/pcpnet/future_range_t{k}", output_qos) for k in steps
+        ]
+        self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.subscription = self.create_subscription(
+            PointCloud2, self.settings.input_topic, self._on_cloud, qos_profile_sensor_data
+        )
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.create_timer(self.settings.diagnostics_period, self._publish_diagnostics)
+        self._worker = threading.Thread(target=self._work, name="pcpnet-inference", daemon=True)
+        self._worker.start()
+        self.get_logger().info(f"listening on {self.subscription.topic_name}")
+
+    def _read_settings(self, overrides: dict[str, Any] | None = None) -> PredictorSettings:
+        values = {name: self.get_parameter(name).value for name in _PARAMETERS}
+        values.update(overrides or {})
+        return PredictorSettings(**values)
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        try:
+            settings = self._read_settings({p.name: p.value for p in parameters}).check()
+        except (SettingsError, TypeError) as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        self.settings = settings
+        with self._lock:
+            self.window.fallback_scan_period = settings.scan_period
+            self.window.max_gap_factor = settings.max_gap_factor
+        return SetParametersResult(successful=True)
+
+    def _reject(self, reason: str, detail: str) -> None:
+        with self._lock:
+            self.rejections[reason] += 1
+        self.get_logger().warning(
+            f"rejected a cloud ({reason}): {detail}", throttle_duration_sec=WARN_PERIOD_S
+        )
+
+    def _on_cloud(self, message: PointCloud2) -> None:
+        """Decode and project one scan into the window; hand a full window to the worker."""
+        arrival = time.perf_counter()
+        with self._lock:
+            self.counters["received"] += 1
+        try:
+            xyz = read_xyz(message)
+        except PointCloudError as error:
+            self._reject("malformed", str(error))
+            return
+        if not len(xyz):
+            self._reject("empty", "the cloud has no points")
+            return
+        try:
+            projection = project(xyz, self.geometry)
+        except RangeImageError as error:
+            self._reject("unprojectable", str(error))
+            return
+        if not projection.valid.any():
+            self._reject("no_valid_points", "no finite point with a range above 0")
+            return
+        stamp = messages.seconds(message.header.stamp)
+        with self._lock:
+            reason = self.window.push(stamp, message.header.frame_id, projection.range)
+            window = self.window.window()
+        if reason is not None:
+            self._note_reset(reason)
+        if window is not None:
+            self._mailbox.put(window, arrival)
+        self._timings.add("projection_ms", (time.perf_counter() - arrival) * 1e3)
+
+    def _note_reset(self, reason: ResetReason) -> None:
+        with self._lock:
+            first = self.resets[reason.name] == 0
+            self.resets[reason.name] += 1
+        message = f"window reset: {reason.value}"
+        if first:
+            self.get_logger().info(message)
+        else:
+            self.get_logger().debug(message)
+
+    def _work(self) -> None:
+        """Worker thread: predict the newest full window and publish it, until stopped."""
+        while not self._stop.is_set():
+            item = self._mailbox.take(timeout=0.2)
+            if item is None or self._stop.is_set():
+                continue
+            window, arrival = item
+            if window.number <= self._last_window_number:
+                continue
+            self._last_window_number = window.number
+            try:
+                self._predict_and_publish(window, arrival)
+            except Exception as error:  # a failed window must not end the worker
+                with self._lock:
+                    self.counters["failed"] += 1
+                self.get_logger().error(
+                    f"prediction failed: {error}", throttle_duration_sec=WARN_PERIOD_S
+                )
+
+    def _predict_and_publish(self, window: Window, arrival: float) -> None:
+        start = time.perf_counter()
+        ranges, logits = self.runtime.predict(window.ranges)
+        model_ms = (time.perf_counter() - start) * 1e3
+        prediction = self.predictor.from_output(ranges, logits)
+        settings = self.settings
+        period = window.scan_period
+        clouds = images = 0
+        for step in range(self.future_steps):
+            if self._stop.is_set():
+                return
+            offset = (step + 1) * period if settings.stamp_mode == "future" else 0.0
+            step_header = messages.header(window.frame_id, window.stamp + offset)
+            cloud_publisher = self.cloud_publishers[step]
+            if settings.publish_clouds and cloud_publisher.get_subscription_count():
+                cloud_publisher.publish(messages.cloud(step_header, prediction.points[step]))
+                clouds += 1
+            range_publisher = self.range_publishers[step]
+            if settings.publish_range_images and range_publisher.get_subscription_count():
+                kept = np.where(prediction.mask[step], prediction.range[step], np.float32(0.0))
+                range_publisher.publish(messages.image(step_header, kept))
+                images += 1
+        done = time.perf_counter()
+        with self._lock:
+            self.counters["predicted"] += 1
+            self.counters["clouds_published"] += clouds
+            self.counters["range_images_published"] += images
+        self._timings.add("inference_ms", model_ms)
+        self._timings.add("end_to_end_ms", (done - arrival) * 1e3)
+        self._timings.add("overhead_ms", (done - arrival) * 1e3 - model_ms)
+
+    def statistics(self) -> dict[str, Any]:
+        """Counters and latency medians, as reported on /diagnostics."""
+        with self._lock:
+            values: dict[str, Any] = {
+                "scans_received": self.counters["received"],
+                "scans_rejected": sum(self.rejections.values()),
+                "windows_predicted": self.counters["predicted"],
+                "windows_dropped": self._mailbox.replaced,
+                "windows_failed": self.counters["failed"],
+                "buffer_resets": sum(self.resets.values()),
+                "clouds_published": self.counters["clouds_published"],
+                "range_images_published": self.counters["range_images_published"],
+            }
+            values.update({f"rejected_{k}": v for k, v in sorted(self.rejections.items())})
+            values.update({f"reset_{k.lower()}": v for k, v in sorted(self.resets.items())})
+        values.update({k: round(v, 2) for k, v in self._timings.medians().items()})
+        return values
+
+    def _publish_diagnostics(self) -> None:
+        metadata = self.runtime.metadata
+        values = {
+            "model": str(self.runtime.path),
+            "model_trained": not metadata.is_placeholder,
+            "device": self.runtime.device,
+            "precision": self.runtime.precision,
+            **self.statistics(),
+        }
+        level, summary = DiagnosticStatus.OK, "predicting"
+        if metadata.is_placeholder:
+            level, summary = DiagnosticStatus.WARN, "untrained placeholder model"
+        elif values["scans_received"] == 0:
+            summary = "waiting for scans"
+        status = DiagnosticStatus(
+            level=level,
+            name="pcpnet_ros: predictor",
+            message=summary,
+            hardware_id=self.runtime.device,
+            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()],
+        )
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diagnostics_publisher.publish(array)
+
+    def close(self, timeout: float = 1.5) -> None:
+        """Stop the worker (waiting at most `timeout` s for a running inference) and the node."""
+        self._stop.set()
+        self._mailbox.wake()
+        self._worker.join(timeout)
+        self.destroy_node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of `ros2 run pcpnet_ros predictor` (ROS arguments: --ros-args ...)."""
+    from pcpnet_ros.model.runtime import ModelError
+
+    rclpy.init(args=argv if argv is not None else sys.argv)
+    node = None
+    try:
+        node = PredictorNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (SettingsError, ModelError, ParameterException) as error:
+        print(f"predictor: {error}", file=sys.stderr)
+        return 1
+    finally:
+        if node is not None:
+            node.close()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

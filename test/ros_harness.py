@@ -1,0 +1,136 @@
+"""A real ROS 2 graph for tests: the predictor node and a client node in their own rclpy context,
+spun by one executor thread, talking over DDS (loopback, the test run's own domain)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import Image, PointCloud2
+
+from pcpnet_ros.ros import messages
+from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC, PredictorNode
+
+RELIABLE = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def wait_for(condition: Callable[[], bool], timeout: float, step: float = 0.001) -> bool:
+    """Poll `condition` until true or `timeout` seconds passed."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(step)
+    return condition()
+
+
+@dataclass
+class Graph:
+    """The predictor, a client publishing scans, and what the client received per topic."""
+
+    predictor: PredictorNode
+    client: Any
+    publisher: Any
+    received: dict[str, list[Any]] = field(default_factory=lambda: defaultdict(list))
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def subscribe(self, message_type: type, topic: str) -> None:
+        """Collect every message of `topic` in received[topic]."""
+
+        def keep(message: Any) -> None:
+            with self.lock:
+                self.received[topic].append(message)
+
+        self.client.create_subscription(message_type, topic, keep, RELIABLE)
+
+    def subscribe_outputs(self, clouds: bool = True, ranges: bool = False) -> None:
+        """Subscribe to the F cloud (and range image) topics and wait until the node sees us."""
+        steps = range(1, self.predictor.future_steps + 1)
+        if clouds:
+            for k in steps:
+                self.subscribe(PointCloud2, f"/pcpnet/future_cloud_t{k}")
+        if ranges:
+            for k in steps:
+                self.subscribe(Image, f"/pcpnet/future_range_t{k}")
+        publishers = (self.predictor.cloud_publishers if clouds else []) + (
+            self.predictor.range_publishers if ranges else []
+        )
+        assert wait_for(lambda: all(p.get_subscription_count() for p in publishers), 10.0)
+        assert wait_for(lambda: self.publisher.get_subscription_count() > 0, 10.0)
+
+    def clear(self) -> None:
+        """Forget the messages received so far (they can be large)."""
+        with self.lock:
+            self.received.clear()
+
+    def count(self, topic: str) -> int:
+        with self.lock:
+            return len(self.received[topic])
+
+    def messages(self, topic: str) -> list[Any]:
+        with self.lock:
+            return list(self.received[topic])
+
+    def publish(self, points: Any, stamp: float, frame_id: str = "velodyne") -> None:
+        """Publish one scan (x, y, z [N, 3]) on the predictor's input topic."""
+        self.publisher.publish(messages.cloud(messages.header(frame_id, stamp), points))
+
+    def publish_and_wait(self, points: Any, stamp: float, frame_id: str = "velodyne") -> None:
+        """Publish one scan and wait until the predictor has fully handled it."""
+        before = self.predictor.statistics()
+        handled = before["windows_predicted"] + before["scans_rejected"]
+        received = before["scans_received"]
+        self.publish(points, stamp, frame_id)
+        assert wait_for(lambda: self.predictor.statistics()["scans_received"] > received, 10.0)
+        window_due = self.predictor.window.full
+        if window_due:
+            assert wait_for(
+                lambda: self.predictor.statistics()["windows_predicted"]
+                + self.predictor.statistics()["scans_rejected"]
+                > handled,
+                30.0,
+            )
+
+    def last_diagnostics(self) -> dict[str, str]:
+        arrays: list[DiagnosticArray] = self.messages("/diagnostics")
+        return {kv.key: kv.value for kv in arrays[-1].status[0].values} if arrays else {}
+
+
+@contextmanager
+def ros_graph(
+    model_path: Path, parameters: dict[str, Any] | None = None, topic: str = DEFAULT_TOPIC
+) -> Iterator[Graph]:
+    """Start the predictor (with `parameters`) and a client node; tear both down afterwards."""
+    context = Context()
+    rclpy.init(context=context)
+    overrides = [Parameter("model_path", value=str(model_path))]
+    overrides += [Parameter(name, value=value) for name, value in (parameters or {}).items()]
+    predictor = PredictorNode(context=context, parameter_overrides=overrides)
+    client = rclpy.create_node("pcpnet_test_client", context=context)
+    publisher = client.create_publisher(PointCloud2, topic, qos_profile_sensor_data)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(predictor)
+    executor.add_node(client)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    graph = Graph(predictor, client, publisher)
+    try:
+        yield graph
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        predictor.close()
+        client.destroy_node()
+        rclpy.shutdown(context=context)
+        spinner.join(2.0)

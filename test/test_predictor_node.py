@@ -1,0 +1,162 @@
+"""The predictor node over real DDS: predictions on real scans, stamps, resets, parameters."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.parameter import Parameter
+
+from pcpnet_ros.model.runtime import ModelRuntime
+from pcpnet_ros.pipeline import Predictor, ScanWindow
+from pcpnet_ros.pointcloud2 import read_xyz
+from pcpnet_ros.range_image import project
+from pcpnet_ros.sources.kitti import KittiSequence
+
+from ros_harness import ros_graph, wait_for
+
+STAMP0 = 1000.0
+
+
+@pytest.fixture(scope="module")
+def sample(shared_dir: Path) -> list[np.ndarray]:
+    sequence = KittiSequence(shared_dir / "data" / "kitti_sample", "91")
+    return [scan.points[:, :3] for scan in sequence]
+
+
+def _offline_points(model_path: Path, scans: list[np.ndarray]) -> list[list[np.ndarray]]:
+    """What the core computes for each full window of `scans`: F point arrays per window."""
+    runtime = ModelRuntime(model_path)
+    predictor = Predictor(runtime, runtime.metadata.geometry, runtime.metadata.mask_threshold)
+    window = ScanWindow(runtime.metadata.past_steps)
+    expected = []
+    for number, points in enumerate(scans):
+        window.push(STAMP0 + 0.1 * number, "velodyne", project(points).range)
+        full = window.window()
+        if full is not None:
+            expected.append(list(predictor.predict(full.ranges).points))
+    return expected
+
+
+def test_predicts_f_clouds_per_window_equal_to_the_offline_core(visible_model, sample):
+    with ros_graph(visible_model) as graph:
+        graph.subscribe_outputs(clouds=True, ranges=True)
+        for number, points in enumerate(sample):
+            graph.publish_and_wait(points, STAMP0 + 0.1 * number)
+        future = graph.predictor.future_steps
+        windows = len(sample) - graph.predictor.window.past_steps + 1
+        topics = [f"/pcpnet/future_cloud_t{k}" for k in range(1, future + 1)]
+        assert wait_for(lambda: all(graph.count(t) == windows for t in topics), 10.0)
+        statistics = graph.predictor.statistics()
+        assert statistics["windows_predicted"] == windows
+        assert statistics["windows_dropped"] == 0
+        assert statistics["scans_rejected"] == 0
+        expected = _offline_points(visible_model, sample)
+        for k, topic in enumerate(topics, start=1):
+            for window, message in enumerate(graph.messages(topic)):
+                last_stamp = STAMP0 + 0.1 * (window + future - 1)
+                stamp = message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
+                assert stamp == pytest.approx(last_stamp + 0.1 * k, abs=1e-6)
+                assert message.header.frame_id == "velodyne"
+                assert [f.name for f in message.fields] == ["x", "y", "z"]
+                assert all(f.datatype == 7 for f in message.fields)
+                points = read_xyz(message)
+                assert len(points) > 1000
+                np.testing.assert_array_equal(points, expected[window][k - 1])
+        ranges = graph.messages("/pcpnet/future_range_t1")
+        assert len(ranges) == windows
+        assert (ranges[0].encoding, ranges[0].height, ranges[0].width) == ("32FC1", 64, 2048)
+        image = np.frombuffer(ranges[0].data, np.float32).reshape(64, 2048)
+        assert np.count_nonzero(image) == len(expected[0][0])
+
+
+def test_input_stamp_mode_stamps_every_step_with_the_last_scan(visible_model, sample):
+    with ros_graph(visible_model, {"stamp_mode": "input"}) as graph:
+        graph.subscribe_outputs()
+        for number, points in enumerate(sample[:5]):
+            graph.publish_and_wait(points, STAMP0 + 0.1 * number)
+        assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t5") == 1, 10.0)
+        for k in range(1, 6):
+            message = graph.messages(f"/pcpnet/future_cloud_t{k}")[0]
+            stamp = message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
+            assert stamp == pytest.approx(STAMP0 + 0.4, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("frame_ids", "stamps", "reason"),
+    [
+        (["velodyne"] * 5 + ["other"], [0.0, 0.1, 0.2, 0.3, 0.4, 0.5], "reset_frame_changed"),
+        (["velodyne"] * 6, [0.0, 0.1, 0.2, 0.3, 0.4, 0.35], "reset_stamp_backwards"),
+        (["velodyne"] * 6, [0.0, 0.1, 0.2, 0.3, 0.4, 1.4], "reset_gap"),
+    ],
+)
+def test_window_resets_when_the_stream_breaks(visible_model, sample, frame_ids, stamps, reason):
+    with ros_graph(visible_model) as graph:
+        graph.subscribe_outputs()
+        for points, frame_id, stamp in zip(sample[:6], frame_ids, stamps, strict=True):
+            graph.publish_and_wait(points, STAMP0 + stamp, frame_id)
+        statistics = graph.predictor.statistics()
+        assert statistics[reason] == 1
+        assert statistics["buffer_resets"] == 1
+        # the scan that broke the stream starts a new window: only the first full window predicted
+        assert statistics["windows_predicted"] == 1
+        assert len(graph.predictor.window) == 1
+        for number, points in enumerate(sample[6:10]):
+            graph.publish_and_wait(points, STAMP0 + stamps[-1] + 0.1 * (number + 1), frame_ids[-1])
+        assert graph.predictor.statistics()["windows_predicted"] == 2
+
+
+def test_unsubscribed_outputs_are_not_built(visible_model, sample):
+    with ros_graph(visible_model) as graph:
+        graph.subscribe_outputs(clouds=True, ranges=False)
+        for number, points in enumerate(sample[:5]):
+            graph.publish_and_wait(points, STAMP0 + 0.1 * number)
+        assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t5") == 1, 10.0)
+        published = graph.predictor.statistics()
+        assert published["clouds_published"] == 5
+        assert published["range_images_published"] == 0
+
+
+def test_diagnostics_report_model_and_counters(visible_model, sample):
+    with ros_graph(visible_model, {"diagnostics_period": 0.2}) as graph:
+        graph.subscribe(DiagnosticArray, "/diagnostics")
+        graph.subscribe_outputs()
+        for number, points in enumerate(sample[:6]):
+            graph.publish_and_wait(points, STAMP0 + 0.1 * number)
+        graph.publish(np.zeros((0, 3), np.float32), STAMP0 + 0.6)
+        assert wait_for(lambda: graph.last_diagnostics().get("scans_rejected") == "1", 5.0)
+        values = graph.last_diagnostics()
+        assert values["scans_received"] == "7"
+        assert values["windows_predicted"] == "2"
+        assert values["rejected_empty"] == "1"
+        assert values["device"] == "cpu"
+        assert values["precision"] == "fp32"
+        assert values["model_trained"] == "False"
+        assert float(values["inference_ms"]) > 0
+        assert float(values["end_to_end_ms"]) >= float(values["inference_ms"])
+        status = graph.messages("/diagnostics")[-1].status[0]
+        assert status.name == "pcpnet_ros: predictor"
+
+
+def test_invalid_parameter_values_are_rejected_by_name(visible_model):
+    with ros_graph(visible_model) as graph:
+        node = graph.predictor
+        result = node.set_parameters([Parameter("stamp_mode", value="tomorrow")])[0]
+        assert not result.successful
+        assert "stamp_mode" in result.reason
+        result = node.set_parameters([Parameter("scan_period", value=5.0)])[0]
+        assert not result.successful
+        assert "scan_period" in result.reason or "range" in result.reason
+        result = node.set_parameters([Parameter("max_gap_factor", value=5.0)])[0]
+        assert result.successful
+        assert node.window.max_gap_factor == 5.0
+
+
+@pytest.mark.parametrize("name", ["model_path", "semantic_model_path", "device"])
+def test_model_and_device_are_read_only(visible_model, name):
+    with ros_graph(visible_model) as graph:
+        result = graph.predictor.set_parameters([Parameter(name, value="/tmp/other.pt")])[0]
+        assert not result.successful
+        assert "read-only" in result.reason or "read only" in result.reason

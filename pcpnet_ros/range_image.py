@@ -311,5 +311,8 @@ def reproject(
     ranges = np.asarray(range_image, dtype=np.float32)
     if ranges.shape != geometry.shape:
         raise RangeImageError(f"range image must be {geometry.shape}, got {ranges.shape}")
-    valid = ranges > 0
-    return (_factors(geometry)[valid] * ranges[valid][:, None]).astype(np.float32, copy=False)
+    flat = ranges.reshape(-1)
+    (pixels,) = np.nonzero(flat > 0)
+    points = np.take(_factors(geometry).reshape(-1, 3), pixels, axis=0)
+    points *= np.take(flat, pixels)[:, None]
+    return points

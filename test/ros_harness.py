@@ -97,9 +97,11 @@ class Graph:
         window_due = self.predictor.window.full
         if window_due:
             assert wait_for(
-                lambda: self.predictor.statistics()["windows_predicted"]
-                + self.predictor.statistics()["scans_rejected"]
-                > handled,
+                lambda: (
+                    self.predictor.statistics()["windows_predicted"]
+                    + self.predictor.statistics()["scans_rejected"]
+                    > handled
+                ),
                 30.0,
             )
 

@@ -1,4 +1,4 @@
-"""The colcon / apt-Jazzy path: `colcon build` installs what `ros2 run pcpnet_ros <exe>` resolves."""
+"""The colcon / apt-Jazzy path: `colcon build` installs what `ros2 run pcpnet_ros EXE` resolves."""
 
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ def install_base(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _ros2_run_environment(install_base: Path) -> dict[str, str]:
-    """What sourcing install/setup.sh sets for this package: the ament prefix and its Python path."""
+    """What sourcing install/setup.sh sets for this package: ament prefix and Python path."""
     prefix = install_base / "pcpnet_ros"
     version = sysconfig.get_python_version()
     environment = dict(os.environ)
@@ -54,7 +54,7 @@ def _ros2_run_environment(install_base: Path) -> dict[str, str]:
 
 
 def _resolve_like_ros2_run(package: str, executable: str, environment: dict[str, str]) -> Path:
-    """ros2run's lookup: the package prefix from the ament index, then <prefix>/lib/<package>/<exe>."""
+    """ros2run's lookup: the package prefix from the ament index, then PREFIX/lib/PACKAGE/EXE."""
     code = (
         "from ament_index_python.packages import get_package_prefix;"
         f"print(get_package_prefix({package!r}))"

@@ -81,8 +81,8 @@ def _valid_variant(points: np.ndarray, variant: int, stamp: float) -> PointCloud
                           "offsets": [0, 4, 12, 20], "itemsize": 32})  # fmt: skip
         records = np.zeros(len(points), dtype)
         records["x"], records["y"], records["z"] = points.T
-        message = _cloud([("i", 0, UINT8), ("x", 4, FLOAT64), ("y", 12, FLOAT64),
-                          ("z", 20, FLOAT64)], records.tobytes(), len(points), 32, big_endian=True)  # fmt: skip
+        fields = [("i", 0, UINT8), ("x", 4, FLOAT64), ("y", 12, FLOAT64), ("z", 20, FLOAT64)]
+        message = _cloud(fields, records.tobytes(), len(points), 32, big_endian=True)
     else:
         usable = len(points) // 4 * 4
         rows = np.zeros((4, usable // 4 + 2, 4), np.float32)  # 2 padding points per row
@@ -125,8 +125,10 @@ def test_fuzzed_stream(visible_model: Path, shared_dir: Path):
                 baseline_rss = process.memory_info().rss
         statistics = graph.predictor.statistics()
         assert wait_for(
-            lambda: (s := graph.predictor.statistics())["windows_predicted"]
-            + s["windows_dropped"] == 3 * (len(scans) - 4),
+            lambda: (
+                (s := graph.predictor.statistics())["windows_predicted"] + s["windows_dropped"]
+                == 3 * (len(scans) - 4)
+            ),
             30.0,
         )
         statistics = graph.predictor.statistics()
@@ -157,5 +159,7 @@ def test_valid_layout_variants_predict_like_the_plain_cloud(visible_model, share
                     lambda r=received: graph.predictor.statistics()["scans_received"] > r, 10.0
                 )
             assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t1") == 1, 20.0)
-            results.append(np.frombuffer(graph.messages("/pcpnet/future_cloud_t1")[0].data, np.uint8))
+            results.append(
+                np.frombuffer(graph.messages("/pcpnet/future_cloud_t1")[0].data, np.uint8)
+            )
     np.testing.assert_array_equal(results[0], results[1])

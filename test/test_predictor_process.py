@@ -65,9 +65,7 @@ def test_params_file_applies_and_ctrl_c_stops_within_two_seconds_during_inferenc
 ):
     settings = yaml.safe_load((REPO / "config" / "predictor.yaml").read_text())
     parameters = settings["pcpnet_predictor"]["ros__parameters"]
-    parameters.update(
-        model_path=str(visible_model), stamp_mode="input", input_topic="/fuzz/points"
-    )
+    parameters.update(model_path=str(visible_model), stamp_mode="input", input_topic="/fuzz/points")
     params_file = tmp_path / "predictor.yaml"
     params_file.write_text(yaml.safe_dump(settings))
     process = _start(["--params-file", str(params_file)])

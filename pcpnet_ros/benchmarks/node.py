@@ -1,0 +1,113 @@
+"""End-to-end latency of the predictor node over real DDS, model time subtracted.
+
+The figure is the node's own: from a scan's arrival in the subscription callback to the
+publication of its F-th output, minus the model's forward pass, for real 125k-point scans, with a
+subscriber on every cloud topic (and, in a second run, on every range-image topic as well). The
+model keeps every pixel (the worst case for the clouds: 131,072 points per step).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+
+def dense_model(folder: Path) -> Path:
+    """A small seeded random PCPNet export whose mask keeps every pixel (worst-case output)."""
+    import torch
+
+    from pcpnet_ros.model.config import SMALL
+    from pcpnet_ros.model.export import export_model
+    from pcpnet_ros.model.pcpnet import PCPNet
+
+    torch.manual_seed(0)
+    model = PCPNet(SMALL).eval()
+    with torch.no_grad():
+        model.output_layer.conv.bias[1] += 3.0
+    path = folder / "dense_small.pt"
+    export_model(model, {"source": "random", "seed": 0, "trained": False}, path, log=lambda _: None)
+    return path
+
+
+def _run(
+    model: Path, scans: Sequence[npt.NDArray[np.float32]], windows: int, range_images: bool
+) -> dict[str, Any]:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    from sensor_msgs.msg import Image, PointCloud2
+
+    from pcpnet_ros.ros import messages
+    from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC, PredictorNode
+
+    context = Context()
+    rclpy.init(context=context)
+    node = PredictorNode(
+        context=context, parameter_overrides=[Parameter("model_path", value=str(model))]
+    )
+    client = rclpy.create_node("pcpnet_benchmark_client", context=context)
+    reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+    received = [0]
+
+    def count(_: object) -> None:
+        received[0] += 1
+
+    steps = range(1, node.future_steps + 1)
+    for k in steps:
+        client.create_subscription(PointCloud2, f"/pcpnet/future_cloud_t{k}", count, reliable)
+        if range_images:
+            client.create_subscription(Image, f"/pcpnet/future_range_t{k}", count, reliable)
+    publisher = client.create_publisher(PointCloud2, DEFAULT_TOPIC, qos_profile_sensor_data)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(client)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    try:
+        publishers = node.cloud_publishers + (node.range_publishers if range_images else [])
+        _wait(lambda: all(p.get_subscription_count() for p in publishers), 10.0)
+        _wait(lambda: publisher.get_subscription_count() > 0, 10.0)
+        outputs_per_window = len(publishers)
+        past = node.window.past_steps
+        for number in range(past - 1 + windows):
+            points = scans[number % len(scans)]
+            expected = max(0, number - past + 2) * outputs_per_window
+            publisher.publish(messages.cloud(messages.header("velodyne", 0.1 * number), points))
+            _wait(lambda e=expected: received[0] >= e, 30.0)
+        return node.statistics()
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        node.close()
+        client.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+def _wait(condition: Callable[[], bool], timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.001)
+
+
+def node_timings(scans: Sequence[npt.NDArray[np.float32]], windows: int = 20) -> list[str]:
+    """Printable rows: callback-to-F-th-output latency minus model time, two output sets."""
+    rows = [f"node end-to-end, {len(scans[0])}-point scans, {windows} windows, dense model"]
+    with tempfile.TemporaryDirectory() as folder:
+        model = dense_model(Path(folder))
+        for range_images, label in ((False, "clouds"), (True, "clouds + range images")):
+            result = _run(model, scans, windows, range_images)
+            rows.append(
+                f"  {label:<24} end-to-end minus model {result['overhead_ms']:7.1f} ms   "
+                f"(model {result['inference_ms']:.1f} ms, projection {result['projection_ms']:.1f}"
+                f" ms, dropped {result['windows_dropped']}, median of last 50)"
+            )
+    rows.append("  semantic outputs: not available yet (no semantic model in this version)")
+    return rows

@@ -1,44 +1,174 @@
 """`demo`: the README's main job on bundled defaults.
 
-Projects the real KITTI sample scans of ../shared (when that folder is there) to range images and
-writes a picture of them, with the projection time per scan.
+Simulates a short drive, starts the predictor node and a client node in one process, publishes the
+drive's scans over DDS, collects the F predicted clouds of every window and compares them with the
+scans that really came next (Chamfer distance). Writes a picture of past, predicted and true range
+images and prints the node's latencies.
 """
 
 from __future__ import annotations
 
 import argparse
+import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-from pcpnet_ros.range_image import KITTI_HDL64, project
+import numpy as np
+import numpy.typing as npt
+from tqdm import tqdm
+
+from pcpnet_ros.metrics import chamfer_distance
+from pcpnet_ros.pointcloud2 import read_xyz
+from pcpnet_ros.range_image import project
 from pcpnet_ros.sources.kitti import KittiSequence
 from pcpnet_ros.visualize import colorize_range, save_panels
 
-SAMPLE = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti_sample"
+SEQUENCE = "00"
+
+
+def _simulate(folder: Path, scans: int, seed: int) -> KittiSequence:
+    from pcpnet_ros.sim.simulator import write_dataset
+
+    with tqdm(total=scans, desc="simulating drive", unit="scan") as bar:
+        write_dataset(folder, 1, scans, seed, progress=bar.update)
+    return KittiSequence(folder, SEQUENCE)
+
+
+@dataclass
+class _Collected:
+    """Predicted clouds and range images per window, keyed by the window's last stamp."""
+
+    clouds: dict[float, dict[int, npt.NDArray[np.float32]]] = field(default_factory=dict)
+    ranges: dict[float, dict[int, npt.NDArray[np.float32]]] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def keep(self, kind: dict[float, dict[int, npt.NDArray[np.float32]]], step: int,
+             stamp: float, values: npt.NDArray[np.float32]) -> None:  # fmt: skip
+        with self.lock:
+            kind.setdefault(round(stamp, 6), {})[step] = values
+
+    def complete(self, stamp: float, steps: int) -> bool:
+        with self.lock:
+            key = round(stamp, 6)
+            return len(self.clouds.get(key, {})) == steps == len(self.ranges.get(key, {}))
+
+
+def _predict_drive(
+    model_path: str, sequence: KittiSequence
+) -> tuple[_Collected, dict[str, Any], int]:
+    """Publish every scan to a predictor node over DDS and collect what it predicts; returns the
+    predictions, the node's statistics and P. The node runs with stamp_mode `input`, so every
+    step of a window carries the stamp of the window's last scan."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    from sensor_msgs.msg import Image, PointCloud2
+
+    from pcpnet_ros.ros import messages
+    from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC, PredictorNode
+
+    context = Context()
+    rclpy.init(context=context)
+    overrides = [Parameter("stamp_mode", value="input")]
+    overrides += [Parameter("model_path", value=model_path)] if model_path else []
+    node = PredictorNode(context=context, parameter_overrides=overrides)
+    client = rclpy.create_node("pcpnet_demo", context=context)
+    collected = _Collected()
+    reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+    for k in range(1, node.future_steps + 1):
+
+        def on_cloud(message: PointCloud2, k: int = k) -> None:
+            stamp = messages.seconds(message.header.stamp)
+            collected.keep(collected.clouds, k, stamp, read_xyz(message).copy())
+
+        def on_range(message: Image, k: int = k) -> None:
+            stamp = messages.seconds(message.header.stamp)
+            pixels = np.frombuffer(message.data, np.float32).reshape(message.height, message.width)
+            collected.keep(collected.ranges, k, stamp, pixels.copy())
+
+        client.create_subscription(PointCloud2, f"/pcpnet/future_cloud_t{k}", on_cloud, reliable)
+        client.create_subscription(Image, f"/pcpnet/future_range_t{k}", on_range, reliable)
+    publisher = client.create_publisher(PointCloud2, DEFAULT_TOPIC, qos_profile_sensor_data)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(client)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    outputs = node.cloud_publishers + node.range_publishers
+    try:
+        _wait(lambda: all(p.get_subscription_count() for p in outputs))
+        _wait(lambda: publisher.get_subscription_count() > 0)
+        for index in tqdm(range(len(sequence)), desc="predicting over DDS", unit="scan"):
+            scan = sequence.scan(index)
+            header = messages.header(sequence.frame_id, scan.stamp)
+            publisher.publish(messages.cloud(header, np.ascontiguousarray(scan.xyz)))
+            if index >= node.window.past_steps - 1:
+                _wait(lambda s=scan.stamp: collected.complete(s, node.future_steps), 60.0)
+        return collected, node.statistics(), node.window.past_steps
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        node.close()
+        client.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+def _wait(condition: Callable[[], bool], timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.005)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `demo` console script."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder")
-    parser.add_argument("--kitti", type=Path, default=SAMPLE, help="KITTI Odometry root folder")
-    parser.add_argument("--sequence", default="91", help="sequence of the KITTI root")
+    parser.add_argument("--scans", type=int, default=20, help="scans to simulate (>= 10)")
+    parser.add_argument("--seed", type=int, default=0, help="simulator seed")
+    parser.add_argument("--model", default="", help="model file (default: the packaged one)")
     args = parser.parse_args(argv)
-    if not (args.kitti / "sequences" / args.sequence).is_dir():
-        parser.error(f"{args.kitti}/sequences/{args.sequence} not found: pass --kitti DIR")
-    sequence = KittiSequence(args.kitti, args.sequence)
-    panels = []
-    for index, scan in enumerate(sequence):
-        start = time.perf_counter()
-        projection = project(scan.points, KITTI_HDL64)
-        elapsed_ms = (time.perf_counter() - start) * 1e3
-        filled = projection.valid.mean()
-        print(
-            f"scan {index}: {len(scan.points)} points -> {projection.valid.sum()} pixels "
-            f"({filled:.1%} filled) in {elapsed_ms:.1f} ms"
-        )
-        panels.append((f"scan {index}: {filled:.1%} of pixels", colorize_range(projection.range)))
-    picture = save_panels(args.out / "range_images.png", panels, scale_to=2048)
+    if args.scans < 10:
+        parser.error("--scans must be at least 10: five past and five future scans")
+
+    sequence = _simulate(args.out / "drive", args.scans, args.seed)
+    collected, statistics, past = _predict_drive(args.model, sequence)
+    print(
+        f"predictor: {statistics['windows_predicted']} windows predicted, "
+        f"{statistics['windows_dropped']} dropped, {statistics['scans_rejected']} scans rejected; "
+        f"model {statistics.get('inference_ms', 0):.0f} ms, scan-to-last-output minus model "
+        f"{statistics.get('overhead_ms', 0):.1f} ms (medians)"
+    )
+    index_of = {round(float(t), 6): i for i, t in enumerate(sequence.times)}
+    truth = {i: project(sequence.scan(i).points) for i in range(len(sequence))}
+    future = max(len(steps) for steps in collected.clouds.values())
+    evaluated = sorted(
+        index_of[stamp] for stamp in collected.clouds if index_of[stamp] + future < len(sequence)
+    )
+    print("Chamfer distance (m^2) of each predicted step against the scan that really came next")
+    print("scans   " + "".join(f"{'t+' + str(k):>9}" for k in range(1, future + 1)))
+    for last in evaluated:
+        clouds = collected.clouds[round(float(sequence.times[last]), 6)]
+        cells = [
+            f"{chamfer_distance(clouds[k], truth[last + k].points()):9.3f}"
+            if len(clouds[k]) else f"{'empty':>9}"
+            for k in range(1, future + 1)
+        ]  # fmt: skip
+        print(f"{last - past + 1:>2}-{last:<4} " + "".join(cells))
+
+    first = evaluated[0]
+    predicted = collected.ranges[round(float(sequence.times[first]), 6)]
+    panels = [
+        (f"past scan {i}", colorize_range(truth[i].range))
+        for i in range(first - past + 1, first + 1)
+    ]
+    for k in range(1, future + 1):
+        panels.append((f"predicted t+{k}", colorize_range(predicted[k])))
+        panels.append((f"true scan {first + k}", colorize_range(truth[first + k].range)))
+    picture = save_panels(args.out / "prediction.png", panels, scale_to=2048)
     print(f"wrote {picture}")
     return 0
 

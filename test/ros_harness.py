@@ -4,36 +4,24 @@ spun by one executor thread, talking over DDS (loopback, the test run's own doma
 from __future__ import annotations
 
 import threading
-import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import Image, PointCloud2
 
 from pcpnet_ros.ros import messages
+from pcpnet_ros.ros.local_graph import local_graph, wait_for
 from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC, PredictorNode
 
+__all__ = ["Graph", "ros_graph", "wait_for"]
+
 RELIABLE = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
-
-
-def wait_for(condition: Callable[[], bool], timeout: float, step: float = 0.001) -> bool:
-    """Poll `condition` until true or `timeout` seconds passed."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(step)
-    return condition()
 
 
 @dataclass
@@ -88,19 +76,23 @@ class Graph:
         self.publisher.publish(messages.cloud(messages.header(frame_id, stamp), points))
 
     def publish_and_wait(self, points: Any, stamp: float, frame_id: str = "velodyne") -> None:
-        """Publish one scan and wait until the predictor has fully handled it."""
+        """Publish one scan and wait until the predictor has buffered (or rejected) it and, when
+        it completed a window, predicted that window."""
         before = self.predictor.statistics()
-        handled = before["windows_predicted"] + before["scans_rejected"]
-        received = before["scans_received"]
         self.publish(points, stamp, frame_id)
-        assert wait_for(lambda: self.predictor.statistics()["scans_received"] > received, 10.0)
-        window_due = self.predictor.window.full
-        if window_due:
+
+        def handled() -> bool:
+            now = self.predictor.statistics()
+            return (
+                now["scans_buffered"] + now["scans_rejected"]
+                > before["scans_buffered"] + before["scans_rejected"]
+            )
+
+        assert wait_for(handled, 10.0)
+        if self.predictor.window.full:
             assert wait_for(
                 lambda: (
-                    self.predictor.statistics()["windows_predicted"]
-                    + self.predictor.statistics()["scans_rejected"]
-                    > handled
+                    self.predictor.statistics()["windows_predicted"] > before["windows_predicted"]
                 ),
                 30.0,
             )
@@ -115,24 +107,7 @@ def ros_graph(
     model_path: Path, parameters: dict[str, Any] | None = None, topic: str = DEFAULT_TOPIC
 ) -> Iterator[Graph]:
     """Start the predictor (with `parameters`) and a client node; tear both down afterwards."""
-    context = Context()
-    rclpy.init(context=context)
-    overrides = [Parameter("model_path", value=str(model_path))]
-    overrides += [Parameter(name, value=value) for name, value in (parameters or {}).items()]
-    predictor = PredictorNode(context=context, parameter_overrides=overrides)
-    client = rclpy.create_node("pcpnet_test_client", context=context)
-    publisher = client.create_publisher(PointCloud2, topic, qos_profile_sensor_data)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(predictor)
-    executor.add_node(client)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    graph = Graph(predictor, client, publisher)
-    try:
-        yield graph
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        predictor.close()
-        client.destroy_node()
-        rclpy.shutdown(context=context)
-        spinner.join(2.0)
+    settings = {"model_path": str(model_path), **(parameters or {})}
+    with local_graph(settings, "pcpnet_test_client") as (predictor, client):
+        publisher = client.create_publisher(PointCloud2, topic, qos_profile_sensor_data)
+        yield Graph(predictor, client, publisher)

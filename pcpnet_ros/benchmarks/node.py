@@ -9,9 +9,7 @@ model keeps every pixel (the worst case for the clouds: 131,072 points per step)
 from __future__ import annotations
 
 import tempfile
-import threading
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,62 +37,35 @@ def dense_model(folder: Path) -> Path:
 def _run(
     model: Path, scans: Sequence[npt.NDArray[np.float32]], windows: int, range_images: bool
 ) -> dict[str, Any]:
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.parameter import Parameter
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from sensor_msgs.msg import Image, PointCloud2
 
     from pcpnet_ros.ros import messages
-    from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC, PredictorNode
+    from pcpnet_ros.ros.local_graph import local_graph, wait_for
+    from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
 
-    context = Context()
-    rclpy.init(context=context)
-    node = PredictorNode(
-        context=context, parameter_overrides=[Parameter("model_path", value=str(model))]
-    )
-    client = rclpy.create_node("pcpnet_benchmark_client", context=context)
     reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
     received = [0]
 
     def count(_: object) -> None:
         received[0] += 1
 
-    steps = range(1, node.future_steps + 1)
-    for k in steps:
-        client.create_subscription(PointCloud2, f"/pcpnet/future_cloud_t{k}", count, reliable)
-        if range_images:
-            client.create_subscription(Image, f"/pcpnet/future_range_t{k}", count, reliable)
-    publisher = client.create_publisher(PointCloud2, DEFAULT_TOPIC, qos_profile_sensor_data)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    executor.add_node(client)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    try:
-        publishers = node.cloud_publishers + (node.range_publishers if range_images else [])
-        _wait(lambda: all(p.get_subscription_count() for p in publishers), 10.0)
-        _wait(lambda: publisher.get_subscription_count() > 0, 10.0)
-        outputs_per_window = len(publishers)
+    with local_graph({"model_path": str(model)}, "pcpnet_benchmark") as (node, client):
+        for k in range(1, node.future_steps + 1):
+            client.create_subscription(PointCloud2, f"/pcpnet/future_cloud_t{k}", count, reliable)
+            if range_images:
+                client.create_subscription(Image, f"/pcpnet/future_range_t{k}", count, reliable)
+        publisher = client.create_publisher(PointCloud2, DEFAULT_TOPIC, qos_profile_sensor_data)
+        outputs = node.cloud_publishers + (node.range_publishers if range_images else [])
+        wait_for(lambda: all(p.get_subscription_count() for p in outputs), 10.0)
+        wait_for(lambda: publisher.get_subscription_count() > 0, 10.0)
         past = node.window.past_steps
         for number in range(past - 1 + windows):
-            points = scans[number % len(scans)]
-            expected = max(0, number - past + 2) * outputs_per_window
-            publisher.publish(messages.cloud(messages.header("velodyne", 0.1 * number), points))
-            _wait(lambda e=expected: received[0] >= e, 30.0)
+            expected = max(0, number - past + 2) * len(outputs)
+            header = messages.header("velodyne", 0.1 * number)
+            publisher.publish(messages.cloud(header, scans[number % len(scans)]))
+            wait_for(lambda e=expected: received[0] >= e, 30.0)
         return node.statistics()
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        node.close()
-        client.destroy_node()
-        rclpy.shutdown(context=context)
-
-
-def _wait(condition: Callable[[], bool], timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition() and time.monotonic() < deadline:
-        time.sleep(0.001)
 
 
 def node_timings(scans: Sequence[npt.NDArray[np.float32]], windows: int = 20) -> list[str]:

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import argparse
 import threading
-import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -62,65 +60,43 @@ def _predict_drive(
     """Publish every scan to a predictor node over DDS and collect what it predicts; returns the
     predictions, the node's statistics and P. The node runs with stamp_mode `input`, so every
     step of a window carries the stamp of the window's last scan."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.parameter import Parameter
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from sensor_msgs.msg import Image, PointCloud2
 
     from pcpnet_ros.ros import messages
-    from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC, PredictorNode
+    from pcpnet_ros.ros.local_graph import local_graph, wait_for
+    from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
 
-    context = Context()
-    rclpy.init(context=context)
-    overrides = [Parameter("stamp_mode", value="input")]
-    overrides += [Parameter("model_path", value=model_path)] if model_path else []
-    node = PredictorNode(context=context, parameter_overrides=overrides)
-    client = rclpy.create_node("pcpnet_demo", context=context)
+    parameters = {"stamp_mode": "input", **({"model_path": model_path} if model_path else {})}
     collected = _Collected()
     reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
-    for k in range(1, node.future_steps + 1):
+    with local_graph(parameters, "pcpnet_demo") as (node, client):
+        for k in range(1, node.future_steps + 1):
 
-        def on_cloud(message: PointCloud2, k: int = k) -> None:
-            stamp = messages.seconds(message.header.stamp)
-            collected.keep(collected.clouds, k, stamp, read_xyz(message).copy())
+            def on_cloud(message: PointCloud2, k: int = k) -> None:
+                stamp = messages.seconds(message.header.stamp)
+                collected.keep(collected.clouds, k, stamp, read_xyz(message).copy())
 
-        def on_range(message: Image, k: int = k) -> None:
-            stamp = messages.seconds(message.header.stamp)
-            pixels = np.frombuffer(message.data, np.float32).reshape(message.height, message.width)
-            collected.keep(collected.ranges, k, stamp, pixels.copy())
+            def on_range(message: Image, k: int = k) -> None:
+                stamp = messages.seconds(message.header.stamp)
+                shape = (message.height, message.width)
+                pixels = np.frombuffer(message.data, np.float32).reshape(shape)
+                collected.keep(collected.ranges, k, stamp, pixels.copy())
 
-        client.create_subscription(PointCloud2, f"/pcpnet/future_cloud_t{k}", on_cloud, reliable)
-        client.create_subscription(Image, f"/pcpnet/future_range_t{k}", on_range, reliable)
-    publisher = client.create_publisher(PointCloud2, DEFAULT_TOPIC, qos_profile_sensor_data)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    executor.add_node(client)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    outputs = node.cloud_publishers + node.range_publishers
-    try:
-        _wait(lambda: all(p.get_subscription_count() for p in outputs))
-        _wait(lambda: publisher.get_subscription_count() > 0)
+            topic = f"/pcpnet/future_cloud_t{k}"
+            client.create_subscription(PointCloud2, topic, on_cloud, reliable)
+            client.create_subscription(Image, f"/pcpnet/future_range_t{k}", on_range, reliable)
+        publisher = client.create_publisher(PointCloud2, DEFAULT_TOPIC, qos_profile_sensor_data)
+        outputs = node.cloud_publishers + node.range_publishers
+        wait_for(lambda: all(p.get_subscription_count() for p in outputs), 30.0)
+        wait_for(lambda: publisher.get_subscription_count() > 0, 30.0)
         for index in tqdm(range(len(sequence)), desc="predicting over DDS", unit="scan"):
             scan = sequence.scan(index)
             header = messages.header(sequence.frame_id, scan.stamp)
             publisher.publish(messages.cloud(header, np.ascontiguousarray(scan.xyz)))
             if index >= node.window.past_steps - 1:
-                _wait(lambda s=scan.stamp: collected.complete(s, node.future_steps), 60.0)
+                wait_for(lambda s=scan.stamp: collected.complete(s, node.future_steps), 60.0)
         return collected, node.statistics(), node.window.past_steps
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        node.close()
-        client.destroy_node()
-        rclpy.shutdown(context=context)
-
-
-def _wait(condition: Callable[[], bool], timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition() and time.monotonic() < deadline:
-        time.sleep(0.005)
 
 
 def main(argv: list[str] | None = None) -> int:

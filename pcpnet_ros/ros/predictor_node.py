@@ -280,6 +280,7 @@ class PredictorNode(Node):
         with self._lock:
             reason = self.window.push(stamp, message.header.frame_id, projection.range)
             window = self.window.window()
+            self.counters["buffered"] += 1
         if reason is not None:
             self._note_reset(reason)
         if window is not None:
@@ -351,6 +352,7 @@ class PredictorNode(Node):
         with self._lock:
             values: dict[str, Any] = {
                 "scans_received": self.counters["received"],
+                "scans_buffered": self.counters["buffered"],
                 "scans_rejected": sum(self.rejections.values()),
                 "windows_predicted": self.counters["predicted"],
                 "windows_dropped": self._mailbox.replaced,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import sysconfig
@@ -107,3 +108,44 @@ def test_installed_executable_runs_from_the_install_space(install_base: Path):
         check=True,
     )
     assert check.stdout.startswith(str(install_base))
+
+
+def test_installed_predictor_starts_with_the_parameter_file(install_base: Path):
+    """What `ros2 run pcpnet_ros predictor --ros-args --params-file ...` runs, from the install
+    space: it loads the installed model, applies the file and stops cleanly on Ctrl-C."""
+    environment = _ros2_run_environment(install_base)
+    environment["PYTHONUNBUFFERED"] = "1"
+    path = _resolve_like_ros2_run("pcpnet_ros", "predictor", environment)
+    params_file = install_base / "pcpnet_ros" / "share" / "pcpnet_ros" / "config" / "predictor.yaml"
+    process = subprocess.Popen(
+        [str(path), "--ros-args", "--params-file", str(params_file), "-p", "stamp_mode:=input"],
+        env=environment, cwd=install_base, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        text=True,
+    )  # fmt: skip
+    lines = []
+    try:
+        assert process.stdout is not None
+        for line in process.stdout:
+            lines.append(line)
+            if "listening on /kitti/velo/pointcloud" in line:
+                break
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=10)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    log = "".join(lines)
+    assert process.returncode == 0, log + output
+    assert str(install_base) in log  # the installed placeholder model, not the source tree's
+    assert "UNTRAINED placeholder" in log
+
+
+def test_installed_predictor_rejects_a_bad_parameter_by_name(install_base: Path):
+    environment = _ros2_run_environment(install_base)
+    path = _resolve_like_ros2_run("pcpnet_ros", "predictor", environment)
+    result = subprocess.run(
+        [str(path), "--ros-args", "-p", "precision:=fp64"], env=environment, cwd=install_base,
+        capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert "precision" in result.stderr

@@ -404,10 +404,12 @@ def main(argv: list[str] | None = None) -> int:
     from pcpnet_ros.model.runtime import ModelError
 
     rclpy.init(args=argv if argv is not None else sys.argv)
+    # Created before the node: Ctrl-C during the model's start-up shuts the context down, and
+    # an executor can no longer be made then.
+    executor = SingleThreadedExecutor()
     node = None
     try:
         node = PredictorNode()
-        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -418,6 +420,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if node is not None:
             node.close()
+        executor.shutdown(timeout_sec=1.0)
         rclpy.try_shutdown()
     return 0
 

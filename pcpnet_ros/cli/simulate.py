@@ -1,0 +1,157 @@
+"""`simulate`: write simulated drives (ray-cast HDL-64E in procedural streets) as KITTI Odometry.
+
+simulate --out DIR --sequences N --scans M --seed S [--first-sequence K]
+         [--no-motion-distortion] [--overwrite] [--realism REPORT_DIR [--real KITTI_DIR]]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+from pcpnet_ros.sim import realism
+from pcpnet_ros.sim.sensor import SensorConfig
+from pcpnet_ros.sim.simulator import SimulationConfig, write_dataset
+
+__all__ = ["DEFAULT_REAL", "main"]
+
+DEFAULT_REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti_sample"
+"""Real scans for --realism without --real: ../shared/data/kitti_sample beside the repo."""
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _non_negative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must not be negative, got {value}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="simulate",
+        description="Simulate drives of a Velodyne HDL-64E through procedural streets and write "
+        "them in the KITTI Odometry layout (velodyne, SemanticKITTI labels, times, calib, poses).",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="dataset folder to write")
+    parser.add_argument("--sequences", type=_count, required=True, help="number of drives")
+    parser.add_argument("--scans", type=_count, required=True, help="scans per drive (10 Hz)")
+    parser.add_argument("--seed", type=_non_negative, required=True, help="random seed (>= 0)")
+    parser.add_argument(
+        "--first-sequence",
+        type=_non_negative,
+        default=0,
+        help="number of the first sequence folder (default 0 -> 00)",
+    )
+    parser.add_argument(
+        "--no-motion-distortion",
+        action="store_true",
+        help="fire every column from the scan-time pose instead of the pose at its firing time",
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="replace sequence folders that already exist"
+    )
+    parser.add_argument(
+        "--realism",
+        type=Path,
+        metavar="REPORT_DIR",
+        help="compare with real scans, write table and pictures here",
+    )
+    parser.add_argument(
+        "--real",
+        type=Path,
+        metavar="KITTI_DIR",
+        help=f"real KITTI folder for --realism (default {DEFAULT_REAL})",
+    )
+    return parser
+
+
+def _check_output(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[Path]:
+    """Validate the output folder and the sequence names; returns the sequence folders."""
+    last = args.first_sequence + args.sequences - 1
+    if last > 99:
+        parser.error(
+            f"sequence folders are two digits: --first-sequence + --sequences - 1 = {last} > 99"
+        )
+    out: Path = args.out
+    if out.exists() and not out.is_dir():
+        parser.error(f"--out {out} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out):
+            pass
+    except OSError as error:
+        parser.error(f"--out {out} is not writable: {error.strerror or error}")
+    folders = [out / "sequences" / f"{n:02d}" for n in range(args.first_sequence, last + 1)]
+    existing = [f for f in folders if f.exists()]
+    if existing and not args.overwrite:
+        parser.error(
+            f"{existing[0]} already exists; pass --overwrite to replace it or choose another --out"
+        )
+    return existing
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    real: Path | None = None
+    if args.realism is not None:
+        real = args.real or DEFAULT_REAL
+        if not (real / "sequences").is_dir():
+            parser.error(
+                f"--realism needs real KITTI scans: {real}/sequences not found (give --real)"
+            )
+    elif args.real is not None:
+        parser.error("--real is only used with --realism")
+    for folder in _check_output(parser, args):
+        shutil.rmtree(folder)
+
+    config = SimulationConfig(
+        sensor=dataclasses.replace(SensorConfig(), motion_distortion=not args.no_motion_distortion)
+    )
+    started = time.perf_counter()
+    with tqdm(total=args.sequences * args.scans, unit="scan", desc="simulate") as bar:
+        points = write_dataset(
+            args.out,
+            args.sequences,
+            args.scans,
+            args.seed,
+            first_sequence=args.first_sequence,
+            config=config,
+            progress=lambda: bar.update(1),
+        )
+    elapsed = time.perf_counter() - started
+    total = args.sequences * args.scans
+    print(
+        f"simulated {args.sequences} sequence(s) x {args.scans} scans ({points} points, "
+        f"seed {args.seed}) into {args.out} in {elapsed:.1f} s ({total / elapsed:.1f} scans/s)"
+    )
+    if real is not None:
+        report = realism.check(args.out, real, args.realism)
+        print(report.table)
+        print("wrote " + ", ".join(str(path) for path in report.files))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

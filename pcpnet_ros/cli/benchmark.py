@@ -1,0 +1,116 @@
+"""benchmark: timings of pcpnet_ros, one section per subcommand.
+
+benchmark [model] [--config default] [--checkpoint CKPT] [--input NPZ] [--threads 2] ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pcpnet_ros.model.benchmark import benchmark_model, calibrate_batch_norm
+from pcpnet_ros.model.checkpoint import load_model
+from pcpnet_ros.model.config import PRESETS
+from pcpnet_ros.model.errors import ModelError
+from pcpnet_ros.model.export import sample_input
+from pcpnet_ros.model.pcpnet import PCPNet
+
+
+def _add_model_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = subparsers.add_parser(
+        "model", help="eager reference-style forward vs exported fp32 vs reduced precision"
+    )
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument(
+        "--config",
+        choices=sorted(PRESETS),
+        default="default",
+        help="network size with seeded random weights (default: default, the published one)",
+    )
+    source.add_argument("--checkpoint", type=Path, help="benchmark this checkpoint's network")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random weights")
+    parser.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="set batch-norm statistics from the input, so that random-weight outputs vary as a "
+        "trained network's do (a harder test of reduced precision)",
+    )
+    parser.add_argument(
+        "--input", type=Path, help="npz with past_range [P, H, W] (default: synthetic ranges)"
+    )
+    parser.add_argument("--batch", type=int, default=1, help="batch size (default 1)")
+    parser.add_argument("--repeats", type=int, default=7, help="timed runs of the exports")
+    parser.add_argument("--eager-repeats", type=int, default=3, help="timed eager runs")
+    parser.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    parser.add_argument(
+        "--precision",
+        choices=["bf16", "fp16", "none"],
+        help="reduced precision to compare (default: bf16 on CPU, fp16 on CUDA)",
+    )
+    parser.add_argument("--json", type=Path, help="also write the results to this JSON file")
+    parser.set_defaults(run=_run_model)
+
+
+def _past_range(args: argparse.Namespace, model: PCPNet) -> torch.Tensor:
+    if args.input is None:
+        past = sample_input(model.config)
+    else:
+        with np.load(args.input) as archive:
+            past = torch.from_numpy(np.asarray(archive["past_range"], dtype=np.float32))[None, None]
+    return past.expand(args.batch, -1, -1, -1, -1).contiguous()
+
+
+def _run_model(args: argparse.Namespace) -> int:
+    if args.checkpoint is not None:
+        model, checkpoint = load_model(args.checkpoint)
+        weights = checkpoint.provenance()
+    else:
+        torch.manual_seed(args.seed)
+        model = PCPNet(PRESETS[args.config]).eval()
+        weights = {"source": "random", "preset": args.config, "seed": args.seed, "trained": False}
+    past = _past_range(args, model)
+    if args.calibrate:
+        calibrate_batch_norm(model, past[:1])
+        weights = {**weights, "batch_norm": "calibrated on the input"}
+    precision = args.precision or ("fp16" if args.device.startswith("cuda") else "bf16")
+    result = benchmark_model(
+        model,
+        past,
+        weights,
+        repeats=args.repeats,
+        eager_repeats=args.eager_repeats,
+        device=args.device,
+        precision=None if precision == "none" else precision,
+    )
+    print("\n".join(result.lines()))
+    if args.json is not None:
+        args.json.write_text(json.dumps({"model": result.to_dict(), "weights": weights}, indent=2))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point; returns the exit status. Without a subcommand, runs `model`."""
+    parser = argparse.ArgumentParser(prog="benchmark", description=__doc__.splitlines()[0])
+    subparsers = parser.add_subparsers(title="sections")
+    _add_model_parser(subparsers)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or (argv[0].startswith("-") and argv[0] not in {"-h", "--help"}):
+        argv.insert(0, "model")
+    args = parser.parse_args(argv)
+    if getattr(args, "threads", None):
+        torch.set_num_threads(args.threads)
+    try:
+        return int(args.run(args))
+    except ModelError as error:
+        print(f"benchmark: error: {error}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,107 @@
+"""export_model: a PCPNet checkpoint (or seeded random weights) in, a TorchScript model file out.
+
+export_model CHECKPOINT --out FILE [--check-input NPZ]
+export_model --random small --seed 0 --out FILE
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pcpnet_ros.model.checkpoint import load_model
+from pcpnet_ros.model.config import PRESETS
+from pcpnet_ros.model.errors import ModelError
+from pcpnet_ros.model.export import PARITY_TOLERANCE, export_model
+from pcpnet_ros.model.pcpnet import PCPNet
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="export_model",
+        description="Export PCPNet to a self-describing TorchScript file for the pcpnet_ros node.",
+    )
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument(
+        "checkpoint", nargs="?", type=Path, help="the authors' (Lightning) PCPNet checkpoint"
+    )
+    source.add_argument(
+        "--random", choices=sorted(PRESETS), help="untrained, seeded random weights of a preset"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed for --random (default 0)")
+    parser.add_argument("--out", type=Path, required=True, help="TorchScript file to write")
+    parser.add_argument(
+        "--check-input",
+        type=Path,
+        help="npz whose past_range [P, H, W] the parity self-check runs on (default: synthetic)",
+    )
+    return parser
+
+
+def _check_input(path: Path | None) -> torch.Tensor | None:
+    if path is None:
+        return None
+    try:
+        with np.load(path) as archive:
+            past = np.asarray(archive["past_range"], dtype=np.float32)
+    except (OSError, KeyError, ValueError) as error:
+        raise ModelError(f"{path}: cannot read past_range from it: {error}") from None
+    tensor = torch.from_numpy(past)
+    return tensor[None, None] if tensor.dim() == 3 else tensor
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point; returns the exit status."""
+    args = _parser().parse_args(argv)
+    try:
+        if args.random:
+            print(f"[model] {args.random} PCPNet with random weights, seed {args.seed} (UNTRAINED)")
+            torch.manual_seed(args.seed)
+            model = PCPNet(PRESETS[args.random]).eval()
+            weights = {
+                "source": "random",
+                "preset": args.random,
+                "seed": args.seed,
+                "trained": False,
+            }
+        else:
+            print(f"[model] reading checkpoint {args.checkpoint} (weights only, safe unpickling)")
+            model, checkpoint = load_model(args.checkpoint)
+            weights = checkpoint.provenance()
+        config = model.config
+        parameters = sum(p.numel() for p in model.parameters())
+        print(
+            f"[model] channels {list(config.channels)}, transformer layers "
+            f"{config.transformer_h_layers}+{config.transformer_w_layers}, P = F = "
+            f"{config.past_steps}, {config.geometry.height} x {config.geometry.width}, "
+            f"{parameters:,} parameters"
+        )
+        result = export_model(model, weights, args.out, check_input=_check_input(args.check_input))
+    except ModelError as error:
+        print(f"export_model: error: {error}", file=sys.stderr)
+        return 1
+    size = result.path.stat().st_size / 1e6
+    print(f"[done] wrote {result.path} ({size:.1f} MB)")
+    float64 = result.metadata.export["parity"].get("float64")
+    verdict = (
+        f"within {PARITY_TOLERANCE:g}"
+        if float64 is None
+        else "beyond {tolerance:g} but within fp32 rounding (error vs float64: exported "
+        "{exported_range:.2e} m, eager {eager_range:.2e} m)".format(
+            tolerance=PARITY_TOLERANCE, **float64
+        )
+    )
+    print(
+        "parity self-check (exported vs eager, fp32, max abs): "
+        f"range {result.max_abs_range:.2e} m, mask logits {result.max_abs_mask_logits:.2e}, "
+        f"{verdict}: OK"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,195 @@
+"""PCPNet's configuration: a frozen dataclass, built from presets, JSON or an official checkpoint.
+
+The fields mirror the MODEL and DATA_CONFIG sections of the reference implementation's YAML
+config (config/parameters.yaml of Blurryface0814/PCPNet); only what changes the network or its
+input/output scaling is kept. The fixed parts of the architecture (strides of the encoder, the
+two axial transformer branches) are constants of the modules, and the geometry is checked against
+them here so that a wrong sensor size fails at configuration time with a clear message.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+from pcpnet_ros.model.errors import ConfigError
+from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
+
+__all__ = ["DEFAULT", "ENCODER_STRIDE", "PRESETS", "SMALL", "PCPNetConfig"]
+
+ENCODER_STRIDE = (2, 4)
+"""(H, W) stride of each encoder DownBlock (PCPNet's DownLayers)."""
+
+BRANCH_COLLAPSE = (16, 128)
+"""(H, W) size the encoder must produce: the W branch collapses 16 rows (strides 4 * 4), the H
+branch 128 columns (strides 4 * 4 * 8)."""
+
+KITTI_MEAN = (10.839, 0.005, 0.494, -1.13, 0.287)
+"""Input means of the reference (range, x, y, z, intensity); only the range entry is used."""
+
+KITTI_STD = (9.314, 11.521, 8.262, 0.828, 0.14)
+"""Input standard deviations of the reference, same order as KITTI_MEAN."""
+
+
+@dataclass(frozen=True)
+class PCPNetConfig:
+    """Everything that determines a PCPNet network and the scaling of its input and output."""
+
+    channels: tuple[int, ...] = (16, 32, 64)
+    skip_if_channel_size: tuple[int, ...] = (32, 64)
+    transformer_h_layers: int = 4
+    transformer_w_layers: int = 4
+    heads: int = 4
+    feedforward: int = 1024
+    dropout: float = 0.1
+    past_steps: int = 5
+    future_steps: int = 5
+    mask_threshold: float = 0.5
+    circular_padding: bool = True
+    geometry: SensorGeometry = KITTI_HDL64
+    mean: tuple[float, ...] = field(default=KITTI_MEAN)
+    std: tuple[float, ...] = field(default=KITTI_STD)
+
+    def __post_init__(self) -> None:
+        # Accept lists (from JSON/YAML) but store tuples, so that the config stays hashable.
+        for name in ("channels", "skip_if_channel_size", "mean", "std"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        self._check()
+
+    def _check(self) -> None:
+        if not self.channels or any(c <= 0 for c in self.channels):
+            raise ConfigError(f"channels must be positive, got {list(self.channels)}")
+        width = 4 * self.channels[-1]
+        if self.heads <= 0 or width % self.heads:
+            raise ConfigError(
+                f"the transformer width 4 * channels[-1] = {width} must be divisible by "
+                f"heads = {self.heads}"
+            )
+        if min(self.transformer_h_layers, self.transformer_w_layers) < 1 or self.feedforward < 1:
+            raise ConfigError("transformer layers and feedforward width must be at least 1")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.past_steps != self.future_steps or self.past_steps < 1:
+            raise ConfigError(
+                "PCPNet keeps the time axis, so past_steps must equal future_steps (>= 1); got "
+                f"{self.past_steps} and {self.future_steps}"
+            )
+        if not 0.0 < self.mask_threshold < 1.0:
+            raise ConfigError(f"mask_threshold must be in (0, 1), got {self.mask_threshold}")
+        if not self.mean or len(self.mean) != len(self.std) or min(self.std) <= 0:
+            raise ConfigError("mean and std need the same number of entries and std > 0")
+        downs = self.downsamplings
+        need = (
+            BRANCH_COLLAPSE[0] * ENCODER_STRIDE[0] ** downs,
+            BRANCH_COLLAPSE[1] * ENCODER_STRIDE[1] ** downs,
+        )
+        if self.geometry.shape != need:
+            raise ConfigError(
+                f"with {len(self.channels)} channel stages the range image must be "
+                f"{need[0]} x {need[1]} (H x W), got {self.geometry.height} x {self.geometry.width}"
+            )
+
+    @property
+    def downsamplings(self) -> int:
+        """Number of encoder DownBlocks (one per step between consecutive channel sizes)."""
+        return len(self.channels) - 1
+
+    @property
+    def min_range(self) -> float:
+        """Lower end of the predicted range, metres."""
+        return self.geometry.min_range
+
+    @property
+    def max_range(self) -> float:
+        """Upper end of the predicted range, metres."""
+        return self.geometry.max_range
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON form (lists, numbers, a geometry dict), as stored in model-file metadata."""
+        values = asdict(self)
+        values["geometry"] = self.geometry.to_dict()
+        for name in ("channels", "skip_if_channel_size", "mean", "std"):
+            values[name] = list(values[name])
+        return values
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> PCPNetConfig:
+        """Inverse of to_dict; unknown keys are an error (they would be silently ignored)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(f"unknown PCPNet config keys {unknown}")
+        kwargs = dict(values)
+        if "geometry" in kwargs:
+            try:
+                kwargs["geometry"] = SensorGeometry.from_dict(kwargs["geometry"])
+            except (TypeError, ValueError) as error:
+                raise ConfigError(f"bad geometry in PCPNet config: {error}") from None
+        try:
+            return cls(**kwargs)
+        except TypeError as error:
+            raise ConfigError(f"bad PCPNet config: {error}") from None
+
+    @classmethod
+    def from_hyper_parameters(cls, hyper_parameters: Mapping[str, Any]) -> PCPNetConfig:
+        """Config of an official checkpoint from its hyper_parameters (the whole YAML config).
+
+        MODEL gives the network; DATA_CONFIG, when present, the geometry, range limits and input
+        mean/std. Options this implementation does not cover (other norms, xyz/intensity inputs)
+        raise ConfigError instead of silently building a different network.
+        """
+        model = hyper_parameters.get("MODEL")
+        if not isinstance(model, Mapping):
+            raise ConfigError("hyper_parameters have no MODEL section: not a PCPNet config")
+        norm = model.get("NORM", "batch")
+        if norm != "batch":
+            raise ConfigError(f"MODEL.NORM = {norm!r} is not supported (only 'batch')")
+        use = model.get("USE") or {}
+        if use.get("XYZ") or use.get("INTENSITY"):
+            raise ConfigError("MODEL.USE.XYZ / INTENSITY inputs are not supported (range only)")
+        try:
+            data = hyper_parameters.get("DATA_CONFIG")
+            sensor: dict[str, Any] = {}
+            if isinstance(data, Mapping):
+                sensor["geometry"] = SensorGeometry(
+                    height=int(data["HEIGHT"]),
+                    width=int(data["WIDTH"]),
+                    fov_up_deg=float(data["FOV_UP"]),
+                    fov_down_deg=float(data["FOV_DOWN"]),
+                    min_range=float(data["MIN_RANGE"]),
+                    max_range=float(data["MAX_RANGE"]),
+                )
+                sensor["mean"] = tuple(float(v) for v in data.get("MEAN", KITTI_MEAN))
+                sensor["std"] = tuple(float(v) for v in data.get("STD", KITTI_STD))
+            return cls(
+                channels=tuple(int(c) for c in model["CHANNELS"]),
+                skip_if_channel_size=tuple(int(c) for c in model["SKIP_IF_CHANNEL_SIZE"]),
+                transformer_h_layers=int(model["TRANSFORMER_H_LAYERS"]),
+                transformer_w_layers=int(model["TRANSFORMER_W_LAYERS"]),
+                past_steps=int(model["N_PAST_STEPS"]),
+                future_steps=int(model["N_FUTURE_STEPS"]),
+                mask_threshold=float(model.get("MASK_THRESHOLD", 0.5)),
+                circular_padding=bool(model.get("CIRCULAR_PADDING", True)),
+                **sensor,
+            )
+        except KeyError as error:
+            raise ConfigError(f"hyper_parameters lack {error.args[0]!r}") from None
+        except ConfigError:
+            raise
+        except (TypeError, ValueError) as error:
+            raise ConfigError(f"bad hyper_parameters: {error}") from None
+
+
+DEFAULT = PCPNetConfig()
+"""The published configuration (config/parameters.yaml): 22,613,530 parameters."""
+
+SMALL = PCPNetConfig(
+    channels=(4, 8, 16),
+    skip_if_channel_size=(8, 16),
+    transformer_h_layers=2,
+    transformer_w_layers=2,
+)
+"""The configuration of the small fixture checkpoint: 1,616,730 parameters."""
+
+PRESETS: dict[str, PCPNetConfig] = {"default": DEFAULT, "small": SMALL}

@@ -1,0 +1,77 @@
+"""PCPNet (Luo et al., RA-L 2023): predicts the next F range images of a LiDAR from the last P.
+
+This is the module that trains and that exports; its state_dict keys and shapes are those of the
+authors' Lightning checkpoints (see ../shared/reference/PCPNET_FACTS.md), so their weights load
+directly. Inference-only rewrites (fused batch norm, other layouts) live in export.py.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import torch
+from torch import nn
+
+from pcpnet_ros.model.axial_transformer import AxialTransformer
+from pcpnet_ros.model.config import ENCODER_STRIDE, PCPNetConfig
+from pcpnet_ros.model.layers import ECA, DownBlock, PaddedConv3d, UpBlock
+
+__all__ = ["EMPTY_RANGE", "PCPNet"]
+
+EMPTY_RANGE = -1.0
+"""Input value of a pixel that no point hit."""
+
+
+class PCPNet(nn.Module):
+    """Range-image sequence predictor: [B, 1, P, H, W] metres -> (range, mask_logits), each
+    [B, F, H, W]."""
+
+    def __init__(self, config: PCPNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        # Only the range entries (index 0) are used; all five are kept as in the checkpoints.
+        self.register_buffer("mean", torch.tensor(config.mean, dtype=torch.float32))
+        self.register_buffer("std", torch.tensor(config.std, dtype=torch.float32))
+        self.mean: torch.Tensor
+        self.std: torch.Tensor
+        channels, circular = config.channels, config.circular_padding
+        self.input_layer = PaddedConv3d(1, channels[0], 1, bias=True, circular=circular)
+        self.DownLayers = nn.ModuleList(
+            DownBlock(cin, cout, ENCODER_STRIDE, circular)
+            for cin, cout in itertools.pairwise(channels)
+        )
+        self.skip_flags = [c in config.skip_if_channel_size for c in channels[1:]]
+        c = channels[-1]
+        branch = (config.heads, config.feedforward, config.dropout, circular)
+        self.Transformer_H = AxialTransformer(c, "H", config.transformer_h_layers, *branch)
+        self.Transformer_W = AxialTransformer(c, "W", config.transformer_w_layers, *branch)
+        self.channel_attention = ECA(2 * c)
+        self.mid_layer = PaddedConv3d(2 * c, c, 1, bias=True, circular=circular)
+        self.UpLayers = nn.ModuleList(
+            UpBlock(channels[i + 1], channels[i], ENCODER_STRIDE, self.skip_flags[i], circular)
+            for i in reversed(range(config.downsamplings))
+        )
+        self.output_layer = PaddedConv3d(channels[0], 2, 1, bias=True, circular=circular)
+
+    def normalize(self, past_range: torch.Tensor) -> torch.Tensor:
+        """Standardised ranges, 0 where the pixel is empty (-1)."""
+        valid = past_range != EMPTY_RANGE
+        return (past_range - self.mean[0]) / self.std[0] * valid
+
+    def forward(self, past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(range in metres, mask logits), each [B, F, H, W], from raw ranges [B, 1, P, H, W]."""
+        if past_range.dim() != 5 or past_range.shape[1] != 1:
+            raise ValueError(f"PCPNet wants [B, 1, P, H, W] ranges, got {tuple(past_range.shape)}")
+        x = self.input_layer(self.normalize(past_range))
+        skips = []
+        for layer, keep in zip(self.DownLayers, self.skip_flags, strict=True):
+            x = layer(x)
+            if keep:
+                skips.append(x)
+        x = torch.cat((self.Transformer_H(x), self.Transformer_W(x)), dim=1)
+        x = self.mid_layer(self.channel_attention(x))
+        for layer in self.UpLayers:
+            x = layer(x, skips.pop() if layer.skip else None)
+        x = self.output_layer(x)
+        span = self.config.max_range - self.config.min_range
+        return self.config.min_range + torch.sigmoid(x[:, 0]) * span, x[:, 1]

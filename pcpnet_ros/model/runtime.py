@@ -1,0 +1,267 @@
+"""Running an exported PCPNet TorchScript file: its metadata, device and precision choice, warm-up.
+
+A model file is self-describing: besides the scripted module it carries `pcpnet.json`
+(ModelMetadata) with the sensor geometry, P, F, range limits, mask threshold, the network
+configuration and where the weights came from, so that the file alone tells a consumer how to
+project its input. Only torch is needed to load and run it.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import zipfile
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from pcpnet_ros.model.errors import ModelError
+from pcpnet_ros.range_image import RangeImageError, SensorGeometry
+
+__all__ = [
+    "FORMAT",
+    "METADATA_NAME",
+    "PRECISIONS",
+    "ModelError",
+    "ModelMetadata",
+    "ModelRuntime",
+    "default_model_path",
+    "read_metadata",
+]
+
+METADATA_NAME = "pcpnet.json"
+"""Name of the metadata entry in the TorchScript archive (`_extra_files`)."""
+
+FORMAT = "pcpnet_ros.pcpnet_torchscript"
+"""Value of the metadata's "format" field."""
+
+FORMAT_VERSION = 1
+
+PLACEHOLDER_NAME = "pcpnet_placeholder_untrained.pt"
+
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+"""Precision names accepted by ModelRuntime and the dtype the network body computes in."""
+
+
+@dataclass(frozen=True)
+class ModelMetadata:
+    """What a model file says about itself (its `pcpnet.json`)."""
+
+    geometry: SensorGeometry
+    past_steps: int
+    future_steps: int
+    mask_threshold: float
+    config: dict[str, Any]
+    weights: dict[str, Any]
+    export: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def is_placeholder(self) -> bool:
+        """True for untrained weights (the packaged placeholder): predictions are meaningless."""
+        return self.weights.get("trained") is False
+
+    def to_json(self) -> str:
+        """The JSON text stored in the model file."""
+        output = ["B", self.future_steps, self.geometry.height, self.geometry.width]
+        return json.dumps(
+            {
+                "format": FORMAT,
+                "format_version": FORMAT_VERSION,
+                "geometry": self.geometry.to_dict(),
+                "past_steps": self.past_steps,
+                "future_steps": self.future_steps,
+                "min_range": self.geometry.min_range,
+                "max_range": self.geometry.max_range,
+                "mask_threshold": self.mask_threshold,
+                "input": {
+                    "shape": ["B", 1, self.past_steps, self.geometry.height, self.geometry.width],
+                    "dtype": "float32",
+                    "unit": "m",
+                    "empty": -1.0,
+                    "order": "oldest first",
+                },
+                "outputs": {"range": output, "mask_logits": output},
+                "config": self.config,
+                "weights": self.weights,
+                "export": self.export,
+            },
+            indent=2,
+            sort_keys=False,
+        )
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> ModelMetadata:
+        """Parse a model file's metadata; ModelError on anything malformed."""
+        try:
+            values = json.loads(text)
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise ModelError(f"model metadata is not valid JSON: {error}") from None
+        if not isinstance(values, dict) or values.get("format") != FORMAT:
+            raise ModelError(f"model metadata is not {FORMAT!r} metadata")
+        if values.get("format_version", 0) > FORMAT_VERSION:
+            raise ModelError(
+                f"model metadata format version {values.get('format_version')} is newer than "
+                f"this pcpnet_ros understands ({FORMAT_VERSION})"
+            )
+        try:
+            return cls(
+                geometry=SensorGeometry.from_dict(values["geometry"]),
+                past_steps=int(values["past_steps"]),
+                future_steps=int(values["future_steps"]),
+                mask_threshold=float(values["mask_threshold"]),
+                config=dict(values["config"]),
+                weights=dict(values["weights"]),
+                export=dict(values.get("export", {})),
+            )
+        except KeyError as error:
+            raise ModelError(f"model metadata lacks {error.args[0]!r}") from None
+        except (RangeImageError, TypeError, ValueError) as error:
+            raise ModelError(f"bad model metadata: {error}") from None
+
+
+def read_metadata(path: str | Path) -> ModelMetadata:
+    """The metadata of a model file, read from the archive without loading the weights."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"{path}: no such model file")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = [n for n in archive.namelist() if n.endswith(f"/extra/{METADATA_NAME}")]
+            if not names:
+                raise ModelError(
+                    f"{path}: has no {METADATA_NAME} metadata: not a pcpnet_ros model export"
+                )
+            text = archive.read(names[0])
+    except (zipfile.BadZipFile, OSError, EOFError) as error:
+        raise ModelError(
+            f"{path}: not a TorchScript model file (corrupt or truncated?): {error}"
+        ) from None
+    try:
+        return ModelMetadata.from_json(text)
+    except ModelError as error:
+        raise ModelError(f"{path}: {error}") from None
+
+
+def default_model_path() -> Path:
+    """The packaged placeholder model (untrained, seeded random weights, KITTI geometry)."""
+    return Path(str(resources.files("pcpnet_ros") / "models" / PLACEHOLDER_NAME))
+
+
+def _check_device(device: str) -> torch.device:
+    if device == "cpu":
+        return torch.device("cpu")
+    match = re.fullmatch(r"cuda(?::(\d+))?", device)
+    if match is None:
+        raise ModelError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    if not torch.cuda.is_available():
+        raise ModelError(f"device {device!r} asked for, but CUDA is not available here")
+    index = int(match.group(1) or 0)
+    if index >= torch.cuda.device_count():
+        raise ModelError(
+            f"device {device!r} asked for, but only {torch.cuda.device_count()} CUDA devices exist"
+        )
+    return torch.device("cuda", index)
+
+
+def _has_onednn() -> bool:
+    """Whether this torch build has oneDNN (the exported convolutions' fast CPU path)."""
+    return bool(torch.backends.mkldnn.is_available())  # type: ignore[no-untyped-call]
+
+
+def _cpu_bf16_supported() -> bool:
+    """Whether oneDNN runs bf16 convolutions on this CPU."""
+    return _has_onednn() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def _check_precision(precision: str, device: torch.device) -> torch.dtype:
+    if precision not in PRECISIONS:
+        raise ModelError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+    if precision == "fp16" and device.type != "cuda":
+        raise ModelError("precision 'fp16' needs a CUDA device; use 'bf16' on CPU")
+    if precision == "bf16" and device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        raise ModelError(f"precision 'bf16' is not supported by {device}; use 'fp16'")
+    if precision == "bf16" and device.type == "cpu" and not _cpu_bf16_supported():
+        raise ModelError("precision 'bf16' needs a CPU with AVX-512 (BF16/AMX for speed)")
+    return PRECISIONS[precision]
+
+
+class ModelRuntime:
+    """A loaded, warmed-up model file on a device, in a precision.
+
+    precision "bf16"/"fp16" runs the network body in that dtype; the input scaling, the output
+    layer and the range scaling stay fp32 (bf16 has a 0.25 m step at 50 m).
+    """
+
+    def __init__(self, path: str | Path, device: str = "cpu", precision: str = "fp32") -> None:
+        self.path = Path(path)
+        torch_device = _check_device(device)
+        dtype = _check_precision(precision, torch_device)
+        self.metadata = read_metadata(self.path)
+        self.device = str(torch_device)
+        self.precision = precision
+        try:
+            module = torch.jit.load(  # type: ignore[no-untyped-call]
+                str(self.path), map_location=torch_device
+            )
+        except (RuntimeError, ValueError, OSError) as error:
+            first = str(error).strip().splitlines()
+            raise ModelError(
+                f"{self.path}: cannot load the TorchScript module: {first[0] if first else error}"
+            ) from None
+        if not hasattr(module, "body"):
+            raise ModelError(f"{self.path}: the TorchScript module is not a pcpnet_ros export")
+        if not _has_onednn():  # then every convolution takes the plain conv3d path
+            for submodule in module.modules():
+                if hasattr(submodule, "onednn"):
+                    submodule.onednn = False
+        module.body.to(dtype)
+        self.module = module.eval()
+        self._warm_up()
+
+    @property
+    def input_shape(self) -> tuple[int, int, int]:
+        """(P, H, W) that predict() expects."""
+        return (self.metadata.past_steps, *self.metadata.geometry.shape)
+
+    def _warm_up(self) -> None:
+        """Run twice (TorchScript profiles the first run and optimises on the second), so that
+        the first real prediction is not a slow one; checks the output shapes."""
+        past = torch.full((1, 1, *self.input_shape), 10.0, device=self.device)
+        try:
+            self.forward(past)
+            predicted, mask_logits = self.forward(past)
+        except RuntimeError as error:
+            raise ModelError(f"{self.path}: warm-up on {self.device} failed: {error}") from None
+        want = (1, self.metadata.future_steps, *self.metadata.geometry.shape)
+        if tuple(predicted.shape) != want or tuple(mask_logits.shape) != want:
+            raise ModelError(
+                f"{self.path}: outputs {tuple(predicted.shape)} / {tuple(mask_logits.shape)} do "
+                f"not match the metadata's {want}"
+            )
+
+    def forward(self, past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Batched prediction on self.device: [B, 1, P, H, W] -> (range, mask_logits) [B, F, H, W]
+        float32."""
+        with torch.inference_mode():
+            predicted, mask_logits = self.module(past_range.to(self.device, torch.float32))
+        return predicted.float(), mask_logits.float()
+
+    def predict(
+        self, past_range: npt.ArrayLike
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """One window [P, H, W] (metres, -1 empty, oldest first) -> (range [F, H, W] metres,
+        mask_logits [F, H, W]), float32 numpy arrays on the CPU."""
+        window = np.asarray(past_range, dtype=np.float32)
+        if window.shape != self.input_shape:
+            raise ModelError(
+                f"predict wants past ranges of shape {self.input_shape} (P, H, W), got "
+                f"{window.shape}"
+            )
+        tensor = torch.from_numpy(np.ascontiguousarray(window))[None, None]
+        predicted, mask_logits = self.forward(tensor)
+        return predicted[0].cpu().numpy(), mask_logits[0].cpu().numpy()

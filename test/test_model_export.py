@@ -1,0 +1,316 @@
+"""TorchScript export: parity with the reference fixture, metadata, loading with torch alone,
+runtime devices and precisions, and the packaged placeholder."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pcpnet_ros.cli import export_model as export_cli
+from pcpnet_ros.model import export
+from pcpnet_ros.model.checkpoint import load_model
+from pcpnet_ros.model.config import DEFAULT, SMALL, PCPNetConfig
+from pcpnet_ros.model.export import build_inference_module, sample_input
+from pcpnet_ros.model.pcpnet import PCPNet
+from pcpnet_ros.model.runtime import (
+    ModelError,
+    ModelMetadata,
+    ModelRuntime,
+    default_model_path,
+    read_metadata,
+)
+from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
+
+TOLERANCE = 1e-4
+
+TINY = PCPNetConfig(
+    channels=(4,),
+    skip_if_channel_size=(),
+    transformer_h_layers=1,
+    transformer_w_layers=1,
+    feedforward=32,
+    geometry=SensorGeometry(16, 128, 3.0, -25.0, 1.0, 85.0),
+)
+"""No encoder DownBlocks, 16 x 128 images: fast."""
+
+
+@pytest.fixture(scope="module")
+def fixture_io(shared_dir: Path) -> dict[str, np.ndarray]:
+    with np.load(shared_dir / "fixtures/pcpnet_official_small_io.npz") as archive:
+        return {key: archive[key] for key in archive.files}
+
+
+@pytest.fixture(scope="module")
+def small_export(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """The small fixture checkpoint exported with the console script, and what it printed."""
+    out = tmp_path_factory.mktemp("export") / "small.pt"
+    checkpoint = shared_dir / "fixtures/pcpnet_official_small.ckpt"
+    check = shared_dir / "fixtures/pcpnet_official_small_io.npz"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        status = export_cli.main([str(checkpoint), "--out", str(out), "--check-input", str(check)])
+    assert status == 0
+    return out, printed.getvalue()
+
+
+def test_export_prints_progress_and_parity(small_export: tuple[Path, str]) -> None:
+    _, printed = small_export
+    assert "[1/4]" in printed
+    assert "[4/4]" in printed
+    assert "parity self-check" in printed.splitlines()[-1]
+
+
+def test_export_reproduces_fixture(
+    small_export: tuple[Path, str], fixture_io: dict[str, np.ndarray]
+) -> None:
+    module = torch.jit.load(str(small_export[0]), map_location="cpu")
+    past = torch.from_numpy(fixture_io["past_range"])[None, None]
+    with torch.inference_mode():
+        predicted, mask_logits = module(past)
+    assert predicted.shape == mask_logits.shape == (1, 5, 64, 2048)
+    assert predicted.dtype == mask_logits.dtype == torch.float32
+    assert np.abs(predicted[0].numpy() - fixture_io["rv"]).max() <= TOLERANCE
+    assert np.abs(mask_logits[0].numpy() - fixture_io["mask_logits"]).max() <= TOLERANCE
+
+
+def test_eager_model_reproduces_fixture(
+    shared_dir: Path, fixture_io: dict[str, np.ndarray]
+) -> None:
+    model, _ = load_model(shared_dir / "fixtures/pcpnet_official_small.ckpt")
+    with torch.inference_mode():
+        predicted, mask_logits = model(torch.from_numpy(fixture_io["past_range"])[None, None])
+    assert np.abs(predicted[0].numpy() - fixture_io["rv"]).max() <= TOLERANCE
+    assert np.abs(mask_logits[0].numpy() - fixture_io["mask_logits"]).max() <= TOLERANCE
+
+
+def test_metadata(small_export: tuple[Path, str]) -> None:
+    metadata = read_metadata(small_export[0])
+    assert metadata.geometry == KITTI_HDL64
+    assert (metadata.past_steps, metadata.future_steps, metadata.mask_threshold) == (5, 5, 0.5)
+    assert PCPNetConfig.from_dict(metadata.config) == SMALL
+    assert metadata.weights["source"] == "checkpoint"
+    assert metadata.weights["file"] == "pcpnet_official_small.ckpt"
+    assert len(metadata.weights["sha256"]) == 64
+    assert metadata.weights["trained"] is True
+    assert not metadata.is_placeholder
+    assert metadata.export["parity"]["max_abs_range"] <= TOLERANCE
+    # the raw JSON, as any consumer (not only pcpnet_ros) reads it from the archive
+    raw = json.loads(metadata.to_json())
+    assert raw["min_range"] == 1.0
+    assert raw["max_range"] == 85.0
+    assert raw["input"]["shape"] == ["B", 1, 5, 64, 2048]
+    assert ModelMetadata.from_json(metadata.to_json()) == metadata
+
+
+def test_fresh_process_with_torch_alone(
+    small_export: tuple[Path, str], fixture_io: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    """A fresh, isolated interpreter that imports nothing but torch loads the file, reads its
+    metadata and reproduces the fixture."""
+    tensors = tmp_path / "io.pt"
+    torch.save({key: torch.from_numpy(value) for key, value in fixture_io.items()}, tensors)
+    script = textwrap.dedent(
+        f"""
+        import json, sys
+        import torch
+        extra = {{"pcpnet.json": ""}}
+        module = torch.jit.load({str(small_export[0])!r}, map_location="cpu", _extra_files=extra)
+        meta = json.loads(extra["pcpnet.json"])
+        io = torch.load({str(tensors)!r}, weights_only=True)
+        with torch.inference_mode():
+            rv, mask_logits = module(io["past_range"][None, None])
+        print(json.dumps({{
+            "range_error": float((rv[0] - io["rv"]).abs().max()),
+            "mask_error": float((mask_logits[0] - io["mask_logits"]).abs().max()),
+            "height": meta["geometry"]["height"],
+            "pcpnet_ros_imported": any(m.startswith("pcpnet_ros") for m in sys.modules),
+        }}))
+        """
+    )
+    result = subprocess.run(
+        [sys.executable, "-I", "-c", script],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["range_error"] <= TOLERANCE
+    assert report["mask_error"] <= TOLERANCE
+    assert report["height"] == 64
+    assert not report["pcpnet_ros_imported"]
+
+
+def test_any_batch_size(small_export: tuple[Path, str], fixture_io: dict[str, np.ndarray]) -> None:
+    runtime = ModelRuntime(small_export[0])
+    past = torch.from_numpy(fixture_io["past_range"])[None, None]
+    batch = torch.cat((past, past.flip(-1)), dim=0)
+    predicted, mask_logits = runtime.forward(batch)
+    assert predicted.shape == (2, 5, 64, 2048)
+    one, one_mask = runtime.forward(past.flip(-1))
+    torch.testing.assert_close(predicted[1], one[0], atol=TOLERANCE, rtol=0)
+    torch.testing.assert_close(mask_logits[1], one_mask[0], atol=TOLERANCE, rtol=0)
+
+
+def test_plain_conv3d_path(
+    small_export: tuple[Path, str], fixture_io: dict[str, np.ndarray]
+) -> None:
+    """The path of devices other than the CPU (conv3d on channels-last views instead of direct
+    oneDNN calls; also taken by torch builds without oneDNN), checked on the CPU."""
+    module = torch.jit.load(str(small_export[0]), map_location="cpu")
+    switched = 0
+    for submodule in module.modules():
+        if hasattr(submodule, "onednn"):
+            submodule.onednn = False
+            switched += 1
+    assert switched > 0
+    with torch.inference_mode():
+        predicted, mask_logits = module(torch.from_numpy(fixture_io["past_range"])[None, None])
+    assert np.abs(predicted[0].numpy() - fixture_io["rv"]).max() <= TOLERANCE
+    assert np.abs(mask_logits[0].numpy() - fixture_io["mask_logits"]).max() <= TOLERANCE
+
+
+def test_runtime_predict_fp32(
+    small_export: tuple[Path, str], fixture_io: dict[str, np.ndarray]
+) -> None:
+    runtime = ModelRuntime(small_export[0])
+    assert (runtime.device, runtime.precision) == ("cpu", "fp32")
+    predicted, mask_logits = runtime.predict(fixture_io["past_range"])
+    assert predicted.dtype == mask_logits.dtype == np.float32
+    assert np.abs(predicted - fixture_io["rv"]).max() <= TOLERANCE
+    assert np.abs(mask_logits - fixture_io["mask_logits"]).max() <= TOLERANCE
+    with pytest.raises(ModelError, match=r"\(5, 64, 2048\)"):
+        runtime.predict(fixture_io["past_range"][:4])
+
+
+def test_runtime_bf16(small_export: tuple[Path, str], fixture_io: dict[str, np.ndarray]) -> None:
+    runtime = ModelRuntime(small_export[0], precision="bf16")
+    predicted, mask_logits = runtime.predict(fixture_io["past_range"])
+    assert predicted.dtype == np.float32
+    assert np.median(np.abs(predicted - fixture_io["rv"])) <= 0.02
+    agreement = ((mask_logits >= 0) == (fixture_io["mask_logits"] >= 0)).mean()
+    assert agreement >= 0.995
+
+
+def test_runtime_rejects_bad_device_and_precision(small_export: tuple[Path, str]) -> None:
+    path = small_export[0]
+    with pytest.raises(ModelError, match="fp16"):
+        ModelRuntime(path, precision="fp16")
+    with pytest.raises(ModelError, match="precision must be"):
+        ModelRuntime(path, precision="int8")
+    with pytest.raises(ModelError, match="device must be"):
+        ModelRuntime(path, device="tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ModelError, match="CUDA is not available"):
+            ModelRuntime(path, device="cuda:0")
+
+
+def test_not_a_model_file(tmp_path: Path) -> None:
+    text = tmp_path / "model.pt"
+    text.write_text("not a model")
+    with pytest.raises(ModelError, match="not a TorchScript model file"):
+        read_metadata(text)
+    with pytest.raises(ModelError, match="no such model file"):
+        ModelRuntime(tmp_path / "missing.pt")
+    scripted = tmp_path / "other.pt"
+    torch.jit.save(torch.jit.script(torch.nn.ReLU()), str(scripted))
+    with pytest.raises(ModelError, match=r"no pcpnet\.json"):
+        ModelRuntime(scripted)
+    with pytest.raises(ModelError, match="not valid JSON"):
+        ModelMetadata.from_json("{")
+
+
+def test_placeholder_is_packaged_untrained_and_loads() -> None:
+    path = default_model_path()
+    assert path.name == "pcpnet_placeholder_untrained.pt"
+    assert path.stat().st_size < 10_000_000
+    metadata = read_metadata(path)
+    assert metadata.is_placeholder
+    assert metadata.weights == {"source": "random", "preset": "small", "seed": 0, "trained": False}
+    assert metadata.geometry == KITTI_HDL64
+    runtime = ModelRuntime(path)
+    predicted, mask_logits = runtime.predict(np.full((5, 64, 2048), 12.0, dtype=np.float32))
+    assert predicted.shape == mask_logits.shape == (5, 64, 2048)
+    assert np.isfinite(predicted).all()
+
+
+def test_placeholder_is_reproducible(tmp_path: Path) -> None:
+    """The documented command regenerates the packaged placeholder's weights exactly."""
+    out = tmp_path / "placeholder.pt"
+    assert export_cli.main(["--random", "small", "--seed", "0", "--out", str(out)]) == 0
+    packaged = torch.jit.load(str(default_model_path())).state_dict()
+    regenerated = torch.jit.load(str(out)).state_dict()
+    assert packaged.keys() == regenerated.keys()
+    assert all(torch.equal(packaged[key], regenerated[key]) for key in packaged)
+    assert read_metadata(out).weights == read_metadata(default_model_path()).weights
+
+
+def test_export_cli_reports_bad_checkpoint(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"nonsense")
+    assert export_cli.main([str(bad), "--out", str(tmp_path / "x.pt")]) == 1
+    assert "not a PyTorch checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "x.pt").exists()
+
+
+def test_parity_beyond_tolerance_falls_back_to_float64(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Beyond PARITY_TOLERANCE the export is judged against a float64 evaluation: accepted when
+    its error is of the eager fp32 model's order, refused (no file) when not."""
+    torch.manual_seed(0)
+    model = PCPNet(TINY).eval()
+    monkeypatch.setattr(export, "PARITY_TOLERANCE", 0.0)
+    result = export.export_model(model, {"source": "test"}, tmp_path / "ok.pt", log=lambda _: None)
+    errors = result.metadata.export["parity"]["float64"]
+    assert errors["exported_range"] <= 2 * errors["eager_range"] + 1e-6
+    monkeypatch.setattr(export, "ROUNDING_MARGIN", -1.0)
+    with pytest.raises(ModelError, match="more than"):
+        export.export_model(model, {"source": "test"}, tmp_path / "bad.pt", log=lambda _: None)
+    assert not (tmp_path / "bad.pt").exists()
+
+
+@pytest.mark.parametrize("circular", [True, False])
+def test_export_without_skips_matches_eager(circular: bool) -> None:
+    """Up blocks without a skip connection, and zero instead of circular padding."""
+    config = dataclasses.replace(
+        TINY,
+        channels=(4, 8),
+        circular_padding=circular,
+        geometry=SensorGeometry(32, 512, 3.0, -25.0, 1.0, 85.0),
+    )
+    torch.manual_seed(0)
+    model = PCPNet(config).eval()
+    past = sample_input(config).expand(2, -1, -1, -1, -1)
+    with torch.inference_mode():
+        eager = model(past)
+        fast = build_inference_module(model)(past)
+    assert float((fast[0] - eager[0]).abs().max()) <= TOLERANCE
+    assert float((fast[1] - eager[1]).abs().max()) <= TOLERANCE
+
+
+def test_default_size_export_matches_eager() -> None:
+    """The rewrites at the published size (other channel counts, other oneDNN kernels)."""
+    torch.manual_seed(1)
+    model = PCPNet(DEFAULT).eval()
+    exported = build_inference_module(model)
+    past = sample_input(DEFAULT)
+    with torch.inference_mode():
+        eager = model(past)
+        fast = exported(past)
+    assert float((fast[0] - eager[0]).abs().max()) <= TOLERANCE
+    assert float((fast[1] - eager[1]).abs().max()) <= TOLERANCE

@@ -1,6 +1,9 @@
 """benchmark: timings of pcpnet_ros, one section per subcommand.
 
 benchmark [model] [--config default] [--checkpoint CKPT] [--input NPZ] [--threads 2] ...
+benchmark core [--kitti DIR]    projection, PointCloud2 decoding/encoding, Chamfer distance
+benchmark node [--kitti DIR]    the predictor's scan-to-last-output latency minus model time
+benchmark all                   the three, each with its defaults
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from pcpnet_ros.model.benchmark import benchmark_model, calibrate_batch_norm
@@ -94,11 +98,81 @@ def _run_model(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Console entry point; returns the exit status. Without a subcommand, runs `model`."""
+SAMPLE = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti_sample"
+"""Real scans used by `core` and `node` when present (../shared beside the repository)."""
+
+
+def _scans(kitti: Path | None, count: int) -> list[npt.NDArray[np.float32]]:
+    """`count` scans [N, 4] (x, y, z, intensity): a KITTI folder's first sequence, else a
+    simulated drive."""
+    from pcpnet_ros.sources.kitti import KittiSequence
+
+    root = kitti if kitti is not None else SAMPLE
+    if (root / "sequences").is_dir():
+        sequence = KittiSequence(root, KittiSequence.sequences(root)[0])
+        print(f"scans: {root} sequence {sequence.sequence}")
+        return [sequence.scan(i).points for i in range(min(count, len(sequence)))]
+    if kitti is not None:
+        raise ModelError(f"{kitti}: no KITTI sequences folder")
+    from pcpnet_ros.sim.simulator import SequenceSimulator, SimulationConfig
+
+    print("scans: simulated (no ../shared sample here)")
+    simulator = SequenceSimulator(SimulationConfig(), 0, 0, count)
+    return [simulator.scan(i).points for i in range(count)]
+
+
+def _run_core(args: argparse.Namespace) -> int:
+    from pcpnet_ros.benchmarks.core import core_timings
+
+    print("\n".join(core_timings(_scans(args.kitti, 1)[0], repeats=args.repeats)))
+    return 0
+
+
+def _run_node(args: argparse.Namespace) -> int:
+    from pcpnet_ros.benchmarks.node import node_timings
+
+    scans = [np.ascontiguousarray(points[:, :3]) for points in _scans(args.kitti, 10)]
+    print("\n".join(node_timings(scans, windows=args.windows)))
+    return 0
+
+
+def _run_all(args: argparse.Namespace) -> int:
+    del args  # every section runs with its own defaults
+    parser = _parser()
+    status = 0
+    for section in ("core", "node", "model"):
+        print(f"== {section} ==")
+        section_args = parser.parse_args([section])
+        status |= int(section_args.run(section_args))
+    return status
+
+
+def _add_core_and_node_parsers(
+    subparsers: argparse._SubParsersAction[argparse.ArgumentParser],
+) -> None:
+    core = subparsers.add_parser("core", help="projection, PointCloud2 codec, Chamfer distance")
+    core.add_argument("--kitti", type=Path, help="KITTI root (default: ../shared sample)")
+    core.add_argument("--repeats", type=int, default=30, help="timed runs per step")
+    core.set_defaults(run=_run_core)
+    node = subparsers.add_parser("node", help="predictor latency over DDS, model time excluded")
+    node.add_argument("--kitti", type=Path, help="KITTI root (default: ../shared sample)")
+    node.add_argument("--windows", type=int, default=20, help="windows to predict per run")
+    node.set_defaults(run=_run_node)
+    every = subparsers.add_parser("all", help="core, node and model with their defaults")
+    every.set_defaults(run=_run_all)
+
+
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="benchmark", description=__doc__.splitlines()[0])
     subparsers = parser.add_subparsers(title="sections")
     _add_model_parser(subparsers)
+    _add_core_and_node_parsers(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point; returns the exit status. Without a subcommand, runs `model`."""
+    parser = _parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or (argv[0].startswith("-") and argv[0] not in {"-h", "--help"}):
         argv.insert(0, "model")

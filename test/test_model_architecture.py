@@ -15,15 +15,7 @@ from pcpnet_ros.model.layers import PaddedConv3d, eca_kernel_size
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.range_image import SensorGeometry
 
-TINY = PCPNetConfig(
-    channels=(4,),
-    skip_if_channel_size=(),
-    transformer_h_layers=1,
-    transformer_w_layers=1,
-    feedforward=32,
-    geometry=SensorGeometry(16, 128, 3.0, -25.0, 1.0, 85.0),
-)
-"""No encoder DownBlocks: the smallest geometry the branches accept (16 x 128), for fast tests."""
+from model_presets import TINY
 
 
 def _schema(model: torch.nn.Module) -> list[list[object]]:

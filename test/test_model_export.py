@@ -31,17 +31,9 @@ from pcpnet_ros.model.runtime import (
 )
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
 
-TOLERANCE = 1e-4
+from model_presets import TINY
 
-TINY = PCPNetConfig(
-    channels=(4,),
-    skip_if_channel_size=(),
-    transformer_h_layers=1,
-    transformer_w_layers=1,
-    feedforward=32,
-    geometry=SensorGeometry(16, 128, 3.0, -25.0, 1.0, 85.0),
-)
-"""No encoder DownBlocks, 16 x 128 images: fast."""
+TOLERANCE = 1e-4
 
 
 @pytest.fixture(scope="module")

@@ -98,16 +98,12 @@ def _run_model(args: argparse.Namespace) -> int:
     return 0
 
 
-SAMPLE = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti_sample"
-"""Real scans used by `core` and `node` when present (../shared beside the repository)."""
-
-
 def _scans(kitti: Path | None, count: int) -> list[npt.NDArray[np.float32]]:
     """`count` scans [N, 4] (x, y, z, intensity): a KITTI folder's first sequence, else a
     simulated drive."""
-    from pcpnet_ros.sources.kitti import KittiSequence
+    from pcpnet_ros.sources.kitti import SHARED_SAMPLE, KittiSequence
 
-    root = kitti if kitti is not None else SAMPLE
+    root = kitti if kitti is not None else SHARED_SAMPLE
     if (root / "sequences").is_dir():
         sequence = KittiSequence(root, KittiSequence.sequences(root)[0])
         print(f"scans: {root} sequence {sequence.sequence}")

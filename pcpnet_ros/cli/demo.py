@@ -9,6 +9,7 @@ images and prints the node's latencies.
 from __future__ import annotations
 
 import argparse
+import shutil
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,8 @@ SEQUENCE = "00"
 
 def _simulate(folder: Path, scans: int, seed: int) -> KittiSequence:
     from pcpnet_ros.sim.simulator import write_dataset
+
+    shutil.rmtree(folder, ignore_errors=True)  # the demo's own output: no stale scans
 
     with tqdm(total=scans, desc="simulating drive", unit="scan") as bar:
         write_dataset(folder, 1, scans, seed, progress=bar.update)
@@ -118,6 +121,12 @@ def main(argv: list[str] | None = None) -> int:
         f"model {statistics.get('inference_ms', 0):.0f} ms, scan-to-last-output minus model "
         f"{statistics.get('overhead_ms', 0):.1f} ms (medians)"
     )
+    if statistics["model_trained"] is False:
+        print(
+            "note: the model is an UNTRAINED placeholder, so its predictions (empty clouds, "
+            "black images, if its mask rejects every pixel) mean nothing; export a trained "
+            "checkpoint with export_model and pass --model FILE"
+        )
     index_of = {round(float(t), 6): i for i, t in enumerate(sequence.times)}
     truth = {i: project(sequence.scan(i).points) for i in range(len(sequence))}
     future = max(len(steps) for steps in collected.clouds.values())

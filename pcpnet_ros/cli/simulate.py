@@ -12,6 +12,7 @@ import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from tqdm import tqdm
@@ -19,31 +20,32 @@ from tqdm import tqdm
 from pcpnet_ros.sim import realism
 from pcpnet_ros.sim.sensor import SensorConfig
 from pcpnet_ros.sim.simulator import SimulationConfig, write_dataset
+from pcpnet_ros.sources.kitti import SHARED_SAMPLE
 
 __all__ = ["DEFAULT_REAL", "main"]
 
-DEFAULT_REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti_sample"
+DEFAULT_REAL = SHARED_SAMPLE
 """Real scans for --realism without --real: ../shared/data/kitti_sample beside the repo."""
 
 
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
+def _whole_number(minimum: int) -> Callable[[str], int]:
+    """An argparse type: an int of at least `minimum`, with a message saying what is wrong."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value < minimum:
+            bound = "must not be negative" if minimum == 0 else f"must be at least {minimum}"
+            raise argparse.ArgumentTypeError(f"{bound}, got {value}")
+        return value
+
+    return parse
 
 
-def _non_negative(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must not be negative, got {value}")
-    return value
+_count = _whole_number(1)
+_non_negative = _whole_number(0)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -281,18 +281,19 @@ class PredictorNode(Node):
             reason = self.window.push(stamp, message.header.frame_id, projection.range)
             window = self.window.window()
             self.counters["buffered"] += 1
+            if reason is not None:
+                first_of_its_kind = self.resets[reason.name] == 0
+                self.resets[reason.name] += 1
         if reason is not None:
-            self._note_reset(reason)
+            self._log_reset(reason, first_of_its_kind)
         if window is not None:
             self._mailbox.put(window, arrival)
         self._timings.add("projection_ms", (time.perf_counter() - arrival) * 1e3)
 
-    def _note_reset(self, reason: ResetReason) -> None:
-        with self._lock:
-            first = self.resets[reason.name] == 0
-            self.resets[reason.name] += 1
+    def _log_reset(self, reason: ResetReason, first_of_its_kind: bool) -> None:
+        """Log a window reset: once per reason at info level, then at debug level."""
         message = f"window reset: {reason.value}"
-        if first:
+        if first_of_its_kind:
             self.get_logger().info(message)
         else:
             self.get_logger().debug(message)
@@ -357,6 +358,7 @@ class PredictorNode(Node):
                 "windows_predicted": self.counters["predicted"],
                 "windows_dropped": self._mailbox.replaced,
                 "windows_failed": self.counters["failed"],
+                "model_trained": not self.runtime.metadata.is_placeholder,
                 "buffer_resets": sum(self.resets.values()),
                 "clouds_published": self.counters["clouds_published"],
                 "range_images_published": self.counters["range_images_published"],
@@ -370,7 +372,6 @@ class PredictorNode(Node):
         metadata = self.runtime.metadata
         values = {
             "model": str(self.runtime.path),
-            "model_trained": not metadata.is_placeholder,
             "device": self.runtime.device,
             "precision": self.runtime.precision,
             **self.statistics(),

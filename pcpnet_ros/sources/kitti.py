@@ -10,7 +10,11 @@ import numpy.typing as npt
 
 from pcpnet_ros.scan import Scan
 
-__all__ = ["KittiError", "KittiSequence", "read_velodyne"]
+__all__ = ["SHARED_SAMPLE", "KittiError", "KittiSequence", "read_velodyne"]
+
+SHARED_SAMPLE = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti_sample"
+"""The ten real KITTI scans of a development checkout (../shared beside the repository); absent in
+an installed package, where tools fall back to simulated scans or need a path."""
 
 SCAN_PERIOD = 0.1
 """Seconds between scans when a sequence has no times.txt (the HDL-64E spins at 10 Hz)."""

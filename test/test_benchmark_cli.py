@@ -1,0 +1,56 @@
+"""`benchmark` runs each section and prints every figure with its baseline (no timing asserts:
+the numbers belong in notes, not in pass/fail)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from pcpnet_ros.cli import benchmark
+
+NUMBER = r"(\d+\.\d+) ms"
+
+
+def _figure(output: str, label: str) -> float:
+    match = re.search(re.escape(label) + r".*?" + NUMBER, output)
+    assert match, f"{label!r} missing from:\n{output}"
+    return float(match.group(1))
+
+
+def test_core_section_prints_projection_decode_and_chamfer(
+    shared_dir: Path, capsys: pytest.CaptureFixture[str]
+):
+    kitti = shared_dir / "data" / "kitti_sample"
+    assert benchmark.main(["core", "--kitti", str(kitti), "--repeats", "3"]) == 0
+    output = capsys.readouterr().out
+    assert "scan: 124668 points" in output
+    assert _figure(output, "projection, reference argsort (baseline)") > 0
+    assert _figure(output, "projection, pcpnet_ros.range_image.project") > 0
+    assert "faster than baseline" in output
+    assert _figure(output, "decode PointCloud2 x,y,z, read_xyz (view)") >= 0
+    assert _figure(output, "chamfer_distance exact") > 0
+
+
+def test_node_section_prints_latency_minus_model(
+    shared_dir: Path, capsys: pytest.CaptureFixture[str]
+):
+    kitti = shared_dir / "data" / "kitti_sample"
+    assert benchmark.main(["node", "--kitti", str(kitti), "--windows", "2"]) == 0
+    output = capsys.readouterr().out
+    assert _figure(output, "clouds                   end-to-end minus model") > 0
+    assert _figure(output, "clouds + range images    end-to-end minus model") > 0
+
+
+def test_model_section_prints_eager_exported_and_reduced_precision(
+    capsys: pytest.CaptureFixture[str],
+):
+    arguments = ["model", "--config", "small", "--repeats", "1", "--eager-repeats", "1"]
+    assert benchmark.main(arguments) == 0
+    output = capsys.readouterr().out
+    for label in ("eager (reference-style) fp32", "exported fp32", "exported bf16"):
+        assert re.search(re.escape(label) + r"\s+\d+\.\d+ s", output), output
+    assert re.search(r"speed-up exported fp32 vs eager: \d+\.\d+x", output)
+    assert re.search(r"exported fp32 vs eager, max abs: range \S+ m", output)
+    assert "mask agreement" in output

@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     for k in range(1, future + 1):
         panels.append((f"predicted t+{k}", colorize_range(predicted[k])))
         panels.append((f"true scan {first + k}", colorize_range(truth[first + k].range)))
-    picture = save_panels(args.out / "prediction.png", panels, scale_to=2048)
+    picture = save_panels(args.out / "prediction.png", panels)
     print(f"wrote {picture}")
     return 0
 

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
-from PIL import Image, ImageDraw
 
 from pcpnet_ros.range_image import KITTI_HDL64, project
 from pcpnet_ros.sim.labels import colour_table
+from pcpnet_ros.visualize import birds_eye, colorize_indexed, colorize_range, save_panels
 
 __all__ = [
     "RANGE_BINS",
@@ -183,87 +183,6 @@ def read_scans(root: Path, limit: int | None = None) -> list[npt.NDArray[np.floa
     return [np.fromfile(path, dtype=np.float32).reshape(-1, 4) for path in files[:limit]]
 
 
-_TURBO = np.array(
-    [
-        [48, 18, 59],
-        [70, 107, 227],
-        [40, 187, 236],
-        [50, 241, 152],
-        [164, 252, 60],
-        [238, 206, 58],
-        [251, 128, 34],
-        [208, 47, 5],
-        [122, 4, 3],
-    ],
-    dtype=np.float64,
-)
-
-
-def _colour_map(values: Float) -> npt.NDArray[np.uint8]:
-    """Values in [0, 1] to RGB along a rainbow from dark blue to dark red."""
-    position = np.clip(values, 0.0, 1.0) * (len(_TURBO) - 1)
-    anchors = np.arange(len(_TURBO))
-    return np.stack([np.interp(position, anchors, _TURBO[:, c]) for c in range(3)], axis=-1).astype(
-        np.uint8
-    )
-
-
-def _range_picture(points: npt.NDArray[np.float32]) -> Image.Image:
-    """Range image of a scan, 4 x taller than the 64 rows, colour by log range, black empty."""
-    ranges = project(points, KITTI_HDL64).range
-    colour = _colour_map(np.log(np.maximum(ranges, 1.0)) / np.log(80.0))
-    colour[ranges < 0] = 0
-    image = Image.fromarray(colour)
-    return image.resize((image.width, image.height * 4), Image.Resampling.NEAREST)
-
-
-def _label_picture(points: npt.NDArray[np.float32], labels: npt.NDArray[np.uint32]) -> Image.Image:
-    """Range image coloured by SemanticKITTI label."""
-    projection = project(points, KITTI_HDL64)
-    semantic = (labels & 0xFFFF).astype(np.intp)
-    colours = colour_table()
-    image = np.zeros((*projection.index.shape, 3), dtype=np.uint8)
-    valid = projection.valid
-    image[valid] = colours[np.minimum(semantic[projection.index[valid]], len(colours) - 1)]
-    picture = Image.fromarray(image)
-    return picture.resize((picture.width, picture.height * 4), Image.Resampling.NEAREST)
-
-
-def _birds_eye(
-    points: npt.NDArray[np.float32],
-    colours: npt.NDArray[np.uint8],
-    extent: float = 50.0,
-    size: int = 800,
-) -> Image.Image:
-    """Top view of the square +-extent m around the sensor (x up, y left), black background."""
-    scale = size / (2 * extent)
-    column = np.floor((extent - points[:, 1]) * scale).astype(np.intp)
-    row = np.floor((extent - points[:, 0]) * scale).astype(np.intp)
-    inside = (row >= 0) & (row < size) & (column >= 0) & (column < size)
-    order = np.argsort(points[inside, 2])  # higher points drawn last
-    image = np.zeros((size, size, 3), dtype=np.uint8)
-    image[row[inside][order], column[inside][order]] = colours[inside][order]
-    return Image.fromarray(image)
-
-
-def _titled(image: Image.Image, title: str) -> Image.Image:
-    canvas = Image.new("RGB", (image.width, image.height + 18), (255, 255, 255))
-    canvas.paste(image, (0, 18))
-    ImageDraw.Draw(canvas).text((4, 3), title, fill=(0, 0, 0))
-    return canvas
-
-
-def _stack(images: Sequence[Image.Image], horizontal: bool) -> Image.Image:
-    width = sum(i.width for i in images) if horizontal else max(i.width for i in images)
-    height = max(i.height for i in images) if horizontal else sum(i.height for i in images)
-    canvas = Image.new("RGB", (width, height), (255, 255, 255))
-    offset = 0
-    for image in images:
-        canvas.paste(image, (offset, 0) if horizontal else (0, offset))
-        offset += image.width if horizontal else image.height
-    return canvas
-
-
 def write_pictures(
     simulated: npt.NDArray[np.float32],
     simulated_labels: npt.NDArray[np.uint32],
@@ -272,34 +191,30 @@ def write_pictures(
 ) -> list[Path]:
     """range_images.png (simulated by range and by label, real by range, stacked) and
     birds_eye.png (simulated by height, simulated by label, real by height, side by side)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    ranges = _stack(
-        [
-            _titled(_range_picture(simulated), "simulated: range (log, 1-80 m)"),
-            _titled(_label_picture(simulated, simulated_labels), "simulated: SemanticKITTI label"),
-            _titled(_range_picture(real), "real KITTI: range (log, 1-80 m)"),
-        ],
-        horizontal=False,
+    simulated_projection = project(simulated, KITTI_HDL64)
+    semantic = (simulated_labels & 0xFFFF).astype(np.intp)
+    label_image = np.where(
+        simulated_projection.valid, semantic[np.maximum(simulated_projection.index, 0)], -1
     )
-
-    def height(points: npt.NDArray[np.float32]) -> npt.NDArray[np.uint8]:
-        return _colour_map((points[:, 2].astype(np.float64) + 2.0) / 5.0)
-
-    label_colours = colour_table()[np.minimum(simulated_labels & 0xFFFF, 259).astype(np.intp)]
-    birds = _stack(
+    label_colours = colour_table()[np.minimum(semantic, 259)]
+    range_images = save_panels(
+        folder / "range_images.png",
         [
-            _titled(
-                _birds_eye(simulated, height(simulated)), "simulated: height -2 to 3 m, 100 x 100 m"
-            ),
-            _titled(_birds_eye(simulated, label_colours), "simulated: label"),
-            _titled(_birds_eye(real, height(real)), "real KITTI: height -2 to 3 m"),
+            ("simulated: range (log, 1-80 m)", colorize_range(simulated_projection.range)),
+            ("simulated: SemanticKITTI label", colorize_indexed(label_image, colour_table())),
+            ("real KITTI: range (log, 1-80 m)", colorize_range(project(real, KITTI_HDL64).range)),
         ],
-        horizontal=True,
     )
-    paths = [folder / "range_images.png", folder / "birds_eye.png"]
-    ranges.save(paths[0])
-    birds.save(paths[1])
-    return paths
+    views = save_panels(
+        folder / "birds_eye.png",
+        [
+            ("simulated: height -2 to 3 m, 100 x 100 m", birds_eye(simulated)),
+            ("simulated: label", birds_eye(simulated, label_colours)),
+            ("real KITTI: height -2 to 3 m", birds_eye(real)),
+        ],
+        columns=3,
+    )
+    return [range_images, views]
 
 
 @dataclass(frozen=True)

@@ -51,10 +51,10 @@ def local_graph(
         yield predictor, client
     finally:
         executor.shutdown(timeout_sec=1.0)
+        if spinner.is_alive():
+            spinner.join(2.0)  # before the context goes: a last spin would use it
         if predictor is not None:
             predictor.close()
         if client is not None:
             client.destroy_node()
         rclpy.shutdown(context=context)
-        if spinner.is_alive():
-            spinner.join(2.0)

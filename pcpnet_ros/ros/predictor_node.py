@@ -33,6 +33,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import Image, PointCloud2
 
+from pcpnet_ros.model.runtime import ModelError, ModelRuntime, default_model_path
 from pcpnet_ros.pipeline import Predictor, ResetReason, ScanWindow, Window
 from pcpnet_ros.pointcloud2 import PointCloudError, read_xyz
 from pcpnet_ros.range_image import RangeImageError, project
@@ -179,8 +180,6 @@ class PredictorNode(Node):
             default = getattr(defaults, name)
             self.declare_parameter(name, default, _descriptor(name, default))
         self.settings = self._read_settings().check()
-
-        from pcpnet_ros.model.runtime import ModelRuntime, default_model_path
 
         path = self.settings.model_path or str(default_model_path())
         self.runtime = ModelRuntime(path, self.settings.device, self.settings.precision)
@@ -402,8 +401,6 @@ class PredictorNode(Node):
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `ros2 run pcpnet_ros predictor` (ROS arguments: --ros-args ...)."""
-    from pcpnet_ros.model.runtime import ModelError
-
     rclpy.init(args=argv if argv is not None else sys.argv)
     # Created before the node: Ctrl-C during the model's start-up shuts the context down, and
     # an executor can no longer be made then.

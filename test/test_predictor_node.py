@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -160,3 +161,41 @@ def test_model_and_device_are_read_only(visible_model, name):
         result = graph.predictor.set_parameters([Parameter(name, value="/tmp/other.pt")])[0]
         assert not result.successful
         assert "read-only" in result.reason or "read only" in result.reason
+
+
+def test_a_slow_model_skips_to_the_newest_window_and_never_repeats_one(visible_model, sample):
+    with ros_graph(visible_model, {"stamp_mode": "input"}) as graph:
+        graph.subscribe_outputs()
+        scans = 30
+        for number in range(scans):  # 20 ms apart: faster than the model (~100 ms a window)
+            received = graph.predictor.statistics()["scans_received"]
+            graph.publish(sample[number % len(sample)], STAMP0 + 0.1 * number)
+            assert wait_for(
+                lambda r=received: graph.predictor.statistics()["scans_received"] > r, 10.0
+            )
+            time.sleep(0.02)
+        windows = scans - graph.predictor.window.past_steps + 1
+        assert wait_for(
+            lambda: (
+                (s := graph.predictor.statistics())["windows_predicted"] + s["windows_dropped"]
+                == windows
+            ),
+            30.0,
+        )
+        statistics = graph.predictor.statistics()
+        assert statistics["windows_dropped"] > 0
+        last = STAMP0 + 0.1 * (scans - 1)
+        assert wait_for(
+            lambda: graph.count("/pcpnet/future_cloud_t5") == statistics["windows_predicted"], 10.0
+        )
+        for k in range(1, 6):
+            stamps = [
+                m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
+                for m in graph.messages(f"/pcpnet/future_cloud_t{k}")
+            ]
+            assert len(stamps) == statistics["windows_predicted"]
+            assert len(set(stamps)) == len(stamps), "a window was published twice"
+            assert stamps == sorted(stamps)
+            assert stamps[-1] == pytest.approx(last, abs=1e-6), (
+                "the newest window was not predicted"
+            )

@@ -127,9 +127,7 @@ class PrimitiveBuilder:
         velocity: tuple[float, float] = (0.0, 0.0),
     ) -> None:
         """Add a box: footprint centre, yaw (rad), half extents, (z_min, z_max)."""
-        self._rows.append(
-            (Kind.BOX, *center, yaw, *half, *z, label, instance, opacity, facade, *velocity)
-        )
+        self._add(Kind.BOX, center, yaw, half, z, label, instance, opacity, facade, velocity)
 
     def cylinder(
         self,
@@ -143,21 +141,8 @@ class PrimitiveBuilder:
         velocity: tuple[float, float] = (0.0, 0.0),
     ) -> None:
         """Add an upright cylinder."""
-        self._rows.append(
-            (
-                Kind.CYLINDER,
-                *center,
-                0.0,
-                radius,
-                radius,
-                *z,
-                label,
-                instance,
-                opacity,
-                -1,
-                *velocity,
-            )
-        )
+        half = (radius, radius)
+        self._add(Kind.CYLINDER, center, 0.0, half, z, label, instance, opacity, -1, velocity)
 
     def ellipsoid(
         self,
@@ -170,21 +155,24 @@ class PrimitiveBuilder:
         opacity: float = 1.0,
     ) -> None:
         """Add an ellipsoid with horizontal radius `radius` spanning heights `z`."""
+        half = (radius, radius)
+        self._add(Kind.ELLIPSOID, center, 0.0, half, z, label, instance, opacity, -1, (0.0, 0.0))
+
+    def _add(
+        self,
+        kind: Kind,
+        center: tuple[float, float],
+        yaw: float,
+        half: tuple[float, float],
+        z: tuple[float, float],
+        label: int,
+        instance: int,
+        opacity: float,
+        facade: int,
+        velocity: tuple[float, float],
+    ) -> None:
         self._rows.append(
-            (
-                Kind.ELLIPSOID,
-                *center,
-                0.0,
-                radius,
-                radius,
-                *z,
-                label,
-                instance,
-                opacity,
-                -1,
-                0.0,
-                0.0,
-            )
+            (kind, *center, yaw, *half, *z, label, instance, opacity, facade, *velocity)
         )
 
     def __len__(self) -> int:

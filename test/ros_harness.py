@@ -12,16 +12,14 @@ from pathlib import Path
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, PointCloud2
 
 from pcpnet_ros.ros import messages
-from pcpnet_ros.ros.local_graph import local_graph, wait_for
+from pcpnet_ros.ros.local_graph import OUTPUT_QOS, connected, local_graph, wait_for
 from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC, PredictorNode
 
 __all__ = ["Graph", "ros_graph", "wait_for"]
-
-RELIABLE = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
 
 
 @dataclass
@@ -41,22 +39,17 @@ class Graph:
             with self.lock:
                 self.received[topic].append(message)
 
-        self.client.create_subscription(message_type, topic, keep, RELIABLE)
+        self.client.create_subscription(message_type, topic, keep, OUTPUT_QOS)
 
     def subscribe_outputs(self, clouds: bool = True, ranges: bool = False) -> None:
         """Subscribe to the F cloud (and range image) topics and wait until the node sees us."""
-        steps = range(1, self.predictor.future_steps + 1)
-        if clouds:
-            for k in steps:
-                self.subscribe(PointCloud2, f"/pcpnet/future_cloud_t{k}")
-        if ranges:
-            for k in steps:
-                self.subscribe(Image, f"/pcpnet/future_range_t{k}")
-        publishers = (self.predictor.cloud_publishers if clouds else []) + (
-            self.predictor.range_publishers if ranges else []
-        )
-        assert wait_for(lambda: all(p.get_subscription_count() for p in publishers), 10.0)
-        assert wait_for(lambda: self.publisher.get_subscription_count() > 0, 10.0)
+        cloud_publishers = self.predictor.cloud_publishers if clouds else []
+        range_publishers = self.predictor.range_publishers if ranges else []
+        for publisher in cloud_publishers:
+            self.subscribe(PointCloud2, publisher.topic_name)
+        for publisher in range_publishers:
+            self.subscribe(Image, publisher.topic_name)
+        assert connected(self.publisher, cloud_publishers + range_publishers, 10.0)
 
     def clear(self) -> None:
         """Forget the messages received so far (they can be large)."""

@@ -37,28 +37,26 @@ def dense_model(folder: Path) -> Path:
 def _run(
     model: Path, scans: Sequence[npt.NDArray[np.float32]], windows: int, range_images: bool
 ) -> dict[str, Any]:
-    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Image, PointCloud2
 
     from pcpnet_ros.ros import messages
-    from pcpnet_ros.ros.local_graph import local_graph, wait_for
+    from pcpnet_ros.ros.local_graph import OUTPUT_QOS, connected, local_graph, wait_for
     from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
 
-    reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
     received = [0]
 
     def count(_: object) -> None:
         received[0] += 1
 
     with local_graph({"model_path": str(model)}, "pcpnet_benchmark") as (node, client):
-        for k in range(1, node.future_steps + 1):
-            client.create_subscription(PointCloud2, f"/pcpnet/future_cloud_t{k}", count, reliable)
-            if range_images:
-                client.create_subscription(Image, f"/pcpnet/future_range_t{k}", count, reliable)
+        typed = [(PointCloud2, p) for p in node.cloud_publishers]
+        typed += [(Image, p) for p in node.range_publishers] if range_images else []
+        for message_type, output in typed:
+            client.create_subscription(message_type, output.topic_name, count, OUTPUT_QOS)
+        outputs = [output for _, output in typed]
         publisher = client.create_publisher(PointCloud2, DEFAULT_TOPIC, qos_profile_sensor_data)
-        outputs = node.cloud_publishers + (node.range_publishers if range_images else [])
-        wait_for(lambda: all(p.get_subscription_count() for p in outputs), 10.0)
-        wait_for(lambda: publisher.get_subscription_count() > 0, 10.0)
+        connected(publisher, outputs, 10.0)
         past = node.window.past_steps
         for number in range(past - 1 + windows):
             expected = max(0, number - past + 2) * len(outputs)

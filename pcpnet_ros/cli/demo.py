@@ -63,16 +63,15 @@ def _predict_drive(
     """Publish every scan to a predictor node over DDS and collect what it predicts; returns the
     predictions, the node's statistics and P. The node runs with stamp_mode `input`, so every
     step of a window carries the stamp of the window's last scan."""
-    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Image, PointCloud2
 
     from pcpnet_ros.ros import messages
-    from pcpnet_ros.ros.local_graph import local_graph, wait_for
+    from pcpnet_ros.ros.local_graph import OUTPUT_QOS, connected, local_graph, wait_for
     from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
 
     parameters = {"stamp_mode": "input", **({"model_path": model_path} if model_path else {})}
     collected = _Collected()
-    reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
     with local_graph(parameters, "pcpnet_demo") as (node, client):
         for k in range(1, node.future_steps + 1):
 
@@ -86,13 +85,11 @@ def _predict_drive(
                 pixels = np.frombuffer(message.data, np.float32).reshape(shape)
                 collected.keep(collected.ranges, k, stamp, pixels.copy())
 
-            topic = f"/pcpnet/future_cloud_t{k}"
-            client.create_subscription(PointCloud2, topic, on_cloud, reliable)
-            client.create_subscription(Image, f"/pcpnet/future_range_t{k}", on_range, reliable)
+            clouds, ranges = node.cloud_publishers[k - 1], node.range_publishers[k - 1]
+            client.create_subscription(PointCloud2, clouds.topic_name, on_cloud, OUTPUT_QOS)
+            client.create_subscription(Image, ranges.topic_name, on_range, OUTPUT_QOS)
         publisher = client.create_publisher(PointCloud2, DEFAULT_TOPIC, qos_profile_sensor_data)
-        outputs = node.cloud_publishers + node.range_publishers
-        wait_for(lambda: all(p.get_subscription_count() for p in outputs), 30.0)
-        wait_for(lambda: publisher.get_subscription_count() > 0, 30.0)
+        connected(publisher, node.cloud_publishers + node.range_publishers, 30.0)
         for index in tqdm(range(len(sequence)), desc="predicting over DDS", unit="scan"):
             scan = sequence.scan(index)
             header = messages.header(sequence.frame_id, scan.stamp)

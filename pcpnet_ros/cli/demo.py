@@ -38,23 +38,29 @@ def _simulate(folder: Path, scans: int, seed: int) -> KittiSequence:
     return KittiSequence(folder, SEQUENCE)
 
 
+Steps = dict[int, npt.NDArray[np.float32]]
+
+
 @dataclass
 class _Collected:
-    """Predicted clouds and range images per window, keyed by the window's last stamp."""
+    """Predicted clouds and range images per window (step k -> values), keyed by the index of
+    the window's last scan, which the outputs' stamps identify (stamp_mode `input`)."""
 
-    clouds: dict[float, dict[int, npt.NDArray[np.float32]]] = field(default_factory=dict)
-    ranges: dict[float, dict[int, npt.NDArray[np.float32]]] = field(default_factory=dict)
+    times: npt.NDArray[np.float64]
+    clouds: dict[int, Steps] = field(default_factory=dict)
+    ranges: dict[int, Steps] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
-    def keep(self, kind: dict[float, dict[int, npt.NDArray[np.float32]]], step: int,
-             stamp: float, values: npt.NDArray[np.float32]) -> None:  # fmt: skip
+    def keep(
+        self, kind: dict[int, Steps], step: int, stamp: float, values: npt.NDArray[np.float32]
+    ) -> None:
+        index = int(np.argmin(np.abs(self.times - stamp)))
         with self.lock:
-            kind.setdefault(round(stamp, 6), {})[step] = values
+            kind.setdefault(index, {})[step] = values
 
-    def complete(self, stamp: float, steps: int) -> bool:
+    def complete(self, index: int, steps: int) -> bool:
         with self.lock:
-            key = round(stamp, 6)
-            return len(self.clouds.get(key, {})) == steps == len(self.ranges.get(key, {}))
+            return len(self.clouds.get(index, {})) == steps == len(self.ranges.get(index, {}))
 
 
 def _predict_drive(
@@ -71,7 +77,7 @@ def _predict_drive(
     from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
 
     parameters = {"stamp_mode": "input", **({"model_path": model_path} if model_path else {})}
-    collected = _Collected()
+    collected = _Collected(sequence.times)
     with local_graph(parameters, "pcpnet_demo") as (node, client):
         for k in range(1, node.future_steps + 1):
 
@@ -95,7 +101,7 @@ def _predict_drive(
             header = messages.header(sequence.frame_id, scan.stamp)
             publisher.publish(messages.cloud(header, np.ascontiguousarray(scan.xyz)))
             if index >= node.window.past_steps - 1:
-                wait_for(lambda s=scan.stamp: collected.complete(s, node.future_steps), 60.0)
+                wait_for(lambda i=index: collected.complete(i, node.future_steps), 60.0)
         return collected, node.statistics(), node.window.past_steps
 
 
@@ -124,16 +130,13 @@ def main(argv: list[str] | None = None) -> int:
             "black images, if its mask rejects every pixel) mean nothing; export a trained "
             "checkpoint with export_model and pass --model FILE"
         )
-    index_of = {round(float(t), 6): i for i, t in enumerate(sequence.times)}
     truth = {i: project(sequence.scan(i).points) for i in range(len(sequence))}
     future = max(len(steps) for steps in collected.clouds.values())
-    evaluated = sorted(
-        index_of[stamp] for stamp in collected.clouds if index_of[stamp] + future < len(sequence)
-    )
+    evaluated = sorted(last for last in collected.clouds if last + future < len(sequence))
     print("Chamfer distance (m^2) of each predicted step against the scan that really came next")
     print("scans   " + "".join(f"{'t+' + str(k):>9}" for k in range(1, future + 1)))
     for last in evaluated:
-        clouds = collected.clouds[round(float(sequence.times[last]), 6)]
+        clouds = collected.clouds[last]
         cells = [
             f"{chamfer_distance(clouds[k], truth[last + k].points()):9.3f}"
             if len(clouds[k]) else f"{'empty':>9}"
@@ -142,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{last - past + 1:>2}-{last:<4} " + "".join(cells))
 
     first = evaluated[0]
-    predicted = collected.ranges[round(float(sequence.times[first]), 6)]
+    predicted = collected.ranges[first]
     panels = [
         (f"past scan {i}", colorize_range(truth[i].range))
         for i in range(first - past + 1, first + 1)

@@ -15,6 +15,8 @@ import torch
 from scipy.spatial import cKDTree
 from torch.nn import functional
 
+from pcpnet_ros.errors import PcpnetError
+
 __all__ = [
     "PAPER_SAMPLED_POINTS",
     "ChamferResult",
@@ -33,7 +35,7 @@ PAPER_SAMPLED_POINTS = 65536
 EMPTY = -1.0
 
 
-class MetricError(ValueError):
+class MetricError(PcpnetError, ValueError):
     """Inputs a metric cannot be computed on (wrong shapes, empty clouds, too few points)."""
 
 

@@ -17,6 +17,8 @@ from typing import Any, Literal, Protocol, cast
 import numpy as np
 import numpy.typing as npt
 
+from pcpnet_ros.errors import PcpnetError
+
 __all__ = [
     "DATATYPES",
     "FieldSpec",
@@ -43,7 +45,7 @@ _DATATYPE_OF = {dtype: code for code, dtype in DATATYPES.items()}
 _XYZ = ("x", "y", "z")
 
 
-class PointCloudError(ValueError):
+class PointCloudError(PcpnetError, ValueError):
     """A PointCloud2 that cannot be decoded, or points that cannot be encoded; says why."""
 
 

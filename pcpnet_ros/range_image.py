@@ -18,6 +18,8 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from pcpnet_ros.errors import PcpnetError
+
 __all__ = [
     "EMPTY",
     "KITTI_HDL64",
@@ -36,7 +38,7 @@ EMPTY = -1.0
 """Value of a range-image pixel that no point hit."""
 
 
-class RangeImageError(ValueError):
+class RangeImageError(PcpnetError, ValueError):
     """Input that cannot be projected or re-projected (wrong shape or geometry)."""
 
 

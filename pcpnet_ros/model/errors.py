@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from pcpnet_ros.errors import PcpnetError
+
 __all__ = ["CheckpointError", "ConfigError", "ModelError"]
 
 
-class ModelError(Exception):
+class ModelError(PcpnetError):
     """A PCPNet model file, checkpoint or configuration that cannot be used."""
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.scan import Scan
 
 __all__ = ["SHARED_SAMPLE", "KittiError", "KittiSequence", "read_velodyne"]
@@ -20,7 +21,7 @@ SCAN_PERIOD = 0.1
 """Seconds between scans when a sequence has no times.txt (the HDL-64E spins at 10 Hz)."""
 
 
-class KittiError(ValueError):
+class KittiError(PcpnetError, ValueError):
     """A KITTI folder or file that is missing or malformed; the message names the path."""
 
 

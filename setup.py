@@ -12,6 +12,7 @@ EXECUTABLES = {
     "benchmark": "pcpnet_ros.cli.benchmark:main",
     "simulate": "pcpnet_ros.cli.simulate:main",
     "demo": "pcpnet_ros.cli.demo:main",
+    "kitti_to_bag": "pcpnet_ros.cli.kitti_to_bag:main",
 }
 
 
@@ -23,11 +24,12 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*"]),
-    package_data={PACKAGE: ["py.typed", "models/*.pt"]},
+    package_data={PACKAGE: ["py.typed", "models/*.pt", "ros/*.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", _files("config/*.yaml")),
+        (f"share/{PACKAGE}/config", [*_files("config/*.yaml"), *_files(f"{PACKAGE}/ros/*.xml")]),
+        (f"share/{PACKAGE}/rviz", _files("rviz/*.rviz")),
         (f"share/{PACKAGE}/launch", _files("launch/*.launch.py")),
     ],
     python_requires=">=3.10",
@@ -35,7 +37,7 @@ setup(
         "numpy>=1.24",
         "scipy>=1.10",
         "torch>=2.4",
-        "rosbags>=0.10",
+        "rosbags>=0.11",
         "pillow",
         "tqdm",
         "pyyaml",

@@ -11,14 +11,23 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
 from pcpnet_ros.metrics import chamfer_distance
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry, project
+from pcpnet_ros.sources import open_source
 
-__all__ = ["Timing", "core_timings", "reference_projection"]
+__all__ = ["Timing", "core_timings", "read_points", "reference_projection"]
+
+
+def read_points(spec: str | Path | None, count: int) -> tuple[str, list[npt.NDArray[np.float32]]]:
+    """The first `count` scans' points [N, >=3] of the source `spec` (see open_source; None: a
+    simulated drive, seed 0) and the source's description."""
+    with open_source(f"sim:scans={count}" if spec is None else spec) as source:
+        return str(source), [source.scan(i).points for i in range(min(count, len(source)))]
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,9 @@
 """benchmark: timings of pcpnet_ros, one section per subcommand.
 
 benchmark [model] [--config default] [--checkpoint CKPT] [--input NPZ] [--threads 2] ...
-benchmark core [--kitti DIR]    projection, PointCloud2 decoding/encoding, Chamfer distance
-benchmark node [--kitti DIR]    the predictor's scan-to-last-output latency minus model time
-benchmark all                   the three, each with its defaults
+benchmark core [--source SOURCE]  projection, PointCloud2 decoding/encoding, Chamfer distance
+benchmark node [--source SOURCE]  the predictor's scan-to-last-output latency minus model time
+benchmark all                     the three, each with its defaults
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.model.benchmark import benchmark_model, calibrate_batch_norm
 from pcpnet_ros.model.checkpoint import load_model
 from pcpnet_ros.model.config import PRESETS
-from pcpnet_ros.model.errors import ModelError
 from pcpnet_ros.model.export import sample_input
 from pcpnet_ros.model.pcpnet import PCPNet
 
@@ -98,36 +98,26 @@ def _run_model(args: argparse.Namespace) -> int:
     return 0
 
 
-def _scans(kitti: Path | None, count: int) -> list[npt.NDArray[np.float32]]:
-    """`count` scans [N, 4] (x, y, z, intensity): a KITTI folder's first sequence, else a
-    simulated drive."""
-    from pcpnet_ros.sources.kitti import SHARED_SAMPLE, KittiSequence
+def _scans(spec: str | None, count: int) -> list[npt.NDArray[np.float32]]:
+    """`count` scans [N, >=3] of the source `spec`, else of a simulated drive."""
+    from pcpnet_ros.benchmarks.core import read_points
 
-    root = kitti if kitti is not None else SHARED_SAMPLE
-    if (root / "sequences").is_dir():
-        sequence = KittiSequence(root, KittiSequence.sequences(root)[0])
-        print(f"scans: {root} sequence {sequence.sequence}")
-        return [sequence.scan(i).points for i in range(min(count, len(sequence)))]
-    if kitti is not None:
-        raise ModelError(f"{kitti}: no KITTI sequences folder")
-    from pcpnet_ros.sim.simulator import SequenceSimulator, SimulationConfig
-
-    print("scans: simulated (no ../shared sample here)")
-    simulator = SequenceSimulator(SimulationConfig(), 0, 0, count)
-    return [simulator.scan(i).points for i in range(count)]
+    description, scans = read_points(spec, count)
+    print(f"scans: {description}")
+    return scans
 
 
 def _run_core(args: argparse.Namespace) -> int:
     from pcpnet_ros.benchmarks.core import core_timings
 
-    print("\n".join(core_timings(_scans(args.kitti, 1)[0], repeats=args.repeats)))
+    print("\n".join(core_timings(_scans(args.source, 1)[0], repeats=args.repeats)))
     return 0
 
 
 def _run_node(args: argparse.Namespace) -> int:
     from pcpnet_ros.benchmarks.node import node_timings
 
-    scans = [np.ascontiguousarray(points[:, :3]) for points in _scans(args.kitti, 10)]
+    scans = [np.ascontiguousarray(points[:, :3]) for points in _scans(args.source, 10)]
     print("\n".join(node_timings(scans, windows=args.windows)))
     return 0
 
@@ -143,15 +133,21 @@ def _run_all(args: argparse.Namespace) -> int:
     return status
 
 
+_SOURCE_HELP = (
+    "scans: a KITTI root or sequence folder, a rosbag2 bag or sim:seed=S,scans=M "
+    "(default: a simulated drive)"
+)
+
+
 def _add_core_and_node_parsers(
     subparsers: argparse._SubParsersAction[argparse.ArgumentParser],
 ) -> None:
     core = subparsers.add_parser("core", help="projection, PointCloud2 codec, Chamfer distance")
-    core.add_argument("--kitti", type=Path, help="KITTI root (default: ../shared sample)")
+    core.add_argument("--source", "--kitti", dest="source", metavar="SOURCE", help=_SOURCE_HELP)
     core.add_argument("--repeats", type=int, default=30, help="timed runs per step")
     core.set_defaults(run=_run_core)
     node = subparsers.add_parser("node", help="predictor latency over DDS, model time excluded")
-    node.add_argument("--kitti", type=Path, help="KITTI root (default: ../shared sample)")
+    node.add_argument("--source", "--kitti", dest="source", metavar="SOURCE", help=_SOURCE_HELP)
     node.add_argument("--windows", type=int, default=20, help="windows to predict per run")
     node.set_defaults(run=_run_node)
     every = subparsers.add_parser("all", help="core, node and model with their defaults")
@@ -177,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     try:
         return int(args.run(args))
-    except ModelError as error:
+    except PcpnetError as error:
         print(f"benchmark: error: {error}", file=sys.stderr)
         return 1
 

@@ -1,7 +1,7 @@
 """`simulate`: write simulated drives (ray-cast HDL-64E in procedural streets) as KITTI Odometry.
 
 simulate --out DIR --sequences N --scans M --seed S [--first-sequence K]
-         [--no-motion-distortion] [--overwrite] [--realism REPORT_DIR [--real KITTI_DIR]]
+         [--no-motion-distortion] [--overwrite] [--realism REPORT_DIR --real SOURCE]
 """
 
 from __future__ import annotations
@@ -17,15 +17,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.sim import realism
 from pcpnet_ros.sim.sensor import SensorConfig
 from pcpnet_ros.sim.simulator import SimulationConfig, write_dataset
-from pcpnet_ros.sources.kitti import SHARED_SAMPLE
 
-__all__ = ["DEFAULT_REAL", "main"]
-
-DEFAULT_REAL = SHARED_SAMPLE
-"""Real scans for --realism without --real: ../shared/data/kitti_sample beside the repo."""
+__all__ = ["main"]
 
 
 def _whole_number(minimum: int) -> Callable[[str], int]:
@@ -80,9 +77,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--real",
-        type=Path,
-        metavar="KITTI_DIR",
-        help=f"real KITTI folder for --realism (default {DEFAULT_REAL})",
+        metavar="SOURCE",
+        help="real scans for --realism (needed with it): a KITTI root or sequence folder, or a "
+        "rosbag2 bag",
     )
     return parser
 
@@ -116,15 +113,16 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     parser = _parser()
     args = parser.parse_args(argv)
-    real: Path | None = None
-    if args.realism is not None:
-        real = args.real or DEFAULT_REAL
-        if not (real / "sequences").is_dir():
-            parser.error(
-                f"--realism needs real KITTI scans: {real}/sequences not found (give --real)"
-            )
-    elif args.real is not None:
+    if args.realism is not None and args.real is None:
+        parser.error("--realism needs --real SOURCE: real scans to compare with (a KITTI folder)")
+    if args.realism is None and args.real is not None:
         parser.error("--real is only used with --realism")
+    if args.realism is not None:
+        try:
+            for source in realism.open_all(args.real):
+                source.close()
+        except PcpnetError as error:
+            parser.error(f"--real: {error}")
     for folder in _check_output(parser, args):
         shutil.rmtree(folder)
 
@@ -148,8 +146,12 @@ def main(argv: list[str] | None = None) -> int:
         f"simulated {args.sequences} sequence(s) x {args.scans} scans ({points} points, "
         f"seed {args.seed}) into {args.out} in {elapsed:.1f} s ({total / elapsed:.1f} scans/s)"
     )
-    if real is not None:
-        report = realism.check(args.out, real, args.realism)
+    if args.realism is not None:
+        try:
+            report = realism.check(args.out, args.real, args.realism)
+        except PcpnetError as error:
+            print(f"simulate: error: {error}", file=sys.stderr)
+            return 2
         print(report.table)
         print("wrote " + ", ".join(str(path) for path in report.files))
     return 0

@@ -20,6 +20,8 @@ import numpy.typing as npt
 
 from pcpnet_ros.range_image import KITTI_HDL64, project
 from pcpnet_ros.sim.labels import colour_table
+from pcpnet_ros.sources import ScanSource, open_source
+from pcpnet_ros.sources.kitti import KittiSequence
 from pcpnet_ros.visualize import birds_eye, colorize_indexed, colorize_range, save_panels
 
 __all__ = [
@@ -33,6 +35,7 @@ __all__ = [
     "compare",
     "format_table",
     "mean_statistics",
+    "open_all",
     "read_scans",
     "scan_statistics",
     "write_pictures",
@@ -174,13 +177,27 @@ def format_table(comparisons: Sequence[Comparison], simulated_scans: int, real_s
     return "\n".join(lines)
 
 
-def read_scans(root: Path, limit: int | None = None) -> list[npt.NDArray[np.float32]]:
-    """Point clouds [N, 4] of the velodyne/*.bin files of all sequences under `root` (the KITTI
-    Odometry layout), in name order, at most `limit`."""
-    files = sorted((root / "sequences").glob("*/velodyne/*.bin"))
-    if not files:
-        raise FileNotFoundError(f"{root}: no sequences/*/velodyne/*.bin scans")
-    return [np.fromfile(path, dtype=np.float32).reshape(-1, 4) for path in files[:limit]]
+def open_all(spec: Path | str) -> list[ScanSource]:
+    """Each sequence of a KITTI dataset root, in name order; else the one source of `spec` (a bag,
+    a sequence folder or a simulated drive, see open_source)."""
+    names = KittiSequence.sequences(spec)
+    return [KittiSequence(spec, name) for name in names] if names else [open_source(spec)]
+
+
+def read_scans(
+    spec: Path | str, limit: int | None = None, *, spread: bool = False
+) -> list[npt.NDArray[np.float32]]:
+    """Point clouds [N, >=3] of up to `limit` scans of `spec` (see open_all) in order: the first
+    ones, or with `spread` every k-th scan, so that they span all of them."""
+    sources = open_all(spec)
+    try:
+        chosen = [(source, index) for source in sources for index in range(len(source))]
+        if limit is not None:
+            chosen = chosen[:: max(1, len(chosen) // limit) if spread else 1][:limit]
+        return [source.scan(index).points for source, index in chosen]
+    finally:
+        for source in sources:
+            source.close()
 
 
 def write_pictures(
@@ -232,31 +249,22 @@ class RealismReport:
 
 
 def check(
-    simulated_root: Path, real_root: Path, report_dir: Path, limit: int = 50
+    simulated_root: Path, real_root: Path | str, report_dir: Path, limit: int = 50
 ) -> RealismReport:
-    """Compare up to `limit` scans of the simulated KITTI folder with the real one; write
-    realism.txt and the pictures (a simulated scan from the middle of the first sequence, the
-    first real scan) into `report_dir`."""
-    simulated = read_scans(simulated_root)
-    step = max(1, len(simulated) // limit)
-    simulated = simulated[::step][:limit]
+    """Compare up to `limit` scans spread over the simulated KITTI folder with the first `limit`
+    scans of the real source (see open_all); write realism.txt and the pictures (a simulated scan
+    from the middle of the first sequence, the first real scan) into `report_dir`."""
+    simulated = read_scans(simulated_root, limit, spread=True)
     real = read_scans(real_root, limit)
     comparisons = compare(
         mean_statistics([scan_statistics(s) for s in simulated]),
         mean_statistics([scan_statistics(r) for r in real]),
     )
     table = format_table(comparisons, len(simulated), len(real))
-    scan_files = sorted((simulated_root / "sequences").glob("*/velodyne/*.bin"))
-    first_sequence = [p for p in scan_files if p.parent == scan_files[0].parent]
-    picture_scan = first_sequence[len(first_sequence) // 2]
-    label_file = picture_scan.parent.parent / "labels" / f"{picture_scan.stem}.label"
-    points = np.fromfile(picture_scan, dtype=np.float32).reshape(-1, 4)
-    labels = (
-        np.fromfile(label_file, dtype=np.uint32)
-        if label_file.is_file()
-        else np.zeros(len(points), np.uint32)
-    )
-    files = write_pictures(points, labels, real[0], report_dir)
+    with open_all(simulated_root)[0] as first_sequence:
+        scan = first_sequence.scan(len(first_sequence) // 2)
+    labels = scan.labels if scan.labels is not None else np.zeros(len(scan.points), np.uint32)
+    files = write_pictures(scan.points, labels, real[0], report_dir)
     text = report_dir / "realism.txt"
     text.write_text(table + "\n")
     return RealismReport(comparisons=comparisons, table=table, files=[text, *files])

@@ -1,0 +1,12 @@
+"""The bags subpackage's error."""
+
+from __future__ import annotations
+
+from pcpnet_ros.errors import PcpnetError
+
+__all__ = ["BagError"]
+
+
+class BagError(PcpnetError, ValueError):
+    """A bag that cannot be read or written, or an input to it that is malformed; the message
+    names the file at fault."""

@@ -4,13 +4,16 @@ VENV ?= .venv
 PYTHON ?= python3
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# The real `ros2` CLI, built from the Jazzy sources; third-party, so it stays in ../shared.
+ROS2CLI_WHEELS := $(wildcard ../shared/wheels/ros2cli/*.whl)
 
 .PHONY: demo test lint
 
-$(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg
+$(STAMP): requirements.txt requirements-dev.txt setup.py setup.cfg $(ROS2CLI_WHEELS)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -r requirements-dev.txt
+	$(if $(ROS2CLI_WHEELS),$(BIN)/python -m pip install -q --no-deps $(ROS2CLI_WHEELS))
 	$(BIN)/python -m pip install -q --no-deps -e .
 	touch $@
 

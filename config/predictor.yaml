@@ -1,7 +1,9 @@
 # Parameters of the pcpnet_ros predictor node:
 #   ros2 run pcpnet_ros predictor --ros-args --params-file config/predictor.yaml
-# Read-only once the node runs (nobody on the network can swap the model): model_path,
+# Fixed once the node runs (nobody on the network can swap the model; setting one to its current
+# value succeeds, so `ros2 param load` of a `ros2 param dump` works): model_path,
 # semantic_model_path, device, precision, input_topic, output_qos_depth, diagnostics_period.
+# Standard node parameters (use_sim_time, ...) are accepted as for any ROS 2 node.
 pcpnet_predictor:
   ros__parameters:
     # TorchScript export (see README, "export_model"); empty = the model installed with the package
@@ -18,10 +20,15 @@ pcpnet_predictor:
     input_topic: /kitti/velo/pointcloud
     # future: step k is stamped last_stamp + k * scan_period; input: every step gets last_stamp.
     stamp_mode: future
-    # Seconds between scans, used until it can be measured from the input stamps (0.01 .. 1.0).
-    scan_period: 0.1
-    # The window of past scans resets after a gap longer than max_gap_factor * scan_period.
-    max_gap_factor: 3.0
+    # The sensor's seconds between scans (0.01 .. 1.0), or 0 to estimate it from the stamps (the
+    # median of the spacings near the smallest recent one: lost scans cannot inflate it). Future
+    # stamps are last_stamp + k * scan_period in integer nanoseconds.
+    scan_period: 0.0
+    # A spacing above max_gap_factor * scan_period means scans were lost: the window restarts, so
+    # it only ever holds consecutive scans (1.1 .. 10; 1.5 = halfway to one lost scan).
+    max_gap_factor: 1.5
+    # Clouds with more points (height * width) are refused as oversized.
+    max_points: 2000000
     # History depth of the reliable output publishers (1 .. 5).
     output_qos_depth: 2
     # Output toggles; an output nobody subscribes to is never built, whatever its toggle.
@@ -31,3 +38,6 @@ pcpnet_predictor:
     publish_labels: true
     # Seconds between /diagnostics messages (0.1 .. 10).
     diagnostics_period: 1.0
+    # Seconds between two log lines of the same reason (rejections, resets, loss); repeats in
+    # between are counted into the next line (0.1 .. 600).
+    warning_period: 5.0

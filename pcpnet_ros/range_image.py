@@ -166,10 +166,22 @@ class _Scratch:
 _scratch = threading.local()
 
 
+SCRATCH_POINTS = 131072
+"""Points the scratch buffers hold at least (a 64-beam scan fits)."""
+
+
 def _scratch_for(count: int, pixels: int) -> _Scratch:
+    """This thread's scratch for `count` points: grown when too small, and shrunk back when more
+    than 4x too large, so one outlier cloud does not keep its memory for the process's life."""
     scratch: _Scratch | None = getattr(_scratch, "value", None)
-    if scratch is None or scratch.capacity < count or len(scratch.nearest) != pixels:
-        scratch = _Scratch(max(count, 131072), pixels)
+    needed = max(count, SCRATCH_POINTS)
+    if (
+        scratch is None
+        or not needed <= scratch.capacity <= 4 * needed
+        or len(scratch.nearest) != pixels
+    ):
+        _scratch.value = scratch = None  # free the old buffers before allocating new ones
+        scratch = _Scratch(needed, pixels)
         _scratch.value = scratch
     return scratch
 

@@ -7,10 +7,15 @@ from pathlib import Path
 
 import pytest
 
+from pcpnet_ros.ros.transport import use_large_data_profile
+
 # DDS traffic of the tests stays on this machine and in a domain of its own, so parallel test
 # runs (and other ROS 2 users of the machine) do not see each other's topics.
 os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+# Clouds the tests publish to a node in another process travel as a driver's should: through the
+# shipped Fast DDS profile (the publishing side decides whether 2 MB samples arrive).
+use_large_data_profile()
 
 SHARED_DIR = Path(__file__).resolve().parents[1].parent / "shared"
 
@@ -43,3 +48,19 @@ def visible_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("models") / "visible_small.pt"
     export_model(model, {"source": "random", "seed": 0, "trained": False}, path, log=lambda _: None)
     return path
+
+
+@pytest.fixture(scope="session")
+def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The package built with `colcon build` into a workspace of its own: the install base."""
+    from ros2_cli import colcon_build
+
+    return colcon_build(Path(__file__).resolve().parents[1], tmp_path_factory.mktemp("colcon"))
+
+
+@pytest.fixture(scope="session")
+def ros2_environment(colcon_install: Path) -> dict[str, str]:
+    """The environment `source install/setup.bash` gives, for the real `ros2` CLI."""
+    from ros2_cli import install_environment
+
+    return install_environment(colcon_install)

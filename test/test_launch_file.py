@@ -1,6 +1,7 @@
-"""launch/predictor.launch.py. ROS 2's `launch` is not on PyPI (PyPI's `launch` is another project),
-so the file is executed against small recording stand-ins of its four launch classes and checked
-for what it passes: package, executable, node name, parameter file and remapping."""
+"""launch/predictor.launch.py. ROS 2's `launch` is not on PyPI (PyPI's `launch` is another project,
+and launch_ros needs composition_interfaces, which no wheel provides), so the file is executed
+against small recording stand-ins of the launch classes it uses; what they record is then run for
+real with `ros2 run`, so the arguments the launch file builds are checked against the real node."""
 
 from __future__ import annotations
 
@@ -9,11 +10,16 @@ import importlib.util
 import sys
 import types
 from pathlib import Path
+from typing import Any
 
+import pytest
 import yaml
+
+from ros2_cli import start
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH_FILE = REPO / "launch" / "predictor.launch.py"
+PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
 
 
 class _Recorded:
@@ -24,11 +30,10 @@ class _Recorded:
 def _stand_in_modules(share: Path) -> dict[str, types.ModuleType]:
     modules = {}
     for name, classes in {
-        "launch": ["LaunchDescription"],
-        "launch.actions": ["DeclareLaunchArgument"],
-        "launch.substitutions": ["LaunchConfiguration"],
-        "launch_ros.actions": ["Node"],
+        "launch": ["LaunchDescription", "LaunchContext"],
+        "launch.actions": ["DeclareLaunchArgument", "OpaqueFunction"],
         "launch_ros": [],
+        "launch_ros.actions": ["Node"],
         "ament_index_python.packages": [],
     }.items():
         module = types.ModuleType(name)
@@ -41,37 +46,82 @@ def _stand_in_modules(share: Path) -> dict[str, types.ModuleType]:
     return modules
 
 
-def test_launch_file_is_valid_python_with_a_generate_function():
-    tree = ast.parse(LAUNCH_FILE.read_text())
-    names = [n.name for n in tree.body if isinstance(n, ast.FunctionDef)]
-    assert names == ["generate_launch_description"]
-
-
-def test_launch_file_starts_the_predictor_with_the_parameter_file(monkeypatch, tmp_path):
-    for name, module in _stand_in_modules(tmp_path).items():
+def _launch(monkeypatch: pytest.MonkeyPatch, share: Path, **arguments: str) -> dict[str, Any]:
+    """What the launch file declares (argument -> default) and the Node it builds for
+    `arguments` given on the command line (name:=value)."""
+    for name, module in _stand_in_modules(share).items():
         monkeypatch.setitem(sys.modules, name, module)
     spec = importlib.util.spec_from_file_location("predictor_launch", LAUNCH_FILE)
     assert spec is not None and spec.loader is not None
     launch_module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(launch_module)
-    description = launch_module.generate_launch_description()
-    (entities,) = description.args
-    arguments = {
+    (entities,) = launch_module.generate_launch_description().args
+    declared = {
         e.args[0]: e.kwargs["default_value"]
         for e in entities
         if type(e).__name__ == "DeclareLaunchArgument"
     }
-    (node,) = [e for e in entities if type(e).__name__ == "Node"]
-    assert node.kwargs["package"] == "pcpnet_ros"
-    assert node.kwargs["executable"] == "predictor"
-    assert node.kwargs["name"] == "pcpnet_predictor"
-    (parameters,) = node.kwargs["parameters"]
-    assert parameters.args == ("params_file",)
-    assert arguments["params_file"] == str(tmp_path / "pcpnet_ros" / "config" / "predictor.yaml")
-    ((source, target),) = node.kwargs["remappings"]
-    assert source == "/kitti/velo/pointcloud"
-    assert target.args == ("input_topic",)
-    assert arguments["input_topic"] == "/kitti/velo/pointcloud"
+    (opaque,) = [e for e in entities if type(e).__name__ == "OpaqueFunction"]
+    context = types.SimpleNamespace(launch_configurations={**declared, **arguments})
+    (node,) = opaque.kwargs["function"](context)
+    return {"declared": declared, "node": node.kwargs}
+
+
+def test_launch_file_is_valid_python_with_a_generate_function():
+    tree = ast.parse(LAUNCH_FILE.read_text())
+    names = [n.name for n in tree.body if isinstance(n, ast.FunctionDef)]
+    assert "generate_launch_description" in names
+
+
+def test_launch_file_defaults(monkeypatch, tmp_path):
+    launched = _launch(monkeypatch, tmp_path)
+    share = tmp_path / "pcpnet_ros"
+    assert launched["declared"] == {
+        "params_file": str(share / "config" / "predictor.yaml"),
+        "input_topic": "",
+        "model_path": "",
+        "dds_profile": str(share / "config" / "fastdds_large_data.xml"),
+    }
+    node = launched["node"]
+    assert (node["package"], node["executable"], node["name"]) == (
+        "pcpnet_ros", "predictor", "pcpnet_predictor",
+    )  # fmt: skip
+    assert node["parameters"] == [str(share / "config" / "predictor.yaml")]
+    assert node["ros_arguments"] == []  # nothing overrides the parameter file
+    assert node["additional_env"] == dict.fromkeys(
+        PROFILE_VARIABLES, str(share / "config" / "fastdds_large_data.xml")
+    )
+
+
+def test_an_empty_dds_profile_leaves_the_environment_alone(monkeypatch, tmp_path):
+    assert _launch(monkeypatch, tmp_path, dds_profile="")["node"]["additional_env"] == {}
+
+
+@pytest.mark.parametrize("node_key", ["pcpnet_predictor", "/**"])
+def test_launch_arguments_win_over_the_params_file_in_the_real_node(
+    monkeypatch, tmp_path, colcon_install, ros2_environment, visible_model, node_key
+):
+    params_file = tmp_path / "mine.yaml"
+    params_file.write_text(
+        yaml.safe_dump({node_key: {"ros__parameters": {"input_topic": "/theirs"}}})
+    )
+    share = colcon_install / "pcpnet_ros" / "share"
+    node = _launch(
+        monkeypatch, share, params_file=str(params_file), input_topic="/points",
+        model_path=str(visible_model),
+    )["node"]  # fmt: skip
+    command = ["run", node["package"], node["executable"], "--ros-args", "-r",
+               f"__node:={node['name']}", "--params-file", *node["parameters"],
+               *node["ros_arguments"]]  # fmt: skip
+    started = start(command, {**ros2_environment, **node["additional_env"]})
+    try:
+        assert started.wait_for_line("listening on", 60), started.output()
+        assert "listening on /points" in started.output()
+        assert str(visible_model) in started.output()
+        assert str(share / "pcpnet_ros" / "config" / "fastdds_large_data.xml") in started.output()
+    finally:
+        started.interrupt()
+        started.kill()
 
 
 def test_parameter_file_names_the_node_and_only_declared_parameters():

@@ -1,151 +1,73 @@
-"""The colcon / apt-Jazzy path: `colcon build` installs what `ros2 run pcpnet_ros EXE` resolves."""
+"""The colcon / apt-Jazzy path: `colcon build` installs what the real `ros2 run pcpnet_ros EXE`
+runs, found through the ament index as on an apt-installed Jazzy."""
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
-import sysconfig
 from pathlib import Path
 
 import pytest
 
+from ros2_cli import ros2, start
+
 REPO = Path(__file__).resolve().parents[1]
-EXECUTABLES = ("predictor", "export_model", "benchmark", "simulate", "demo")
-COLCON = Path(sys.executable).with_name("colcon")
+EXECUTABLES = ("predictor", "export_model", "benchmark", "simulate", "demo", "kitti_to_bag")
 
 
-@pytest.fixture(scope="module")
-def install_base(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    if not COLCON.exists():
-        pytest.skip(f"colcon is not installed beside {sys.executable} (requirements-dev.txt)")
-    workspace = tmp_path_factory.mktemp("colcon")
-    result = subprocess.run(
-        [
-            str(COLCON),
-            "--log-base",
-            "log",
-            "build",
-            "--base-paths",
-            str(REPO),
-            "--build-base",
-            "build",
-            "--install-base",
-            "install",
-        ],
-        cwd=workspace,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-    assert result.returncode == 0, result.stdout + result.stderr
-    return workspace / "install"
-
-
-def _ros2_run_environment(install_base: Path) -> dict[str, str]:
-    """What sourcing install/setup.sh sets for this package: ament prefix and Python path."""
-    prefix = install_base / "pcpnet_ros"
-    version = sysconfig.get_python_version()
-    environment = dict(os.environ)
-    environment["AMENT_PREFIX_PATH"] = str(prefix)
-    environment["PYTHONPATH"] = str(prefix / "lib" / f"python{version}" / "site-packages")
-    return environment
-
-
-def _resolve_like_ros2_run(package: str, executable: str, environment: dict[str, str]) -> Path:
-    """ros2run's lookup: the package prefix from the ament index, then PREFIX/lib/PACKAGE/EXE."""
-    code = (
-        "from ament_index_python.packages import get_package_prefix;"
-        f"print(get_package_prefix({package!r}))"
-    )
-    prefix = subprocess.run(
-        [sys.executable, "-c", code], env=environment, capture_output=True, text=True, check=True
-    ).stdout.strip()
-    return Path(prefix) / "lib" / package / executable
-
-
-def test_colcon_install_layout(install_base: Path):
-    prefix = install_base / "pcpnet_ros"
+def test_colcon_install_layout(colcon_install: Path):
+    prefix = colcon_install / "pcpnet_ros"
     assert (
         prefix / "share" / "ament_index" / "resource_index" / "packages" / "pcpnet_ros"
     ).is_file()
     assert (prefix / "share" / "pcpnet_ros" / "package.xml").is_file()
     assert (prefix / "share" / "pcpnet_ros" / "config" / "predictor.yaml").is_file()
     assert (prefix / "share" / "pcpnet_ros" / "launch" / "predictor.launch.py").is_file()
+    assert (prefix / "share" / "pcpnet_ros" / "config" / "fastdds_large_data.xml").is_file()
+    assert (prefix / "share" / "pcpnet_ros" / "rviz" / "pcpnet.rviz").is_file()
 
 
-@pytest.mark.parametrize("executable", EXECUTABLES)
-def test_ros2_run_resolves_every_executable(install_base: Path, executable: str):
-    environment = _ros2_run_environment(install_base)
-    path = _resolve_like_ros2_run("pcpnet_ros", executable, environment)
-    assert path == install_base / "pcpnet_ros" / "lib" / "pcpnet_ros" / executable
-    assert path.is_file()
-    assert os.access(path, os.X_OK)
-
-
-def test_installed_executable_runs_from_the_install_space(install_base: Path):
-    environment = _ros2_run_environment(install_base)
-    path = _resolve_like_ros2_run("pcpnet_ros", "demo", environment)
-    result = subprocess.run(
-        [str(path), "--help"],
-        env=environment,
-        cwd=install_base,
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
+def test_ros2_pkg_lists_every_executable(ros2_environment):
+    result = ros2(["pkg", "executables", "pcpnet_ros"], ros2_environment)
     assert result.returncode == 0, result.stderr
-    assert "usage: demo" in result.stdout
+    listed = {line.split()[1] for line in result.stdout.splitlines() if line.strip()}
+    assert listed == set(EXECUTABLES)
+
+
+@pytest.mark.parametrize("executable", [e for e in EXECUTABLES if e != "predictor"])
+def test_ros2_run_starts_every_tool_from_the_install_space(ros2_environment, executable):
+    result = ros2(["run", "pcpnet_ros", executable, "--help"], ros2_environment)
+    assert result.returncode == 0, result.stderr
+    assert f"usage: {executable}" in result.stdout
+
+
+def test_the_installed_package_is_the_one_imported(colcon_install: Path, ros2_environment):
     check = subprocess.run(
         [sys.executable, "-c", "import pcpnet_ros; print(pcpnet_ros.__file__)"],
-        env=environment,
-        cwd=install_base,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    assert check.stdout.startswith(str(install_base))
-
-
-def test_installed_predictor_starts_with_the_parameter_file(install_base: Path):
-    """What `ros2 run pcpnet_ros predictor --ros-args --params-file ...` runs, from the install
-    space: it loads the installed model, applies the file and stops cleanly on Ctrl-C."""
-    environment = _ros2_run_environment(install_base)
-    environment["PYTHONUNBUFFERED"] = "1"
-    path = _resolve_like_ros2_run("pcpnet_ros", "predictor", environment)
-    params_file = install_base / "pcpnet_ros" / "share" / "pcpnet_ros" / "config" / "predictor.yaml"
-    process = subprocess.Popen(
-        [str(path), "--ros-args", "--params-file", str(params_file), "-p", "stamp_mode:=input"],
-        env=environment, cwd=install_base, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        text=True,
+        env=ros2_environment, cwd=colcon_install, capture_output=True, text=True, check=True,
     )  # fmt: skip
-    lines = []
+    assert check.stdout.startswith(str(colcon_install))
+
+
+def test_ros2_run_predictor_with_the_installed_parameter_file(
+    colcon_install: Path, ros2_environment
+):
+    """`ros2 run pcpnet_ros predictor --ros-args --params-file ...` from the install space loads
+    the installed model, applies the file, and stops cleanly on Ctrl-C."""
+    share = colcon_install / "pcpnet_ros" / "share" / "pcpnet_ros"
+    params_file = share / "config" / "predictor.yaml"
+    node = start(
+        ["run", "pcpnet_ros", "predictor", "--ros-args", "--params-file", str(params_file),
+         "-p", "stamp_mode:=input"],
+        ros2_environment,
+    )  # fmt: skip
     try:
-        assert process.stdout is not None
-        for line in process.stdout:
-            lines.append(line)
-            if "listening on /kitti/velo/pointcloud" in line:
-                break
-        process.send_signal(signal.SIGINT)
-        output, _ = process.communicate(timeout=10)
+        assert node.wait_for_line("listening on /kitti/velo/pointcloud", 60), node.output()
+        node.interrupt()
     finally:
-        if process.poll() is None:
-            process.kill()
-    log = "".join(lines)
-    assert process.returncode == 0, log + output
-    assert str(install_base) in log  # the installed placeholder model, not the source tree's
+        node.kill()
+    log = node.output()
+    assert node.process.returncode == 0, log
+    assert str(colcon_install) in log  # the installed placeholder model, not the source tree's
     assert "UNTRAINED placeholder" in log
-
-
-def test_installed_predictor_rejects_a_bad_parameter_by_name(install_base: Path):
-    environment = _ros2_run_environment(install_base)
-    path = _resolve_like_ros2_run("pcpnet_ros", "predictor", environment)
-    result = subprocess.run(
-        [str(path), "--ros-args", "-p", "precision:=fp64"], env=environment, cwd=install_base,
-        capture_output=True, text=True, timeout=60, check=False,
-    )  # fmt: skip
-    assert result.returncode == 1
-    assert "precision" in result.stderr
+    assert "Fast DDS profile: " in log and "fastdds_large_data.xml" in log

@@ -136,7 +136,8 @@ def test_fuzzed_stream(visible_model: Path, shared_dir: Path):
         assert statistics["scans_rejected"] == sum(expected.values())
         for reason, count in expected.items():
             assert statistics[f"rejected_{reason}"] == count, reason
-        assert statistics["reset_gap"] == 2  # each new round starts 100 s later
+        assert statistics["reset_paused"] == 2  # each new round starts 100 s later
+        assert statistics["scans_lost"] == 0
         assert statistics["windows_predicted"] >= 3
         assert statistics["windows_failed"] == 0
         growth_mb = (process.memory_info().rss - baseline_rss) / 2**20

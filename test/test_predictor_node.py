@@ -14,11 +14,14 @@ from pcpnet_ros.model.runtime import ModelRuntime
 from pcpnet_ros.pipeline import Predictor, ScanWindow
 from pcpnet_ros.pointcloud2 import read_xyz
 from pcpnet_ros.range_image import project
+from pcpnet_ros.ros import messages
 from pcpnet_ros.sources.kitti import KittiSequence
 
 from ros_harness import ros_graph, wait_for
 
 STAMP0 = 1000.0
+STAMP0_NS = 1_000_000_000_000
+PERIOD_NS = 100_000_000
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +37,7 @@ def _offline_points(model_path: Path, scans: list[np.ndarray]) -> list[list[np.n
     window = ScanWindow(runtime.metadata.past_steps)
     expected = []
     for number, points in enumerate(scans):
-        window.push(STAMP0 + 0.1 * number, "velodyne", project(points).range)
+        window.push(STAMP0_NS + PERIOD_NS * number, "velodyne", project(points).range)
         full = window.window()
         if full is not None:
             expected.append(list(predictor.predict(full.ranges).points))
@@ -57,9 +60,8 @@ def test_predicts_f_clouds_per_window_equal_to_the_offline_core(visible_model, s
         expected = _offline_points(visible_model, sample)
         for k, topic in enumerate(topics, start=1):
             for window, message in enumerate(graph.messages(topic)):
-                last_stamp = STAMP0 + 0.1 * (window + future - 1)
-                stamp = message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
-                assert stamp == pytest.approx(last_stamp + 0.1 * k, abs=1e-6)
+                last_stamp = STAMP0_NS + PERIOD_NS * (window + future - 1)
+                assert messages.nanoseconds(message.header.stamp) == last_stamp + PERIOD_NS * k
                 assert message.header.frame_id == "velodyne"
                 assert [f.name for f in message.fields] == ["x", "y", "z"]
                 assert all(f.datatype == 7 for f in message.fields)
@@ -81,8 +83,7 @@ def test_input_stamp_mode_stamps_every_step_with_the_last_scan(visible_model, sa
         assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t5") == 1, 10.0)
         for k in range(1, 6):
             message = graph.messages(f"/pcpnet/future_cloud_t{k}")[0]
-            stamp = message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
-            assert stamp == pytest.approx(STAMP0 + 0.4, abs=1e-6)
+            assert messages.nanoseconds(message.header.stamp) == STAMP0_NS + 4 * PERIOD_NS
 
 
 @pytest.mark.parametrize(
@@ -90,7 +91,8 @@ def test_input_stamp_mode_stamps_every_step_with_the_last_scan(visible_model, sa
     [
         (["velodyne"] * 5 + ["other"], [0.0, 0.1, 0.2, 0.3, 0.4, 0.5], "reset_frame_changed"),
         (["velodyne"] * 6, [0.0, 0.1, 0.2, 0.3, 0.4, 0.35], "reset_stamp_backwards"),
-        (["velodyne"] * 6, [0.0, 0.1, 0.2, 0.3, 0.4, 1.4], "reset_gap"),
+        (["velodyne"] * 6, [0.0, 0.1, 0.2, 0.3, 0.4, 0.7], "reset_scans_lost"),
+        (["velodyne"] * 6, [0.0, 0.1, 0.2, 0.3, 0.4, 5.4], "reset_paused"),
     ],
 )
 def test_window_resets_when_the_stream_breaks(visible_model, sample, frame_ids, stamps, reason):
@@ -156,11 +158,13 @@ def test_invalid_parameter_values_are_rejected_by_name(visible_model):
 
 
 @pytest.mark.parametrize("name", ["model_path", "semantic_model_path", "device"])
-def test_model_and_device_are_read_only(visible_model, name):
+def test_model_and_device_are_fixed_but_accept_their_own_value(visible_model, name):
     with ros_graph(visible_model) as graph:
         result = graph.predictor.set_parameters([Parameter(name, value="/tmp/other.pt")])[0]
         assert not result.successful
-        assert "read-only" in result.reason or "read only" in result.reason
+        assert name in result.reason and "fixed once the node runs" in result.reason
+        current = graph.predictor.get_parameter(name).value
+        assert graph.predictor.set_parameters([Parameter(name, value=current)])[0].successful
 
 
 def test_a_slow_model_skips_to_the_newest_window_and_never_repeats_one(visible_model, sample):

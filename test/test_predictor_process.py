@@ -1,46 +1,39 @@
-"""The `predictor` executable as users start it: parameter files, start-up errors, Ctrl-C."""
+"""The installed `predictor` as users start it: `ros2 run` from the colcon install, its parameters
+through the real `ros2 param`, its logs, start-up errors and Ctrl-C."""
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
-import rclpy
 import yaml
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import PointCloud2
+from sensor_msgs.msg import PointCloud2, PointField
 
 from pcpnet_ros.ros import messages
 from pcpnet_ros.sources.kitti import KittiSequence
 
-from ros_harness import wait_for
+from ros2_cli import Started, ros2, start
+from ros_harness import client_node, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
-PREDICTOR = [sys.executable, "-m", "pcpnet_ros.ros.predictor_node"]
+NODE = "/pcpnet_predictor"
+RCLPY_READ_ONLY = ("start_type_description_service", "qos_overrides.")
 
 
-def _start(arguments: list[str]) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [*PREDICTOR, "--ros-args", *arguments],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )  # fmt: skip
+def _run_predictor(environment: dict[str, str], *arguments: str) -> Started:
+    node = start(["run", "pcpnet_ros", "predictor", "--ros-args", *arguments], environment)
+    assert node.wait_for_line("listening on", 60), node.output()
+    return node
 
 
-def _run(arguments: list[str], timeout: float = 60) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [*PREDICTOR, "--ros-args", *arguments],
-        capture_output=True, text=True, timeout=timeout, cwd=REPO, check=False,
-    )  # fmt: skip
+@pytest.fixture(scope="module")
+def sample(shared_dir: Path) -> list[np.ndarray]:
+    return [
+        np.ascontiguousarray(s.xyz) for s in KittiSequence(shared_dir / "data/kitti_sample", "91")
+    ]
 
 
 @pytest.mark.parametrize(
@@ -48,59 +41,171 @@ def _run(arguments: list[str], timeout: float = 60) -> subprocess.CompletedProce
     [
         (["-p", "stamp_mode:=tomorrow"], "stamp_mode"),
         (["-p", "scan_period:=7.0"], "scan_period"),
+        (["-p", "scan_period:=0.001"], "scan_period"),
         (["-p", "device:=cuda:3"], "CUDA"),
         (["-p", "model_path:=/nonexistent/model.pt"], "model_path"),
         (["-p", "precision:=fp8"], "precision"),
+        (["-p", "input_topic:=bad topic!"], "input_topic 'bad topic!' is not a valid topic name"),
     ],
 )
-def test_bad_parameters_stop_the_node_with_a_message_naming_them(visible_model, arguments, names):
-    result = _run(["-p", f"model_path:={visible_model}", *arguments])
-    assert result.returncode == 1, result.stdout + result.stderr
+def test_bad_parameters_stop_the_node_with_one_line_naming_them(
+    visible_model, ros2_environment, arguments, names
+):
+    result = ros2(
+        ["run", "pcpnet_ros", "predictor", "--ros-args", "-p", f"model_path:={visible_model}",
+         *arguments],
+        ros2_environment,
+    )  # fmt: skip
+    assert result.returncode == 2, result.stdout + result.stderr
     assert names in result.stderr
-    assert "Traceback" not in result.stderr
+    assert "Traceback" not in result.stderr + result.stdout
 
 
 def test_params_file_applies_and_ctrl_c_stops_within_two_seconds_during_inference(
-    visible_model, shared_dir, tmp_path
+    visible_model, ros2_environment, sample, tmp_path
 ):
     settings = yaml.safe_load((REPO / "config" / "predictor.yaml").read_text())
     parameters = settings["pcpnet_predictor"]["ros__parameters"]
     parameters.update(model_path=str(visible_model), stamp_mode="input", input_topic="/fuzz/points")
     params_file = tmp_path / "predictor.yaml"
     params_file.write_text(yaml.safe_dump(settings))
-    process = _start(["--params-file", str(params_file)])
-    context = Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("pcpnet_process_test", context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
+    node = _run_predictor(ros2_environment, "--params-file", str(params_file))
     try:
-        client = AsyncParameterClient(node, "pcpnet_predictor")
-        assert client.wait_for_services(timeout_sec=30.0), process.stdout
-        future = client.get_parameters(["stamp_mode", "model_path", "input_topic"])
-        assert wait_for(future.done, 10.0)
-        values = [value.string_value for value in future.result().values]
-        assert values == ["input", str(visible_model), "/fuzz/points"]
-
-        publisher = node.create_publisher(PointCloud2, "/fuzz/points", qos_profile_sensor_data)
-        assert wait_for(lambda: publisher.get_subscription_count() > 0, 10.0)
-        scans = [s.points[:, :3] for s in KittiSequence(shared_dir / "data/kitti_sample", "91")]
-        for number in range(40):  # keep the model busy: a window is due with every scan
-            publisher.publish(messages.cloud(messages.header("velodyne", 0.1 * number),
-                                             scans[number % 5]))  # fmt: skip
-            time.sleep(0.05)
-        start = time.monotonic()
-        process.send_signal(signal.SIGINT)
-        output, _ = process.communicate(timeout=10)
-        elapsed = time.monotonic() - start
+        for name, value in [("stamp_mode", "input"), ("input_topic", "/fuzz/points")]:
+            result = ros2(["param", "get", NODE, name], ros2_environment)
+            assert result.stdout.strip() == f"String value is: {value}", result.stderr
+        with client_node() as client:
+            publisher = client.create_publisher(
+                PointCloud2, "/fuzz/points", qos_profile_sensor_data
+            )
+            assert wait_for(lambda: publisher.get_subscription_count() > 0, 10.0)
+            for number in range(40):  # keep the model busy: a window is due with every scan
+                header = messages.header("velodyne", 0.1 * number)
+                publisher.publish(messages.cloud(header, sample[number % 5]))
+                time.sleep(0.05)
+            elapsed = node.interrupt()
     finally:
-        if process.poll() is None:
-            process.kill()
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        rclpy.shutdown(context=context)
-    assert process.returncode == 0, output
+        node.kill()
+    assert node.process.returncode == 0, node.output()
     assert elapsed < 2.0, f"took {elapsed:.2f} s to stop"
-    assert "Traceback" not in output
+    assert "Traceback" not in node.output()
+
+
+def test_ros2_param_set_dump_and_load_round_trip(visible_model, ros2_environment, tmp_path):
+    node = _run_predictor(ros2_environment, "-p", f"model_path:={visible_model}")
+    try:
+        result = ros2(["param", "set", NODE, "use_sim_time", "true"], ros2_environment)
+        assert result.returncode == 0 and "Set parameter successful" in result.stdout, (
+            result.stdout + result.stderr
+        )
+        result = ros2(["param", "set", NODE, "model_path", "/tmp/other.pt"], ros2_environment)
+        assert "model_path: fixed once the node runs" in result.stdout + result.stderr
+        result = ros2(["param", "set", NODE, "max_gap_factor", "2.5"], ros2_environment)
+        assert "Set parameter successful" in result.stdout, result.stdout + result.stderr
+
+        dump = ros2(["param", "dump", NODE], ros2_environment)
+        assert dump.returncode == 0, dump.stderr
+        dumped = yaml.safe_load(dump.stdout)[NODE]["ros__parameters"]
+        assert dumped["use_sim_time"] is True
+        assert dumped["max_gap_factor"] == 2.5
+        assert dumped["model_path"] == str(visible_model)
+        dump_file = tmp_path / "dump.yaml"
+        dump_file.write_text(dump.stdout)
+
+        ros2(["param", "set", NODE, "max_gap_factor", "4.0"], ros2_environment)
+        loaded = ros2(["param", "load", NODE, str(dump_file)], ros2_environment)
+        assert loaded.returncode == 0, loaded.stderr
+        failed = [line for line in loaded.stderr.splitlines() if "failed" in line]
+        assert all(any(name in line for name in RCLPY_READ_ONLY) for line in failed), (
+            loaded.stderr  # rclpy's own read-only parameters fail to load on every rclpy node
+        )
+        for name in ("model_path", "max_gap_factor", "use_sim_time", "input_topic"):
+            assert f"Set parameter {name} successful" in loaded.stdout, loaded.stdout
+        result = ros2(["param", "get", NODE, "max_gap_factor"], ros2_environment)
+        assert result.stdout.strip() == "Double value is: 2.5"
+    finally:
+        node.interrupt()
+        node.kill()
+    assert node.process.returncode == 0, node.output()
+    restarted = _run_predictor(ros2_environment, "--params-file", str(dump_file))
+    try:  # the dump is a parameter file the node starts with, too
+        result = ros2(["param", "get", NODE, "max_gap_factor"], ros2_environment)
+        assert result.stdout.strip() == "Double value is: 2.5"
+    finally:
+        restarted.interrupt()
+        restarted.kill()
+    assert restarted.process.returncode == 0, restarted.output()
+
+
+@pytest.mark.parametrize("node_key", ["pcpnet_predictor", "/**"])
+def test_input_topic_override_wins_however_the_params_file_names_the_node(
+    visible_model, ros2_environment, tmp_path, node_key
+):
+    """What the launch file passes: the user's file, then `-p` overrides (a `/**` override file
+    would lose against a file that names the node)."""
+    users = tmp_path / "users.yaml"
+    users.write_text(yaml.safe_dump({node_key: {"ros__parameters": {"input_topic": "/theirs"}}}))
+    node = _run_predictor(
+        ros2_environment, "--params-file", str(users), "-p", f"model_path:={visible_model}",
+        "-p", "input_topic:=/ours",
+    )  # fmt: skip
+    try:
+        assert "listening on /ours" in node.output()
+    finally:
+        node.interrupt()
+        node.kill()
+
+
+def _lines(node: Started, text: str) -> list[str]:
+    return [line for line in node.output().splitlines() if text in line]
+
+
+def _cloud(fields: list[PointField], data: bytes, width: int, point_step: int) -> PointCloud2:
+    return PointCloud2(
+        height=1, width=width, fields=fields, is_bigendian=False, point_step=point_step,
+        row_step=width * point_step, data=data, is_dense=True,
+    )  # fmt: skip
+
+
+def test_every_rejection_reason_and_every_reset_is_logged(visible_model, ros2_environment, sample):
+    """One warning per reason per period (here 1 s), repeats counted into a later line: a
+    malformed cloud does not hide the empty one that follows, a second frame change inside the
+    period is reported by the timer."""
+    node = _run_predictor(
+        ros2_environment, "-p", f"model_path:={visible_model}", "-p", "warning_period:=1.0",
+        "-p", "diagnostics_period:=0.2",
+    )  # fmt: skip
+    xyz = [PointField(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("xyz")]
+    unknown = [PointField(name=n, offset=4 * i, datatype=42, count=1) for i, n in enumerate("xyz")]
+    nan = np.full((100, 3), np.nan, np.float32).tobytes()
+    try:
+        with client_node() as client:
+            publisher = client.create_publisher(
+                PointCloud2, "/kitti/velo/pointcloud", qos_profile_sensor_data
+            )
+            assert wait_for(lambda: publisher.get_subscription_count() > 0, 10.0)
+            bad = [
+                _cloud(xyz, b"", 0, 12),
+                _cloud(xyz, nan, 100, 12),
+                _cloud(unknown, nan, 100, 12),
+                _cloud(xyz, nan[:600], 100, 12),
+            ]
+            for message in bad:
+                publisher.publish(message)
+                time.sleep(0.1)
+            stamps_and_frames = [(0.0, "a"), (0.1, "b"), (0.2, "c"), (0.3, "c"), (0.3, "c")]
+            for stamp, frame in stamps_and_frames:
+                publisher.publish(messages.cloud(messages.header(frame, stamp), sample[0]))
+                time.sleep(0.1)
+            for reason in ("empty", "no_valid_points", "malformed"):
+                assert node.wait_for_line(f"rejected a cloud ({reason})", 10), node.output()
+            assert node.wait_for_line("window reset: frame_id changed", 10)
+            assert node.wait_for_line("dropped a duplicate scan", 10), node.output()
+            # the folded repeats, reported by the diagnostics timer once the period passed
+            assert node.wait_for_line("frame_id changed [1 like this in the last", 10)
+            assert wait_for(lambda: len(_lines(node, "(malformed)")) == 2, 10), node.output()
+            first, summary = _lines(node, "(malformed)")
+            assert "like this" not in first and "[1 like this in the last" in summary
+    finally:
+        node.interrupt()
+        node.kill()

@@ -14,25 +14,40 @@ from std_msgs.msg import Header
 
 from pcpnet_ros.pointcloud2 import encode
 
-__all__ = ["cloud", "header", "image", "seconds", "stamp"]
+__all__ = ["cloud", "header", "header_ns", "image", "nanoseconds", "seconds", "stamp", "stamp_ns"]
 
 _ENCODINGS = {np.dtype(np.float32): "32FC", np.dtype(np.uint8): "8UC"}
 
 
+def nanoseconds(time: Time) -> int:
+    """A builtin_interfaces/Time as integer nanoseconds (exact)."""
+    return int(time.sec) * 1_000_000_000 + int(time.nanosec)
+
+
 def seconds(time: Time) -> float:
-    """A builtin_interfaces/Time as float seconds."""
+    """A builtin_interfaces/Time as float seconds (for display and float-stamped data)."""
     return time.sec + time.nanosec * 1e-9
+
+
+def stamp_ns(value: int) -> Time:
+    """Integer nanoseconds as a builtin_interfaces/Time (exact)."""
+    sec, nanosec = divmod(value, 1_000_000_000)
+    return Time(sec=sec, nanosec=nanosec)
 
 
 def stamp(value: float) -> Time:
     """Float seconds as a builtin_interfaces/Time (nanoseconds rounded)."""
-    nanoseconds = round(value * 1e9)
-    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+    return stamp_ns(round(value * 1e9))
 
 
 def header(frame_id: str, time: float) -> Header:
     """A Header in `frame_id` at `time` seconds."""
     return Header(frame_id=frame_id, stamp=stamp(time))
+
+
+def header_ns(frame_id: str, time_ns: int) -> Header:
+    """A Header in `frame_id` at `time_ns` integer nanoseconds."""
+    return Header(frame_id=frame_id, stamp=stamp_ns(time_ns))
 
 
 def _byte_array(values: npt.NDArray[Any]) -> array.array[int]:

@@ -26,29 +26,48 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     SetParametersResult,
 )
-from rclpy.exceptions import ParameterException
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import NameValidationException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.validate_topic_name import validate_topic_name
 from sensor_msgs.msg import Image, PointCloud2
 
-from pcpnet_ros.model.runtime import ModelError, ModelRuntime, default_model_path
-from pcpnet_ros.pipeline import Predictor, ResetReason, ScanWindow, Window
+from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.model.runtime import ModelRuntime, default_model_path
+from pcpnet_ros.pipeline import Arrival, Predictor, ResetReason, ScanWindow, Window
 from pcpnet_ros.pointcloud2 import PointCloudError, read_xyz
 from pcpnet_ros.range_image import RangeImageError, project
 from pcpnet_ros.ros import messages
+from pcpnet_ros.ros.log_throttle import ReasonThrottle
+from pcpnet_ros.ros.transport import use_large_data_profile
 
 __all__ = ["PredictorNode", "PredictorSettings", "main"]
 
 STAMP_MODES = ("future", "input")
 PRECISIONS = ("fp32", "bf16", "fp16")
 DEFAULT_TOPIC = "/kitti/velo/pointcloud"
-WARN_PERIOD_S = 5.0
+OUTPUT_NAMESPACE = "pcpnet"
+"""Outputs are relative names (pcpnet/future_cloud_t<k>): a node started in a namespace keeps its
+outputs apart from another predictor's."""
+LOSS_WINDOW_S = 10.0
+"""Scans lost per second and the loss fraction are measured over this many recent seconds."""
+HIGH_LOSS_FRACTION = 0.05
+TRANSPORT_HINT = "see README, section 'Large clouds across processes'"
 
 
-class SettingsError(ValueError):
+class SettingsError(PcpnetError, ValueError):
     """A parameter value the node cannot run with; the message names the parameter."""
+
+
+def _check_topic(name: str) -> None:
+    try:
+        validate_topic_name(name)
+    except NameValidationException as error:
+        reason = str(error).splitlines()[0]
+        raise SettingsError(f"input_topic {name!r} is not a valid topic name: {reason}") from None
 
 
 @dataclass(frozen=True)
@@ -61,14 +80,16 @@ class PredictorSettings:
     precision: str = "fp32"
     input_topic: str = DEFAULT_TOPIC
     stamp_mode: str = "future"
-    scan_period: float = 0.1
-    max_gap_factor: float = 3.0
+    scan_period: float = 0.0
+    max_gap_factor: float = 1.5
+    max_points: int = 2_000_000
     output_qos_depth: int = 2
     publish_clouds: bool = True
     publish_range_images: bool = True
     publish_semantics: bool = True
     publish_labels: bool = True
     diagnostics_period: float = 1.0
+    warning_period: float = 5.0
 
     def check(self) -> PredictorSettings:
         """Raise SettingsError naming the first parameter with an invalid value."""
@@ -78,6 +99,11 @@ class PredictorSettings:
             raise SettingsError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if not self.input_topic:
             raise SettingsError("input_topic must not be empty")
+        _check_topic(self.input_topic)
+        if 0.0 < self.scan_period < 0.01:
+            raise SettingsError(
+                f"scan_period must be 0 (estimate) or 0.01-1.0 s, got {self.scan_period}"
+            )
         if self.model_path and not Path(self.model_path).is_file():
             raise SettingsError(f"model_path {self.model_path!r}: no such file")
         if self.semantic_model_path:
@@ -88,7 +114,7 @@ class PredictorSettings:
         return self
 
 
-# name -> (description, read_only, range (min, max) or None)
+# name -> (description, fixed once running, range (min, max) or None)
 _PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
     "model_path": ("TorchScript model file; empty = the packaged model", True, None),
     "semantic_model_path": ("semantic segmentation model; empty = none", True, None),
@@ -100,20 +126,35 @@ _PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
         False,
         None,
     ),
-    "scan_period": ("seconds between scans until measured from the stamps", False, (0.01, 1.0)),
-    "max_gap_factor": ("reset the window after a gap > factor * scan_period", False, (1.0, 100.0)),
+    "scan_period": (
+        "the sensor's seconds between scans; 0 = estimate from stamps",
+        False,
+        (0.0, 1.0),
+    ),
+    "max_gap_factor": (
+        "a spacing above factor * scan_period means scans were lost: the window restarts",
+        False,
+        (1.1, 10.0),
+    ),
+    "max_points": ("clouds with more points are refused (oversized)", False, (1, 100_000_000)),
     "output_qos_depth": ("history depth of the reliable output publishers", True, (1, 5)),
-    "publish_clouds": ("publish /pcpnet/future_cloud_t<k>", False, None),
-    "publish_range_images": ("publish /pcpnet/future_range_t<k> (32FC1)", False, None),
-    "publish_semantics": ("publish /pcpnet/future_semantics_t<k> (semantic model)", False, None),
-    "publish_labels": ("publish /pcpnet/future_labels_t<k> (rgb8, semantic model)", False, None),
+    "publish_clouds": ("publish pcpnet/future_cloud_t<k>", False, None),
+    "publish_range_images": ("publish pcpnet/future_range_t<k> (32FC1)", False, None),
+    "publish_semantics": ("publish pcpnet/future_semantics_t<k> (semantic model)", False, None),
+    "publish_labels": ("publish pcpnet/future_labels_t<k> (rgb8, semantic model)", False, None),
     "diagnostics_period": ("seconds between /diagnostics messages", True, (0.1, 10.0)),
+    "warning_period": ("seconds between two warnings of the same reason", False, (0.1, 600.0)),
 }
+FIXED = frozenset(name for name, (_, fixed, _) in _PARAMETERS.items() if fixed)
+"""Parameters fixed once the node runs: nobody on the network can make it load another file.
+Setting one to its current value succeeds, so `ros2 param load` of a dump round-trips."""
 
 
 def _descriptor(name: str, default: Any) -> ParameterDescriptor:
-    description, read_only, limits = _PARAMETERS[name]
-    descriptor = ParameterDescriptor(name=name, description=description, read_only=read_only)
+    description, fixed, limits = _PARAMETERS[name]
+    if fixed:
+        description += " (fixed once the node runs)"
+    descriptor = ParameterDescriptor(name=name, description=description)
     if limits is not None and isinstance(default, int) and not isinstance(default, bool):
         descriptor.integer_range = [
             IntegerRange(from_value=int(limits[0]), to_value=int(limits[1]))
@@ -170,6 +211,29 @@ class _Timings:
             return {name: statistics.median(v) for name, v in self._values.items() if v}
 
 
+class _RecentCounts:
+    """Event counts over the last `window_s` seconds (monotonic clock)."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self._events: collections.deque[tuple[float, str, int]] = collections.deque()
+        self._lock = threading.Lock()
+
+    def add(self, name: str, count: int = 1) -> None:
+        with self._lock:
+            self._events.append((time.monotonic(), name, count))
+
+    def totals(self) -> collections.Counter[str]:
+        horizon = time.monotonic() - self.window_s
+        with self._lock:
+            while self._events and self._events[0][0] < horizon:
+                self._events.popleft()
+            totals: collections.Counter[str] = collections.Counter()
+            for _, name, count in self._events:
+                totals[name] += count
+        return totals
+
+
 class PredictorNode(Node):
     """Subscribes to a PointCloud2 stream and publishes PCPNet's predicted future clouds."""
 
@@ -204,6 +268,8 @@ class PredictorNode(Node):
         self._lock = threading.Lock()
         self._mailbox = _LatestWindow()
         self._timings = _Timings()
+        self._recent = _RecentCounts(LOSS_WINDOW_S)
+        self._throttle = ReasonThrottle(self.settings.warning_period)
         self._stop = threading.Event()
         self.counters: collections.Counter[str] = collections.Counter()
         self.rejections: collections.Counter[str] = collections.Counter()
@@ -215,43 +281,74 @@ class PredictorNode(Node):
         )
         steps = range(1, self.future_steps + 1)
         self.cloud_publishers = [
-            self.create_publisher(PointCloud2, f"/pcpnet/future_cloud_t{k}", output_qos)
+            self.create_publisher(PointCloud2, f"{OUTPUT_NAMESPACE}/future_cloud_t{k}", output_qos)
             for k in steps
         ]
         self.range_publishers = [
-            self.create_publisher(Image, f"/pcpnet/future_range_t{k}", output_qos) for k in steps
+            self.create_publisher(Image, f"{OUTPUT_NAMESPACE}/future_range_t{k}", output_qos)
+            for k in steps
         ]
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.subscription = self.create_subscription(
             PointCloud2, self.settings.input_topic, self._on_cloud, qos_profile_sensor_data
         )
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.create_timer(self.settings.diagnostics_period, self._publish_diagnostics)
+        # A steady clock: with use_sim_time and no /clock yet, diagnostics must still flow.
+        self.create_timer(
+            self.settings.diagnostics_period,
+            self._publish_diagnostics,
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
+        )
         self._worker = threading.Thread(target=self._work, name="pcpnet-inference", daemon=True)
         self._worker.start()
         self.get_logger().info(f"listening on {self.subscription.topic_name}")
 
     def _read_settings(self, overrides: dict[str, Any] | None = None) -> PredictorSettings:
+        """Settings from the declared parameters; overrides of other (standard) parameters such
+        as use_sim_time are rclpy's business and ignored here."""
         values = {name: self.get_parameter(name).value for name in _PARAMETERS}
-        values.update(overrides or {})
+        values.update({k: v for k, v in (overrides or {}).items() if k in _PARAMETERS})
         return PredictorSettings(**values)
 
     def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        changed = [
+            p.name
+            for p in parameters
+            if p.name in FIXED and p.value != getattr(self.settings, p.name)
+        ]
+        if changed:
+            return SetParametersResult(
+                successful=False,
+                reason=f"{', '.join(changed)}: fixed once the node runs (restart it to change)",
+            )
         try:
             settings = self._read_settings({p.name: p.value for p in parameters}).check()
         except (SettingsError, TypeError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         self.settings = settings
         with self._lock:
-            self.window.fallback_scan_period = settings.scan_period
+            self.window.scan_period = settings.scan_period
             self.window.max_gap_factor = settings.max_gap_factor
+        self._throttle.period_s = settings.warning_period
         return SetParametersResult(successful=True)
+
+    # One call site per severity: rclpy refuses two severities from one line of code.
+    def _info(self, message: str) -> None:
+        self.get_logger().info(message)
+
+    def _warn(self, message: str) -> None:
+        self.get_logger().warning(message)
+
+    def _error(self, message: str) -> None:
+        self.get_logger().error(message)
 
     def _reject(self, reason: str, detail: str) -> None:
         with self._lock:
             self.rejections[reason] += 1
-        self.get_logger().warning(
-            f"rejected a cloud ({reason}): {detail}", throttle_duration_sec=WARN_PERIOD_S
+        self._throttle(
+            f"rejected_{reason}",
+            self._warn,
+            f"rejected a cloud ({reason}): {detail}",
         )
 
     def _on_cloud(self, message: PointCloud2) -> None:
@@ -259,6 +356,13 @@ class PredictorNode(Node):
         arrival = time.perf_counter()
         with self._lock:
             self.counters["received"] += 1
+        points = int(message.height) * int(message.width)
+        if points > self.settings.max_points:
+            self._reject(
+                "oversized",
+                f"{points} points, more than max_points = {self.settings.max_points}",
+            )
+            return
         try:
             xyz = read_xyz(message)
         except PointCloudError as error:
@@ -275,27 +379,41 @@ class PredictorNode(Node):
         if not projection.valid.any():
             self._reject("no_valid_points", "no finite point with a range above 0")
             return
-        stamp = messages.seconds(message.header.stamp)
+        stamp_ns = messages.nanoseconds(message.header.stamp)
         with self._lock:
-            reason = self.window.push(stamp, message.header.frame_id, projection.range)
+            pushed = self.window.push(stamp_ns, message.header.frame_id, projection.range)
             window = self.window.window()
-            self.counters["buffered"] += 1
-            if reason is not None:
-                first_of_its_kind = self.resets[reason.name] == 0
-                self.resets[reason.name] += 1
-        if reason is not None:
-            self._log_reset(reason, first_of_its_kind)
+            if pushed.duplicate:
+                self.counters["duplicates"] += 1
+            else:
+                self.counters["buffered"] += 1
+                self.counters["lost"] += pushed.lost
+            if pushed.reset is not None:
+                self.resets[pushed.reset.name] += 1
+        self._recent.add("buffered", 0 if pushed.duplicate else 1)
+        self._recent.add("lost", pushed.lost)
+        if pushed.duplicate:
+            self._throttle(
+                "duplicate",
+                self._warn,
+                f"dropped a duplicate scan: stamp {stamp_ns} ns again (sent twice?)",
+            )
+            return
+        if pushed.reset is not None:
+            self._log_reset(pushed)
         if window is not None:
             self._mailbox.put(window, arrival)
         self._timings.add("projection_ms", (time.perf_counter() - arrival) * 1e3)
 
-    def _log_reset(self, reason: ResetReason, first_of_its_kind: bool) -> None:
-        """Log a window reset: once per reason at info level, then at debug level."""
-        message = f"window reset: {reason.value}"
-        if first_of_its_kind:
-            self.get_logger().info(message)
-        else:
-            self.get_logger().debug(message)
+    def _log_reset(self, pushed: Arrival) -> None:
+        """Log a window reset, at most once per reason per warning period."""
+        assert pushed.reset is not None
+        message = f"window reset: {pushed.reset.value}"
+        log = self._info
+        if pushed.reset is ResetReason.SCANS_LOST:
+            message += f"; {pushed.lost} scan(s) lost before this one ({TRANSPORT_HINT})"
+            log = self._warn
+        self._throttle(f"reset_{pushed.reset.name}", log, message)
 
     def _work(self) -> None:
         """Worker thread: predict the newest full window and publish it, until stopped."""
@@ -312,26 +430,25 @@ class PredictorNode(Node):
             except Exception as error:  # a failed window must not end the worker
                 with self._lock:
                     self.counters["failed"] += 1
-                self.get_logger().error(
-                    f"prediction failed: {error}", throttle_duration_sec=WARN_PERIOD_S
-                )
+                self._throttle("prediction_failed", self._error, f"prediction failed: {error}")
 
     def _predict_and_publish(self, window: Window, arrival: float) -> None:
-        start = time.perf_counter()
-        ranges, logits = self.runtime.predict(window.ranges)
-        model_ms = (time.perf_counter() - start) * 1e3
-        prediction = self.predictor.from_output(ranges, logits)
+        prediction = self.predictor.predict(window.ranges)
+        model_ms = prediction.model_seconds * 1e3
         settings = self.settings
-        period = window.scan_period
         clouds = images = 0
         for step in range(self.future_steps):
             if self._stop.is_set():
                 return
-            offset = (step + 1) * period if settings.stamp_mode == "future" else 0.0
-            step_header = messages.header(window.frame_id, window.stamp + offset)
+            stamp_ns = (
+                window.future_stamp_ns(step + 1)
+                if settings.stamp_mode == "future"
+                else window.stamp_ns
+            )
+            step_header = messages.header_ns(window.frame_id, stamp_ns)
             cloud_publisher = self.cloud_publishers[step]
             if settings.publish_clouds and cloud_publisher.get_subscription_count():
-                cloud_publisher.publish(messages.cloud(step_header, prediction.points[step]))
+                cloud_publisher.publish(messages.cloud(step_header, prediction.cloud(step)))
                 clouds += 1
             range_publisher = self.range_publishers[step]
             if settings.publish_range_images and range_publisher.get_subscription_count():
@@ -347,13 +464,26 @@ class PredictorNode(Node):
         self._timings.add("end_to_end_ms", (done - arrival) * 1e3)
         self._timings.add("overhead_ms", (done - arrival) * 1e3 - model_ms)
 
+    def recent_loss(self) -> tuple[float, float]:
+        """(scans lost per second, lost fraction of the scans sent) over the last LOSS_WINDOW_S."""
+        totals = self._recent.totals()
+        lost, kept = totals["lost"], totals["buffered"]
+        return lost / LOSS_WINDOW_S, lost / (lost + kept) if lost + kept else 0.0
+
     def statistics(self) -> dict[str, Any]:
         """Counters and latency medians, as reported on /diagnostics."""
+        lost_per_s, lost_fraction = self.recent_loss()
         with self._lock:
+            period_ns = self.window.scan_period_ns
             values: dict[str, Any] = {
                 "scans_received": self.counters["received"],
                 "scans_buffered": self.counters["buffered"],
                 "scans_rejected": sum(self.rejections.values()),
+                "scans_duplicate": self.counters["duplicates"],
+                "scans_lost": self.counters["lost"],
+                "scans_lost_per_s": round(lost_per_s, 2),
+                "scans_lost_fraction": round(lost_fraction, 4),
+                "scan_period_s": period_ns / 1e9 if period_ns else 0.0,
                 "windows_predicted": self.counters["predicted"],
                 "windows_dropped": self._mailbox.replaced,
                 "windows_failed": self.counters["failed"],
@@ -368,6 +498,7 @@ class PredictorNode(Node):
         return values
 
     def _publish_diagnostics(self) -> None:
+        self._throttle.flush()
         metadata = self.runtime.metadata
         values = {
             "model": str(self.runtime.path),
@@ -375,11 +506,22 @@ class PredictorNode(Node):
             "precision": self.runtime.precision,
             **self.statistics(),
         }
-        level, summary = DiagnosticStatus.OK, "predicting"
+        level, problems = DiagnosticStatus.OK, []
         if metadata.is_placeholder:
-            level, summary = DiagnosticStatus.WARN, "untrained placeholder model"
-        elif values["scans_received"] == 0:
-            summary = "waiting for scans"
+            level = DiagnosticStatus.WARN
+            problems.append("untrained placeholder model")
+        lost_fraction = values["scans_lost_fraction"]
+        if lost_fraction > HIGH_LOSS_FRACTION:
+            level = DiagnosticStatus.WARN
+            loss = (
+                f"losing {lost_fraction:.0%} of scans ({values['scans_lost_per_s']}/s): "
+                f"{TRANSPORT_HINT}"
+            )
+            problems.append(loss)
+            self._throttle("high_loss", self._warn, loss)
+        summary = "; ".join(problems) or (
+            "waiting for scans" if values["scans_received"] == 0 else "predicting"
+        )
         status = DiagnosticStatus(
             level=level,
             name="pcpnet_ros: predictor",
@@ -401,6 +543,7 @@ class PredictorNode(Node):
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `ros2 run pcpnet_ros predictor` (ROS arguments: --ros-args ...)."""
+    profile = use_large_data_profile()  # before the first DDS participant exists
     rclpy.init(args=argv if argv is not None else sys.argv)
     # Created before the node: Ctrl-C during the model's start-up shuts the context down, and
     # an executor can no longer be made then.
@@ -408,13 +551,14 @@ def main(argv: list[str] | None = None) -> int:
     node = None
     try:
         node = PredictorNode()
+        node.get_logger().info(f"Fast DDS profile: {profile or 'not Fast DDS'}")
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (SettingsError, ModelError, ParameterException) as error:
+    except (PcpnetError, ParameterException) as error:
         print(f"predictor: {error}", file=sys.stderr)
-        return 1
+        return 2
     finally:
         if node is not None:
             node.close()

@@ -38,6 +38,7 @@ setup(
         "scipy>=1.10",
         "torch>=2.4",
         "rosbags>=0.11",
+        "kiss-icp>=1.2",
         "pillow",
         "tqdm",
         "pyyaml",

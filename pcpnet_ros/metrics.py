@@ -7,6 +7,7 @@ back-propagates through them; numpy arrays are accepted and converted.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,13 +17,16 @@ from scipy.spatial import cKDTree
 from torch.nn import functional
 
 from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry, reproject
 
 __all__ = [
     "PAPER_SAMPLED_POINTS",
+    "SHELL_RANGES",
     "ChamferResult",
     "MetricError",
     "chamfer",
     "chamfer_distance",
+    "chamfer_timings",
     "mask_loss",
     "range_loss",
     "semantic_loss",
@@ -54,6 +58,8 @@ def _cloud(points: npt.ArrayLike, name: str) -> npt.NDArray[np.float64]:
         raise MetricError(f"{name} must be an (N, 3) array, got shape {array.shape}")
     if not len(array):
         raise MetricError(f"{name} is empty: the Chamfer distance needs points on both sides")
+    if not np.isfinite(array).all():
+        raise MetricError(f"{name} holds non-finite coordinates")
     return array
 
 
@@ -65,11 +71,116 @@ def _sample(
     return points[rng.choice(len(points), size=count, replace=False)]
 
 
+_NEAR = 1.0
+"""Nearest distances (m) up to this come from one plain KD-tree query; farther queries go through
+the sensor-centred band search, where KD-tree boxes stop pruning (a cloud surrounding the query)."""
+
+_BAND = 2.0
+"""Range (m) bounding the band search's first band; band k >= 1 holds [2^(k-1), 2^k) * _BAND."""
+
+_NEIGHBOURS = 8
+"""Candidates per query and band; a query they do not settle falls back to the plain KD-tree."""
+
+_MARGIN = 1e-9
+"""Relative slack on the band search's lower bounds, far above float64 rounding."""
+
+
+def _tree(points: npt.NDArray[np.float64]) -> cKDTree:
+    """KD-tree with sliding-midpoint splits and uncompacted boxes: on LiDAR clouds queried from afar
+    it visits 3-7 times fewer nodes than scipy's balanced, compacted default."""
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
+@dataclass(frozen=True)
+class _Band:
+    """Reference points whose range lies in [low, high], with a KD-tree of their directions."""
+
+    points: npt.NDArray[np.float64]
+    directions: cKDTree
+    low: float
+    high: float
+
+    def gap(self, ranges: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Distance from each range to [low, high]: no point of the band is closer to a query."""
+        return np.maximum(0.0, np.maximum(self.low - ranges, ranges - self.high))
+
+    def search(
+        self,
+        queries: npt.NDArray[np.float64],
+        ranges: npt.NDArray[np.float64],
+        best: npt.NDArray[np.float64],
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+        """(best squared distance so far, settled): settled where no band point outside the
+        directional candidates can be nearer than that, by |q - p|^2 = (|q| - |p|)^2 + |q| |p|
+        |u_q - u_p|^2 for unit directions u, bounded below by gap^2 + |q| low chord^2."""
+        count = min(_NEIGHBOURS, len(self.points))
+        chords, index = self.directions.query(queries / ranges[:, None], k=count, workers=-1)
+        chords, index = chords.reshape(len(queries), count), index.reshape(len(queries), count)
+        squared = np.square(self.points[index] - queries[:, None, :]).sum(axis=-1).min(axis=1)
+        best = np.minimum(best, squared)
+        if count == len(self.points):
+            return best, np.ones(len(queries), dtype=bool)
+        unseen = np.square(self.gap(ranges)) + ranges * self.low * np.square(chords[:, -1])
+        return best, unseen >= best * (1.0 + _MARGIN)
+
+
+def _bands(reference: npt.NDArray[np.float64]) -> list[_Band]:
+    ranges = np.linalg.norm(reference, axis=1)
+    octave = np.floor(np.log2(np.maximum(ranges, _BAND) / _BAND)) + (ranges >= _BAND)
+    bands = []
+    for value in np.unique(octave):
+        members = octave == value
+        points, band_ranges = reference[members], ranges[members]
+        directions = points / np.maximum(band_ranges, np.finfo(np.float64).tiny)[:, None]
+        bands.append(
+            _Band(points, _tree(directions), float(band_ranges.min()), float(band_ranges.max()))
+        )
+    return bands
+
+
+def _far_squared_nearest(
+    queries: npt.NDArray[np.float64], reference: npt.NDArray[np.float64], tree: cKDTree
+) -> npt.NDArray[np.float64]:
+    """Exact squared nearest distances for queries with none within _NEAR: a query radially apart
+    from its nearest range band (inside or outside a shell) is settled by directional candidates
+    in the bands it could reach; any other query by the plain KD-tree."""
+    ranges = np.linalg.norm(queries, axis=1)
+    bands = _bands(reference)
+    gaps = np.stack([band.gap(ranges) for band in bands])
+    own = np.argmin(gaps, axis=0)
+    best = np.full(len(queries), np.inf)
+    plain = (gaps[own, np.arange(len(queries))] == 0) | (ranges < _BAND)
+    for first in (True, False):
+        for number, band in enumerate(bands):
+            if first:
+                (rows,) = np.nonzero(~plain & (own == number))
+            else:
+                (rows,) = np.nonzero(~plain & (own != number) & (np.square(gaps[number]) < best))
+            if len(rows):
+                best[rows], settled = band.search(queries[rows], ranges[rows], best[rows])
+                plain[rows[~settled]] = True
+    (rows,) = np.nonzero(plain)
+    best[rows] = np.square(tree.query(queries[rows], k=1, workers=-1)[0])
+    return best
+
+
+def _squared_nearest(
+    queries: npt.NDArray[np.float64], reference: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    """Exact squared distance from each query to its nearest reference point."""
+    tree = _tree(reference)
+    distances, _ = tree.query(queries, k=1, distance_upper_bound=_NEAR, workers=-1)
+    squared: npt.NDArray[np.float64] = np.square(distances)
+    (far,) = np.nonzero(~np.isfinite(distances))
+    if len(far):
+        squared[far] = _far_squared_nearest(queries[far], reference, tree)
+    return squared
+
+
 def _mean_squared_nearest(
     queries: npt.NDArray[np.float64], reference: npt.NDArray[np.float64]
 ) -> float:
-    distances, _ = cKDTree(reference).query(queries, k=1, workers=-1)
-    return float(np.mean(np.square(distances)))
+    return float(np.mean(_squared_nearest(queries, reference)))
 
 
 def chamfer(
@@ -79,7 +190,8 @@ def chamfer(
     seed: int = 0,
 ) -> ChamferResult:
     """Chamfer distance of two clouds (N, 3) and (M, 3): mean squared distance from each predicted
-    point to its nearest target point plus the same from target to predicted, exact (KD-trees).
+    point to its nearest target point plus the same from target to predicted, exact (KD-trees,
+    with a sensor-centred search for far queries, so a hollow shell around the target stays fast).
 
     With `samples`, both clouds are first reduced to that many random points (seeded), as in the
     paper's comparison on 65,536 points.
@@ -103,6 +215,32 @@ def chamfer_distance(
 ) -> float:
     """The Chamfer distance (m^2) of `chamfer` as a plain float."""
     return chamfer(predicted, target, samples, seed).distance
+
+
+SHELL_RANGES = (5.0, 20.0, 50.0)
+"""Constant ranges (m) of the hollow-shell predictions that `chamfer_timings` scores."""
+
+
+def chamfer_timings(
+    first: npt.ArrayLike, second: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64
+) -> list[str]:
+    """Table rows timing `chamfer` on two real clouds (N, 3) and on hollow shells (every pixel at
+    one range, an untrained model's output) against `second`: the worst case for KD-trees."""
+    target = _cloud(second, "second")
+    cases = [("scan vs scan", _cloud(first, "first"))]
+    for shell_range in SHELL_RANGES:
+        shell = reproject(np.full(geometry.shape, shell_range, dtype=np.float32), geometry)
+        cases.append((f"{shell_range:g} m shell vs scan", shell.astype(np.float64)))
+    rows = []
+    for name, predicted in cases:
+        start = time.perf_counter()
+        result = chamfer(predicted, target)
+        elapsed = time.perf_counter() - start
+        rows.append(
+            f"chamfer {name:<20} {len(predicted):>7} x {len(target):<7} points "
+            f"{elapsed:7.3f} s  {result.distance:10.4f} m^2"
+        )
+    return rows
 
 
 def _tensor(values: torch.Tensor | npt.ArrayLike) -> torch.Tensor:

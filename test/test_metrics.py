@@ -9,16 +9,41 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
 from pcpnet_ros.metrics import (
     MetricError,
     chamfer,
     chamfer_distance,
+    chamfer_timings,
     mask_loss,
     range_loss,
     semantic_loss,
     semantic_similarity,
 )
+from pcpnet_ros.range_image import project, reproject
+from pcpnet_ros.sources.kitti import read_velodyne
+
+SAMPLE_SCANS = "data/kitti_sample/sequences/91/velodyne"
+
+
+def _scan_points(shared_dir: Path, number: int) -> np.ndarray:
+    """Projected real scan: one point per valid pixel, as the metrics' ground truth."""
+    return project(read_velodyne(shared_dir / SAMPLE_SCANS / f"{number:06d}.bin")).points()
+
+
+def _shell(shell_range: float) -> np.ndarray:
+    """An untrained model's prediction: every pixel at one range, re-projected."""
+    return reproject(np.full((64, 2048), shell_range, dtype=np.float32))
+
+
+def _brute_mean_squared(queries: np.ndarray, reference: np.ndarray) -> float:
+    queries, reference = queries.astype(np.float64), reference.astype(np.float64)
+    nearest = [
+        np.square(block[:, None, :] - reference[None, :, :]).sum(axis=-1).min(axis=1)
+        for block in np.array_split(queries, max(1, len(queries) // 256))
+    ]
+    return float(np.concatenate(nearest).mean())
 
 
 def test_chamfer_distance_matches_reference_on_real_scans(shared_dir: Path):
@@ -31,6 +56,33 @@ def test_chamfer_distance_matches_reference_on_real_scans(shared_dir: Path):
     assert result.distance == pytest.approx(reference["chamfer_distance_m2"], rel=1e-5)
     assert result.predicted_to_target == pytest.approx(reference["mean_sq_a_to_b"], rel=1e-5)
     assert result.target_to_predicted == pytest.approx(reference["mean_sq_b_to_a"], rel=1e-5)
+
+
+@pytest.mark.parametrize("shell_range", [5.0, 20.0, 50.0])
+def test_hollow_shell_chamfer_equals_brute_force(shared_dir: Path, shell_range: float):
+    rng = np.random.default_rng(0)
+    target = _scan_points(shared_dir, 5)
+    shell = _shell(shell_range)
+    target = target[rng.choice(len(target), 4000, replace=False)]
+    shell = shell[rng.choice(len(shell), 6000, replace=False)]
+    result = chamfer(shell, target)
+    assert result.predicted_to_target == pytest.approx(_brute_mean_squared(shell, target), 1e-12)
+    assert result.target_to_predicted == pytest.approx(_brute_mean_squared(target, shell), 1e-12)
+
+
+def test_full_hollow_shell_chamfer_equals_plain_kd_tree(shared_dir: Path):
+    target = _scan_points(shared_dir, 5).astype(np.float64)
+    shell = _shell(20.0).astype(np.float64)
+    # scipy's tree without the band search: exact, but ~10x slower on this case
+    tree = cKDTree(shell, balanced_tree=False, compact_nodes=False)
+    expected = float(np.mean(np.square(tree.query(target, workers=-1)[0])))
+    assert chamfer(shell, target).target_to_predicted == pytest.approx(expected, rel=1e-12)
+
+
+def test_chamfer_timings_rows(shared_dir: Path):
+    rows = chamfer_timings(_scan_points(shared_dir, 4), _scan_points(shared_dir, 5))
+    assert len(rows) == 4
+    assert all(row.startswith("chamfer ") and row.endswith("m^2") for row in rows)
 
 
 def test_chamfer_distance_by_hand():
@@ -55,6 +107,8 @@ def test_chamfer_rejects_bad_clouds():
         chamfer_distance(np.zeros((0, 3)), np.zeros((4, 3)))
     with pytest.raises(MetricError, match=r"\(N, 3\)"):
         chamfer_distance(np.zeros((4, 2)), np.zeros((4, 3)))
+    with pytest.raises(MetricError, match="target holds non-finite"):
+        chamfer_distance(np.zeros((4, 3)), np.full((4, 3), np.nan))
     with pytest.raises(MetricError, match="fewer than"):
         chamfer_distance(np.zeros((10, 3)), np.zeros((10, 3)), samples=65536)
 

@@ -1,0 +1,92 @@
+"""The two predictors a user tries before PCPNet: repeat the last scan, or move it at constant
+velocity. Each returns range images [F, H, W] (-1 empty), the form of `pipeline.Prediction.range`,
+so re-projection and metrics are shared with the model path."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry, project
+
+__all__ = [
+    "BaselineError",
+    "constant_velocity",
+    "last_motion",
+    "predict_constant_velocity",
+    "repeat_last",
+]
+
+
+class BaselineError(PcpnetError, ValueError):
+    """Inputs a baseline cannot predict from (wrong shapes, too few past scans or poses)."""
+
+
+def _check_steps(future_steps: int) -> None:
+    if future_steps < 1:
+        raise BaselineError(f"future_steps must be >= 1, got {future_steps}")
+
+
+def repeat_last(past_range: npt.ArrayLike, future_steps: int) -> npt.NDArray[np.float32]:
+    """The last range image of a window [P, H, W], repeated: [F, H, W]."""
+    _check_steps(future_steps)
+    past = np.asarray(past_range, dtype=np.float32)
+    if past.ndim != 3 or not len(past):
+        raise BaselineError(f"past_range must be a [P, H, W] array, got shape {past.shape}")
+    return np.repeat(past[-1:], future_steps, axis=0)
+
+
+def last_motion(poses: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """T_{t-1 -> t} = inv(pose_{t-1}) @ pose_t of the last two of poses [P, 4, 4]: the newest
+    sensor frame expressed in the one before."""
+    matrices = np.asarray(poses, dtype=np.float64)
+    if matrices.ndim != 3 or matrices.shape[1:] != (4, 4) or len(matrices) < 2:
+        raise BaselineError(f"poses must be [P >= 2, 4, 4], got shape {matrices.shape}")
+    motion: npt.NDArray[np.float64] = np.linalg.solve(matrices[-2], matrices[-1])
+    return motion
+
+
+def constant_velocity(
+    last_points: npt.ArrayLike,
+    motion: npt.ArrayLike,
+    future_steps: int,
+    geometry: SensorGeometry = KITTI_HDL64,
+) -> npt.NDArray[np.float32]:
+    """Range images [F, H, W] of the last scan's points [N, >=3] seen from the sensor after the
+    step T_{t-1 -> t} (4x4) repeats k = 1..F times: points_k = inv(T)^k @ points (static world)."""
+    _check_steps(future_steps)
+    points = np.asarray(last_points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise BaselineError(f"last_points must be an (N, >=3) array, got shape {points.shape}")
+    step = np.asarray(motion, dtype=np.float64)
+    if step.shape != (4, 4):
+        raise BaselineError(f"motion must be a 4x4 matrix, got shape {step.shape}")
+    inverse = np.linalg.inv(step)
+    xyz = points[:, :3].astype(np.float64)
+    transform = np.eye(4)
+    images = np.empty((future_steps, *geometry.shape), dtype=np.float32)
+    for k in range(future_steps):
+        transform = inverse @ transform
+        moved = xyz @ transform[:3, :3].T + transform[:3, 3]
+        images[k] = project(moved.astype(np.float32), geometry).range
+    return images
+
+
+def predict_constant_velocity(
+    past_points: Sequence[npt.ArrayLike],
+    future_steps: int,
+    poses: npt.ArrayLike | None = None,
+    geometry: SensorGeometry = KITTI_HDL64,
+) -> npt.NDArray[np.float32]:
+    """`constant_velocity` of a window's scans [N_i, >=3] (oldest first), with the last step's
+    motion from the LiDAR poses [P, 4, 4] when given, else from KISS-ICP run over the scans."""
+    if len(past_points) < 2:
+        raise BaselineError(f"constant velocity needs >= 2 past scans, got {len(past_points)}")
+    if poses is None:
+        from pcpnet_ros.odometry import kiss_icp_poses
+
+        poses = kiss_icp_poses(past_points)
+    return constant_velocity(past_points[-1], last_motion(poses), future_steps, geometry)

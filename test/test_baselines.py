@@ -1,0 +1,103 @@
+"""Baselines and KISS-ICP odometry on the ten real KITTI scans, and on exactly known motion."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pcpnet_ros.baselines import (
+    BaselineError,
+    constant_velocity,
+    last_motion,
+    predict_constant_velocity,
+    repeat_last,
+)
+from pcpnet_ros.metrics import chamfer_distance
+from pcpnet_ros.odometry import OdometryError, kiss_icp_poses
+from pcpnet_ros.range_image import project, reproject
+from pcpnet_ros.sources.kitti import KittiSequence
+
+PAST = FUTURE = 5
+
+
+@pytest.fixture(scope="module")
+def scans(shared_dir: Path) -> list[np.ndarray]:
+    """The ten real scans [N, 4] of the sample: one window of 5 past and 5 future."""
+    return [scan.points for scan in KittiSequence(shared_dir / "data" / "kitti_sample", "91")]
+
+
+@pytest.fixture(scope="module")
+def poses(scans: list[np.ndarray]) -> np.ndarray:
+    return kiss_icp_poses(scans)
+
+
+def test_kiss_icp_sees_steady_forward_driving(poses: np.ndarray):
+    steps = np.linalg.solve(poses[:-1], poses[1:])
+    translation = steps[:, :3, 3]
+    length = np.linalg.norm(translation, axis=1)
+    yaw = np.degrees(np.arctan2(steps[:, 1, 0], steps[:, 0, 0]))
+    assert np.allclose(poses[0], np.eye(4))
+    # a car at 10 Hz: 5..15 m/s, straight ahead (x forward), every step alike, gentle turn
+    assert np.all((length > 0.5) & (length < 1.5))
+    assert np.all(translation[:, 0] > 0.97 * length)
+    assert np.ptp(length) < 0.25 * np.median(length)
+    assert np.all(np.abs(yaw) < 1.0)
+    assert np.all(np.sign(yaw) == np.sign(np.median(yaw)))
+
+
+def test_constant_velocity_beats_repeat_last_on_real_scans(scans: list[np.ndarray]):
+    past = scans[:PAST]
+    truth = [reproject(project(scan).range) for scan in scans[PAST:]]
+    last = repeat_last(np.stack([project(scan).range for scan in past]), FUTURE)
+    moved = predict_constant_velocity(past, FUTURE)
+    repeated = [chamfer_distance(reproject(image), t) for image, t in zip(last, truth, strict=True)]
+    constant = [
+        chamfer_distance(reproject(image), t) for image, t in zip(moved, truth, strict=True)
+    ]
+    assert np.all(np.array(constant) < np.array(repeated))
+    assert np.all(np.diff(repeated) > 0)  # the scene drifts away from a frozen scan
+
+
+def test_constant_velocity_reproduces_an_exactly_moved_scan(scans: list[np.ndarray]):
+    points = scans[4]
+    step = np.array([0.8, 0.1, 0.0])
+    poses = np.tile(np.eye(4), (3, 1, 1))
+    poses[1:, :3, 3] = [step, 2 * step]  # the sensor moves by `step` each scan
+    predicted = predict_constant_velocity([points, points, points], 3, poses=poses)
+    for k, image in enumerate(predicted, start=1):
+        expected = project((points[:, :3].astype(np.float64) - k * step).astype(np.float32))
+        np.testing.assert_array_equal(image, expected.range)
+
+
+def test_constant_velocity_rotates_with_the_sensor():
+    points = np.array([[10.0, 0.0, 0.0]], dtype=np.float32)
+    quarter = np.array([[0.0, -1, 0, 0], [1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])  # yaw +90 deg
+    images = constant_velocity(points, quarter, 2)
+    # after +90 deg the point lies at -90 deg (y = -10), after +180 deg behind (x = -10)
+    assert np.allclose(reproject(images[0])[0, :2], [0, -10], atol=0.05)
+    assert np.allclose(reproject(images[1])[0, :2], [-10, 0], atol=0.05)
+
+
+def test_repeat_last_and_last_motion():
+    past = np.arange(2 * 2 * 3, dtype=np.float32).reshape(2, 2, 3)
+    assert np.array_equal(repeat_last(past, 3), np.stack([past[1]] * 3))
+    poses = np.tile(np.eye(4), (2, 1, 1))
+    poses[:, :3, 3] = [[1, 0, 0], [3, 0, 0]]
+    assert np.allclose(last_motion(poses)[:3, 3], [2, 0, 0])
+
+
+def test_baselines_reject_bad_inputs():
+    with pytest.raises(BaselineError, match="future_steps"):
+        repeat_last(np.zeros((1, 2, 2)), 0)
+    with pytest.raises(BaselineError, match=r"\[P, H, W\]"):
+        repeat_last(np.zeros((2, 2)), 1)
+    with pytest.raises(BaselineError, match="poses"):
+        last_motion(np.eye(4)[None])
+    with pytest.raises(BaselineError, match="motion"):
+        constant_velocity(np.zeros((3, 3)), np.eye(3), 1)
+    with pytest.raises(BaselineError, match=">= 2 past scans"):
+        predict_constant_velocity([np.ones((5, 3))], 1)
+    with pytest.raises(OdometryError, match="scan 0 has fewer than 100"):
+        kiss_icp_poses([np.ones((5, 3))])

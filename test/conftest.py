@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -33,21 +34,11 @@ def shared_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def visible_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A small seeded random PCPNet export whose mask keeps most pixels, so predicted clouds have
+    """A small seeded random PCPNet export whose mask keeps every pixel, so predicted clouds have
     points (the packaged placeholder may predict empty masks)."""
-    import torch
+    from pcpnet_ros.benchmarks.node import dense_model
 
-    from pcpnet_ros.model.config import SMALL
-    from pcpnet_ros.model.export import export_model
-    from pcpnet_ros.model.pcpnet import PCPNet
-
-    torch.manual_seed(0)
-    model = PCPNet(SMALL).eval()
-    with torch.no_grad():
-        model.output_layer.conv.bias[1] += 3.0
-    path = tmp_path_factory.mktemp("models") / "visible_small.pt"
-    export_model(model, {"source": "random", "seed": 0, "trained": False}, path, log=lambda _: None)
-    return path
+    return dense_model(tmp_path_factory.mktemp("models"), name="visible_small")
 
 
 @pytest.fixture(scope="session")
@@ -59,8 +50,23 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def ros2_environment(colcon_install: Path) -> dict[str, str]:
-    """The environment `source install/setup.bash` gives, for the real `ros2` CLI."""
-    from ros2_cli import install_environment
+def ros2_environment(colcon_install: Path) -> Iterator[dict[str, str]]:
+    """The environment `source install/setup.bash` gives, for the real `ros2` CLI; the ros2
+    daemon the CLI starts on its first call is stopped at the end."""
+    from ros2_cli import ROS2, install_environment, ros2
 
-    return install_environment(colcon_install)
+    environment = install_environment(colcon_install)
+    yield environment
+    if ROS2.exists():
+        ros2(["daemon", "stop"], environment)
+
+
+@pytest.fixture(scope="session")
+def fast_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Like visible_model at the full KITTI geometry with the fewest channels: faster than 10 Hz
+    here (about 45 ms a window), for streams in real time."""
+    from pcpnet_ros.benchmarks.node import dense_model
+
+    from model_presets import FAST
+
+    return dense_model(tmp_path_factory.mktemp("models"), FAST, name="fast")

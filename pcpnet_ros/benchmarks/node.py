@@ -11,14 +11,18 @@ from __future__ import annotations
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
+if TYPE_CHECKING:
+    from pcpnet_ros.model.config import PCPNetConfig
 
-def dense_model(folder: Path) -> Path:
-    """A small seeded random PCPNet export whose mask keeps every pixel (worst-case output)."""
+
+def dense_model(folder: Path, config: PCPNetConfig | None = None, name: str = "dense") -> Path:
+    """A seeded random PCPNet export (small configuration unless `config`) whose mask keeps every
+    pixel: the worst case for the node's output path."""
     import torch
 
     from pcpnet_ros.model.config import SMALL
@@ -26,10 +30,10 @@ def dense_model(folder: Path) -> Path:
     from pcpnet_ros.model.pcpnet import PCPNet
 
     torch.manual_seed(0)
-    model = PCPNet(SMALL).eval()
+    model = PCPNet(config or SMALL).eval()
     with torch.no_grad():
         model.output_layer.conv.bias[1] += 3.0
-    path = folder / "dense_small.pt"
+    path = folder / f"{name}.pt"
     export_model(model, {"source": "random", "seed": 0, "trained": False}, path, log=lambda _: None)
     return path
 

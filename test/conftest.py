@@ -66,7 +66,6 @@ def fast_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Like visible_model at the full KITTI geometry with the fewest channels: faster than 10 Hz
     here (about 45 ms a window), for streams in real time."""
     from pcpnet_ros.benchmarks.node import dense_model
+    from pcpnet_ros.model.config import REALTIME
 
-    from model_presets import FAST
-
-    return dense_model(tmp_path_factory.mktemp("models"), FAST, name="fast")
+    return dense_model(tmp_path_factory.mktemp("models"), REALTIME, name="fast")

@@ -12,13 +12,3 @@ TINY = PCPNetConfig(
     geometry=SensorGeometry(16, 128, 3.0, -25.0, 1.0, 85.0),
 )
 """No encoder DownBlocks: the smallest geometry the branches accept (16 x 128), for fast tests."""
-
-FAST = PCPNetConfig(
-    channels=(2, 4, 8),
-    skip_if_channel_size=(4, 8),
-    transformer_h_layers=1,
-    transformer_w_layers=1,
-    heads=4,
-    feedforward=32,
-)
-"""The full 64 x 2048 KITTI geometry with the fewest channels: a forward pass in about 45 ms."""

@@ -79,10 +79,8 @@ class Graph:
 
         def handled() -> bool:
             now = self.predictor.statistics()
-            return (
-                now["scans_buffered"] + now["scans_rejected"]
-                > before["scans_buffered"] + before["scans_rejected"]
-            )
+            kinds = ("scans_buffered", "scans_rejected", "scans_duplicate")
+            return sum(now[k] for k in kinds) > sum(before[k] for k in kinds)
 
         assert wait_for(handled, 10.0)
         if self.predictor.window.full:

@@ -43,6 +43,20 @@ def test_node_section_prints_latency_minus_model(
     assert _figure(output, "clouds + range images    end-to-end minus model") > 0
 
 
+def test_node_section_across_processes_compares_fast_dds_defaults_with_the_profile(
+    shared_dir: Path, capsys: pytest.CaptureFixture[str]
+):
+    sequence = shared_dir / "data" / "kitti_sample" / "sequences" / "91"
+    arguments = ["node", "--processes", "--source", str(sequence), "--scans", "30"]
+    assert benchmark.main(arguments) == 0
+    output = capsys.readouterr().out
+    rows = {label: re.search(label + r"\s+scans received\s+(\d+)/(\d+)", output)
+            for label in ("Fast DDS defaults", "shipped profile")}  # fmt: skip
+    assert all(rows.values()), output
+    received, sent = map(int, rows["shipped profile"].groups())
+    assert sent == 30 and received >= 29, output
+
+
 def test_model_section_prints_eager_exported_and_reduced_precision(
     capsys: pytest.CaptureFixture[str],
 ):

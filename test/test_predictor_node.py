@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import gc
 import time
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
@@ -203,3 +205,61 @@ def test_a_slow_model_skips_to_the_newest_window_and_never_repeats_one(visible_m
             assert stamps[-1] == pytest.approx(last, abs=1e-6), (
                 "the newest window was not predicted"
             )
+
+
+def test_a_duplicated_scan_is_dropped_not_a_reset(visible_model, sample):
+    with ros_graph(visible_model) as graph:
+        graph.subscribe_outputs()
+        for number, stamp in enumerate([0.0, 0.1, 0.2, 0.2, 0.3, 0.4]):
+            graph.publish_and_wait(sample[number], STAMP0 + stamp)
+        statistics = graph.predictor.statistics()
+        assert statistics["scans_duplicate"] == 1
+        assert statistics["buffer_resets"] == 0
+        assert statistics["scans_buffered"] == 5
+        assert statistics["windows_predicted"] == 1
+
+
+def _five_million_points() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    return rng.uniform(-60.0, 60.0, (5_000_000, 3)).astype(np.float32)
+
+
+def test_an_oversized_cloud_is_refused_with_its_own_reason(visible_model, sample):
+    with ros_graph(visible_model) as graph:
+        graph.subscribe_outputs()
+        graph.publish_and_wait(_five_million_points(), STAMP0)
+        statistics = graph.predictor.statistics()
+        assert statistics["rejected_oversized"] == 1
+        assert statistics["scans_buffered"] == 0
+
+
+def test_memory_returns_after_a_5_million_point_cloud(visible_model, sample):
+    """Scratch buffers shrink back and freed heap pages go back to the system: RSS ends within
+    50 MB of the steady state (before: about 130 MB more for the rest of the process's life)."""
+    process = psutil.Process()
+    with ros_graph(visible_model, {"max_points": 6_000_000, "diagnostics_period": 0.2}) as graph:
+        graph.subscribe_outputs()
+        stamp = STAMP0
+
+        def feed(count: int) -> None:
+            nonlocal stamp
+            for number in range(count):
+                graph.publish_and_wait(sample[number % len(sample)], stamp)
+                stamp += 0.1
+
+        feed(15)
+        graph.clear()
+        gc.collect()
+        time.sleep(0.5)
+        steady = process.memory_info().rss
+        outlier = _five_million_points()
+        graph.publish_and_wait(outlier, stamp)
+        stamp += 0.1
+        del outlier
+        assert graph.predictor.statistics()["scans_buffered"] == 16  # it was processed
+        feed(15)
+        graph.clear()
+        gc.collect()
+        time.sleep(0.5)  # a diagnostics tick hands the freed heap back
+        growth_mb = (process.memory_info().rss - steady) / 2**20
+    assert growth_mb < 50, f"RSS stayed {growth_mb:.0f} MB above the steady state"

@@ -3,6 +3,7 @@
 benchmark [model] [--config default] [--checkpoint CKPT] [--input NPZ] [--threads 2] ...
 benchmark core [--source SOURCE]  projection, PointCloud2 decoding/encoding, Chamfer distance
 benchmark node [--source SOURCE]  the predictor's scan-to-last-output latency minus model time
+benchmark node --processes [--source SEQUENCE_DIR]  delivery and latency across processes
 benchmark all                     the three, each with its defaults
 """
 
@@ -117,8 +118,29 @@ def _run_core(args: argparse.Namespace) -> int:
 def _run_node(args: argparse.Namespace) -> int:
     from pcpnet_ros.benchmarks.node import node_timings
 
+    if args.processes:
+        return _run_node_processes(args)
     scans = [np.ascontiguousarray(points[:, :3]) for points in _scans(args.source, 10)]
     print("\n".join(node_timings(scans, windows=args.windows)))
+    return 0
+
+
+def _run_node_processes(args: argparse.Namespace) -> int:
+    """Node, publisher and consumer in three processes: Fast DDS defaults vs the shipped profile."""
+    import tempfile
+
+    from pcpnet_ros.benchmarks.node import dense_model
+    from pcpnet_ros.benchmarks.processes import stream_timings
+    from pcpnet_ros.model.config import REALTIME
+    from pcpnet_ros.sim.simulator import write_dataset
+
+    with tempfile.TemporaryDirectory() as folder:
+        sequence = Path(args.source) if args.source else None
+        if sequence is None:
+            write_dataset(Path(folder) / "drive", 1, 10, 0)
+            sequence = Path(folder) / "drive" / "sequences" / "00"
+        model = dense_model(Path(folder), REALTIME, name="realtime")
+        print("\n".join(stream_timings(sequence, model, scans=args.scans)))
     return 0
 
 
@@ -149,6 +171,13 @@ def _add_core_and_node_parsers(
     node = subparsers.add_parser("node", help="predictor latency over DDS, model time excluded")
     node.add_argument("--source", "--kitti", dest="source", metavar="SOURCE", help=_SOURCE_HELP)
     node.add_argument("--windows", type=int, default=20, help="windows to predict per run")
+    node.add_argument(
+        "--processes",
+        action="store_true",
+        help="predictor, 10 Hz publisher and consumer in three processes (SOURCE: a KITTI "
+        "sequence folder); Fast DDS defaults against the shipped profile",
+    )
+    node.add_argument("--scans", type=int, default=100, help="scans to send with --processes")
     node.set_defaults(run=_run_node)
     every = subparsers.add_parser("all", help="core, node and model with their defaults")
     every.set_defaults(run=_run_all)

@@ -22,6 +22,7 @@ from tqdm import tqdm
 from pcpnet_ros.metrics import chamfer_distance
 from pcpnet_ros.pointcloud2 import read_xyz
 from pcpnet_ros.range_image import project
+from pcpnet_ros.ros.transport import use_large_data_profile
 from pcpnet_ros.sources.kitti import KittiSequence
 from pcpnet_ros.visualize import colorize_range, save_panels
 
@@ -116,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.scans < 10:
         parser.error("--scans must be at least 10: five past and five future scans")
 
+    use_large_data_profile()  # as the node and any publisher of 2 MB clouds should
     sequence = _simulate(args.out / "drive", args.scans, args.seed)
     collected, statistics, past = _predict_drive(args.model, sequence)
     print(

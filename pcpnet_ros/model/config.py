@@ -16,7 +16,7 @@ from typing import Any
 from pcpnet_ros.model.errors import ConfigError
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
 
-__all__ = ["DEFAULT", "ENCODER_STRIDE", "PRESETS", "SMALL", "PCPNetConfig"]
+__all__ = ["DEFAULT", "ENCODER_STRIDE", "PRESETS", "REALTIME", "SMALL", "PCPNetConfig"]
 
 ENCODER_STRIDE = (2, 4)
 """(H, W) stride of each encoder DownBlock (PCPNet's DownLayers)."""
@@ -192,4 +192,14 @@ SMALL = PCPNetConfig(
 )
 """The configuration of the small fixture checkpoint: 1,616,730 parameters."""
 
-PRESETS: dict[str, PCPNetConfig] = {"default": DEFAULT, "small": SMALL}
+REALTIME = PCPNetConfig(
+    channels=(2, 4, 8),
+    skip_if_channel_size=(4, 8),
+    transformer_h_layers=1,
+    transformer_w_layers=1,
+    feedforward=32,
+)
+"""The fewest channels at the full KITTI geometry: a forward pass in about 45 ms on 2 CPU cores,
+for exercising the node at 10 Hz (not for predicting anything)."""
+
+PRESETS: dict[str, PCPNetConfig] = {"default": DEFAULT, "small": SMALL, "realtime": REALTIME}

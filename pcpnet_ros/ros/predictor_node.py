@@ -36,10 +36,11 @@ from rclpy.validate_topic_name import validate_topic_name
 from sensor_msgs.msg import Image, PointCloud2
 
 from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.memory import release_freed_memory
 from pcpnet_ros.model.runtime import ModelRuntime, default_model_path
 from pcpnet_ros.pipeline import Arrival, Predictor, ResetReason, ScanWindow, Window
 from pcpnet_ros.pointcloud2 import PointCloudError, read_xyz
-from pcpnet_ros.range_image import RangeImageError, project
+from pcpnet_ros.range_image import SCRATCH_POINTS, RangeImageError, project
 from pcpnet_ros.ros import messages
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.transport import use_large_data_profile
@@ -55,6 +56,8 @@ outputs apart from another predictor's."""
 LOSS_WINDOW_S = 10.0
 """Scans lost per second and the loss fraction are measured over this many recent seconds."""
 HIGH_LOSS_FRACTION = 0.05
+OUTLIER_POINTS = 4 * SCRATCH_POINTS
+"""After a cloud this large the freed heap is handed back to the system (next diagnostics tick)."""
 TRANSPORT_HINT = "see README, section 'Large clouds across processes'"
 
 
@@ -275,6 +278,7 @@ class PredictorNode(Node):
         self.rejections: collections.Counter[str] = collections.Counter()
         self.resets: collections.Counter[str] = collections.Counter()
         self._last_window_number = 0
+        self._release_memory = False
 
         output_qos = QoSProfile(
             depth=self.settings.output_qos_depth, reliability=ReliabilityPolicy.RELIABLE
@@ -357,6 +361,8 @@ class PredictorNode(Node):
         with self._lock:
             self.counters["received"] += 1
         points = int(message.height) * int(message.width)
+        if points > OUTLIER_POINTS:
+            self._release_memory = True
         if points > self.settings.max_points:
             self._reject(
                 "oversized",
@@ -499,6 +505,9 @@ class PredictorNode(Node):
 
     def _publish_diagnostics(self) -> None:
         self._throttle.flush()
+        if self._release_memory:
+            self._release_memory = False
+            release_freed_memory()
         metadata = self.runtime.metadata
         values = {
             "model": str(self.runtime.path),

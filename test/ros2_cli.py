@@ -67,6 +67,17 @@ def ros2(
     )  # fmt: skip
 
 
+def wait_for_node(name: str, environment: dict[str, str], timeout: float = 30) -> bool:
+    """Whether `ros2 node list` shows `name` within `timeout` s (discovery takes a moment, more
+    on a loaded machine: a user would look before `ros2 param`)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if name in ros2(["node", "list"], environment).stdout.split():
+            return True
+        time.sleep(0.5)
+    return False
+
+
 @dataclass
 class Started:
     """A long-running `ros2 ...` process whose output is collected line by line."""

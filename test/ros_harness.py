@@ -19,7 +19,8 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, PointCloud2
 
 from pcpnet_ros.ros import messages
-from pcpnet_ros.ros.local_graph import OUTPUT_QOS, connected, local_graph, wait_for
+from pcpnet_ros.ros.client import OUTPUT_QOS, wait_for
+from pcpnet_ros.ros.local_graph import local_graph
 from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC, PredictorNode
 
 __all__ = ["Graph", "client_node", "ros_graph", "wait_for"]
@@ -52,7 +53,14 @@ class Graph:
             self.subscribe(PointCloud2, publisher.topic_name)
         for publisher in range_publishers:
             self.subscribe(Image, publisher.topic_name)
-        assert connected(self.publisher, cloud_publishers + range_publishers, 10.0)
+        outputs = cloud_publishers + range_publishers
+        assert wait_for(
+            lambda: (
+                self.publisher.get_subscription_count() > 0
+                and all(p.get_subscription_count() for p in outputs)
+            ),
+            10.0,
+        )
 
     def clear(self) -> None:
         """Forget the messages received so far (they can be large)."""

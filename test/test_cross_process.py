@@ -30,16 +30,23 @@ def sequence(shared_dir: Path) -> Path:
     return shared_dir / "data" / "kitti_sample" / "sequences" / "91"
 
 
+STEPS = (1, FUTURE_STEPS)
+"""The first and last predicted steps: the node builds only what is subscribed, so the stream
+test leaves CPU for the three processes on two cores."""
+
+
 def _stream(fast_model, ros2_environment, sequence, drop_every: int = 0) -> StreamRun:
     environment = profile_environment(large_data_profile(), ros2_environment)
-    return run_stream(_predictor(fast_model), environment, sequence, SCANS, drop_every=drop_every)
+    return run_stream(
+        _predictor(fast_model), environment, sequence, SCANS, drop_every=drop_every, steps=STEPS
+    )
 
 
 def _assert_exact_stamps(run: StreamRun) -> None:
     """Step k of every window is stamped last + k * period, to the nanosecond."""
-    stamps = {k: sorted(stamp for stamp, _, _ in run.clouds[k]) for k in run.clouds}
+    stamps = {k: sorted(o.stamp_ns for o in run.clouds[k]) for k in run.clouds}
     lasts = run.windows()
-    for k in range(1, FUTURE_STEPS + 1):
+    for k in STEPS:
         assert stamps[k] == [last + k * run.period_ns for last in lasts], f"step {k}"
     assert all(last in run.sent for last in lasts), "a window ends on a scan never sent"
 
@@ -55,7 +62,7 @@ def test_the_sample_at_10_hz_from_another_process_arrives_and_every_window_is_pr
     assert run.value("windows_dropped") == 0, run.diagnostics  # the model is faster than 10 Hz
     assert run.value("windows_predicted") >= SCANS - PAST + 1 - PAST * (SCANS - received)
     assert len(run.windows()) == run.value("windows_predicted")
-    assert all(points > 100_000 for _, _, points in run.clouds[1])
+    assert all(o.size > 100_000 for o in run.clouds[1])  # predictions, not empty clouds
     assert run.diagnostics["scan_period_s"] == "0.1"
     _assert_exact_stamps(run)
 

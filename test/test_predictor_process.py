@@ -15,7 +15,7 @@ from sensor_msgs.msg import PointCloud2, PointField
 from pcpnet_ros.ros import messages
 from pcpnet_ros.sources.kitti import KittiSequence
 
-from ros2_cli import Started, ros2, start
+from ros2_cli import Started, ros2, start, wait_for_node
 from ros_harness import client_node, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
@@ -26,6 +26,7 @@ RCLPY_READ_ONLY = ("start_type_description_service", "qos_overrides.")
 def _run_predictor(environment: dict[str, str], *arguments: str) -> Started:
     node = start(["run", "pcpnet_ros", "predictor", "--ros-args", *arguments], environment)
     assert node.wait_for_line("listening on", 60), node.output()
+    assert wait_for_node(NODE, environment), node.output()
     return node
 
 

@@ -41,32 +41,19 @@ def dense_model(folder: Path, config: PCPNetConfig | None = None, name: str = "d
 def _run(
     model: Path, scans: Sequence[npt.NDArray[np.float32]], windows: int, range_images: bool
 ) -> dict[str, Any]:
-    from rclpy.qos import qos_profile_sensor_data
-    from sensor_msgs.msg import Image, PointCloud2
+    from pcpnet_ros.ros.client import PredictorClient
+    from pcpnet_ros.ros.local_graph import local_graph
 
-    from pcpnet_ros.ros import messages
-    from pcpnet_ros.ros.local_graph import OUTPUT_QOS, connected, local_graph, wait_for
-    from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
-
-    received = [0]
-
-    def count(_: object) -> None:
-        received[0] += 1
-
-    with local_graph({"model_path": str(model)}, "pcpnet_benchmark") as (node, client):
-        typed = [(PointCloud2, p) for p in node.cloud_publishers]
-        typed += [(Image, p) for p in node.range_publishers] if range_images else []
-        for message_type, output in typed:
-            client.create_subscription(message_type, output.topic_name, count, OUTPUT_QOS)
-        outputs = [output for _, output in typed]
-        publisher = client.create_publisher(PointCloud2, DEFAULT_TOPIC, qos_profile_sensor_data)
-        connected(publisher, outputs, 10.0)
-        past = node.window.past_steps
+    with local_graph({"model_path": str(model)}, "pcpnet_benchmark") as (node, client_node):
+        client = PredictorClient(client_node, node.future_steps, ranges=range_images)
+        client.wait_connected(10.0)
+        past, period = node.window.past_steps, 100_000_000
+        kinds = ("clouds", "ranges") if range_images else ("clouds",)
         for number in range(past - 1 + windows):
-            expected = max(0, number - past + 2) * len(outputs)
-            header = messages.header("velodyne", 0.1 * number)
-            publisher.publish(messages.cloud(header, scans[number % len(scans)]))
-            wait_for(lambda e=expected: received[0] >= e, 30.0)
+            client.publish(scans[number % len(scans)], number * period, "velodyne")
+            if number >= past - 1:
+                for kind in kinds:
+                    client.wait_window(number * period, period, 30.0, kind)
         return node.statistics()
 
 

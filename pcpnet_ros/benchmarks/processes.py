@@ -22,7 +22,10 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from pcpnet_ros.ros.client import Output
 
 __all__ = ["StreamRun", "run_stream", "stream_timings"]
 
@@ -32,11 +35,11 @@ FUTURE_STEPS = 5
 @dataclass
 class StreamRun:
     """What crossed the processes: the scans sent (stamp -> wall ns), the predicted clouds received
-    per step (stamp, wall ns at receipt, points), the node's last diagnostics and its log."""
+    per subscribed step, the node's last diagnostics and its log."""
 
     sent: dict[int, int]
     period_ns: int
-    clouds: dict[int, list[tuple[int, int, int]]] = field(default_factory=dict)
+    clouds: dict[int, list[Output]] = field(default_factory=dict)
     diagnostics: dict[str, str] = field(default_factory=dict)
     log: str = ""
 
@@ -45,56 +48,9 @@ class StreamRun:
         return int(float(self.diagnostics.get(key, "0")))
 
     def windows(self) -> list[int]:
-        """Stamps of the windows' last scans, from step 1's clouds."""
-        return sorted(stamp - self.period_ns for stamp, _, _ in self.clouds.get(1, []))
-
-
-class _Collector:
-    """Subscriptions of this process to the predictor's clouds and diagnostics."""
-
-    def __init__(self, node: Any, steps: int) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray
-        from sensor_msgs.msg import PointCloud2
-
-        from pcpnet_ros.ros import messages
-        from pcpnet_ros.ros.local_graph import OUTPUT_QOS
-
-        self.lock = threading.Lock()
-        self.clouds: dict[int, list[tuple[int, int, int]]] = {k: [] for k in range(1, steps + 1)}
-        self.diagnostics: dict[str, str] = {}
-        for k in self.clouds:
-
-            def on_cloud(message: PointCloud2, k: int = k) -> None:
-                entry = (messages.nanoseconds(message.header.stamp), time.time_ns(), message.width)
-                with self.lock:
-                    self.clouds[k].append(entry)
-
-            node.create_subscription(
-                PointCloud2, f"/pcpnet/future_cloud_t{k}", on_cloud, OUTPUT_QOS
-            )
-
-        def on_diagnostics(message: DiagnosticArray) -> None:
-            for status in message.status:
-                if status.name == "pcpnet_ros: predictor":
-                    with self.lock:
-                        self.diagnostics = {v.key: v.value for v in status.values}
-                        self.diagnostics["level"] = str(int.from_bytes(status.level, "little"))
-                        self.diagnostics["message"] = status.message
-
-        node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
-
-    def snapshot(self) -> tuple[dict[int, list[tuple[int, int, int]]], dict[str, str]]:
-        with self.lock:
-            return {k: list(v) for k, v in self.clouds.items()}, dict(self.diagnostics)
-
-
-def _wait(condition: Any, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.05)
-    return bool(condition())
+        """Stamps of the windows' last scans, from the first subscribed step's clouds."""
+        step = min(self.clouds)
+        return sorted(o.stamp_ns - step * self.period_ns for o in self.clouds[step])
 
 
 def run_stream(
@@ -105,12 +61,16 @@ def run_stream(
     rate: float = 10.0,
     drop_every: int = 0,
     timeout: float = 60.0,
+    steps: Sequence[int] | None = None,
 ) -> StreamRun:
     """Start `predictor`, play `scans` stamps of `sequence` into it from another process and
-    collect what it publishes; RuntimeError (with the node's log) if it does not come up."""
+    collect the clouds of `steps` (default all) it publishes; ClientTimeoutError (with the node's
+    log) if it does not come up."""
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
+
+    from pcpnet_ros.ros.client import ClientTimeoutError, PredictorClient, wait_for
 
     workdir = Path(tempfile.mkdtemp(prefix="pcpnet_stream_"))
     node_log = workdir / "predictor.log"
@@ -121,17 +81,17 @@ def run_stream(
         )  # fmt: skip
     context = Context()
     rclpy.init(context=context)
-    client: Any = rclpy.create_node("pcpnet_stream_collector", context=context)
-    collector = _Collector(client, FUTURE_STEPS)
+    node: Any = rclpy.create_node("pcpnet_stream_collector", context=context)
+    client = PredictorClient(node, FUTURE_STEPS, steps=steps, input_topic=None)
     executor = SingleThreadedExecutor(context=context)
-    executor.add_node(client)
+    executor.add_node(node)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
     try:
-        topics = [f"/pcpnet/future_cloud_t{k}" for k in range(1, FUTURE_STEPS + 1)]
-        if not _wait(lambda: all(client.count_publishers(t) for t in topics), timeout):
-            raise RuntimeError(f"the predictor did not come up:\n{node_log.read_text()}")
-        time.sleep(1.0)  # the predictor's side of our subscriptions
+        try:
+            client.wait_connected(timeout)
+        except ClientTimeoutError as error:
+            raise ClientTimeoutError(f"{error}; its log:\n{node_log.read_text()}") from None
         record = workdir / "sent.json"
         player = [
             sys.executable, "-m", "pcpnet_ros.ros.scan_player", str(sequence), "--rate", str(rate),
@@ -145,19 +105,18 @@ def run_stream(
 
         def settled() -> bool:
             """The node's counters stopped moving and every predicted window arrived."""
-            before = collector.snapshot()[1].get("scans_received")
+            before = client.diagnostics().get("scans_received")
             time.sleep(1.0)
-            clouds, diagnostics = collector.snapshot()
+            diagnostics = client.diagnostics()
             predicted = int(diagnostics.get("windows_predicted", "-1"))
             steady = before is not None and diagnostics.get("scans_received") == before
-            return steady and predicted == len(clouds[FUTURE_STEPS])
+            return steady and predicted == len(client.clouds(client.steps[-1]))
 
-        _wait(settled, 20.0)
-        clouds, diagnostics = collector.snapshot()
+        wait_for(settled, 20.0)
     finally:
         executor.shutdown(timeout_sec=1.0)
         spinner.join(2.0)
-        client.destroy_node()
+        node.destroy_node()
         rclpy.shutdown(context=context)
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGINT)
@@ -168,18 +127,19 @@ def run_stream(
     return StreamRun(
         sent={int(k): v for k, v in sent["sent"].items()},
         period_ns=int(sent["period_ns"]),
-        clouds=clouds,
-        diagnostics=diagnostics,
+        clouds={k: client.clouds(k) for k in client.steps},
+        diagnostics=client.diagnostics(),
         log=node_log.read_text(),
     )
 
 
 def _latencies_ms(run: StreamRun) -> list[float]:
     """Scan sent -> its window's last step received, across the three processes (wall clock)."""
+    last = FUTURE_STEPS * run.period_ns
     return [
-        (received - run.sent[stamp - FUTURE_STEPS * run.period_ns]) / 1e6
-        for stamp, received, _ in run.clouds.get(FUTURE_STEPS, [])
-        if stamp - FUTURE_STEPS * run.period_ns in run.sent
+        (o.received_ns - run.sent[o.stamp_ns - last]) / 1e6
+        for o in run.clouds.get(FUTURE_STEPS, [])
+        if o.stamp_ns - last in run.sent
     ]
 
 

@@ -1,11 +1,11 @@
 """A predictor node and a client node in one process, in a DDS context of their own: what `demo`,
-`benchmark` and the tests use to drive the real node over real DDS."""
+`benchmark` and the tests use to drive the real node over real DDS (through
+`pcpnet_ros.ros.client.PredictorClient` on the client node)."""
 
 from __future__ import annotations
 
 import threading
-import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -14,36 +14,10 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.publisher import Publisher
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from pcpnet_ros.ros.predictor_node import PredictorNode
 
-__all__ = ["OUTPUT_QOS", "connected", "local_graph", "wait_for"]
-
-OUTPUT_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
-"""Subscriber profile that matches the predictor's reliable outputs."""
-
-
-def wait_for(condition: Callable[[], bool], timeout: float, step: float = 0.001) -> bool:
-    """Poll `condition` until it holds or `timeout` seconds passed; returns its last value."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(step)
-    return condition()
-
-
-def connected(scan_publisher: Publisher, outputs: Sequence[Publisher], timeout: float) -> bool:
-    """Wait until every output publisher has a subscriber and the node hears `scan_publisher`."""
-    return wait_for(
-        lambda: (
-            scan_publisher.get_subscription_count() > 0
-            and all(p.get_subscription_count() for p in outputs)
-        ),
-        timeout,
-    )
+__all__ = ["local_graph"]
 
 
 @contextmanager

@@ -12,7 +12,9 @@ import pytest
 from ros2_cli import ros2, start
 
 REPO = Path(__file__).resolve().parents[1]
-EXECUTABLES = ("predictor", "export_model", "benchmark", "simulate", "demo", "kitti_to_bag")
+EXECUTABLES = (
+    "predictor", "export_model", "benchmark", "simulate", "demo", "kitti_to_bag", "replay",
+)  # fmt: skip
 
 
 def test_colcon_install_layout(colcon_install: Path):
@@ -71,3 +73,20 @@ def test_ros2_run_predictor_with_the_installed_parameter_file(
     assert str(colcon_install) in log  # the installed placeholder model, not the source tree's
     assert "UNTRAINED placeholder" in log
     assert "Fast DDS profile: " in log and "fastdds_large_data.xml" in log
+
+
+# System keys checked against ros/rosdistro's rosdep/python.yaml (December 2026); the ROS ones are
+# Jazzy packages. torch, rosbags and kiss-icp have no key (python3-pytorch-pip is retired).
+ROSDEP_KEYS = {"python3-numpy", "python3-scipy", "python3-yaml", "python3-pil", "python3-tqdm",
+               "python3-psutil", "python3-pytest"}  # fmt: skip
+JAZZY_PACKAGES = {"rclpy", "std_msgs", "sensor_msgs", "diagnostic_msgs", "builtin_interfaces",
+                  "rcl_interfaces", "ament_index_python", "launch", "launch_ros"}  # fmt: skip
+
+
+def test_package_xml_depends_only_on_what_rosdep_resolves():
+    from xml.etree import ElementTree
+
+    root = ElementTree.parse(REPO / "package.xml").getroot()
+    depends = {e.text for e in root if e.tag.endswith("depend")}
+    assert depends <= ROSDEP_KEYS | JAZZY_PACKAGES, depends - ROSDEP_KEYS - JAZZY_PACKAGES
+    assert root.find("export/build_type").text == "ament_python"

@@ -73,16 +73,21 @@ def _sample(
 
 _NEAR = 1.0
 """Nearest distances (m) up to this come from one plain KD-tree query; farther queries go through
-the sensor-centred band search, where KD-tree boxes stop pruning (a cloud surrounding the query)."""
+the lifted search, since KD-tree boxes stop pruning where a cloud surrounds the query."""
 
 _BAND = 2.0
-"""Range (m) bounding the band search's first band; band k >= 1 holds [2^(k-1), 2^k) * _BAND."""
+"""Range (m) bounding the first reference band; band k >= 1 holds [2^(k-1), 2^k) * _BAND."""
 
-_NEIGHBOURS = 8
-"""Candidates per query and band; a query they do not settle falls back to the plain KD-tree."""
+_QUERY_SCALES = (2.0, 8.0, 32.0)
+"""Query ranges (m) the lifted trees are made for: a query of range r uses the largest scale <= r
+(one below the first goes to the plain KD-tree)."""
+
+_NEIGHBOURS = (8, 64)
+"""Candidates per query and band, tried in turn; a query they do not settle falls back to the
+plain KD-tree."""
 
 _MARGIN = 1e-9
-"""Relative slack on the band search's lower bounds, far above float64 rounding."""
+"""Relative slack on the lower bounds, far above float64 rounding."""
 
 
 def _tree(points: npt.NDArray[np.float64]) -> cKDTree:
@@ -91,14 +96,28 @@ def _tree(points: npt.NDArray[np.float64]) -> cKDTree:
     return cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
+def _lift(
+    directions: npt.NDArray[np.float64], ranges: npt.NDArray[np.float64], factor: float
+) -> npt.NDArray[np.float64]:
+    """Points in the lifted space (factor * unit direction, range)."""
+    return np.concatenate([directions * factor, ranges[:, None]], axis=1)
+
+
 @dataclass(frozen=True)
 class _Band:
-    """Reference points whose range lies in [low, high], with a KD-tree of their directions."""
+    """Reference points whose range lies in [low, high], with KD-trees of their lifted points.
+
+    For a query q of range r >= scale and a point p of this band, with unit directions u,
+    |q - p|^2 = (r - |p|)^2 + r |p| |u_q - u_p|^2 >= (r - |p|)^2 + scale * low * |u_q - u_p|^2,
+    the squared distance of the lifted points (sqrt(scale * low) u, range). So the k-th lifted
+    neighbour bounds every point the k nearest miss. Lifted, a query inside a hollow shell sits
+    on the shell's surface (its direction does), where KD-tree boxes prune again.
+    """
 
     points: npt.NDArray[np.float64]
-    directions: cKDTree
     low: float
     high: float
+    trees: tuple[cKDTree, ...]
 
     def gap(self, ranges: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """Distance from each range to [low, high]: no point of the band is closer to a query."""
@@ -108,20 +127,20 @@ class _Band:
         self,
         queries: npt.NDArray[np.float64],
         ranges: npt.NDArray[np.float64],
-        best: npt.NDArray[np.float64],
-    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
-        """(best squared distance so far, settled): settled where no band point outside the
-        directional candidates can be nearer than that, by |q - p|^2 = (|q| - |p|)^2 + |q| |p|
-        |u_q - u_p|^2 for unit directions u, bounded below by gap^2 + |q| low chord^2."""
-        count = min(_NEIGHBOURS, len(self.points))
-        chords, index = self.directions.query(queries / ranges[:, None], k=count, workers=-1)
-        chords, index = chords.reshape(len(queries), count), index.reshape(len(queries), count)
+        scale: int,
+        neighbours: int,
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """(squared distance to the nearest of the candidates, squared lower bound for every
+        other point of the band) for queries of scale number `scale`."""
+        count = min(neighbours, len(self.points))
+        factor = float(np.sqrt(_QUERY_SCALES[scale] * self.low))
+        lifted = _lift(queries / ranges[:, None], ranges, factor)
+        bounds, index = self.trees[scale].query(lifted, k=count, workers=-1)
+        bounds, index = bounds.reshape(len(queries), count), index.reshape(len(queries), count)
         squared = np.square(self.points[index] - queries[:, None, :]).sum(axis=-1).min(axis=1)
-        best = np.minimum(best, squared)
         if count == len(self.points):
-            return best, np.ones(len(queries), dtype=bool)
-        unseen = np.square(self.gap(ranges)) + ranges * self.low * np.square(chords[:, -1])
-        return best, unseen >= best * (1.0 + _MARGIN)
+            return squared, np.full(len(queries), np.inf)
+        return squared, np.square(bounds[:, -1])
 
 
 def _bands(reference: npt.NDArray[np.float64]) -> list[_Band]:
@@ -132,9 +151,12 @@ def _bands(reference: npt.NDArray[np.float64]) -> list[_Band]:
         members = octave == value
         points, band_ranges = reference[members], ranges[members]
         directions = points / np.maximum(band_ranges, np.finfo(np.float64).tiny)[:, None]
-        bands.append(
-            _Band(points, _tree(directions), float(band_ranges.min()), float(band_ranges.max()))
+        low = float(band_ranges.min())
+        trees = tuple(
+            _tree(_lift(directions, band_ranges, float(np.sqrt(scale * low))))
+            for scale in _QUERY_SCALES
         )
+        bands.append(_Band(points, low, float(band_ranges.max()), trees))
     return bands
 
 
@@ -142,24 +164,34 @@ def _far_squared_nearest(
     queries: npt.NDArray[np.float64], reference: npt.NDArray[np.float64], tree: cKDTree
 ) -> npt.NDArray[np.float64]:
     """Exact squared nearest distances for queries with none within _NEAR: a query radially apart
-    from its nearest range band (inside or outside a shell) is settled by directional candidates
-    in the bands it could reach; any other query by the plain KD-tree."""
+    from its nearest range band (inside or outside a shell) takes candidates from that band first,
+    then from every band that could still hold a nearer point, and is settled once every band's
+    lower bound reaches its best; any other query goes to the plain KD-tree."""
     ranges = np.linalg.norm(queries, axis=1)
+    scales = np.searchsorted(np.asarray(_QUERY_SCALES), ranges, side="right") - 1
     bands = _bands(reference)
-    gaps = np.stack([band.gap(ranges) for band in bands])
+    gaps = np.square(np.stack([band.gap(ranges) for band in bands]))
     own = np.argmin(gaps, axis=0)
     best = np.full(len(queries), np.inf)
-    plain = (gaps[own, np.arange(len(queries))] == 0) | (ranges < _BAND)
-    for first in (True, False):
-        for number, band in enumerate(bands):
-            if first:
-                (rows,) = np.nonzero(~plain & (own == number))
-            else:
-                (rows,) = np.nonzero(~plain & (own != number) & (np.square(gaps[number]) < best))
-            if len(rows):
-                best[rows], settled = band.search(queries[rows], ranges[rows], best[rows])
-                plain[rows[~settled]] = True
-    (rows,) = np.nonzero(plain)
+    # a query within its own band's ranges is not enclosed by it: the plain KD-tree prunes there
+    plain = (scales < 0) | (gaps[own, np.arange(len(queries))] == 0)
+    pending = ~plain
+    for neighbours in _NEIGHBOURS:
+        bounds = np.full((len(bands), len(queries)), np.inf)  # not searched: excluded by the gap
+        for first in (True, False):
+            for number, band in enumerate(bands):
+                chosen = own == number if first else (own != number) & (gaps[number] < best)
+                for scale in range(len(_QUERY_SCALES)):
+                    (rows,) = np.nonzero(pending & chosen & (scales == scale))
+                    if len(rows):
+                        found, bound = band.search(queries[rows], ranges[rows], scale, neighbours)
+                        best[rows] = np.minimum(best[rows], found)
+                        bounds[number, rows] = bound
+        settled = np.all((bounds >= best * (1.0 + _MARGIN)) | (gaps >= best), axis=0)
+        pending &= ~settled
+        if not pending.any():
+            break
+    (rows,) = np.nonzero(pending | plain)
     best[rows] = np.square(tree.query(queries[rows], k=1, workers=-1)[0])
     return best
 
@@ -225,12 +257,16 @@ def chamfer_timings(
     first: npt.ArrayLike, second: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64
 ) -> list[str]:
     """Table rows timing `chamfer` on two real clouds (N, 3) and on hollow shells (every pixel at
-    one range, an untrained model's output) against `second`: the worst case for KD-trees."""
+    one range, or nearly: an untrained model's output) against `second`: the worst case for
+    KD-trees."""
     target = _cloud(second, "second")
     cases = [("scan vs scan", _cloud(first, "first"))]
     for shell_range in SHELL_RANGES:
         shell = reproject(np.full(geometry.shape, shell_range, dtype=np.float32), geometry)
         cases.append((f"{shell_range:g} m shell vs scan", shell.astype(np.float64)))
+    rough = 20.0 + np.random.default_rng(0).uniform(-0.05, 0.05, geometry.shape)
+    shell = reproject(rough.astype(np.float32), geometry)
+    cases.append(("20 +- 0.05 m shell vs scan", shell.astype(np.float64)))
     rows = []
     for name, predicted in cases:
         start = time.perf_counter()

@@ -32,9 +32,12 @@ def _scan_points(shared_dir: Path, number: int) -> np.ndarray:
     return project(read_velodyne(shared_dir / SAMPLE_SCANS / f"{number:06d}.bin")).points()
 
 
-def _shell(shell_range: float) -> np.ndarray:
-    """An untrained model's prediction: every pixel at one range, re-projected."""
-    return reproject(np.full((64, 2048), shell_range, dtype=np.float32))
+def _shell(shell_range: float, noise: float = 0.0) -> np.ndarray:
+    """An untrained model's prediction: every pixel at one range (give or take `noise`, seeded:
+    early training predicts nearly constant ranges), re-projected."""
+    rng = np.random.default_rng(1)
+    ranges = shell_range + rng.uniform(-noise, noise, (64, 2048))
+    return reproject(ranges.astype(np.float32))
 
 
 def _brute_mean_squared(queries: np.ndarray, reference: np.ndarray) -> float:
@@ -58,11 +61,13 @@ def test_chamfer_distance_matches_reference_on_real_scans(shared_dir: Path):
     assert result.target_to_predicted == pytest.approx(reference["mean_sq_b_to_a"], rel=1e-5)
 
 
-@pytest.mark.parametrize("shell_range", [5.0, 20.0, 50.0])
-def test_hollow_shell_chamfer_equals_brute_force(shared_dir: Path, shell_range: float):
+@pytest.mark.parametrize(
+    ("shell_range", "noise"), [(5.0, 0.0), (20.0, 0.0), (50.0, 0.0), (34.376, 0.002), (20.0, 1.0)]
+)
+def test_hollow_shell_chamfer_equals_brute_force(shared_dir: Path, shell_range, noise):
     rng = np.random.default_rng(0)
     target = _scan_points(shared_dir, 5)
-    shell = _shell(shell_range)
+    shell = _shell(shell_range, noise)
     target = target[rng.choice(len(target), 4000, replace=False)]
     shell = shell[rng.choice(len(shell), 6000, replace=False)]
     result = chamfer(shell, target)
@@ -70,9 +75,10 @@ def test_hollow_shell_chamfer_equals_brute_force(shared_dir: Path, shell_range: 
     assert result.target_to_predicted == pytest.approx(_brute_mean_squared(target, shell), 1e-12)
 
 
-def test_full_hollow_shell_chamfer_equals_plain_kd_tree(shared_dir: Path):
+@pytest.mark.parametrize("noise", [0.0, 0.05])
+def test_full_hollow_shell_chamfer_equals_plain_kd_tree(shared_dir: Path, noise: float):
     target = _scan_points(shared_dir, 5).astype(np.float64)
-    shell = _shell(20.0).astype(np.float64)
+    shell = _shell(20.0, noise).astype(np.float64)
     # scipy's tree without the band search: exact, but ~10x slower on this case
     tree = cKDTree(shell, balanced_tree=False, compact_nodes=False)
     expected = float(np.mean(np.square(tree.query(target, workers=-1)[0])))
@@ -81,7 +87,7 @@ def test_full_hollow_shell_chamfer_equals_plain_kd_tree(shared_dir: Path):
 
 def test_chamfer_timings_rows(shared_dir: Path):
     rows = chamfer_timings(_scan_points(shared_dir, 4), _scan_points(shared_dir, 5))
-    assert len(rows) == 4
+    assert len(rows) == 5  # two scans, three exact shells, one rough shell
     assert all(row.startswith("chamfer ") and row.endswith("m^2") for row in rows)
 
 

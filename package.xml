@@ -21,6 +21,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-pil</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
   <!-- Not rosdep keys (rosdistro has none for rosbags; python3-pytorch-pip is retired and was
        unpinned, pulling torchvision too): install them with pip, pinned, as README says:
          pip install torch==2.13.0 rosbags==0.11.9 kiss-icp==1.3.0 -->

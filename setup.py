@@ -14,6 +14,7 @@ EXECUTABLES = {
     "demo": "pcpnet_ros.cli.demo:main",
     "kitti_to_bag": "pcpnet_ros.cli.kitti_to_bag:main",
     "replay": "pcpnet_ros.ros.replay:main",
+    "evaluate": "pcpnet_ros.cli.evaluate:main",
 }
 
 
@@ -40,6 +41,7 @@ setup(
         "torch>=2.4",
         "rosbags>=0.11",
         "kiss-icp>=1.2",
+        "matplotlib",
         "pillow",
         "tqdm",
         "pyyaml",

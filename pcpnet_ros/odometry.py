@@ -34,12 +34,16 @@ def kiss_icp_poses(
     """LiDAR poses [N, 4, 4] of scans [N_i, >=3] (x, y, z first) in the first scan's frame, the
     first being the identity; no deskewing (KITTI's scans are motion-compensated already)."""
     from kiss_icp.config import KISSConfig
-    from kiss_icp.config.config import DataConfig, MappingConfig
+    from kiss_icp.config.config import DataConfig, MappingConfig, RegistrationConfig
     from kiss_icp.kiss_icp import KissICP
 
+    # One registration thread: TBB's parallel reductions are not order-stable, so more threads
+    # give poses that differ in the last bits from run to run (and evaluate promises identical
+    # results for any number of workers).
     config = KISSConfig(
         data=DataConfig(max_range=max_range, min_range=min_range, deskew=False),
         mapping=MappingConfig(voxel_size=voxel_size),
+        registration=RegistrationConfig(max_num_threads=1),
     )
     odometry = KissICP(config)
     poses = np.empty((len(scans), 4, 4))

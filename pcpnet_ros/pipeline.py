@@ -12,17 +12,19 @@ import enum
 import math
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 
-from pcpnet_ros.range_image import EMPTY, SensorGeometry, reproject
+from pcpnet_ros.range_image import EMPTY, SensorGeometry, project, reproject
+from pcpnet_ros.scan import Scan
 
 __all__ = [
     "Arrival",
+    "EvaluationWindow",
     "Prediction",
     "Predictor",
     "RangeModel",
@@ -30,6 +32,7 @@ __all__ = [
     "ScanWindow",
     "Window",
     "estimate_period_ns",
+    "evaluation_windows",
 ]
 
 
@@ -261,3 +264,77 @@ class Predictor:
         mask = logits >= self._logit_threshold
         masked = np.where(mask, ranges, np.float32(EMPTY)).astype(np.float32, copy=False)
         return Prediction(masked, mask, self.geometry, model_seconds)
+
+
+@dataclass(frozen=True)
+class EvaluationWindow:
+    """A full window and the F scans that really came next, all P + F consecutive in the source.
+
+    `indices` are the source indices of the P past then the F future scans; `past` is the Window
+    a predictor sees and `past_points` its scans' points [N_i, >=3] (for constant velocity);
+    `future_range` holds the true future range images [F, H, W] and `future_points` their
+    re-projected pixels [M_k, 3], the truth treated as a prediction is; `poses` [P + F, 4, 4]
+    are the scans' poses when every one of them has a pose, else None.
+    """
+
+    indices: tuple[int, ...]
+    past: Window
+    past_points: tuple[npt.NDArray[np.float32], ...]
+    future_range: npt.NDArray[np.float32]
+    future_points: tuple[npt.NDArray[np.float32], ...]
+    poses: npt.NDArray[np.float64] | None
+
+    @property
+    def past_poses(self) -> npt.NDArray[np.float64] | None:
+        """Poses [P, 4, 4] of the past scans, or None."""
+        return None if self.poses is None else self.poses[: len(self.past.ranges)]
+
+
+@dataclass(frozen=True)
+class _Entry:
+    """One accepted scan of the current run, with the window that ended at it (None if not full)."""
+
+    index: int
+    points: npt.NDArray[np.float32]
+    pose: npt.NDArray[np.float64] | None
+    range: npt.NDArray[np.float32]
+    truth: npt.NDArray[np.float32]
+    window: Window | None
+
+
+def evaluation_windows(
+    scans: Iterable[Scan],
+    past_steps: int,
+    future_steps: int,
+    geometry: SensorGeometry,
+    scan_period: float = 0.0,
+    max_gap_factor: float = 1.5,
+) -> Iterator[EvaluationWindow]:
+    """Every window of `scans` (in order, each projected once) whose next `future_steps` scans
+    arrive without resetting the ScanWindow(past_steps, scan_period, max_gap_factor), in order;
+    duplicates are dropped as the ScanWindow drops them, so a window never spans a reset."""
+    scan_window = ScanWindow(past_steps, scan_period, max_gap_factor)
+    run: deque[_Entry] = deque(maxlen=past_steps + future_steps)
+    for index, scan in enumerate(scans):
+        image = project(scan.points, geometry).range
+        arrival = scan_window.push(scan.stamp_ns, scan.frame_id, image)
+        if arrival.duplicate:
+            continue
+        if arrival.reset is not None:  # the window kept only its newest scans: so does the run
+            for _ in range(len(run) - len(scan_window) + 1):
+                run.popleft()
+        truth = reproject(image, geometry)
+        run.append(_Entry(index, scan.points, scan.pose, image, truth, scan_window.window()))
+        if len(run) == run.maxlen:
+            past, future = list(run)[:past_steps], list(run)[past_steps:]
+            window = past[-1].window
+            assert window is not None  # the run's first P scans filled the window
+            poses = [entry.pose for entry in run if entry.pose is not None]
+            yield EvaluationWindow(
+                indices=tuple(entry.index for entry in run),
+                past=window,
+                past_points=tuple(entry.points for entry in past),
+                future_range=np.stack([entry.range for entry in future]),
+                future_points=tuple(entry.truth for entry in future),
+                poses=np.stack(poses) if len(poses) == len(run) else None,
+            )

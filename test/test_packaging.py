@@ -14,6 +14,7 @@ from ros2_cli import ros2, start
 REPO = Path(__file__).resolve().parents[1]
 EXECUTABLES = (
     "predictor", "export_model", "benchmark", "simulate", "demo", "kitti_to_bag", "replay",
+    "evaluate",
 )  # fmt: skip
 
 
@@ -78,7 +79,7 @@ def test_ros2_run_predictor_with_the_installed_parameter_file(
 # System keys checked against ros/rosdistro's rosdep/python.yaml (December 2026); the ROS ones are
 # Jazzy packages. torch, rosbags and kiss-icp have no key (python3-pytorch-pip is retired).
 ROSDEP_KEYS = {"python3-numpy", "python3-scipy", "python3-yaml", "python3-pil", "python3-tqdm",
-               "python3-psutil", "python3-pytest"}  # fmt: skip
+               "python3-matplotlib", "python3-psutil", "python3-pytest"}  # fmt: skip
 JAZZY_PACKAGES = {"rclpy", "std_msgs", "sensor_msgs", "diagnostic_msgs", "builtin_interfaces",
                   "rcl_interfaces", "ament_index_python", "launch", "launch_ros"}  # fmt: skip
 

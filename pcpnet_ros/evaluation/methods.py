@@ -1,0 +1,109 @@
+"""The predictors an evaluation compares, each turning an EvaluationWindow into F range images:
+the model (through `pipeline.Predictor`) and the two baselines of `pcpnet_ros.baselines`."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from pcpnet_ros.baselines import predict_constant_velocity, repeat_last
+from pcpnet_ros.evaluation.errors import EvaluationError
+from pcpnet_ros.model.runtime import ModelMetadata, ModelRuntime
+from pcpnet_ros.pipeline import EvaluationWindow, Prediction, Predictor
+from pcpnet_ros.range_image import SensorGeometry
+
+__all__ = [
+    "BASELINE_MASK_LOGIT",
+    "METHODS",
+    "Method",
+    "MethodOutput",
+    "build_methods",
+    "check_methods",
+]
+
+METHODS = ("model", "repeat_last", "constant_velocity")
+"""Names of the methods, in the order tables list them."""
+
+BASELINE_MASK_LOGIT = 100.0
+"""A baseline's mask is certain: logit +100 where its pixel is not empty, -100 where it is, so its
+L_M is 100 x the fraction of pixels whose validity it gets wrong (torch's binary cross-entropy
+clamps log p at -100 the same way)."""
+
+
+@dataclass(frozen=True)
+class MethodOutput:
+    """One method's F steps: the Prediction (masked range, mask; its clouds are the predicted
+    points), the range before masking and the mask logits [F, H, W] that L_R and L_M read, and
+    the seconds predicting took."""
+
+    prediction: Prediction
+    range: npt.NDArray[np.float32]
+    mask_logits: npt.NDArray[np.float32]
+    seconds: float
+
+
+Method = Callable[[EvaluationWindow], MethodOutput]
+"""A predictor under evaluation."""
+
+
+def _model(runtime: ModelRuntime) -> Method:
+    metadata = runtime.metadata
+    predictor = Predictor(runtime, metadata.geometry, metadata.mask_threshold)
+
+    def predict(window: EvaluationWindow) -> MethodOutput:
+        start = time.perf_counter()
+        ranges, logits = runtime.predict(window.past.ranges)
+        seconds = time.perf_counter() - start
+        return MethodOutput(predictor.from_output(ranges, logits, seconds), ranges, logits, seconds)
+
+    return predict
+
+
+def _baseline(
+    geometry: SensorGeometry, images: Callable[[EvaluationWindow], npt.NDArray[np.float32]]
+) -> Method:
+    def predict(window: EvaluationWindow) -> MethodOutput:
+        start = time.perf_counter()
+        ranges = images(window)
+        seconds = time.perf_counter() - start
+        mask = ranges > 0
+        logits = np.where(mask, BASELINE_MASK_LOGIT, -BASELINE_MASK_LOGIT).astype(np.float32)
+        prediction = Prediction(ranges, mask, geometry, seconds)
+        return MethodOutput(prediction, ranges, logits, seconds)
+
+    return predict
+
+
+def check_methods(names: Sequence[str]) -> None:
+    """EvaluationError unless `names` are one or more of METHODS."""
+    if not names or not set(names) <= set(METHODS):
+        raise EvaluationError(f"--methods {','.join(names)}: choose from {','.join(METHODS)}")
+
+
+def build_methods(
+    names: Sequence[str], model_path: str, metadata: ModelMetadata
+) -> dict[str, Method]:
+    """The methods `names` (of METHODS), in METHODS order, for windows of the model file's
+    geometry and F; the model is loaded only when asked for. Constant velocity takes each
+    window's motion from its poses when the source has them, else from KISS-ICP over its past
+    scans."""
+    steps, geometry = metadata.future_steps, metadata.geometry
+    methods: dict[str, Method] = {}
+    if "model" in names:
+        methods["model"] = _model(ModelRuntime(model_path))
+    if "repeat_last" in names:
+        methods["repeat_last"] = _baseline(
+            geometry, lambda window: repeat_last(window.past.ranges, steps)
+        )
+    if "constant_velocity" in names:
+        methods["constant_velocity"] = _baseline(
+            geometry,
+            lambda window: predict_constant_velocity(
+                window.past_points, steps, window.past_poses, geometry
+            ),
+        )
+    return methods

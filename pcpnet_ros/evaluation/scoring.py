@@ -1,0 +1,144 @@
+"""Scoring one window: every method's F predicted steps against the F scans that came next.
+
+Per step: the Chamfer distance (m^2) of the predicted points (re-projected kept pixels) and the
+true ones (re-projected pixels of the true scan's range image: both sides alike), exact on the
+full clouds and on `samples` random points of each (the paper's 65,536, seeded); L_R on the range
+before masking and L_M on the mask logits, as metrics.range_loss / mask_loss define them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from pcpnet_ros.evaluation.methods import METHODS, MethodOutput, build_methods, check_methods
+from pcpnet_ros.metrics import PAPER_SAMPLED_POINTS, chamfer_distance, mask_loss, range_loss
+from pcpnet_ros.model.runtime import ModelMetadata, read_metadata
+from pcpnet_ros.pipeline import EvaluationWindow, Prediction
+
+__all__ = [
+    "METRICS",
+    "EvaluationConfig",
+    "MethodScores",
+    "Scorer",
+    "WindowImages",
+    "WindowScores",
+]
+
+METRICS = ("chamfer", "chamfer_sampled", "range_loss", "mask_loss")
+"""Names of the per-step metrics, in the order tables list them."""
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """What to evaluate: the model file (its geometry, P and F hold for every method), the
+    methods, and the sampled Chamfer distance's points per cloud and seed."""
+
+    model_path: Path
+    methods: tuple[str, ...] = METHODS
+    samples: int = PAPER_SAMPLED_POINTS
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_methods(self.methods)
+
+    @property
+    def metadata(self) -> ModelMetadata:
+        """The model file's metadata (read without loading the weights)."""
+        return read_metadata(self.model_path)
+
+
+@dataclass(frozen=True)
+class MethodScores:
+    """One method on one window: each metric's F values, step 1 first (None where undefined:
+    an empty predicted cloud, or fewer points than sampled), predicted points per step, and the
+    seconds spent predicting and scoring."""
+
+    values: dict[str, tuple[float | None, ...]]
+    points: tuple[int, ...]
+    predict_seconds: float
+    score_seconds: float
+
+
+@dataclass(frozen=True)
+class WindowImages:
+    """A window's pictures: its true future range images [F, H, W] and each method's Prediction."""
+
+    truth: npt.NDArray[np.float32]
+    predictions: dict[str, Prediction]
+
+
+@dataclass(frozen=True)
+class WindowScores:
+    """Every method's scores on window `number` (0-based, in source order) of scans `indices`
+    (P past, then F future), ending at `stamp_ns`; `posed` when the source gave its poses;
+    `images` for the window chosen for pictures, else None."""
+
+    number: int
+    indices: tuple[int, ...]
+    stamp_ns: int
+    posed: bool
+    methods: dict[str, MethodScores]
+    images: WindowImages | None
+
+
+def _chamfer(
+    predicted: npt.NDArray[np.float32],
+    truth: npt.NDArray[np.float32],
+    samples: int | None,
+    seed: int,
+) -> float | None:
+    """Chamfer distance, None when a cloud is empty or has fewer points than `samples`."""
+    fewest = min(len(predicted), len(truth))
+    if fewest == 0 or (samples is not None and fewest < samples):
+        return None
+    return chamfer_distance(predicted, truth, samples, seed)
+
+
+class Scorer:
+    """The methods of an EvaluationConfig, loaded once, scoring windows one at a time."""
+
+    def __init__(self, config: EvaluationConfig) -> None:
+        self.config = config
+        self.methods = build_methods(config.methods, str(config.model_path), config.metadata)
+
+    def _score(self, window: EvaluationWindow, output: MethodOutput) -> MethodScores:
+        start = time.perf_counter()
+        values: dict[str, list[float | None]] = {name: [] for name in METRICS}
+        points = []
+        for step, truth in enumerate(window.future_points):
+            predicted = output.prediction.cloud(step)
+            points.append(len(predicted))
+            target = window.future_range[step]
+            values["chamfer"].append(_chamfer(predicted, truth, None, self.config.seed))
+            values["chamfer_sampled"].append(
+                _chamfer(predicted, truth, self.config.samples, self.config.seed)
+            )
+            values["range_loss"].append(float(range_loss(output.range[step], target)))
+            values["mask_loss"].append(float(mask_loss(output.mask_logits[step], target)))
+        return MethodScores(
+            {name: tuple(value) for name, value in values.items()},
+            tuple(points),
+            output.seconds,
+            time.perf_counter() - start,
+        )
+
+    def __call__(self, number: int, window: EvaluationWindow, keep_images: bool) -> WindowScores:
+        """Window `number`'s scores, with its images when `keep_images`."""
+        outputs = {name: method(window) for name, method in self.methods.items()}
+        images = None
+        if keep_images:
+            predictions = {name: output.prediction for name, output in outputs.items()}
+            images = WindowImages(window.future_range, predictions)
+        return WindowScores(
+            number,
+            window.indices,
+            window.past.stamp_ns,
+            window.poses is not None,
+            {name: self._score(window, output) for name, output in outputs.items()},
+            images,
+        )

@@ -1,0 +1,177 @@
+"""evaluate on the real KITTI sample (one window, no poses: constant velocity runs KISS-ICP), on
+the same scans as a bag and across a pause, with the visible model or the packaged placeholder
+beside the baselines.
+
+The visible model predicts a near-constant shell of about 34.4 m; the exact Chamfer distance from
+real scans to such a shell is metrics.py's slow case (seconds per step), so only one evaluation
+here runs it; the others use the placeholder, whose empty masks leave the Chamfer undefined."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from pcpnet_ros.bags.kitti import kitti_to_bag
+from pcpnet_ros.cli.evaluate import main
+from pcpnet_ros.evaluation import METHODS, METRICS
+from pcpnet_ros.metrics import PAPER_SAMPLED_POINTS, chamfer_distance
+from pcpnet_ros.range_image import project, reproject
+from pcpnet_ros.sources.kitti import KittiSequence
+
+FUTURE = 5
+PICTURES = ("chamfer_per_step.png", "window_0_birds_eye.png", "window_0_range_images.png")
+
+
+@pytest.fixture(scope="module")
+def sample(shared_dir: Path) -> Path:
+    return shared_dir / "data" / "kitti_sample" / "sequences" / "91"
+
+
+def run(*args: str) -> str:
+    """evaluate's stdout; fails unless it exits 0."""
+    output = io.StringIO()
+    with contextlib.redirect_stdout(output):
+        assert main(list(args)) == 0
+    return output.getvalue()
+
+
+def metrics(folder: Path) -> dict[str, Any]:
+    return json.loads((folder / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def evaluated(
+    sample: Path, visible_model: Path, tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, str]:
+    """The sample evaluated with every method in one process: output folder and stdout."""
+    out = tmp_path_factory.mktemp("evaluate") / "sample"
+    return out, run(str(sample), "--out", str(out), "--model", str(visible_model))
+
+
+def test_repeat_last_scores_are_scan_4_against_the_next_five(sample: Path, evaluated):
+    images = [project(scan.points).range for scan in KittiSequence(sample)]
+    last, truth = reproject(images[4]), [reproject(image) for image in images[5:]]
+    (window,) = metrics(evaluated[0])["windows"]
+    assert window["scans"] == list(range(10))
+    scores = window["methods"]["repeat_last"]
+    assert scores["chamfer"] == [chamfer_distance(last, t) for t in truth]
+    sampled = [chamfer_distance(last, t, PAPER_SAMPLED_POINTS) for t in truth]
+    assert scores["chamfer_sampled"] == sampled
+    assert scores["points"] == [len(last)] * FUTURE
+    assert np.all(np.diff(scores["chamfer"]) > 0)  # a frozen scan drifts away from the truth
+
+
+def test_constant_velocity_beats_repeat_last(evaluated):
+    summary = metrics(evaluated[0])["summary"]
+    for metric in ("chamfer", "chamfer_sampled"):
+        moved, frozen = summary["constant_velocity"][metric], summary["repeat_last"][metric]
+        assert moved["mean"] < frozen["mean"]
+        assert moved["mean"] == np.mean(moved["steps"])
+    assert metrics(evaluated[0])["windows"][0]["posed"] is False  # so KISS-ICP gave the motion
+
+
+def test_the_visible_model_predicts_points(evaluated):
+    document = metrics(evaluated[0])
+    assert document["methods"] == list(METHODS)
+    model = document["windows"][0]["methods"]["model"]
+    assert model["points"] == [64 * 2048] * FUTURE  # its mask keeps every pixel
+    assert all(value > 0 for metric in METRICS for value in model[metric])
+
+
+def test_tables_and_pictures(evaluated):
+    out, stdout = evaluated
+    table = (out / "metrics.md").read_text()
+    assert table in stdout
+    assert f"to {out}" in stdout
+    assert "time per window" in stdout
+    rows = [line for line in table.splitlines() if line.startswith("| ")]
+    assert rows[0] == "| Metric | Step | PCPNet | Repeat last | Constant velocity |"
+    assert len(rows) == 1 + len(METRICS) * (FUTURE + 1)
+    assert sum(row.split("|")[2].strip() == "mean" for row in rows) == len(METRICS)
+    with (out / "metrics.csv").open() as file:
+        records = list(csv.DictReader(file))
+    assert len(records) == len(METHODS) * FUTURE
+    document = metrics(out)
+    for record in records:
+        value = document["windows"][0]["methods"][record["method"]]["chamfer"]
+        assert float(record["chamfer"]) == value[int(record["step"]) - 1]
+    for name in PICTURES:
+        with Image.open(out / name) as picture:
+            picture.verify()
+            assert picture.width > 500 and picture.height > 300
+
+
+@pytest.fixture(scope="module")
+def placeholder(sample: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The sample evaluated with the default model (the untrained placeholder), one process."""
+    out = tmp_path_factory.mktemp("evaluate") / "placeholder"
+    run(str(sample), "--out", str(out))
+    return out
+
+
+def test_the_placeholder_predicts_nothing_to_compare(placeholder: Path):
+    document = metrics(placeholder)
+    assert document["model_trained"] is False
+    model = document["windows"][0]["methods"]["model"]
+    assert model["points"] == [0] * FUTURE
+    assert model["chamfer"] == model["chamfer_sampled"] == [None] * FUTURE
+    assert document["summary"]["model"]["chamfer"]["mean"] is None
+    assert all(value > 0 for value in model["range_loss"] + model["mask_loss"])
+    assert "(UNTRAINED weights)" in (placeholder / "metrics.md").read_text()
+
+
+def test_two_workers_write_the_same_metrics(sample: Path, placeholder: Path):
+    out = placeholder.parent / "two_workers"
+    run(str(sample), "--out", str(out), "--workers", "2")
+    assert (out / "metrics.json").read_bytes() == (placeholder / "metrics.json").read_bytes()
+
+
+def test_a_bag_of_the_sample_scores_as_the_folder(sample: Path, placeholder: Path):
+    bag = placeholder.parent / "bag"
+    kitti_to_bag(sample, bag)
+    out = placeholder.parent / "from_bag"
+    run(str(bag), "--out", str(out))
+    from_bag, from_folder = metrics(out), metrics(placeholder)
+    assert from_bag["source"] != from_folder["source"]
+    assert from_bag["summary"] == from_folder["summary"]
+    assert from_bag["windows"] == from_folder["windows"]
+
+
+def test_windows_across_a_pause_are_not_evaluated(sample: Path, tmp_path: Path, evaluated):
+    """The sample twice, 4 s apart: the two runs are windows, none of the nine spanning both."""
+    copy = tmp_path / "paused"
+    (copy / "velodyne").mkdir(parents=True)
+    for number, scan in enumerate([*sorted((sample / "velodyne").glob("*.bin"))] * 2):
+        (copy / "velodyne" / f"{number:06d}.bin").symlink_to(scan)
+    times = [0.1 * k for k in range(10)] + [5.0 + 0.1 * k for k in range(10)]
+    (copy / "times.txt").write_text("".join(f"{t:.6f}\n" for t in times))
+    out = tmp_path / "out"
+    run(str(copy), "--out", str(out), "--methods", "repeat_last", "--workers", "2")
+    windows = metrics(out)["windows"]
+    assert [w["scans"] for w in windows] == [list(range(10)), list(range(10, 20))]
+    expected = metrics(evaluated[0])["windows"][0]["methods"]["repeat_last"]
+    assert [w["methods"]["repeat_last"] for w in windows] == [expected, expected]
+
+
+def test_bad_source_is_one_line_and_exit_2(tmp_path: Path):
+    missing = tmp_path / "no_such_sequence"
+    result = subprocess.run(
+        [sys.executable, "-m", "pcpnet_ros.cli.evaluate", str(missing), "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert result.returncode == 2
+    assert result.stdout == ""
+    (line,) = result.stderr.splitlines()
+    assert line.startswith("evaluate: error: ") and str(missing) in line

@@ -114,6 +114,17 @@ class Started:
             os.killpg(self.process.pid, signal.SIGKILL)
             self.process.wait(10)
 
+    def __enter__(self) -> Started:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        """Ctrl-C if it still runs (SIGKILL if that does not end it)."""
+        try:
+            if self.process.poll() is None:
+                self.interrupt()
+        finally:
+            self.kill()
+
 
 def start(arguments: Sequence[str], environment: dict[str, str]) -> Started:
     """Start `ros2 ARGUMENTS` in a process group of its own."""

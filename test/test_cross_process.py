@@ -112,12 +112,10 @@ def test_ros2_topic_echo_and_hz_see_the_predictions(fast_model, ros2_environment
                      "sensor_msgs/msg/PointCloud2"], ros2_environment, timeout=60)  # fmt: skip
         assert "frame_id: velo_link" in echo.stdout, echo.stdout + echo.stderr
         assert "height: 1" in echo.stdout
-        hz = start(["topic", "hz", "/pcpnet/future_cloud_t5", "--window", "10"], ros2_environment)
-        try:
+        with start(
+            ["topic", "hz", "/pcpnet/future_cloud_t5", "--window", "10"], ros2_environment
+        ) as hz:
             assert hz.wait_for_line("average rate:", 30), hz.output()
-        finally:
-            hz.interrupt()
-            hz.kill()
     finally:
         if player is not None:
             player.kill()

@@ -113,15 +113,11 @@ def test_launch_arguments_win_over_the_params_file_in_the_real_node(
     command = ["run", node["package"], node["executable"], "--ros-args", "-r",
                f"__node:={node['name']}", "--params-file", *node["parameters"],
                *node["ros_arguments"]]  # fmt: skip
-    started = start(command, {**ros2_environment, **node["additional_env"]})
-    try:
+    with start(command, {**ros2_environment, **node["additional_env"]}) as started:
         assert started.wait_for_line("listening on", 60), started.output()
         assert "listening on /points" in started.output()
         assert str(visible_model) in started.output()
         assert str(share / "pcpnet_ros" / "config" / "fastdds_large_data.xml") in started.output()
-    finally:
-        started.interrupt()
-        started.kill()
 
 
 def test_parameter_file_names_the_node_and_only_declared_parameters():

@@ -25,8 +25,9 @@ RCLPY_READ_ONLY = ("start_type_description_service", "qos_overrides.")
 
 def _run_predictor(environment: dict[str, str], *arguments: str) -> Started:
     node = start(["run", "pcpnet_ros", "predictor", "--ros-args", *arguments], environment)
-    assert node.wait_for_line("listening on", 60), node.output()
-    assert wait_for_node(NODE, environment), node.output()
+    if not (node.wait_for_line("listening on", 60) and wait_for_node(NODE, environment)):
+        node.kill()
+        pytest.fail(f"the predictor did not come up:\n{node.output()}")
     return node
 
 
@@ -93,8 +94,7 @@ def test_params_file_applies_and_ctrl_c_stops_within_two_seconds_during_inferenc
 
 
 def test_ros2_param_set_dump_and_load_round_trip(visible_model, ros2_environment, tmp_path):
-    node = _run_predictor(ros2_environment, "-p", f"model_path:={visible_model}")
-    try:
+    with _run_predictor(ros2_environment, "-p", f"model_path:={visible_model}") as node:
         result = ros2(["param", "set", NODE, "use_sim_time", "true"], ros2_environment)
         assert result.returncode == 0 and "Set parameter successful" in result.stdout, (
             result.stdout + result.stderr
@@ -124,17 +124,11 @@ def test_ros2_param_set_dump_and_load_round_trip(visible_model, ros2_environment
             assert f"Set parameter {name} successful" in loaded.stdout, loaded.stdout
         result = ros2(["param", "get", NODE, "max_gap_factor"], ros2_environment)
         assert result.stdout.strip() == "Double value is: 2.5"
-    finally:
-        node.interrupt()
-        node.kill()
     assert node.process.returncode == 0, node.output()
-    restarted = _run_predictor(ros2_environment, "--params-file", str(dump_file))
-    try:  # the dump is a parameter file the node starts with, too
+    # the dump is a parameter file the node starts with, too
+    with _run_predictor(ros2_environment, "--params-file", str(dump_file)) as restarted:
         result = ros2(["param", "get", NODE, "max_gap_factor"], ros2_environment)
         assert result.stdout.strip() == "Double value is: 2.5"
-    finally:
-        restarted.interrupt()
-        restarted.kill()
     assert restarted.process.returncode == 0, restarted.output()
 
 
@@ -146,15 +140,11 @@ def test_input_topic_override_wins_however_the_params_file_names_the_node(
     would lose against a file that names the node)."""
     users = tmp_path / "users.yaml"
     users.write_text(yaml.safe_dump({node_key: {"ros__parameters": {"input_topic": "/theirs"}}}))
-    node = _run_predictor(
+    with _run_predictor(
         ros2_environment, "--params-file", str(users), "-p", f"model_path:={visible_model}",
         "-p", "input_topic:=/ours",
-    )  # fmt: skip
-    try:
+    ) as node:  # fmt: skip
         assert "listening on /ours" in node.output()
-    finally:
-        node.interrupt()
-        node.kill()
 
 
 def _lines(node: Started, text: str) -> list[str]:
@@ -172,41 +162,35 @@ def test_every_rejection_reason_and_every_reset_is_logged(visible_model, ros2_en
     """One warning per reason per period (here 1 s), repeats counted into a later line: a
     malformed cloud does not hide the empty one that follows, a second frame change inside the
     period is reported by the timer."""
-    node = _run_predictor(
-        ros2_environment, "-p", f"model_path:={visible_model}", "-p", "warning_period:=1.0",
-        "-p", "diagnostics_period:=0.2",
-    )  # fmt: skip
     xyz = [PointField(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("xyz")]
     unknown = [PointField(name=n, offset=4 * i, datatype=42, count=1) for i, n in enumerate("xyz")]
     nan = np.full((100, 3), np.nan, np.float32).tobytes()
-    try:
-        with client_node() as client:
-            publisher = client.create_publisher(
-                PointCloud2, "/kitti/velo/pointcloud", qos_profile_sensor_data
-            )
-            assert wait_for(lambda: publisher.get_subscription_count() > 0, 10.0)
-            bad = [
-                _cloud(xyz, b"", 0, 12),
-                _cloud(xyz, nan, 100, 12),
-                _cloud(unknown, nan, 100, 12),
-                _cloud(xyz, nan[:600], 100, 12),
-            ]
-            for message in bad:
-                publisher.publish(message)
-                time.sleep(0.1)
-            stamps_and_frames = [(0.0, "a"), (0.1, "b"), (0.2, "c"), (0.3, "c"), (0.3, "c")]
-            for stamp, frame in stamps_and_frames:
-                publisher.publish(messages.cloud(messages.header(frame, stamp), sample[0]))
-                time.sleep(0.1)
-            for reason in ("empty", "no_valid_points", "malformed"):
-                assert node.wait_for_line(f"rejected a cloud ({reason})", 10), node.output()
-            assert node.wait_for_line("window reset: frame_id changed", 10)
-            assert node.wait_for_line("dropped a duplicate scan", 10), node.output()
-            # the folded repeats, reported by the diagnostics timer once the period passed
-            assert node.wait_for_line("frame_id changed [1 like this in the last", 10)
-            assert wait_for(lambda: len(_lines(node, "(malformed)")) == 2, 10), node.output()
-            first, summary = _lines(node, "(malformed)")
-            assert "like this" not in first and "[1 like this in the last" in summary
-    finally:
-        node.interrupt()
-        node.kill()
+    arguments = ["-p", f"model_path:={visible_model}", "-p", "warning_period:=1.0",
+                 "-p", "diagnostics_period:=0.2"]  # fmt: skip
+    with _run_predictor(ros2_environment, *arguments) as node, client_node() as client:
+        publisher = client.create_publisher(
+            PointCloud2, "/kitti/velo/pointcloud", qos_profile_sensor_data
+        )
+        assert wait_for(lambda: publisher.get_subscription_count() > 0, 10.0)
+        bad = [
+            _cloud(xyz, b"", 0, 12),
+            _cloud(xyz, nan, 100, 12),
+            _cloud(unknown, nan, 100, 12),
+            _cloud(xyz, nan[:600], 100, 12),
+        ]
+        for message in bad:
+            publisher.publish(message)
+            time.sleep(0.1)
+        stamps_and_frames = [(0.0, "a"), (0.1, "b"), (0.2, "c"), (0.3, "c"), (0.3, "c")]
+        for stamp, frame in stamps_and_frames:
+            publisher.publish(messages.cloud(messages.header(frame, stamp), sample[0]))
+            time.sleep(0.1)
+        for reason in ("empty", "no_valid_points", "malformed"):
+            assert node.wait_for_line(f"rejected a cloud ({reason})", 10), node.output()
+        assert node.wait_for_line("window reset: frame_id changed", 10)
+        assert node.wait_for_line("dropped a duplicate scan", 10), node.output()
+        # the folded repeats, reported by the diagnostics timer once the period passed
+        assert node.wait_for_line("frame_id changed [1 like this in the last", 10)
+        assert wait_for(lambda: len(_lines(node, "(malformed)")) == 2, 10), node.output()
+        first, summary = _lines(node, "(malformed)")
+        assert "like this" not in first and "[1 like this in the last" in summary

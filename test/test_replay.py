@@ -18,10 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-import rclpy
 from nav_msgs.msg import Odometry
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.highlevel import AnyReader
@@ -36,6 +33,8 @@ from pcpnet_ros.bags import messages
 from pcpnet_ros.bags.kitti import CLOUD_TOPIC, kitti_to_bag, qos
 from pcpnet_ros.ros import replay
 from pcpnet_ros.ros.client import wait_for
+
+from ros_harness import client_node
 
 BASE_NS = 1_600_000_000_000_000_000
 MS = 1_000_000
@@ -126,25 +125,13 @@ class Listener:
 @contextmanager
 def listening(subscriptions: Mapping[str, tuple[type, QoSProfile]]) -> Iterator[Listener]:
     """A node in a DDS context of its own, spun by a thread, subscribed (raw) to each topic."""
-    context = Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("replay_test_listener", context=context)
-    listener = Listener(node)
-    for topic, (message_type, profile) in subscriptions.items():
-        node.create_subscription(
-            message_type, topic, lambda raw, t=topic: listener.keep(t, raw), profile, raw=True
-        )
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    try:
+    with client_node("replay_test_listener") as node:
+        listener = Listener(node)
+        for topic, (message_type, profile) in subscriptions.items():
+            node.create_subscription(
+                message_type, topic, lambda raw, t=topic: listener.keep(t, raw), profile, raw=True
+            )
         yield listener
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        spinner.join(2.0)
-        node.destroy_node()
-        rclpy.shutdown(context=context)
 
 
 @contextmanager

@@ -10,6 +10,7 @@ this process. Which Fast DDS profile each process loads comes from the environme
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -18,7 +19,6 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,7 +70,7 @@ def run_stream(
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
 
-    from pcpnet_ros.ros.client import ClientTimeoutError, PredictorClient, wait_for
+    from pcpnet_ros.ros.client import ClientTimeoutError, PredictorClient
 
     workdir = Path(tempfile.mkdtemp(prefix="pcpnet_stream_"))
     node_log = workdir / "predictor.log"
@@ -103,16 +103,8 @@ def run_stream(
         )  # fmt: skip
         sent = json.loads(record.read_text())
 
-        def settled() -> bool:
-            """The node's counters stopped moving and every predicted window arrived."""
-            before = client.diagnostics().get("scans_received")
-            time.sleep(1.0)
-            diagnostics = client.diagnostics()
-            predicted = int(diagnostics.get("windows_predicted", "-1"))
-            steady = before is not None and diagnostics.get("scans_received") == before
-            return steady and predicted == len(client.clouds(client.steps[-1]))
-
-        wait_for(settled, 20.0)
+        with contextlib.suppress(ClientTimeoutError):  # what arrived is the result
+            client.wait_settled(20.0)
     finally:
         executor.shutdown(timeout_sec=1.0)
         spinner.join(2.0)

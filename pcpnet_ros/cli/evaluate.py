@@ -2,6 +2,7 @@
 
 evaluate SOURCE --out DIR [--model FILE] [--methods model,repeat_last,constant_velocity]
          [--workers N] [--window N] [--max-windows N] [--topic TOPIC]
+evaluate SOURCE --out DIR --live [--rate R] [--input-topic T]   (a predictor node is running)
 
 SOURCE is a rosbag2 bag, a KITTI sequence folder or sim:seed=S,scans=M. Writes metrics.json,
 metrics.csv, metrics.md and pictures into DIR; prints the table and where the files are.
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.evaluation import (
@@ -22,10 +24,15 @@ from pcpnet_ros.evaluation import (
     timing,
     write_report,
 )
+from pcpnet_ros.evaluation.methods import NODE, recorded
 from pcpnet_ros.model.runtime import default_model_path
-from pcpnet_ros.sources import open_source
+from pcpnet_ros.pipeline import EvaluationWindow
+from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
+from pcpnet_ros.sources import ScanSource, open_source
 
 __all__ = ["main"]
+
+BASELINES = ("repeat_last", "constant_velocity")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -42,8 +49,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--methods",
         type=lambda text: tuple(filter(None, text.split(","))),
-        default=METHODS,
-        help=f"comma-separated, from {','.join(METHODS)} (default all)",
+        default=(),
+        help=f"comma-separated, from {','.join(METHODS)} (default all; with --live the baselines)",
     )
     parser.add_argument("--workers", type=int, default=1, help="processes scoring windows")
     parser.add_argument(
@@ -51,22 +58,69 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--max-windows", type=int, help="evaluate only the first N windows")
     parser.add_argument("--topic", help="the bag's PointCloud2 topic, when it has several")
+    parser.add_argument(
+        "--live",
+        action="store_true",
+        help="play SOURCE into the running predictor node and score what it publishes (column "
+        "'Node (live)'; --model names the node's file for P, F and the geometry)",
+    )
+    parser.add_argument("--rate", type=float, default=1.0, help="with --live: playback speed")
+    parser.add_argument(
+        "--input-topic", default=DEFAULT_TOPIC, help="with --live: the node's input topic"
+    )
+    parser.add_argument(
+        "--timeout", type=float, default=60.0, help="with --live: seconds to wait for the node"
+    )
     return parser
+
+
+def _evaluate_live(args: argparse.Namespace, config: EvaluationConfig, source: ScanSource) -> Any:
+    """Play the source into the node, then score its windows beside the offline methods."""
+    from pcpnet_ros.ros.live import collect_predictions
+
+    metadata = config.metadata
+    live = collect_predictions(
+        source, metadata.future_steps, rate=args.rate, topic=args.input_topic, timeout=args.timeout
+    )
+    missed: list[int] = []
+
+    def predicted(window: EvaluationWindow) -> bool:
+        if window.past.stamp_ns not in live.ranges:
+            missed.append(window.past.stamp_ns)
+        return window.past.stamp_ns in live.ranges
+
+    extra = {NODE: recorded(metadata.geometry, live.ranges)}
+    evaluation = evaluate(
+        source, config, picture=args.window, max_windows=args.max_windows, extra=extra,
+        only=predicted,
+    )  # fmt: skip
+    print(
+        f"live: the node published {len(live.ranges)} windows "
+        f"({live.diagnostics.get('windows_dropped', '?')} dropped by the node, "
+        f"{len(live.incomplete)} incomplete); scored the {len(evaluation.windows)} of them the "
+        f"source has {metadata.future_steps} true future scans for; {len(missed)} such windows "
+        "had no prediction" + (f" (last scan stamps {missed[:10]})" if missed else "")
+    )
+    return evaluation
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status (2 with one line on stderr on a bad input)."""
     args = _parser().parse_args(argv)
+    methods = args.methods or (BASELINES if args.live else METHODS)
     try:
-        config = EvaluationConfig(args.model or default_model_path(), args.methods)
+        config = EvaluationConfig(args.model or default_model_path(), methods)
         with open_source(args.source, topic=args.topic) as source:
-            evaluation = evaluate(
-                source,
-                config,
-                workers=args.workers,
-                picture=args.window,
-                max_windows=args.max_windows,
-            )
+            if args.live:
+                evaluation = _evaluate_live(args, config, source)
+            else:
+                evaluation = evaluate(
+                    source,
+                    config,
+                    workers=args.workers,
+                    picture=args.window,
+                    max_windows=args.max_windows,
+                )
         written = write_report(evaluation, args.out)
     except PcpnetError as error:
         print(f"evaluate: error: {error}", file=sys.stderr)

@@ -4,7 +4,7 @@ the model (through `pipeline.Predictor`) and the two baselines of `pcpnet_ros.ba
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,14 +19,19 @@ from pcpnet_ros.range_image import SensorGeometry
 __all__ = [
     "BASELINE_MASK_LOGIT",
     "METHODS",
+    "NODE",
     "Method",
     "MethodOutput",
     "build_methods",
     "check_methods",
+    "recorded",
 ]
 
 METHODS = ("model", "repeat_last", "constant_velocity")
-"""Names of the methods, in the order tables list them."""
+"""Names of the methods `build_methods` makes, in the order tables list them."""
+
+NODE = "node"
+"""The predictions a running predictor node published (`evaluate --live`, the demo)."""
 
 BASELINE_MASK_LOGIT = 100.0
 """A baseline's mask is certain: logit +100 where its pixel is not empty, -100 where it is, so its
@@ -74,6 +79,20 @@ def _baseline(
         logits = np.where(mask, BASELINE_MASK_LOGIT, -BASELINE_MASK_LOGIT).astype(np.float32)
         prediction = Prediction(ranges, mask, geometry, seconds)
         return MethodOutput(prediction, ranges, logits, seconds)
+
+    return predict
+
+
+def recorded(geometry: SensorGeometry, ranges: Mapping[int, npt.NDArray[np.float32]]) -> Method:
+    """Predictions made elsewhere (a node's published range images, -1 where its mask rejected
+    the pixel), looked up by the window's last stamp. Its mask is certain as a baseline's, so its
+    L_R and L_M, unlike its Chamfer distances, differ from the model's offline ones."""
+
+    def predict(window: EvaluationWindow) -> MethodOutput:
+        images = ranges[window.past.stamp_ns]
+        mask = images > 0
+        logits = np.where(mask, BASELINE_MASK_LOGIT, -BASELINE_MASK_LOGIT).astype(np.float32)
+        return MethodOutput(Prediction(images, mask, geometry), images, logits, 0.0)
 
     return predict
 

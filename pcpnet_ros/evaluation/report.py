@@ -19,8 +19,19 @@ from pcpnet_ros.evaluation.scoring import METRICS
 
 __all__ = ["LABELS", "markdown", "summary", "timing", "to_json", "write_report"]
 
-LABELS = {"model": "PCPNet", "repeat_last": "Repeat last", "constant_velocity": "Constant velocity"}
+LABELS = {
+    "model": "PCPNet",
+    "node": "Node (live)",
+    "repeat_last": "Repeat last",
+    "constant_velocity": "Constant velocity",
+}
 """Column titles of the methods."""
+
+NODE_NOTE = (
+    "Node (live): what the running predictor published; it publishes masked ranges, not logits, "
+    "so its L_R and L_M are a baseline's (certain mask), and only its Chamfer distances compare "
+    "with PCPNet's offline values (equal when the node runs the same file)."
+)
 
 METRIC_TITLES = {
     "chamfer": "Chamfer distance, full clouds (m²)",
@@ -142,6 +153,7 @@ def markdown(evaluation: Evaluation) -> str:
         "fraction of pixels whose validity it gets wrong.",
         f"Constant velocity: the last past step's motion repeated, from the source's poses in "
         f"{posed} windows and from KISS-ICP over the past scans in {windows - posed}.",
+        *([NODE_NOTE] if "node" in methods else []),
         PAPER,
         "",
     ]

@@ -13,7 +13,7 @@ import itertools
 import multiprocessing
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from tqdm import tqdm
 
 from pcpnet_ros.evaluation.errors import EvaluationError
+from pcpnet_ros.evaluation.methods import Method
 from pcpnet_ros.evaluation.scoring import EvaluationConfig, Scorer, WindowImages, WindowScores
 from pcpnet_ros.model.runtime import ModelMetadata
 from pcpnet_ros.pipeline import EvaluationWindow, evaluation_windows
@@ -63,11 +64,15 @@ def _score_in_worker(number: int, window: EvaluationWindow, keep_images: bool) -
 
 
 def _scored(
-    windows: Iterator[EvaluationWindow], config: EvaluationConfig, workers: int, picture: int
+    windows: Iterator[EvaluationWindow],
+    config: EvaluationConfig,
+    workers: int,
+    picture: int,
+    extra: Mapping[str, Method] | None,
 ) -> Iterator[WindowScores]:
     """Scores of `windows` in order, with images for window number `picture`."""
     if workers == 1:
-        scorer = Scorer(config)
+        scorer = Scorer(config, extra)
         for number, window in enumerate(windows):
             yield scorer(number, window, number == picture)
         return
@@ -99,19 +104,24 @@ def evaluate(
     workers: int = 1,
     picture: int = 0,
     max_windows: int | None = None,
+    extra: Mapping[str, Method] | None = None,
+    only: Callable[[EvaluationWindow], bool] | None = None,
 ) -> Evaluation:
     """Score the first `max_windows` (default all) complete windows of `source` (see
-    pipeline.evaluation_windows) with every method of `config`, keeping the images of window
-    number `picture`. Raises EvaluationError naming the argument or source at fault."""
+    pipeline.evaluation_windows), or those of them `only` keeps, with the `extra` methods and
+    every method of `config`, keeping the images of window number `picture`. Raises
+    EvaluationError naming the argument or source at fault."""
     if workers < 1:
         raise EvaluationError(f"--workers {workers}: need at least 1")
+    if extra and workers > 1:
+        raise EvaluationError("methods recorded in this process are scored with one worker")
     if max_windows is not None and max_windows < 1:
         raise EvaluationError(f"--max-windows {max_windows}: need at least 1")
     if picture < 0 or (max_windows is not None and picture >= max_windows):
         raise EvaluationError(f"--window {picture}: not among the windows evaluated")
     metadata = config.metadata
     past, future = metadata.past_steps, metadata.future_steps
-    windows = evaluation_windows(source, past, future, metadata.geometry)
+    windows = filter(only, evaluation_windows(source, past, future, metadata.geometry))
     bound = max(0, len(source) - past - future + 1)
     start = time.perf_counter()
     with tqdm(
@@ -121,7 +131,8 @@ def evaluate(
         disable=None,
     ) as bar:
         scored = []
-        for scores in _scored(itertools.islice(windows, max_windows), config, workers, picture):
+        chosen = itertools.islice(windows, max_windows)
+        for scores in _scored(chosen, config, workers, picture, extra):
             scored.append(scores)
             bar.update()
     wall = time.perf_counter() - start

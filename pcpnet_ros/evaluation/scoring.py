@@ -9,13 +9,20 @@ before masking and L_M on the mask logits, as metrics.range_loss / mask_loss def
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
-from pcpnet_ros.evaluation.methods import METHODS, MethodOutput, build_methods, check_methods
+from pcpnet_ros.evaluation.methods import (
+    METHODS,
+    Method,
+    MethodOutput,
+    build_methods,
+    check_methods,
+)
 from pcpnet_ros.metrics import PAPER_SAMPLED_POINTS, chamfer_distance, mask_loss, range_loss
 from pcpnet_ros.model.runtime import ModelMetadata, read_metadata
 from pcpnet_ros.pipeline import EvaluationWindow, Prediction
@@ -100,11 +107,13 @@ def _chamfer(
 
 
 class Scorer:
-    """The methods of an EvaluationConfig, loaded once, scoring windows one at a time."""
+    """The methods of an EvaluationConfig (after any `extra` ones), loaded once, scoring windows
+    one at a time."""
 
-    def __init__(self, config: EvaluationConfig) -> None:
+    def __init__(self, config: EvaluationConfig, extra: Mapping[str, Method] | None = None) -> None:
         self.config = config
-        self.methods = build_methods(config.methods, str(config.model_path), config.metadata)
+        self.methods = {**(extra or {})}
+        self.methods.update(build_methods(config.methods, str(config.model_path), config.metadata))
 
     def _score(self, window: EvaluationWindow, output: MethodOutput) -> MethodScores:
         start = time.perf_counter()

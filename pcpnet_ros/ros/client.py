@@ -189,3 +189,20 @@ class PredictorClient:
                 f"the window ending at {last_ns} ns did not arrive in {timeout} s"
             )
         return self.by_window(period_ns, kind)[last_ns]
+
+    def wait_settled(self, timeout: float, quiet: float = 1.0) -> dict[str, str]:
+        """Wait until the predictor's counters stop moving for `quiet` s and every window it
+        predicted has arrived (needs its /diagnostics); returns its last diagnostics."""
+
+        def settled() -> bool:
+            before = self.diagnostics().get("scans_received")
+            time.sleep(quiet)
+            diagnostics = self.diagnostics()
+            predicted = int(diagnostics.get("windows_predicted", "-1"))
+            arrived = len(self.clouds(self.steps[-1]) or self.ranges(self.steps[-1]))
+            steady = before is not None and diagnostics.get("scans_received") == before
+            return steady and predicted == arrived
+
+        if not wait_for(settled, timeout, 0.0):
+            raise ClientTimeoutError(f"the predictor's outputs did not settle in {timeout:.0f} s")
+        return self.diagnostics()

@@ -1,0 +1,103 @@
+"""A source's scans into a running predictor, its predictions back: what `evaluate --live` and the
+demo score against the offline pipeline and the baselines.
+
+The scans are published from this process at the source's pace (or by `play`, e.g. `replay` in
+another process); the predicted range images come back through `PredictorClient`. Each output is
+matched to the window it predicts by its stamp: step k of the window ending at scan s is stamped
+s + k * period (the node's default stamp_mode `future`), matched to the source scan nearest to
+stamp - k * period with the source's median spacing as period, within half a period.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+
+from pcpnet_ros.range_image import EMPTY
+from pcpnet_ros.ros.client import PredictorClient
+from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
+from pcpnet_ros.ros.transport import use_large_data_profile
+from pcpnet_ros.sources import ScanSource
+
+__all__ = ["LivePredictions", "collect_predictions"]
+
+
+@dataclass(frozen=True)
+class LivePredictions:
+    """The node's complete windows (last scan stamp -> masked range [F, H, W], -1 rejected), the
+    stamps of the windows whose steps did not all arrive, and its last diagnostics."""
+
+    ranges: dict[int, npt.NDArray[np.float32]]
+    incomplete: list[int]
+    diagnostics: dict[str, str]
+
+
+def _publish(client: PredictorClient, source: ScanSource, rate: float) -> None:
+    """Every scan of `source` at its recorded pace divided by `rate`."""
+    start, first = time.monotonic(), None
+    for scan in source:
+        first = scan.stamp_ns if first is None else first
+        delay = start + (scan.stamp_ns - first) / 1e9 / rate - time.monotonic()
+        time.sleep(max(0.0, delay))
+        client.publish(scan.xyz, scan.stamp_ns, scan.frame_id)
+
+
+def collect_predictions(
+    source: ScanSource,
+    future_steps: int,
+    *,
+    play: Callable[[], object] | None = None,
+    rate: float = 1.0,
+    topic: str = DEFAULT_TOPIC,
+    timeout: float = 60.0,
+) -> LivePredictions:
+    """Play `source` into the predictor listening on `topic` (or let `play` do it) and collect
+    the range images it predicts; ClientTimeoutError when no predictor answers."""
+    stamps = np.array([scan.stamp_ns for scan in source], dtype=np.int64)
+    period = int(np.median(np.diff(stamps))) if len(stamps) > 1 else 100_000_000
+    use_large_data_profile()
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("pcpnet_live_evaluation", context=context)
+    client = PredictorClient(
+        node, future_steps, clouds=False, ranges=True, keep=True,
+        input_topic=topic if play is None else None,
+    )  # fmt: skip
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    try:
+        client.wait_connected(timeout)
+        if play is None:
+            _publish(client, source, rate)
+        else:
+            play()
+        diagnostics = client.wait_settled(timeout)
+        windows: dict[int, dict[int, npt.NDArray[np.float32]]] = {}
+        for step in range(1, future_steps + 1):
+            for output in client.ranges(step):
+                wanted = output.stamp_ns - step * period
+                index = int(np.argmin(np.abs(stamps - wanted)))
+                if abs(int(stamps[index]) - wanted) < period // 2:
+                    windows.setdefault(int(stamps[index]), {})[step] = output.kept()
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        spinner.join(2.0)
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+    complete = {
+        last: np.stack([np.where(steps[k] > 0, steps[k], np.float32(EMPTY)) for k in sorted(steps)])
+        for last, steps in windows.items()
+        if len(steps) == future_steps
+    }
+    incomplete = sorted(set(windows) - set(complete))
+    return LivePredictions(complete, incomplete, diagnostics)

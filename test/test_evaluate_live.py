@@ -36,7 +36,7 @@ def test_live_evaluation_equals_the_offline_model_on_the_sample(
         node.terminate()
         node.wait(10)
     output = capsys.readouterr().out
-    assert "live: the node published 6 windows (0 dropped by the node, 0 incomplete)" in output
+    assert "live: the node published 6 windows (0 dropped by the node, 0 incomplete" in output
     assert "scored the 1 of them" in output and "0 such windows had no prediction" in output
     assert "Node (live)" in output
     (window,) = json.loads((tmp_path / "metrics.json").read_text())["windows"]

@@ -1,127 +1,121 @@
-"""`demo`: the README's main job on bundled defaults.
+"""`demo`: the README's main job, as a user would run the pieces.
 
-Simulates a short drive, starts the predictor node and a client node in one process, publishes the
-drive's scans over DDS, collects the F predicted clouds of every window and compares them with the
-scans that really came next (Chamfer distance). Writes a picture of past, predicted and true range
-images and prints the node's latencies.
+Simulates a short drive (or takes a KITTI sequence folder or a bag), writes it as a rosbag2 bag,
+starts the predictor node in a process of its own, replays the bag into it with `replay`, scores
+what the node publishes against repeat-last and constant velocity on the same windows, prints the
+table and writes the tables and pictures.
 """
 
 from __future__ import annotations
 
 import argparse
 import shutil
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
 
-import numpy as np
-import numpy.typing as npt
 from tqdm import tqdm
 
-from pcpnet_ros.metrics import chamfer_distance
-from pcpnet_ros.range_image import project
-from pcpnet_ros.ros.transport import use_large_data_profile
-from pcpnet_ros.sources.kitti import KittiSequence
-from pcpnet_ros.visualize import colorize_range, save_panels
+from pcpnet_ros.bags.kitti import CLOUD_TOPIC, kitti_to_bag
+from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.evaluation import EvaluationConfig, markdown, write_report
+from pcpnet_ros.model.runtime import default_model_path, read_metadata
+from pcpnet_ros.ros.transport import large_data_profile, profile_environment
+from pcpnet_ros.sources import open_source
 
-SEQUENCE = "00"
+__all__ = ["main"]
+
+BASELINES = ("repeat_last", "constant_velocity")
 
 
-def _simulate(folder: Path, scans: int, seed: int) -> KittiSequence:
+class DemoError(PcpnetError):
+    """A step of the demo that failed; the message names it."""
+
+
+def _simulate(folder: Path, scans: int, seed: int) -> Path:
+    """A fresh simulated drive in KITTI layout; returns its sequence folder."""
     from pcpnet_ros.sim.simulator import write_dataset
 
     shutil.rmtree(folder, ignore_errors=True)  # the demo's own output: no stale scans
-
-    with tqdm(total=scans, desc="simulating drive", unit="scan") as bar:
+    with tqdm(total=scans, desc="simulating drive", unit="scan", disable=None) as bar:
         write_dataset(folder, 1, scans, seed, progress=bar.update)
-    return KittiSequence(folder, SEQUENCE)
+    return folder / "sequences" / "00"
 
 
-Steps = dict[int, npt.NDArray[np.float32]]
+def _bag(source: str, out: Path, scans: int, seed: int) -> Path:
+    """The bag to replay: SOURCE itself when it is a bag, else a KITTI folder (given or
+    simulated) converted."""
+    path = Path(source) if source else _simulate(out / "drive", scans, seed)
+    if (path.is_dir() and (path / "metadata.yaml").is_file()) or path.suffix in {".mcap", ".db3"}:
+        return path
+    bag = out / "drive_bag"
+    kitti_to_bag(path, bag, force=True)
+    return bag
 
 
-def _predict_drive(
-    model_path: str, sequence: KittiSequence
-) -> tuple[dict[int, Steps], dict[int, Steps], dict[str, Any], int]:
-    """Publish every scan to a predictor node over DDS and collect what it predicts: clouds and
-    range images per window (keyed by the index of the window's last scan, then step), the node's
-    statistics and P. The node runs with stamp_mode `input`, so every step of a window carries
-    the stamp of the window's last scan."""
-    from pcpnet_ros.ros.client import PredictorClient
-    from pcpnet_ros.ros.local_graph import local_graph
-
-    parameters = {"stamp_mode": "input", **({"model_path": model_path} if model_path else {})}
-    clouds: dict[int, Steps] = {}
-    ranges: dict[int, Steps] = {}
-    with local_graph(parameters, "pcpnet_demo") as (node, client_node):
-        client = PredictorClient(
-            client_node, node.future_steps, clouds=True, ranges=True, keep=True
+@contextmanager
+def _predictor(model: Path, out: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """The predictor node in a process of its own (log in OUT/predictor.log), stopped after."""
+    command = [sys.executable, "-m", "pcpnet_ros.ros.predictor_node", "--ros-args",
+               "-p", f"model_path:={model}", "-p", "diagnostics_period:=0.2"]  # fmt: skip
+    with (out / "predictor.log").open("wb") as log:
+        process = subprocess.Popen(
+            command, env=profile_environment(large_data_profile()), stdout=log, stderr=log
         )
-        client.wait_connected(30.0)
-        past = node.window.past_steps
-        for index in tqdm(range(len(sequence)), desc="predicting over DDS", unit="scan"):
-            scan = sequence.scan(index)
-            client.publish(scan.xyz, scan.stamp_ns, sequence.frame_id)
-            if index >= past - 1:
-                window = {
-                    kind: client.wait_window(scan.stamp_ns, 0, 60.0, kind)
-                    for kind in ("clouds", "ranges")
-                }
-                clouds[index] = {k: o.kept() for k, o in window["clouds"].items()}
-                ranges[index] = {k: o.kept() for k, o in window["ranges"].items()}
-        return clouds, ranges, node.statistics(), past
+    try:
+        yield process
+    finally:
+        process.terminate()
+        process.wait(10)
+
+
+def _replay(bag: Path) -> None:
+    """`replay BAG` in a process of its own, once the node listens."""
+    command = [sys.executable, "-m", "pcpnet_ros.ros.replay", str(bag), "--topics", CLOUD_TOPIC,
+               "--wait-subscribers", "1", "--wait", "60"]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    if result.returncode != 0:
+        raise DemoError(f"replay {bag} failed: {result.stderr.strip()}")
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the `demo` console script."""
+    """Entry point of the `demo` console script; 2 with one line on a failed step."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "source", nargs="?", default="", help="KITTI sequence folder or bag (default: simulate)"
+    )
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder")
-    parser.add_argument("--scans", type=int, default=20, help="scans to simulate (>= 10)")
+    parser.add_argument("--scans", type=int, default=15, help="scans to simulate (>= 10)")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed")
-    parser.add_argument("--model", default="", help="model file (default: the packaged one)")
+    parser.add_argument("--model", type=Path, help="model file (default: the packaged one)")
+    parser.add_argument("--window", type=int, default=0, help="window to picture")
     args = parser.parse_args(argv)
     if args.scans < 10:
         parser.error("--scans must be at least 10: five past and five future scans")
+    from pcpnet_ros.ros.live import evaluate_live
 
-    use_large_data_profile()  # as the node and any publisher of 2 MB clouds should
-    sequence = _simulate(args.out / "drive", args.scans, args.seed)
-    predicted_clouds, predicted_ranges, statistics, past = _predict_drive(args.model, sequence)
-    print(
-        f"predictor: {statistics['windows_predicted']} windows predicted, "
-        f"{statistics['windows_dropped']} dropped, {statistics['scans_rejected']} scans rejected; "
-        f"model {statistics.get('inference_ms', 0):.0f} ms, scan-to-last-output minus model "
-        f"{statistics.get('overhead_ms', 0):.1f} ms (medians)"
-    )
-    if statistics["model_trained"] is False:
+    model = args.model or default_model_path()
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        bag = _bag(args.source, args.out, args.scans, args.seed)
+        config = EvaluationConfig(model, BASELINES)
+        with open_source(str(bag)) as source, _predictor(model, args.out):
+            print(f"replaying {bag} into the predictor node ({model.name})")
+            result = evaluate_live(source, config, play=lambda: _replay(bag), picture=args.window)
+        written = write_report(result.evaluation, args.out)
+    except PcpnetError as error:
+        print(f"demo: error: {error}", file=sys.stderr)
+        return 2
+    print(result.summary())
+    print(markdown(result.evaluation))
+    if read_metadata(model).is_placeholder:
         print(
-            "note: the model is an UNTRAINED placeholder, so its predictions (empty clouds, "
-            "black images, if its mask rejects every pixel) mean nothing; export a trained "
-            "checkpoint with export_model and pass --model FILE"
+            "note: the model is an UNTRAINED placeholder, so the node's predictions are empty "
+            "(its column shows -); export a trained checkpoint with export_model and pass --model"
         )
-    truth = {i: project(sequence.scan(i).points) for i in range(len(sequence))}
-    future = max(len(steps) for steps in predicted_clouds.values())
-    evaluated = sorted(last for last in predicted_clouds if last + future < len(sequence))
-    print("Chamfer distance (m^2) of each predicted step against the scan that really came next")
-    print("scans   " + "".join(f"{'t+' + str(k):>9}" for k in range(1, future + 1)))
-    for last in evaluated:
-        clouds = predicted_clouds[last]
-        cells = [
-            f"{chamfer_distance(clouds[k], truth[last + k].points()):9.3f}"
-            if len(clouds[k]) else f"{'empty':>9}"
-            for k in range(1, future + 1)
-        ]  # fmt: skip
-        print(f"{last - past + 1:>2}-{last:<4} " + "".join(cells))
-
-    first = evaluated[0]
-    predicted = predicted_ranges[first]
-    panels = [
-        (f"past scan {i}", colorize_range(truth[i].range))
-        for i in range(first - past + 1, first + 1)
-    ]
-    for k in range(1, future + 1):
-        panels.append((f"predicted t+{k}", colorize_range(predicted[k])))
-        panels.append((f"true scan {first + k}", colorize_range(truth[first + k].range)))
-    picture = save_panels(args.out / "prediction.png", panels)
-    print(f"wrote {picture}")
+    print(f"wrote {', '.join(p.name for p in written)} and predictor.log to {args.out}")
     return 0
 
 

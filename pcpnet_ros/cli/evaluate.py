@@ -24,9 +24,7 @@ from pcpnet_ros.evaluation import (
     timing,
     write_report,
 )
-from pcpnet_ros.evaluation.methods import NODE, recorded
 from pcpnet_ros.model.runtime import default_model_path
-from pcpnet_ros.pipeline import EvaluationWindow
 from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
 from pcpnet_ros.sources import ScanSource, open_source
 
@@ -76,32 +74,14 @@ def _parser() -> argparse.ArgumentParser:
 
 def _evaluate_live(args: argparse.Namespace, config: EvaluationConfig, source: ScanSource) -> Any:
     """Play the source into the node, then score its windows beside the offline methods."""
-    from pcpnet_ros.ros.live import collect_predictions
+    from pcpnet_ros.ros.live import evaluate_live
 
-    metadata = config.metadata
-    live = collect_predictions(
-        source, metadata.future_steps, rate=args.rate, topic=args.input_topic, timeout=args.timeout
-    )
-    missed: list[int] = []
-
-    def predicted(window: EvaluationWindow) -> bool:
-        if window.past.stamp_ns not in live.ranges:
-            missed.append(window.past.stamp_ns)
-        return window.past.stamp_ns in live.ranges
-
-    extra = {NODE: recorded(metadata.geometry, live.ranges)}
-    evaluation = evaluate(
-        source, config, picture=args.window, max_windows=args.max_windows, extra=extra,
-        only=predicted,
+    result = evaluate_live(
+        source, config, rate=args.rate, topic=args.input_topic, timeout=args.timeout,
+        picture=args.window,
     )  # fmt: skip
-    print(
-        f"live: the node published {len(live.ranges)} windows "
-        f"({live.diagnostics.get('windows_dropped', '?')} dropped by the node, "
-        f"{len(live.incomplete)} incomplete); scored the {len(evaluation.windows)} of them the "
-        f"source has {metadata.future_steps} true future scans for; {len(missed)} such windows "
-        "had no prediction" + (f" (last scan stamps {missed[:10]})" if missed else "")
-    )
-    return evaluation
+    print(result.summary())
+    return result.evaluation
 
 
 def main(argv: list[str] | None = None) -> int:

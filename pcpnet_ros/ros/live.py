@@ -21,13 +21,16 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 
+from pcpnet_ros.evaluation import Evaluation, EvaluationConfig, evaluate
+from pcpnet_ros.evaluation.methods import NODE, recorded
+from pcpnet_ros.pipeline import EvaluationWindow
 from pcpnet_ros.range_image import EMPTY
 from pcpnet_ros.ros.client import PredictorClient
 from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
 from pcpnet_ros.ros.transport import use_large_data_profile
 from pcpnet_ros.sources import ScanSource
 
-__all__ = ["LivePredictions", "collect_predictions"]
+__all__ = ["LiveEvaluation", "LivePredictions", "collect_predictions", "evaluate_live"]
 
 
 @dataclass(frozen=True)
@@ -101,3 +104,54 @@ def collect_predictions(
     }
     incomplete = sorted(set(windows) - set(complete))
     return LivePredictions(complete, incomplete, diagnostics)
+
+
+@dataclass(frozen=True)
+class LiveEvaluation:
+    """An evaluation with the node's column, and what the node did: its predictions (and
+    diagnostics) and the stamps of scored-able windows it left without a prediction."""
+
+    evaluation: Evaluation
+    live: LivePredictions
+    missed: list[int]
+
+    def summary(self) -> str:
+        """One line on what the node published and what was scored."""
+        diagnostics = self.live.diagnostics
+        missed = f" (last scan stamps {self.missed[:10]})" if self.missed else ""
+        return (
+            f"live: the node published {len(self.live.ranges)} windows "
+            f"({diagnostics.get('windows_dropped', '?')} dropped by the node, "
+            f"{len(self.live.incomplete)} incomplete; model {diagnostics.get('inference_ms', '?')}"
+            f" ms, its own overhead {diagnostics.get('overhead_ms', '?')} ms per window); scored "
+            f"the {len(self.evaluation.windows)} of them with true future scans; "
+            f"{len(self.missed)} such windows had no prediction{missed}"
+        )
+
+
+def evaluate_live(
+    source: ScanSource,
+    config: EvaluationConfig,
+    *,
+    play: Callable[[], object] | None = None,
+    rate: float = 1.0,
+    topic: str = DEFAULT_TOPIC,
+    timeout: float = 60.0,
+    picture: int = 0,
+) -> LiveEvaluation:
+    """Play `source` into the running predictor (or let `play` do it) and score what it
+    published (column `node`) beside `config`'s methods, on the windows it predicted."""
+    metadata = config.metadata
+    live = collect_predictions(
+        source, metadata.future_steps, play=play, rate=rate, topic=topic, timeout=timeout
+    )
+    missed: list[int] = []
+
+    def predicted(window: EvaluationWindow) -> bool:
+        if window.past.stamp_ns not in live.ranges:
+            missed.append(window.past.stamp_ns)
+        return window.past.stamp_ns in live.ranges
+
+    extra = {NODE: recorded(metadata.geometry, live.ranges)}
+    evaluation = evaluate(source, config, picture=picture, extra=extra, only=predicted)
+    return LiveEvaluation(evaluation, live, missed)

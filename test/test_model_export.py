@@ -254,7 +254,7 @@ def test_export_cli_reports_bad_checkpoint(
 ) -> None:
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(b"nonsense")
-    assert export_cli.main([str(bad), "--out", str(tmp_path / "x.pt")]) == 1
+    assert export_cli.main([str(bad), "--out", str(tmp_path / "x.pt")]) == 2
     assert "not a PyTorch checkpoint" in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
 

@@ -194,3 +194,19 @@ def test_every_rejection_reason_and_every_reset_is_logged(visible_model, ros2_en
         assert wait_for(lambda: len(_lines(node, "(malformed)")) == 2, 10), node.output()
         first, summary = _lines(node, "(malformed)")
         assert "like this" not in first and "[1 like this in the last" in summary
+
+
+def test_a_second_predictor_in_a_namespace_does_not_collide(visible_model, ros2_environment):
+    model = ["-p", f"model_path:={visible_model}"]
+    with (
+        _run_predictor(ros2_environment, *model),
+        start(["run", "pcpnet_ros", "predictor", "--ros-args", "-r", "__ns:=/left", *model],
+              ros2_environment) as left,
+    ):  # fmt: skip
+        assert left.wait_for_line("listening on /kitti/velo/pointcloud", 60), left.output()
+        assert wait_for_node("/left/pcpnet_predictor", ros2_environment)
+        topics = ros2(["topic", "list"], ros2_environment).stdout.split()
+    for k in range(1, 6):
+        assert f"/pcpnet/future_cloud_t{k}" in topics
+        assert f"/left/pcpnet/future_cloud_t{k}" in topics
+        assert f"/left/pcpnet/future_range_t{k}" in topics

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from pcpnet_ros.metrics import chamfer_distance
+from pcpnet_ros.metrics import chamfer_distance, chamfer_timings
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry, project
 from pcpnet_ros.sources import open_source
 
@@ -126,4 +126,5 @@ def core_timings(points: npt.NDArray[np.float32], repeats: int = 30) -> list[str
         max(3, repeats // 10),
     )
     rows.append(chamfer.line())
+    rows += chamfer_timings(shifted, projected)  # hollow shells: the KD-tree's worst case
     return rows

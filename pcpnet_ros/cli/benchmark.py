@@ -204,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.run(args))
     except PcpnetError as error:
         print(f"benchmark: error: {error}", file=sys.stderr)
-        return 1
+        return 2
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.model.checkpoint import load_model
 from pcpnet_ros.model.config import PRESETS
 from pcpnet_ros.model.errors import ModelError
@@ -81,9 +82,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{parameters:,} parameters"
         )
         result = export_model(model, weights, args.out, check_input=_check_input(args.check_input))
-    except ModelError as error:
+    except PcpnetError as error:
         print(f"export_model: error: {error}", file=sys.stderr)
-        return 1
+        return 2
     size = result.path.stat().st_size / 1e6
     print(f"[done] wrote {result.path} ({size:.1f} MB)")
     float64 = result.metadata.export["parity"].get("float64")

@@ -10,6 +10,8 @@ import pytest
 
 from pcpnet_ros.ros.transport import use_large_data_profile
 
+from ros2_cli import unavailable
+
 # DDS traffic of the tests stays on this machine and in a domain of its own, so parallel test
 # runs (and other ROS 2 users of the machine) do not see each other's topics.
 os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
@@ -24,12 +26,9 @@ SHARED_DIR = Path(__file__).resolve().parents[1].parent / "shared"
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     """../shared beside the checkout; a test needing it fails in CI and is skipped elsewhere."""
-    if SHARED_DIR.is_dir():
-        return SHARED_DIR
-    reason = f"{SHARED_DIR} (real KITTI scans, reference fixtures, models) is not present"
-    if os.environ.get("CI", "").lower() in {"1", "true", "yes"}:
-        pytest.fail(f"CI needs {reason}")
-    pytest.skip(reason)
+    if not SHARED_DIR.is_dir():
+        unavailable(f"{SHARED_DIR} (real KITTI scans, reference fixtures, models) is not present")
+    return SHARED_DIR
 
 
 @pytest.fixture(scope="session")

@@ -14,6 +14,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NoReturn
 
 import pytest
 
@@ -21,14 +22,18 @@ ROS2 = Path(sys.executable).with_name("ros2")
 COLCON = Path(sys.executable).with_name("colcon")
 
 
-def require(tool: Path, what: str) -> Path:
-    """`tool`, which a test needs: missing, the test fails in CI and is skipped elsewhere."""
-    if tool.exists():
-        return tool
-    reason = f"{tool} is not installed ({what})"
+def unavailable(reason: str) -> NoReturn:
+    """What a test needs is missing: it fails in CI and is skipped elsewhere."""
     if os.environ.get("CI", "").lower() in {"1", "true", "yes"}:
         pytest.fail(f"CI needs {reason}")
     pytest.skip(reason)
+
+
+def require(tool: Path, what: str) -> Path:
+    """`tool`, which a test needs (see `unavailable`)."""
+    if not tool.exists():
+        unavailable(f"{tool} is not installed ({what})")
+    return tool
 
 
 def colcon_build(repository: Path, workspace: Path) -> Path:

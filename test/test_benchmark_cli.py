@@ -68,3 +68,13 @@ def test_model_section_prints_eager_exported_and_reduced_precision(
     assert re.search(r"speed-up exported fp32 vs eager: \d+\.\d+x", output)
     assert re.search(r"exported fp32 vs eager, max abs: range \S+ m", output)
     assert "mask agreement" in output
+
+
+def test_evaluate_section_prints_time_per_window_per_method(
+    visible_model: Path, capsys: pytest.CaptureFixture[str]
+):
+    arguments = ["evaluate", "--model", str(visible_model), "--windows", "1"]
+    assert benchmark.main(arguments) == 0
+    output = capsys.readouterr().out
+    assert re.search(r"time per window .*model \d+\.\d+ \+ \d+\.\d+ s", output), output
+    assert "repeat_last" in output and "constant_velocity" in output

@@ -4,7 +4,8 @@ benchmark [model] [--config default] [--checkpoint CKPT] [--input NPZ] [--thread
 benchmark core [--source SOURCE]  projection, PointCloud2 decoding/encoding, Chamfer distance
 benchmark node [--source SOURCE]  the predictor's scan-to-last-output latency minus model time
 benchmark node --processes [--source SEQUENCE_DIR]  delivery and latency across processes
-benchmark all                     the three, each with its defaults
+benchmark evaluate [--source SOURCE] [--model FILE]  evaluate's time per window per method
+benchmark all                     all four, each with its defaults
 """
 
 from __future__ import annotations
@@ -144,11 +145,26 @@ def _run_node_processes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_evaluate(args: argparse.Namespace) -> int:
+    """evaluate's time per window per method (predict + score) on the first windows of SOURCE."""
+    from pcpnet_ros.evaluation import EvaluationConfig, evaluate, timing
+    from pcpnet_ros.model.runtime import default_model_path
+    from pcpnet_ros.sources import open_source
+
+    spec = args.source or "sim:seed=0,scans=12"
+    config = EvaluationConfig(args.model or default_model_path())
+    with open_source(spec) as source:
+        evaluation = evaluate(source, config, max_windows=args.windows)
+    print(f"evaluate on {spec}, model {config.model_path.name}")
+    print(timing(evaluation))
+    return 0
+
+
 def _run_all(args: argparse.Namespace) -> int:
     del args  # every section runs with its own defaults
     parser = _parser()
     status = 0
-    for section in ("core", "node", "model"):
+    for section in ("core", "node", "model", "evaluate"):
         print(f"== {section} ==")
         section_args = parser.parse_args([section])
         status |= int(section_args.run(section_args))
@@ -179,7 +195,12 @@ def _add_core_and_node_parsers(
     )
     node.add_argument("--scans", type=int, default=100, help="scans to send with --processes")
     node.set_defaults(run=_run_node)
-    every = subparsers.add_parser("all", help="core, node and model with their defaults")
+    scoring = subparsers.add_parser("evaluate", help="evaluate's time per window per method")
+    scoring.add_argument("--source", metavar="SOURCE", help=_SOURCE_HELP)
+    scoring.add_argument("--model", type=Path, help="model file (default: the packaged one)")
+    scoring.add_argument("--windows", type=int, default=3, help="windows to score")
+    scoring.set_defaults(run=_run_evaluate)
+    every = subparsers.add_parser("all", help="core, node, model and evaluate with their defaults")
     every.set_defaults(run=_run_all)
 
 

@@ -24,7 +24,13 @@ __all__ = [
     "EMPTY",
     "KITTI_HDL64",
     "NUSCENES_HDL32",
+    "OUSTER_OS1_32",
+    "OUSTER_OS1_64",
+    "OUSTER_OS1_128",
+    "OUSTER_OS1_128_2048",
+    "OUSTER_OS2_128",
     "PRESETS",
+    "VELODYNE_HDL32",
     "Projection",
     "RangeImageError",
     "SensorGeometry",
@@ -118,7 +124,40 @@ KITTI_HDL64 = SensorGeometry(64, 2048, 3.0, -25.0, 1.0, 85.0)
 NUSCENES_HDL32 = SensorGeometry(32, 1024, 10.0, -30.0, 1.0, 85.0)
 """Velodyne HDL-32E as in nuScenes."""
 
-PRESETS: dict[str, SensorGeometry] = {"kitti_hdl64": KITTI_HDL64, "nuscenes_hdl32": NUSCENES_HDL32}
+VELODYNE_HDL32 = SensorGeometry(32, 1024, 11.34, -31.34, 1.0, 85.0)
+"""Velodyne HDL-32E: beams +10.67 to -30.67 deg in 1.33 deg steps (about 2170 firings per turn
+at 10 Hz); the image reaches half a beam spacing beyond the outermost beams, so that each beam
+falls in the middle of its own row (an image edge on a beam would split it between two rows)."""
+
+OUSTER_OS1_32 = SensorGeometry(32, 1024, 22.5, -22.5, 1.0, 85.0)
+"""Ouster OS1-32, uniform beams over 45 deg (+-22.5) in 1.41 deg steps, lidar_mode 1024x10: one
+row per beam, the beams in the middle of the rows as for VELODYNE_HDL32. Ranges (here and in the
+other presets) are PCPNet's output scaling, 1-85 m as the authors', not the sensors' limits."""
+
+OUSTER_OS1_64 = SensorGeometry(64, 1024, 22.5, -22.5, 1.0, 85.0)
+"""Ouster OS1-64 (uniform beams, +-22.5 deg), lidar_mode 1024x10."""
+
+OUSTER_OS1_128 = SensorGeometry(128, 1024, 22.5, -22.5, 1.0, 85.0)
+"""Ouster OS1-128 (+-22.5 deg, 0.35 deg rows), lidar_mode 1024x10."""
+
+OUSTER_OS1_128_2048 = SensorGeometry(128, 2048, 22.5, -22.5, 1.0, 85.0)
+"""Ouster OS1-128, lidar_mode 2048x10."""
+
+OUSTER_OS2_128 = SensorGeometry(128, 2048, 11.25, -11.25, 1.0, 85.0)
+"""Ouster OS2-128 (long range, +-11.25 deg, 0.18 deg rows), lidar_mode 2048x10."""
+
+PRESETS: dict[str, SensorGeometry] = {
+    "kitti_hdl64": KITTI_HDL64,
+    "nuscenes_hdl32": NUSCENES_HDL32,
+    "hdl32": VELODYNE_HDL32,
+    "os1_32": OUSTER_OS1_32,
+    "os1_64": OUSTER_OS1_64,
+    "os1_128": OUSTER_OS1_128,
+    "os1_128_2048": OUSTER_OS1_128_2048,
+    "os2_128": OUSTER_OS2_128,
+}
+"""Geometry presets by name; the names other than nuscenes_hdl32 are also `simulate --sensor`
+presets (pcpnet_ros.sim.sensor.SENSORS)."""
 
 
 @dataclass(frozen=True)

@@ -11,4 +11,4 @@ TINY = PCPNetConfig(
     feedforward=32,
     geometry=SensorGeometry(16, 128, 3.0, -25.0, 1.0, 85.0),
 )
-"""No encoder DownBlocks: the smallest geometry the branches accept (16 x 128), for fast tests."""
+"""No encoder DownBlocks at a small 16 x 128 geometry, for fast tests."""

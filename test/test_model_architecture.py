@@ -109,8 +109,8 @@ def test_from_hyper_parameters_needs_model_section() -> None:
 
 
 def test_config_checks_geometry_and_heads() -> None:
-    with pytest.raises(ConfigError, match="64 x 2048"):
-        dataclasses.replace(DEFAULT, geometry=SensorGeometry(32, 1024, 10.0, -30.0, 1.0, 85.0))
+    with pytest.raises(ConfigError, match="30 x 1000"):
+        dataclasses.replace(DEFAULT, geometry=SensorGeometry(30, 1000, 10.0, -30.0, 1.0, 85.0))
     with pytest.raises(ConfigError, match="divisible by heads"):
         dataclasses.replace(DEFAULT, heads=3)
 

@@ -238,8 +238,8 @@ def test_sensor_geometry() -> None:
     azimuth = np.degrees(sensor.column_azimuths())
     assert blocked[-1, np.abs(azimuth) > 175].all()  # boot behind the car
     assert not blocked[:32].any()  # the upper block clears the car
-    with pytest.raises(ValueError, match="64 lasers"):
-        dataclasses.replace(sensor, lasers_per_block=16)
+    with pytest.raises(ValueError, match="at least 1 laser"):
+        dataclasses.replace(sensor, lasers_per_block=0)
 
 
 def test_realism_against_the_real_sample(shared_dir: Path) -> None:

@@ -1,6 +1,6 @@
-"""`simulate`: write simulated drives (ray-cast HDL-64E in procedural streets) as KITTI Odometry.
+"""`simulate`: write simulated drives (a ray-cast LiDAR in procedural streets) as KITTI Odometry.
 
-simulate --out DIR --sequences N --scans M --seed S [--first-sequence K]
+simulate --out DIR --sequences N --scans M --seed S [--sensor NAME] [--first-sequence K]
          [--no-motion-distortion] [--overwrite] [--realism REPORT_DIR --real SOURCE]
 """
 
@@ -18,8 +18,9 @@ from pathlib import Path
 from tqdm import tqdm
 
 from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.range_image import PRESETS
 from pcpnet_ros.sim import realism
-from pcpnet_ros.sim.sensor import SensorConfig
+from pcpnet_ros.sim.sensor import SENSORS
 from pcpnet_ros.sim.simulator import SimulationConfig, write_dataset
 
 __all__ = ["main"]
@@ -48,13 +49,21 @@ _non_negative = _whole_number(0)
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="simulate",
-        description="Simulate drives of a Velodyne HDL-64E through procedural streets and write "
-        "them in the KITTI Odometry layout (velodyne, SemanticKITTI labels, times, calib, poses).",
+        description="Simulate drives of a LiDAR (by default KITTI's Velodyne HDL-64E) through "
+        "procedural streets and write them in the KITTI Odometry layout (velodyne, SemanticKITTI "
+        "labels, times, calib, poses).",
     )
     parser.add_argument("--out", type=Path, required=True, help="dataset folder to write")
     parser.add_argument("--sequences", type=_count, required=True, help="number of drives")
     parser.add_argument("--scans", type=_count, required=True, help="scans per drive (10 Hz)")
     parser.add_argument("--seed", type=_non_negative, required=True, help="random seed (>= 0)")
+    parser.add_argument(
+        "--sensor",
+        choices=sorted(SENSORS),
+        default="kitti_hdl64",
+        help="the simulated LiDAR (default kitti_hdl64); its scans fit the range-image geometry "
+        "of the same name",
+    )
     parser.add_argument(
         "--first-sequence",
         type=_non_negative,
@@ -117,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--realism needs --real SOURCE: real scans to compare with (a KITTI folder)")
     if args.realism is None and args.real is not None:
         parser.error("--real is only used with --realism")
+    if args.realism is not None and args.sensor != "kitti_hdl64":
+        parser.error("--realism compares with KITTI's HDL-64E: it needs --sensor kitti_hdl64")
     if args.realism is not None:
         try:
             for source in realism.open_all(args.real):
@@ -127,7 +138,9 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(folder)
 
     config = SimulationConfig(
-        sensor=dataclasses.replace(SensorConfig(), motion_distortion=not args.no_motion_distortion)
+        sensor=dataclasses.replace(
+            SENSORS[args.sensor], motion_distortion=not args.no_motion_distortion
+        )
     )
     started = time.perf_counter()
     with tqdm(total=args.sequences * args.scans, unit="scan", desc="simulate") as bar:
@@ -142,9 +155,13 @@ def main(argv: list[str] | None = None) -> int:
         )
     elapsed = time.perf_counter() - started
     total = args.sequences * args.scans
+    geometry = PRESETS[args.sensor]
     print(
         f"simulated {args.sequences} sequence(s) x {args.scans} scans ({points} points, "
-        f"seed {args.seed}) into {args.out} in {elapsed:.1f} s ({total / elapsed:.1f} scans/s)"
+        f"seed {args.seed}) into {args.out} in {elapsed:.1f} s ({total / elapsed:.1f} scans/s)\n"
+        f"sensor {args.sensor}: train at the range-image geometry of the same name, "
+        f"{geometry.height} x {geometry.width}, {geometry.fov_up_deg:+g} to "
+        f"{geometry.fov_down_deg:+g} deg"
     )
     if args.realism is not None:
         try:

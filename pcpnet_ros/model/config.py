@@ -2,9 +2,10 @@
 
 The fields mirror the MODEL and DATA_CONFIG sections of the reference implementation's YAML
 config (config/parameters.yaml of Blurryface0814/PCPNet); only what changes the network or its
-input/output scaling is kept. The fixed parts of the architecture (strides of the encoder, the
-two axial transformer branches) are constants of the modules, and the geometry is checked against
-them here so that a wrong sensor size fails at configuration time with a clear message.
+input/output scaling is kept. The encoder strides are fixed (ENCODER_STRIDE per DownBlock); the
+two axial transformer branches collapse whatever the encoder leaves (`bottleneck_shape`), so any
+geometry whose height and width the encoder strides divide builds. The geometry is checked here
+so that a sensor size the network cannot take fails at configuration time with a clear message.
 """
 
 from __future__ import annotations
@@ -16,14 +17,22 @@ from typing import Any
 from pcpnet_ros.model.errors import ConfigError
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
 
-__all__ = ["DEFAULT", "ENCODER_STRIDE", "PRESETS", "REALTIME", "SMALL", "PCPNetConfig"]
+__all__ = [
+    "BRANCH_COLLAPSE",
+    "DEFAULT",
+    "ENCODER_STRIDE",
+    "PRESETS",
+    "REALTIME",
+    "SMALL",
+    "PCPNetConfig",
+]
 
 ENCODER_STRIDE = (2, 4)
 """(H, W) stride of each encoder DownBlock (PCPNet's DownLayers)."""
 
 BRANCH_COLLAPSE = (16, 128)
-"""(H, W) size the encoder must produce: the W branch collapses 16 rows (strides 4 * 4), the H
-branch 128 columns (strides 4 * 4 * 8)."""
+"""(H, W) the encoder produces at the published 64 x 2048 geometry, where the W branch collapses
+16 rows (strides 4 * 4) and the H branch 128 columns (strides 4 * 4 * 8), as in the reference."""
 
 KITTI_MEAN = (10.839, 0.005, 0.494, -1.13, 0.287)
 """Input means of the reference (range, x, y, z, intensity); only the range entry is used."""
@@ -80,20 +89,29 @@ class PCPNetConfig:
         if not self.mean or len(self.mean) != len(self.std) or min(self.std) <= 0:
             raise ConfigError("mean and std need the same number of entries and std > 0")
         downs = self.downsamplings
-        need = (
-            BRANCH_COLLAPSE[0] * ENCODER_STRIDE[0] ** downs,
-            BRANCH_COLLAPSE[1] * ENCODER_STRIDE[1] ** downs,
-        )
-        if self.geometry.shape != need:
+        stride_h, stride_w = (stride**downs for stride in ENCODER_STRIDE)
+        height, width = self.geometry.shape
+        if height % stride_h or width % stride_w:
             raise ConfigError(
-                f"with {len(self.channels)} channel stages the range image must be "
-                f"{need[0]} x {need[1]} (H x W), got {self.geometry.height} x {self.geometry.width}"
+                f"range image {height} x {width} (H x W) does not fit the network: its "
+                f"{downs} encoder DownBlock(s) of stride {ENCODER_STRIDE[0]} x {ENCODER_STRIDE[1]} "
+                f"need H a multiple of {stride_h} and W a multiple of {stride_w}"
             )
 
     @property
     def downsamplings(self) -> int:
         """Number of encoder DownBlocks (one per step between consecutive channel sizes)."""
         return len(self.channels) - 1
+
+    @property
+    def bottleneck_shape(self) -> tuple[int, int]:
+        """(H, W) of the encoder output, which the transformer branches collapse (16 x 128 for
+        the published 64 x 2048 geometry)."""
+        downs = self.downsamplings
+        return (
+            self.geometry.height // ENCODER_STRIDE[0] ** downs,
+            self.geometry.width // ENCODER_STRIDE[1] ** downs,
+        )
 
     @property
     def min_range(self) -> float:

@@ -42,7 +42,13 @@ class PCPNet(nn.Module):
         )
         self.skip_flags = [c in config.skip_if_channel_size for c in channels[1:]]
         c = channels[-1]
-        branch = (config.heads, config.feedforward, config.dropout, circular)
+        branch = (
+            config.heads,
+            config.feedforward,
+            config.dropout,
+            circular,
+            config.bottleneck_shape,
+        )
         self.Transformer_H = AxialTransformer(c, "H", config.transformer_h_layers, *branch)
         self.Transformer_W = AxialTransformer(c, "W", config.transformer_w_layers, *branch)
         self.channel_attention = ECA(2 * c)

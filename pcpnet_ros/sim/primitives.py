@@ -3,7 +3,7 @@
 Every shape is upright: a box (oriented rectangle footprint, flat top and bottom), a cylinder
 (circle footprint, flat top and bottom) or an ellipsoid with a vertical axis (tree crowns, bushes).
 Upright shapes let the caster intersect one horizontal 2-D ray per azimuth with all footprints
-and only then resolve the 64 beams of that azimuth in z, which is what makes it fast.
+and only then resolve the beams of that azimuth in z, which is what makes it fast.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Vectorised ray casting of one sweep (64 beams x A azimuth columns) against upright primitives.
+"""Vectorised ray casting of one sweep (B beams x A azimuth columns) against upright primitives.
 
 All beams of a column share one horizontal direction, so the caster works in two stages:
 1. 2-D: each primitive is paired only with the columns its footprint can cover (azimuth-sector

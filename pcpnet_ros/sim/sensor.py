@@ -1,16 +1,18 @@
-"""Velodyne HDL-64E beam model: ring geometry, firing times, self-occlusion, noise and dropouts.
+"""Spinning LiDAR beam model: ring geometry, firing times, self-occlusion, noise and dropouts.
 
-The HDL-64E has two blocks of 32 lasers: the upper block fans from about +2 to -8.5 deg in
-1/3 deg steps, the lower block from about -9 to -24.9 deg in about 1/2 deg steps (the defaults
-are fitted to the real sample). The emitters sit a little above the sensor origin (about 0.20 m
-for the upper block and 0.12 m for the lower one), so the elevation seen from the origin depends
-on range: near points look higher. Each ring also wobbles with azimuth: the spin axis is tilted
-by about 0.23 deg in the sensor frame (an error ~ sin(azimuth)) and the steeper lasers have an
-error ~ sin(2 azimuth) of up to about 0.75 deg. Both were measured on the real sample by a
-least-squares fit of elevation against 1 / range and the sine and cosine of the azimuth and of
-twice the azimuth, ring by ring; together they spread a ring over 2-4 rows of the KITTI range
-image as in real scans. The head spins clockwise seen from above at 10 Hz: the sweep starts
-behind the car, passes the left side, faces forward at the scan time and ends behind the car.
+The default is the Velodyne HDL-64E of KITTI. It has two blocks of 32 lasers: the upper block fans
+from about +2 to -8.5 deg in 1/3 deg steps, the lower block from about -9 to -24.9 deg in about
+1/2 deg steps (the defaults are fitted to the real sample). The emitters sit a little above the
+sensor origin (about 0.20 m for the upper block and 0.12 m for the lower one), so the elevation
+seen from the origin depends on range: near points look higher. Each ring also wobbles with
+azimuth: the spin axis is tilted by about 0.23 deg in the sensor frame (an error ~ sin(azimuth))
+and the steeper lasers have an error ~ sin(2 azimuth) of up to about 0.75 deg. Both were measured
+on the real sample by a least-squares fit of elevation against 1 / range and the sine and cosine
+of the azimuth and of twice the azimuth, ring by ring; together they spread a ring over 2-4 rows
+of the KITTI range image as in real scans. The head spins clockwise seen from above at 10 Hz: the
+sweep starts behind the car, passes the left side, faces forward at the scan time and ends behind
+the car. SENSORS holds other sensors (evenly spaced beams from the origin, no tilt or wobble)
+mounted in the same place on the same car, for pre-training at their geometry.
 """
 
 from __future__ import annotations
@@ -21,17 +23,18 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["BEAMS", "Returns", "SensorConfig", "detect"]
+__all__ = ["BEAMS", "SENSORS", "Returns", "SensorConfig", "detect"]
 
 BEAMS = 64
-"""Lasers of the HDL-64E."""
+"""Lasers of the HDL-64E, the default sensor."""
 
 Float = npt.NDArray[np.float64]
 
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """HDL-64E as mounted on the KITTI car. Heights are above the sensor origin (m), which is
+    """A spinning LiDAR with two blocks of `lasers_per_block` lasers each, by default the HDL-64E
+    as mounted on the KITTI car. Heights are above the sensor origin (m), which is
     `mount_height` above the road: KITTI quotes 1.73 m, but the ground returns of the real
     sample lie 1.78 m below the origin on average, and 1.78 m reproduces its near-range
     statistics. `ego_boxes` (x_min, x_max, y_min, y_max, z_min, z_max in the sensor frame) are
@@ -65,12 +68,17 @@ class SensorConfig:
     motion_distortion: bool = True
 
     def __post_init__(self) -> None:
-        if 2 * self.lasers_per_block != BEAMS:
-            raise ValueError(f"the HDL-64E has {BEAMS} lasers, not {2 * self.lasers_per_block}")
+        if self.lasers_per_block < 1:
+            raise ValueError(f"need at least 1 laser per block, got {self.lasers_per_block}")
         if self.azimuth_steps < 16 or self.rate_hz <= 0:
             raise ValueError("azimuth_steps must be >= 16 and rate_hz positive")
         if not 0 <= self.min_range < self.max_range:
             raise ValueError("need 0 <= min_range < max_range")
+
+    @property
+    def beams(self) -> int:
+        """Lasers of both blocks."""
+        return 2 * self.lasers_per_block
 
     @property
     def period(self) -> float:
@@ -78,13 +86,13 @@ class SensorConfig:
         return 1.0 / self.rate_hz
 
     def elevations(self) -> Float:
-        """Nominal elevation of each laser in radians [64], highest first."""
+        """Nominal elevation of each laser in radians [beams], highest first."""
         upper = np.linspace(*self.upper_elevation_deg, self.lasers_per_block)
         lower = np.linspace(*self.lower_elevation_deg, self.lasers_per_block)
         return np.asarray(np.radians(np.concatenate([upper, lower])), dtype=np.float64)
 
     def beam_elevations(self) -> Float:
-        """Actual elevation [64, A] of each laser at each firing column, wobble included."""
+        """Actual elevation [beams, A] of each laser at each firing column, wobble included."""
         nominal = self.elevations()
         top, bottom = nominal[0], nominal[-1]
         wobble = math.radians(self.ring_wobble_deg) * ((top - nominal) / (top - bottom)) ** 1.5
@@ -95,7 +103,7 @@ class SensorConfig:
         return elevation
 
     def emitter_heights(self) -> Float:
-        """Height of each laser's emitter above the sensor origin [64]."""
+        """Height of each laser's emitter above the sensor origin [beams]."""
         heights = [self.upper_emitter_height, self.lower_emitter_height]
         return np.repeat(np.array(heights, dtype=np.float64), self.lasers_per_block)
 
@@ -111,7 +119,7 @@ class SensorConfig:
         return ((np.arange(steps, dtype=np.float64) + 0.5) / steps - 0.5) * self.period
 
     def ego_blocked(self) -> npt.NDArray[np.bool_]:
-        """Rays [64, A] that would hit the car itself; drivers drop them, so do we."""
+        """Rays [beams, A] that would hit the car itself; drivers drop them, so do we."""
         elevation = self.beam_elevations()
         azimuth = self.column_azimuths()[None, :]
         direction = (
@@ -119,12 +127,13 @@ class SensorConfig:
             np.cos(elevation) * np.sin(azimuth),
             np.sin(elevation),
         )
-        zero = np.zeros((BEAMS, 1))
+        shape = (self.beams, self.azimuth_steps)
+        zero = np.zeros((self.beams, 1))
         origin = (zero, zero, self.emitter_heights()[:, None])
-        blocked = np.zeros((BEAMS, self.azimuth_steps), dtype=np.bool_)
+        blocked = np.zeros(shape, dtype=np.bool_)
         for box in self.ego_boxes:
-            enter = np.zeros((BEAMS, self.azimuth_steps))
-            leave = np.full((BEAMS, self.azimuth_steps), np.inf)
+            enter = np.zeros(shape)
+            leave = np.full(shape, np.inf)
             with np.errstate(divide="ignore", invalid="ignore"):
                 for axis, (start, step) in enumerate(zip(origin, direction, strict=True)):
                     t_low, t_high = (
@@ -135,6 +144,60 @@ class SensorConfig:
                     leave = np.minimum(leave, np.fmax(t_low, t_high))
             blocked |= enter < leave
         return blocked
+
+
+def _uniform(
+    lasers: int,
+    top_deg: float,
+    bottom_deg: float,
+    azimuth_steps: int,
+    range_limits: tuple[float, float],
+    range_noise: float,
+    reference_range: float,
+) -> SensorConfig:
+    """`lasers` (even) beams evenly spaced from top_deg down to bottom_deg, all from the sensor
+    origin, without tilt or wobble: two blocks of the same spacing."""
+    half = lasers // 2
+    step = (top_deg - bottom_deg) / (lasers - 1)
+    return SensorConfig(
+        lasers_per_block=half,
+        upper_elevation_deg=(top_deg, top_deg - (half - 1) * step),
+        lower_elevation_deg=(top_deg - half * step, bottom_deg),
+        upper_emitter_height=0.0,
+        lower_emitter_height=0.0,
+        axis_tilt_deg=0.0,
+        ring_wobble_deg=0.0,
+        azimuth_steps=azimuth_steps,
+        min_range=range_limits[0],
+        max_range=range_limits[1],
+        range_noise=range_noise,
+        reference_range=reference_range,
+    )
+
+
+def _ouster(lasers: int, half_fov_deg: float, columns: int, long_range: bool) -> SensorConfig:
+    """An Ouster OS1 (OS2 when long_range) with uniform beams in the middle of the rows of a
+    +-half_fov_deg image, firing `columns` times per turn (its lidar_mode)."""
+    top = half_fov_deg * (1.0 - 1.0 / lasers)
+    if long_range:  # OS2: 0.8-240 m, white at normal incidence seen to about 280 m
+        return _uniform(lasers, top, -top, columns, (0.8, 240.0), 0.03, 280.0)
+    return _uniform(lasers, top, -top, columns, (0.5, 120.0), 0.03, 140.0)  # OS1
+
+
+SENSORS: dict[str, SensorConfig] = {
+    "kitti_hdl64": SensorConfig(),
+    "hdl32": _uniform(32, 10.67, -30.67, 2170, (1.0, 100.0), 0.02, 120.0),
+    "os1_32": _ouster(32, 22.5, 1024, long_range=False),
+    "os1_64": _ouster(64, 22.5, 1024, long_range=False),
+    "os1_128": _ouster(128, 22.5, 1024, long_range=False),
+    "os1_128_2048": _ouster(128, 22.5, 2048, long_range=False),
+    "os2_128": _ouster(128, 11.25, 2048, long_range=True),
+}
+"""`simulate --sensor` presets; each name is also a pcpnet_ros.range_image.PRESETS geometry, the
+range image the sensor's scans are meant for. hdl32: Velodyne HDL-32E, +10.67 to -30.67 deg,
+2170 firings per turn at 10 Hz, 1-100 m, 2 cm noise. os1_*: Ouster OS1, 45 deg, 0.5-120 m, 3 cm
+noise; os2_128: OS2-128, 22.5 deg, 0.8-240 m. Detection thresholds follow the datasheets' ranges
+(OS1: 10 % reflectance at about 45 m, 80 % at about 120 m)."""
 
 
 @dataclass(frozen=True)

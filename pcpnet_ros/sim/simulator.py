@@ -1,11 +1,12 @@
 """One simulated drive: world, ego drive and traffic from a seed, then one sweep per scan.
 
-Each sweep fires 64 x A rays from the LiDAR pose at each column's firing time (motion distortion:
-the car moves and turns during the 0.1 s revolution, and every point is stored in the sensor frame
-of the instant it was measured, as a real scanner does; without it every column uses the scan-time
-pose). The written pose of a scan is the LiDAR pose at its time stamp, when the head faces forward.
-Everything random comes from numpy Generators seeded by (seed, sequence), and each scan's noise
-from its own child seed, so a scan does not depend on which scans were simulated before it.
+Each sweep fires beams x A rays from the LiDAR pose at each column's firing time (motion
+distortion: the car moves and turns during the 0.1 s revolution, and every point is stored in the
+sensor frame of the instant it was measured, as a real scanner does; without it every column uses
+the scan-time pose). The written pose of a scan is the LiDAR pose at its time stamp, when the head
+faces forward. Everything random comes from numpy Generators seeded by (seed, sequence), and each
+scan's noise from its own child seed, so a scan does not depend on which scans were simulated
+before it.
 """
 
 from __future__ import annotations

@@ -10,7 +10,6 @@ import argparse
 import sys
 import time
 
-from pcpnet_ros.sim.sensor import BEAMS
 from pcpnet_ros.sim.simulator import SequenceSimulator, SimulationConfig
 
 __all__ = ["main"]
@@ -42,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
             points += len(simulator.scan(index).points)
             done += 1
     elapsed = time.perf_counter() - started
-    rays = done * BEAMS * config.sensor.azimuth_steps
+    rays = done * config.sensor.beams * config.sensor.azimuth_steps
     print(
         f"{done} scans in {elapsed:.2f} s: {done / elapsed:.1f} scans/s, "
         f"{rays / elapsed / 1e6:.2f} M rays/s, {points / done:.0f} points/scan "

@@ -34,6 +34,9 @@ BRANCH_COLLAPSE = (16, 128)
 """(H, W) the encoder produces at the published 64 x 2048 geometry, where the W branch collapses
 16 rows (strides 4 * 4) and the H branch 128 columns (strides 4 * 4 * 8), as in the reference."""
 
+DEFAULT_HEADS, DEFAULT_FEEDFORWARD, DEFAULT_DROPOUT = 4, 1024, 0.1
+"""The reference's fixed transformer settings (not in its config files)."""
+
 KITTI_MEAN = (10.839, 0.005, 0.494, -1.13, 0.287)
 """Input means of the reference (range, x, y, z, intensity); only the range entry is used."""
 
@@ -49,9 +52,9 @@ class PCPNetConfig:
     skip_if_channel_size: tuple[int, ...] = (32, 64)
     transformer_h_layers: int = 4
     transformer_w_layers: int = 4
-    heads: int = 4
-    feedforward: int = 1024
-    dropout: float = 0.1
+    heads: int = DEFAULT_HEADS
+    feedforward: int = DEFAULT_FEEDFORWARD
+    dropout: float = DEFAULT_DROPOUT
     past_steps: int = 5
     future_steps: int = 5
     mask_threshold: float = 0.5
@@ -189,6 +192,10 @@ class PCPNetConfig:
                 future_steps=int(model["N_FUTURE_STEPS"]),
                 mask_threshold=float(model.get("MASK_THRESHOLD", 0.5)),
                 circular_padding=bool(model.get("CIRCULAR_PADDING", True)),
+                # not in the authors' config (their values are the defaults); `train` writes them
+                heads=int(model.get("N_HEADS", DEFAULT_HEADS)),
+                feedforward=int(model.get("FEEDFORWARD", DEFAULT_FEEDFORWARD)),
+                dropout=float(model.get("DROPOUT", DEFAULT_DROPOUT)),
                 **sensor,
             )
         except KeyError as error:

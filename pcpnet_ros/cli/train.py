@@ -1,0 +1,184 @@
+"""`train`: PCPNet trained on scan sources (self-supervised), alone or under torchrun.
+
+train --train SOURCE [--train SOURCE ...] [--val SOURCE ...] --out DIR
+      [--preset default|small|realtime | --model-config JSON | --init CKPT]
+      [--epochs N] [--max-steps N] [--batch-size B] [--accumulate N] [--lr LR] [--gamma G]
+      [--chamfer-weight A] [--checkpoint-every N] [--val-every N] [--resume CKPT] ...
+torchrun --nproc-per-node 2 -m pcpnet_ros.cli.train ...   (DDP: gloo on CPU, NCCL on CUDA)
+
+SOURCE is a rosbag2 bag, a KITTI sequence folder or sim:seed=S,scans=M. Writes last.ckpt (the
+authors' Lightning layout), training.csv, curves.png and model.pt (TorchScript) into DIR.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.model.config import PRESETS, PCPNetConfig
+from pcpnet_ros.training import TrainingConfig, TrainingError, train
+from pcpnet_ros.training.config import PRECISIONS, default_cache
+
+__all__ = ["main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="train",
+        description="Train PCPNet on windows of P past and F future scans: L = L_R + L_M + "
+        "alpha_C L_C, Adam with exponential decay per epoch, exact resumption.",
+    )
+    parser.add_argument(
+        "--train",
+        action="append",
+        default=[],
+        metavar="SOURCE",
+        required=True,
+        help="training source: bag, KITTI sequence folder or sim:... (repeat)",
+    )
+    parser.add_argument(
+        "--val",
+        action="append",
+        default=[],
+        metavar="SOURCE",
+        help="validation source (repeat); none: no validation",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    model = parser.add_mutually_exclusive_group()
+    model.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="default",
+        help="network size (default: the published one)",
+    )
+    model.add_argument("--model-config", type=Path, help="PCPNetConfig as JSON (to_dict form)")
+    model.add_argument("--init", type=Path, help="start from these weights (fine-tuning)")
+    parser.add_argument("--epochs", type=int, default=50)
+    parser.add_argument("--max-steps", type=int, help="stop after this many optimiser steps")
+    parser.add_argument("--batch-size", type=int, default=2, help="windows per process and pass")
+    parser.add_argument("--accumulate", type=int, default=1, help="passes per optimiser step")
+    parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
+    parser.add_argument("--gamma", type=float, default=0.99, help="learning-rate decay per epoch")
+    parser.add_argument(
+        "--chamfer-weight",
+        type=float,
+        default=0.0,
+        help="alpha_C: 0 for pre-training, 1 for fine-tuning",
+    )
+    parser.add_argument(
+        "--chamfer-points", type=int, default=4096, help="points sampled per cloud for L_C"
+    )
+    parser.add_argument(
+        "--flip",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="mirror windows (y -> -y) with probability 1/2",
+    )
+    parser.add_argument(
+        "--roll",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="rotate windows about z by a random number of columns",
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--checkpoint-every", type=int, default=100, help="steps")
+    parser.add_argument("--val-every", type=int, default=0, help="steps (0: each epoch's end)")
+    parser.add_argument(
+        "--val-windows",
+        type=int,
+        default=32,
+        help="validation windows, evenly spaced over the --val sources",
+    )
+    parser.add_argument(
+        "--cache",
+        type=Path,
+        default=default_cache(),
+        help="range-image cache folder (default %(default)s)",
+    )
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="fp32",
+        help="bf16 / fp16: mixed precision (CUDA)",
+    )
+    parser.add_argument("--threads", type=int, help="torch threads per process")
+    parser.add_argument("--resume", type=Path, help="continue the run of this checkpoint exactly")
+    parser.add_argument(
+        "--export",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="write the TorchScript model.pt at the end",
+    )
+    parser.add_argument("--semantic-model", type=Path, help="the semantic loss L_S (not yet)")
+    return parser
+
+
+def _model_config(args: argparse.Namespace) -> PCPNetConfig:
+    if args.model_config is None:
+        return PRESETS[args.preset]
+    try:
+        return PCPNetConfig.from_dict(json.loads(args.model_config.read_text()))
+    except (OSError, json.JSONDecodeError) as error:
+        raise TrainingError(f"--model-config {args.model_config}: {error}") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status (2 with one line on stderr on a bad input)."""
+    args = _parser().parse_args(argv)
+    try:
+        if args.semantic_model is not None:
+            raise TrainingError("--semantic-model: arrives with the semantics release")
+        config = TrainingConfig(
+            train=tuple(args.train),
+            out=args.out,
+            val=tuple(args.val),
+            model=_model_config(args),
+            init=args.init,
+            epochs=args.epochs,
+            max_steps=args.max_steps,
+            batch_size=args.batch_size,
+            accumulate=args.accumulate,
+            lr=args.lr,
+            gamma=args.gamma,
+            chamfer_weight=args.chamfer_weight,
+            chamfer_points=args.chamfer_points,
+            flip=args.flip,
+            roll=args.roll,
+            seed=args.seed,
+            checkpoint_every=args.checkpoint_every,
+            val_every=args.val_every,
+            val_windows=args.val_windows,
+            cache=args.cache,
+            device=args.device,
+            precision=args.precision,
+            threads=args.threads,
+            resume=args.resume,
+            export=args.export,
+        )
+        result = train(config)
+        speaking = not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0
+    except PcpnetError as error:
+        print(f"train: error: {error}", file=sys.stderr)
+        return 2
+    finally:
+        if torch.distributed.is_initialized():  # started by train under torchrun
+            torch.distributed.destroy_process_group()
+    if not speaking:  # under torchrun, rank 0 reports
+        return 0
+    if result.scores is not None:
+        chamfer = result.scores.mean("chamfer")
+        shown = "undefined" if chamfer is None else f"{chamfer:.4f} m^2"
+        print(f"[val] Chamfer distance {shown} (mean over steps)")
+    written = [result.checkpoint, result.log, result.curves, result.model_file]
+    print(f"[done] step {result.position.step}: wrote {', '.join(str(p) for p in written if p)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,120 @@
+"""What a training run does, as one frozen dataclass; checked before anything is read."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pcpnet_ros.model.config import DEFAULT, PCPNetConfig
+from pcpnet_ros.training.errors import TrainingError
+
+__all__ = ["EXACT_FIELDS", "PRECISIONS", "TrainingConfig", "default_cache"]
+
+PRECISIONS = ("fp32", "bf16", "fp16")
+"""--precision choices; bf16 and fp16 are mixed precision (torch.autocast), on CUDA only."""
+
+EXACT_FIELDS = (
+    "train",
+    "val",
+    "model",
+    "batch_size",
+    "accumulate",
+    "lr",
+    "gamma",
+    "chamfer_weight",
+    "chamfer_points",
+    "flip",
+    "roll",
+    "seed",
+    "val_windows",
+    "precision",
+)
+"""Fields a resumed run must share with its checkpoint to continue it exactly."""
+
+
+def default_cache() -> Path:
+    """$XDG_CACHE_HOME/pcpnet_ros/range_images (default ~/.cache/...)."""
+    root = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(root) / "pcpnet_ros" / "range_images"
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """A PCPNet training run: data, loss, optimiser, augmentation, schedule of checkpoints and
+    validation. A step is one optimiser step of batch_size x accumulate x processes windows."""
+
+    train: tuple[str, ...]
+    out: Path
+    val: tuple[str, ...] = ()
+    model: PCPNetConfig = DEFAULT
+    init: Path | None = None
+    epochs: int = 50
+    max_steps: int | None = None
+    batch_size: int = 2
+    accumulate: int = 1
+    lr: float = 1e-3
+    gamma: float = 0.99
+    chamfer_weight: float = 0.0
+    chamfer_points: int = 4096
+    flip: bool = True
+    roll: bool = True
+    seed: int = 0
+    checkpoint_every: int = 100
+    val_every: int = 0
+    val_windows: int = 32
+    cache: Path = field(default_factory=default_cache)
+    device: str = "cpu"
+    precision: str = "fp32"
+    threads: int | None = None
+    resume: Path | None = None
+    export: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "train", tuple(self.train))
+        object.__setattr__(self, "val", tuple(self.val))
+        if not self.train:
+            raise TrainingError("--train: give at least one source of training scans")
+        shared = sorted(set(self.train) & set(self.val))
+        if shared:
+            raise TrainingError(f"--val {shared[0]}: also a --train source (split by source)")
+        positive = {
+            "--epochs": self.epochs,
+            "--batch-size": self.batch_size,
+            "--accumulate": self.accumulate,
+            "--chamfer-points": self.chamfer_points,
+            "--checkpoint-every": self.checkpoint_every,
+            "--val-windows": self.val_windows,
+            "--max-steps": 1 if self.max_steps is None else self.max_steps,
+            "--threads": 1 if self.threads is None else self.threads,
+        }
+        for option, value in positive.items():
+            if value < 1:
+                raise TrainingError(f"{option} {value}: need at least 1")
+        if self.val_every < 0:
+            raise TrainingError(f"--val-every {self.val_every}: need 0 (each epoch) or more")
+        if not self.lr > 0 or not 0 < self.gamma <= 1 or self.chamfer_weight < 0:
+            raise TrainingError(
+                f"need --lr > 0, 0 < --gamma <= 1 and --chamfer-weight >= 0; got {self.lr}, "
+                f"{self.gamma} and {self.chamfer_weight}"
+            )
+        if self.precision not in PRECISIONS:
+            raise TrainingError(f"--precision {self.precision}: choose from {PRECISIONS}")
+        if self.precision != "fp32" and not self.device.startswith("cuda"):
+            raise TrainingError(f"--precision {self.precision}: mixed precision needs CUDA")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain values (lists, strings, numbers), as stored in checkpoints."""
+        values = asdict(self)
+        values["model"] = self.model.to_dict()
+        values["train"], values["val"] = list(self.train), list(self.val)
+        for name, value in values.items():
+            if isinstance(value, Path):
+                values[name] = str(value)
+        return values
+
+    def mismatches(self, stored: dict[str, Any]) -> list[str]:
+        """EXACT_FIELDS in which a checkpoint's stored config differs from this one."""
+        mine = self.to_dict()
+        return [name for name in EXACT_FIELDS if stored.get(name) != mine[name]]

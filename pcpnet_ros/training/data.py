@@ -1,0 +1,170 @@
+"""Training data: every window of P past and F future scans of each source, projected once into
+a memory-mapped cache, concatenated, sampled and augmented (flip and azimuth roll).
+
+A source's cache folder, named by a hash of its spec, the geometry and P, F, holds ranges.npy
+[scans, H, W] float32 (rows of scans in no window stay zero) and windows.npy [windows, P + F],
+the source indices of each window of pipeline.evaluation_windows (so its resets hold). It is
+built in a temporary folder and renamed into place, so an interrupted build leaves nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch.utils.data import Dataset
+from tqdm import tqdm
+
+from pcpnet_ros.pipeline import evaluation_windows
+from pcpnet_ros.range_image import SensorGeometry
+from pcpnet_ros.sources import ScanSource, open_source
+from pcpnet_ros.training.errors import TrainingError
+
+__all__ = ["CACHE_VERSION", "CachedSource", "WindowSet", "augment", "cached_source", "load_batch"]
+
+CACHE_VERSION = 1
+"""Bumped whenever the cache layout or the projection changes."""
+
+
+def _canonical(spec: str) -> str:
+    """A spec as the cache key sees it: simulated drives as given, paths absolute."""
+    return spec if spec.partition(":")[0] == "sim" else str(Path(spec).resolve())
+
+
+def cache_key(spec: str, scans: int, geometry: SensorGeometry, past: int, future: int) -> str:
+    """Folder name of a source's cache entry."""
+    identity = {
+        "version": CACHE_VERSION,
+        "spec": _canonical(spec),
+        "scans": scans,
+        "geometry": geometry.to_dict(),
+        "past_steps": past,
+        "future_steps": future,
+    }
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
+
+
+@dataclass(frozen=True, eq=False)
+class CachedSource:
+    """One source's cached range images (read-only memory map) and windows; equal only to
+    itself."""
+
+    spec: str
+    name: str
+    folder: Path
+    ranges: npt.NDArray[np.float32]
+    windows: npt.NDArray[np.int64]
+
+    def window(self, number: int) -> npt.NDArray[np.float32]:
+        """Range images [P + F, H, W] of window `number`, oldest first."""
+        return np.asarray(self.ranges[self.windows[number]])
+
+
+def _build(
+    source: ScanSource, spec: str, geometry: SensorGeometry, past: int, future: int, folder: Path
+) -> None:
+    """Project every window of `source` into a new cache folder, renamed into place at the end."""
+    temporary = folder.with_name(f"{folder.name}.tmp-{os.getpid()}")
+    shutil.rmtree(temporary, ignore_errors=True)
+    temporary.mkdir(parents=True)
+    try:
+        ranges = np.lib.format.open_memmap(
+            temporary / "ranges.npy",
+            mode="w+",
+            dtype=np.float32,
+            shape=(len(source), *geometry.shape),
+        )
+        written = np.zeros(len(source), dtype=bool)
+        windows = []
+        scans = evaluation_windows(source, past, future, geometry)
+        for window in tqdm(scans, desc=f"cache {spec}", unit="window", disable=None):
+            images = np.concatenate([window.past.ranges, window.future_range])
+            for index, image in zip(window.indices, images, strict=True):
+                if not written[index]:
+                    ranges[index], written[index] = image, True
+            windows.append(window.indices)
+        if not windows:
+            raise TrainingError(
+                f"{spec}: no {past} consecutive scans followed by {future} more ({len(source)} "
+                "scans; a window never spans a reset)"
+            )
+        ranges.flush()
+        del ranges
+        np.save(temporary / "windows.npy", np.asarray(windows, dtype=np.int64))
+        meta = {"spec": spec, "name": str(source), "windows": len(windows), "scans": len(source)}
+        (temporary / "source.json").write_text(json.dumps(meta, indent=2))
+        try:
+            temporary.replace(folder)
+        except OSError:  # another process built it meanwhile
+            if not (folder / "source.json").is_file():
+                raise
+    finally:
+        shutil.rmtree(temporary, ignore_errors=True)
+
+
+def cached_source(
+    spec: str, geometry: SensorGeometry, past: int, future: int, cache: Path
+) -> CachedSource:
+    """The cache entry of `spec` (built first when missing); SourceError on a bad spec."""
+    with open_source(spec) as source:
+        folder = cache / cache_key(spec, len(source), geometry, past, future)
+        if not (folder / "source.json").is_file():
+            _build(source, spec, geometry, past, future, folder)
+    meta = json.loads((folder / "source.json").read_text())
+    ranges = np.load(folder / "ranges.npy", mmap_mode="r")
+    windows = np.load(folder / "windows.npy")
+    return CachedSource(spec, meta["name"], folder, ranges, windows)
+
+
+class WindowSet(Dataset[npt.NDArray[np.float32]]):
+    """The windows of several cached sources, numbered one after the other."""
+
+    def __init__(self, sources: Sequence[CachedSource]) -> None:
+        self.sources = tuple(sources)
+        self._ends = np.cumsum([len(source.windows) for source in self.sources])
+
+    def __len__(self) -> int:
+        return int(self._ends[-1]) if len(self._ends) else 0
+
+    def locate(self, index: int) -> tuple[CachedSource, int]:
+        """The source of window `index` and its number there."""
+        number = int(np.searchsorted(self._ends, index, side="right"))
+        return self.sources[number], index - (int(self._ends[number - 1]) if number else 0)
+
+    def __getitem__(self, index: int) -> npt.NDArray[np.float32]:
+        source, number = self.locate(index)
+        return source.window(number)
+
+
+def augment(
+    images: npt.NDArray[np.float32], rng: np.random.Generator, flip: bool, roll: bool
+) -> npt.NDArray[np.float32]:
+    """One window [P + F, H, W] mirrored (columns reversed: y -> -y) with probability 1/2 and
+    rolled by a random whole number of columns (a rotation about z), the same for every scan."""
+    mirror, shift = rng.random() < 0.5, int(rng.integers(images.shape[-1]))
+    if flip and mirror:
+        images = images[..., ::-1]
+    if roll:
+        images = np.roll(images, shift, axis=-1)
+    return np.ascontiguousarray(images)
+
+
+def load_batch(
+    windows: WindowSet, indices: Sequence[int], seed: int, epoch: int, flip: bool, roll: bool
+) -> tuple[torch.Tensor, list[int]]:
+    """Windows `indices` augmented as [B, P + F, H, W], and a seed for each one's sampled Chamfer
+    loss: both depend only on (seed, epoch, window index), never on the process or batch."""
+    images, seeds = [], []
+    for index in indices:
+        rng = np.random.default_rng((seed, epoch, index))
+        images.append(augment(windows[index], rng, flip, roll))
+        seeds.append(int(rng.integers(2**62)))
+    return torch.from_numpy(np.stack(images)), seeds

@@ -1,0 +1,98 @@
+"""The run's CSV log (one row per step, validation columns filled where it validated) and the
+picture of its curves: training loss and validation Chamfer distance against samples seen,
+the baselines as horizontal lines."""
+
+from __future__ import annotations
+
+import csv
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+from pcpnet_ros.training.validation import METRICS, Scores
+
+__all__ = ["TRAIN_COLUMNS", "TrainingLog", "plot_curves"]
+
+TRAIN_COLUMNS = (
+    "step",
+    "epoch",
+    "samples",
+    "loss",
+    "range_loss",
+    "mask_loss",
+    "chamfer_loss",
+    "lr",
+    "seconds",
+)
+
+
+def _validation_columns(future_steps: int) -> list[str]:
+    means = [f"val_{name}" for name in METRICS]
+    steps = [f"val_{name}_{step}" for name in METRICS for step in range(1, future_steps + 1)]
+    return means + steps
+
+
+def _cell(value: float | int | None) -> str:
+    return "" if value is None else f"{value:.6g}" if isinstance(value, float) else str(value)
+
+
+class TrainingLog:
+    """training.csv of a run; on resume, rows after the checkpoint's step are dropped (their
+    steps are trained again)."""
+
+    def __init__(self, path: Path, future_steps: int, keep_until: int | None) -> None:
+        self.path = path
+        self.columns = [*TRAIN_COLUMNS, *_validation_columns(future_steps)]
+        rows: list[dict[str, str]] = []
+        if keep_until is not None and path.is_file():
+            with path.open(newline="") as stream:
+                rows = [row for row in csv.DictReader(stream) if int(row["step"]) <= keep_until]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("w", newline="") as stream:
+            writer = csv.DictWriter(stream, self.columns)
+            writer.writeheader()
+            writer.writerows(rows)
+
+    def write(self, values: dict[str, float | int | None], scores: Scores | None) -> None:
+        """Append one step's row, with its validation scores if it validated."""
+        row = {name: _cell(values.get(name)) for name in TRAIN_COLUMNS}
+        if scores is not None:
+            for name in METRICS:
+                row[f"val_{name}"] = _cell(scores.mean(name))
+                for step, value in enumerate(scores.steps[name], start=1):
+                    row[f"val_{name}_{step}"] = _cell(value)
+        with self.path.open("a", newline="") as stream:
+            csv.DictWriter(stream, self.columns).writerow(row)
+            stream.flush()
+            os.fsync(stream.fileno())
+
+
+def _column(rows: list[dict[str, str]], name: str) -> tuple[list[float], list[float]]:
+    pairs = [(float(row["samples"]), float(row[name])) for row in rows if row.get(name)]
+    return [x for x, _ in pairs], [y for _, y in pairs]
+
+
+def plot_curves(log: Path, out: Path, baselines: dict[str, Scores]) -> None:
+    """Draw training loss and validation Chamfer distance of the CSV `log` into `out` (PNG)."""
+    with log.open(newline="") as stream:
+        rows = list(csv.DictReader(stream))
+    figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    left.plot(*_column(rows, "loss"), label="L = L_R + L_M + alpha_C L_C")
+    left.set(xlabel="samples seen", ylabel="training loss", title="training loss")
+    left.legend()
+    samples, chamfer = _column(rows, "val_chamfer")
+    right.plot(samples, chamfer, marker="o", label="PCPNet")
+    for (name, scores), style in zip(baselines.items(), ("--", ":"), strict=False):
+        value = scores.mean("chamfer")
+        if value is not None:
+            right.axhline(value, linestyle=style, color="grey", label=f"{name} {value:.3g}")
+    right.set(xlabel="samples seen", ylabel="Chamfer distance (m^2)", title="validation")
+    right.legend()
+    temporary = out.with_name(f".{out.name}.tmp-{os.getpid()}.png")
+    figure.savefig(temporary, dpi=90)
+    plt.close(figure)
+    temporary.replace(out)

@@ -1,0 +1,156 @@
+"""Validation: the model and both baselines on evenly spaced windows of the validation sources,
+per future step, with evaluate's metrics (exact Chamfer distance of the full clouds, L_R, L_M).
+
+The model runs on the cached range images; the baselines (constant velocity needs the scans'
+points and poses) run once on the sources themselves, and their scores are kept in each source's
+cache folder (baselines.json), so a later run or a resumed one does not score them again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import nn
+
+from pcpnet_ros.evaluation.methods import build_methods
+from pcpnet_ros.metrics import chamfer_distance, mask_loss, range_loss
+from pcpnet_ros.model.config import PCPNetConfig
+from pcpnet_ros.model.runtime import ModelMetadata
+from pcpnet_ros.pipeline import evaluation_windows
+from pcpnet_ros.range_image import EMPTY, SensorGeometry, reproject
+from pcpnet_ros.sources import open_source
+from pcpnet_ros.training.data import CachedSource
+
+__all__ = ["BASELINES", "METRICS", "Scores", "Validation"]
+
+METRICS = ("chamfer", "range_loss", "mask_loss")
+"""Per-step validation metrics, as evaluate names them."""
+
+BASELINES = ("repeat_last", "constant_velocity")
+
+WindowValues = dict[str, list[float | None]]
+"""One window's metric -> value per step (None: undefined, an empty cloud)."""
+
+
+@dataclass(frozen=True)
+class Scores:
+    """Per metric, the mean over windows of each step's defined values (None if none was)."""
+
+    steps: dict[str, tuple[float | None, ...]]
+
+    def mean(self, metric: str) -> float | None:
+        """Mean over the steps where `metric` is defined."""
+        values = [value for value in self.steps[metric] if value is not None]
+        return float(np.mean(values)) if values else None
+
+
+def _values(
+    clouds: Sequence[npt.NDArray[np.float32]],
+    ranges: npt.NDArray[np.float32],
+    logits: npt.NDArray[np.float32],
+    future: npt.NDArray[np.float32],
+    geometry: SensorGeometry,
+) -> WindowValues:
+    """Every metric of one window's F predicted steps against the true range images."""
+    values: WindowValues = {name: [] for name in METRICS}
+    for step, predicted in enumerate(clouds):
+        truth = reproject(future[step], geometry)
+        defined = len(predicted) and len(truth)
+        values["chamfer"].append(chamfer_distance(predicted, truth) if defined else None)
+        values["range_loss"].append(float(range_loss(ranges[step], future[step])))
+        values["mask_loss"].append(float(mask_loss(logits[step], future[step])))
+    return values
+
+
+def _average(windows: Sequence[WindowValues]) -> Scores:
+    steps = {}
+    for name in METRICS:
+        columns = zip(*(window[name] for window in windows), strict=True)
+        means = []
+        for column in columns:
+            defined = [value for value in column if value is not None]
+            means.append(float(np.mean(defined)) if defined else None)
+        steps[name] = tuple(means)
+    return Scores(steps)
+
+
+def _spread(sources: Sequence[CachedSource], count: int) -> list[tuple[CachedSource, int]]:
+    """`count` windows evenly spaced over the sources' windows one after the other."""
+    every = [(source, number) for source in sources for number in range(len(source.windows))]
+    picks = np.unique(np.linspace(0, len(every) - 1, min(count, len(every))).round().astype(int))
+    return [every[pick] for pick in picks]
+
+
+def _baseline_values(
+    source: CachedSource, numbers: Sequence[int], config: PCPNetConfig
+) -> dict[str, dict[int, WindowValues]]:
+    """The baselines' values on windows `numbers` of `source`, from its baselines.json, the
+    missing ones scored (and added to the file) first."""
+    path = source.folder / "baselines.json"
+    stored = json.loads(path.read_text()) if path.is_file() else {}
+    missing = {number for number in numbers if str(number) not in stored}
+    if missing:
+        geometry, past, future = config.geometry, config.past_steps, config.future_steps
+        metadata = ModelMetadata(geometry, past, future, config.mask_threshold, {}, {})
+        methods = build_methods(BASELINES, "", metadata)
+        with open_source(source.spec) as scans:
+            for number, window in enumerate(evaluation_windows(scans, past, future, geometry)):
+                if number in missing:
+                    outputs = {name: method(window) for name, method in methods.items()}
+                    stored[str(number)] = {
+                        name: _values(
+                            output.prediction.points,
+                            output.range,
+                            output.mask_logits,
+                            window.future_range,
+                            geometry,
+                        )
+                        for name, output in outputs.items()
+                    }
+        temporary = path.with_suffix(".tmp")
+        temporary.write_text(json.dumps(stored))
+        temporary.replace(path)
+    return {name: {number: stored[str(number)][name] for number in numbers} for name in BASELINES}
+
+
+class Validation:
+    """The chosen validation windows, the baselines' scores on them, and the model's on demand."""
+
+    def __init__(
+        self, sources: Sequence[CachedSource], windows: int, config: PCPNetConfig, batch: int
+    ) -> None:
+        self.config, self.batch = config, batch
+        self.windows = _spread(sources, windows)
+        per_baseline: dict[str, list[WindowValues]] = {name: [] for name in BASELINES}
+        for source in dict.fromkeys(source for source, _ in self.windows):
+            numbers = [number for owner, number in self.windows if owner is source]
+            for name, values in _baseline_values(source, numbers, config).items():
+                per_baseline[name].extend(values[number] for number in numbers)
+        self.baselines = {name: _average(values) for name, values in per_baseline.items()}
+
+    def __call__(self, model: nn.Module, device: torch.device, dtype: torch.dtype) -> Scores:
+        """The model's scores (eval mode, autocast to `dtype` unless fp32; left in train mode)."""
+        past, geometry = self.config.past_steps, self.config.geometry
+        threshold = math.log(self.config.mask_threshold / (1.0 - self.config.mask_threshold))
+        model.eval()
+        values = []
+        for first in range(0, len(self.windows), self.batch):
+            chosen = self.windows[first : first + self.batch]
+            images = np.stack([source.window(number) for source, number in chosen])
+            inputs = torch.from_numpy(images[:, None, :past]).to(device)
+            autocast = torch.autocast(device.type, dtype, enabled=dtype != torch.float32)
+            with torch.inference_mode(), autocast:
+                ranges, logits = model(inputs)
+            ranges_np, logits_np = ranges.float().cpu().numpy(), logits.float().cpu().numpy()
+            for window, predicted, mask_logits in zip(images, ranges_np, logits_np, strict=True):
+                masked = np.where(mask_logits >= threshold, predicted, np.float32(EMPTY))
+                clouds = [reproject(step, geometry) for step in masked]
+                values.append(_values(clouds, predicted, mask_logits, window[past:], geometry))
+        model.train()
+        return _average(values)

@@ -5,7 +5,9 @@ benchmark core [--source SOURCE]  projection, PointCloud2 decoding/encoding, Cha
 benchmark node [--source SOURCE]  the predictor's scan-to-last-output latency minus model time
 benchmark node --processes [--source SEQUENCE_DIR]  delivery and latency across processes
 benchmark evaluate [--source SOURCE] [--model FILE]  evaluate's time per window per method
-benchmark all                     all four, each with its defaults
+benchmark train [--config C]... [--batch N]... [--precision fp32|bf16]... [--input NPZ]
+                                  training steps: eager vs FastTrainingPCPNet (not in `all`)
+benchmark all                     core, node, model and evaluate, each with its defaults
 """
 
 from __future__ import annotations
@@ -160,6 +162,47 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_train_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = subparsers.add_parser(
+        "train", help="training steps: eager reference-style module vs FastTrainingPCPNet"
+    )
+    parser.add_argument(
+        "--config", choices=sorted(PRESETS), action="append",
+        help="network size, repeatable (default: small and default)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--batch", type=int, action="append", help="batch size, repeatable (default: 1, 2, 4)"
+    )
+    parser.add_argument(
+        "--precision", choices=["fp32", "bf16"], action="append",
+        help="fp32 or bf16 autocast, repeatable (default: both)",
+    )  # fmt: skip
+    parser.add_argument("--repeats", type=int, default=3, help="timed steps per case")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument(
+        "--input", type=Path, help="npz with past_range [P, H, W] (default: synthetic ranges)"
+    )
+    parser.set_defaults(run=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from pcpnet_ros.benchmarks.train import train_timings
+
+    past = None
+    if args.input:
+        past = torch.from_numpy(np.load(args.input)["past_range"]).float()[None, None]
+    lines = train_timings(
+        args.config or ("small", "default"),
+        args.batch or (1, 2, 4),
+        args.precision or ("fp32", "bf16"),
+        repeats=args.repeats,
+        threads=args.threads,
+        past_range=past,
+    )
+    print("\n".join(lines))
+    return 0
+
+
 def _run_all(args: argparse.Namespace) -> int:
     del args  # every section runs with its own defaults
     parser = _parser()
@@ -209,6 +252,7 @@ def _parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(title="sections")
     _add_model_parser(subparsers)
     _add_core_and_node_parsers(subparsers)
+    _add_train_parser(subparsers)
     return parser
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import statistics
 import subprocess
@@ -116,13 +117,15 @@ def run_stream(
                 process.wait(10)
             except subprocess.TimeoutExpired:
                 os.killpg(process.pid, signal.SIGKILL)
-    return StreamRun(
+    run = StreamRun(
         sent={int(k): v for k, v in sent["sent"].items()},
         period_ns=int(sent["period_ns"]),
         clouds={k: client.clouds(k) for k in client.steps},
         diagnostics=client.diagnostics(),
         log=node_log.read_text(),
     )
+    shutil.rmtree(workdir, ignore_errors=True)
+    return run
 
 
 def _latencies_ms(run: StreamRun) -> list[float]:

@@ -11,10 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, PointCloud2
 
@@ -23,7 +20,7 @@ from pcpnet_ros.ros.client import OUTPUT_QOS, wait_for
 from pcpnet_ros.ros.local_graph import local_graph
 from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC, PredictorNode
 
-__all__ = ["Graph", "client_node", "ros_graph", "wait_for"]
+__all__ = ["Graph", "ros_graph", "wait_for"]
 
 
 @dataclass
@@ -113,23 +110,3 @@ def ros_graph(
     with local_graph(settings, "pcpnet_test_client") as (predictor, client):
         publisher = client.create_publisher(PointCloud2, topic, qos_profile_sensor_data)
         yield Graph(predictor, client, publisher)
-
-
-@contextmanager
-def client_node(name: str = "pcpnet_test_client") -> Iterator[Any]:
-    """A bare rclpy node in a context of its own, spun by an executor thread: the other side of a
-    node running in another process."""
-    context = Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node(name, context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    try:
-        yield node
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        spinner.join(2.0)
-        node.destroy_node()
-        rclpy.shutdown(context=context)

@@ -13,10 +13,11 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2, PointField
 
 from pcpnet_ros.ros import messages
+from pcpnet_ros.ros.local_graph import spun_node
 from pcpnet_ros.sources.kitti import KittiSequence
 
 from ros2_cli import Started, ros2, start, wait_for_node
-from ros_harness import client_node, wait_for
+from ros_harness import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 NODE = "/pcpnet_predictor"
@@ -76,7 +77,7 @@ def test_params_file_applies_and_ctrl_c_stops_within_two_seconds_during_inferenc
         for name, value in [("stamp_mode", "input"), ("input_topic", "/fuzz/points")]:
             result = ros2(["param", "get", NODE, name], ros2_environment)
             assert result.stdout.strip() == f"String value is: {value}", result.stderr
-        with client_node() as client:
+        with spun_node("pcpnet_test_client") as client:
             publisher = client.create_publisher(
                 PointCloud2, "/fuzz/points", qos_profile_sensor_data
             )
@@ -167,7 +168,7 @@ def test_every_rejection_reason_and_every_reset_is_logged(visible_model, ros2_en
     nan = np.full((100, 3), np.nan, np.float32).tobytes()
     arguments = ["-p", f"model_path:={visible_model}", "-p", "warning_period:=1.0",
                  "-p", "diagnostics_period:=0.2"]  # fmt: skip
-    with _run_predictor(ros2_environment, *arguments) as node, client_node() as client:
+    with _run_predictor(ros2_environment, *arguments) as node, spun_node("pcpnet_logs") as client:
         publisher = client.create_publisher(
             PointCloud2, "/kitti/velo/pointcloud", qos_profile_sensor_data
         )

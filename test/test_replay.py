@@ -33,8 +33,7 @@ from pcpnet_ros.bags import messages
 from pcpnet_ros.bags.kitti import CLOUD_TOPIC, kitti_to_bag, qos
 from pcpnet_ros.ros import replay
 from pcpnet_ros.ros.client import wait_for
-
-from ros_harness import client_node
+from pcpnet_ros.ros.local_graph import spun_node
 
 BASE_NS = 1_600_000_000_000_000_000
 MS = 1_000_000
@@ -125,7 +124,7 @@ class Listener:
 @contextmanager
 def listening(subscriptions: Mapping[str, tuple[type, QoSProfile]]) -> Iterator[Listener]:
     """A node in a DDS context of its own, spun by a thread, subscribed (raw) to each topic."""
-    with client_node("replay_test_listener") as node:
+    with spun_node("replay_test_listener") as node:
         listener = Listener(node)
         for topic, (message_type, profile) in subscriptions.items():
             node.create_subscription(

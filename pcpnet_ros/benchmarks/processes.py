@@ -19,11 +19,10 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from pcpnet_ros.ros.client import Output
@@ -67,11 +66,8 @@ def run_stream(
     """Start `predictor`, play `scans` stamps of `sequence` into it from another process and
     collect the clouds of `steps` (default all) it publishes; ClientTimeoutError (with the node's
     log) if it does not come up."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-
     from pcpnet_ros.ros.client import ClientTimeoutError, PredictorClient
+    from pcpnet_ros.ros.local_graph import spun_node
 
     workdir = Path(tempfile.mkdtemp(prefix="pcpnet_stream_"))
     node_log = workdir / "predictor.log"
@@ -80,37 +76,27 @@ def run_stream(
             list(predictor), env=dict(environment), stdout=log_file, stderr=subprocess.STDOUT,
             start_new_session=True,
         )  # fmt: skip
-    context = Context()
-    rclpy.init(context=context)
-    node: Any = rclpy.create_node("pcpnet_stream_collector", context=context)
-    client = PredictorClient(node, FUTURE_STEPS, steps=steps, input_topic=None)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
     try:
-        try:
-            client.wait_connected(timeout)
-        except ClientTimeoutError as error:
-            raise ClientTimeoutError(f"{error}; its log:\n{node_log.read_text()}") from None
-        record = workdir / "sent.json"
-        player = [
-            sys.executable, "-m", "pcpnet_ros.ros.scan_player", str(sequence), "--rate", str(rate),
-            "--scans", str(scans), "--drop-every", str(drop_every), "--log", str(record),
-        ]  # fmt: skip
-        subprocess.run(
-            player, env=dict(environment), check=True, timeout=timeout + scans / rate,
-            capture_output=True,
-        )  # fmt: skip
-        sent = json.loads(record.read_text())
-
-        with contextlib.suppress(ClientTimeoutError):  # what arrived is the result
-            client.wait_settled(20.0)
+        with spun_node("pcpnet_stream_collector") as node:
+            client = PredictorClient(node, FUTURE_STEPS, steps=steps, input_topic=None)
+            try:
+                client.wait_connected(timeout)
+            except ClientTimeoutError as error:
+                raise ClientTimeoutError(f"{error}; its log:\n{node_log.read_text()}") from None
+            record = workdir / "sent.json"
+            player = [
+                sys.executable, "-m", "pcpnet_ros.ros.scan_player", str(sequence),
+                "--rate", str(rate), "--scans", str(scans), "--drop-every", str(drop_every),
+                "--log", str(record),
+            ]  # fmt: skip
+            subprocess.run(
+                player, env=dict(environment), check=True, timeout=timeout + scans / rate,
+                capture_output=True,
+            )  # fmt: skip
+            sent = json.loads(record.read_text())
+            with contextlib.suppress(ClientTimeoutError):  # what arrived is the result
+                client.wait_settled(20.0)
     finally:
-        executor.shutdown(timeout_sec=1.0)
-        spinner.join(2.0)
-        node.destroy_node()
-        rclpy.shutdown(context=context)
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGINT)
             try:

@@ -10,22 +10,19 @@ stamp - k * period with the source's median spacing as period, within half a per
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-import rclpy
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 
 from pcpnet_ros.evaluation import Evaluation, EvaluationConfig, evaluate
 from pcpnet_ros.evaluation.methods import NODE, recorded
 from pcpnet_ros.pipeline import EvaluationWindow
 from pcpnet_ros.range_image import EMPTY
 from pcpnet_ros.ros.client import PredictorClient
+from pcpnet_ros.ros.local_graph import spun_node
 from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
 from pcpnet_ros.ros.transport import use_large_data_profile
 from pcpnet_ros.sources import ScanSource
@@ -67,18 +64,11 @@ def collect_predictions(
     stamps = np.array([scan.stamp_ns for scan in source], dtype=np.int64)
     period = int(np.median(np.diff(stamps))) if len(stamps) > 1 else 100_000_000
     use_large_data_profile()
-    context = Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("pcpnet_live_evaluation", context=context)
-    client = PredictorClient(
-        node, future_steps, clouds=False, ranges=True, keep=True,
-        input_topic=topic if play is None else None,
-    )  # fmt: skip
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    try:
+    with spun_node("pcpnet_live_evaluation") as node:
+        client = PredictorClient(
+            node, future_steps, clouds=False, ranges=True, keep=True,
+            input_topic=topic if play is None else None,
+        )  # fmt: skip
         client.wait_connected(timeout)
         if play is None:
             _publish(client, source, rate)
@@ -92,11 +82,6 @@ def collect_predictions(
                 index = int(np.argmin(np.abs(stamps - wanted)))
                 if abs(int(stamps[index]) - wanted) < period // 2:
                     windows.setdefault(int(stamps[index]), {})[step] = output.kept()
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        spinner.join(2.0)
-        node.destroy_node()
-        rclpy.shutdown(context=context)
     complete = {
         last: np.stack([np.where(steps[k] > 0, steps[k], np.float32(EMPTY)) for k in sorted(steps)])
         for last, steps in windows.items()

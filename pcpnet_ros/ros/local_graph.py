@@ -17,7 +17,7 @@ from rclpy.parameter import Parameter
 
 from pcpnet_ros.ros.predictor_node import PredictorNode
 
-__all__ = ["local_graph"]
+__all__ = ["local_graph", "spun_node"]
 
 
 @contextmanager
@@ -47,4 +47,24 @@ def local_graph(
             predictor.close()
         if client is not None:
             client.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+@contextmanager
+def spun_node(name: str) -> Iterator[Node]:
+    """A bare node in a DDS context of its own, spun by an executor thread: the other side of a
+    node running in another process. Shut down, with its context, afterwards."""
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    try:
+        yield node
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        spinner.join(2.0)
+        node.destroy_node()
         rclpy.shutdown(context=context)

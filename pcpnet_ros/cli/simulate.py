@@ -1,7 +1,8 @@
 """`simulate`: write simulated drives (a ray-cast LiDAR in procedural streets) as KITTI Odometry.
 
 simulate --out DIR --sequences N --scans M --seed S [--sensor NAME] [--first-sequence K]
-         [--no-motion-distortion] [--overwrite] [--realism REPORT_DIR --real SOURCE]
+         [--scene NAME | --vary] [--parked-cars X ... scene knobs] [--no-motion-distortion]
+         [--overwrite] [--realism REPORT_DIR --real SOURCE]
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from tqdm import tqdm
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.range_image import PRESETS
 from pcpnet_ros.sim import realism
+from pcpnet_ros.sim.scenes import KNOBS, SCENES, Knob, SceneChoice
 from pcpnet_ros.sim.sensor import SENSORS
 from pcpnet_ros.sim.simulator import SimulationConfig, write_dataset
 
@@ -46,6 +48,22 @@ _count = _whole_number(1)
 _non_negative = _whole_number(0)
 
 
+def _knob_value(knob: Knob) -> Callable[[str], float]:
+    """An argparse type: a number within the knob's range, with a message saying what is wrong."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        try:
+            return knob.check(value)
+        except ValueError as error:
+            raise argparse.ArgumentTypeError(str(error)) from None
+
+    return parse
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="simulate",
@@ -70,6 +88,27 @@ def _parser() -> argparse.ArgumentParser:
         default=0,
         help="number of the first sequence folder (default 0 -> 00)",
     )
+    scenes = parser.add_mutually_exclusive_group()
+    scenes.add_argument(
+        "--scene",
+        choices=list(SCENES),
+        help="kind of street (default sample: matched to the real KITTI sample); lined: narrow "
+        "streets lined with parked cars, open: wide roads with few parked cars, green: suburban "
+        "with much vegetation, busy: dense traffic",
+    )
+    scenes.add_argument(
+        "--vary",
+        action="store_true",
+        help="draw each drive's scene knobs from its seed and sequence, from no parked car to "
+        "lined streets, narrow to wide, bare to green, quiet to busy",
+    )
+    for knob in KNOBS:
+        parser.add_argument(
+            knob.flag,
+            type=_knob_value(knob),
+            metavar="X",
+            help=f"{knob.help}, {knob.low:g}-{knob.high:g}; overrides --scene / --vary",
+        )
     parser.add_argument(
         "--no-motion-distortion",
         action="store_true",
@@ -142,6 +181,9 @@ def main(argv: list[str] | None = None) -> int:
             SENSORS[args.sensor], motion_distortion=not args.no_motion_distortion
         )
     )
+    scenes = SceneChoice.create(
+        args.scene, args.vary, {knob.name: getattr(args, knob.name) for knob in KNOBS}
+    )
     started = time.perf_counter()
     with tqdm(total=args.sequences * args.scans, unit="scan", desc="simulate") as bar:
         points = write_dataset(
@@ -151,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
             args.seed,
             first_sequence=args.first_sequence,
             config=config,
+            scenes=scenes,
             progress=lambda: bar.update(1),
         )
     elapsed = time.perf_counter() - started
@@ -163,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{geometry.height} x {geometry.width}, {geometry.fov_up_deg:+g} to "
         f"{geometry.fov_down_deg:+g} deg"
     )
+    if not scenes.is_default:
+        for number in range(args.first_sequence, args.first_sequence + args.sequences):
+            print(f"scene of {number:02d}: {scenes.scene(args.seed, number).describe()}")
     if args.realism is not None:
         try:
             report = realism.check(args.out, args.real, args.realism)

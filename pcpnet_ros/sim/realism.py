@@ -5,12 +5,15 @@ Statistics per scan, averaged over the scans of each side: points per scan, the 
 in each of five range bins, and the fill of each of the 64 image rows. Each simulated value must
 be within a factor of 1.5 of the real one; for row fill (which is near 0 in the last real rows) the
 ratio is taken after flooring both values at 0.05, so rows that are almost empty in both agree.
+The spread table shows the same statistics per drive (mean over its scans), their minimum, median
+and maximum over the drives and the real value, since a mean can hide drives unlike any street.
 Pictures: range images (colour by range) and bird's-eye views (colour by height, and the simulated
 scan also by label), simulated and real side by side, written as PNG.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,9 +36,11 @@ __all__ = [
     "ScanStatistics",
     "check",
     "compare",
+    "format_spread",
     "format_table",
     "mean_statistics",
     "open_all",
+    "read_drives",
     "read_scans",
     "scan_statistics",
     "write_pictures",
@@ -184,20 +189,74 @@ def open_all(spec: Path | str) -> list[ScanSource]:
     return [KittiSequence(spec, name) for name in names] if names else [open_source(spec)]
 
 
+def read_drives(
+    spec: Path | str, limit: int | None = None, *, spread: bool = False
+) -> list[tuple[str, list[npt.NDArray[np.float32]]]]:
+    """The scans `read_scans` picks, grouped by drive: (drive name, its point clouds) for each
+    drive with at least one picked scan, in order."""
+    sources = open_all(spec)
+    try:
+        chosen = [
+            (number, index) for number, source in enumerate(sources) for index in range(len(source))
+        ]
+        if limit is not None:
+            chosen = chosen[:: max(1, len(chosen) // limit) if spread else 1][:limit]
+        drives: list[tuple[str, list[npt.NDArray[np.float32]]]] = []
+        for number, source in enumerate(sources):
+            scans = [source.scan(index).points for picked, index in chosen if picked == number]
+            if scans:
+                name = source.sequence if isinstance(source, KittiSequence) else str(source)
+                drives.append((name, scans))
+        return drives
+    finally:
+        for source in sources:
+            source.close()
+
+
 def read_scans(
     spec: Path | str, limit: int | None = None, *, spread: bool = False
 ) -> list[npt.NDArray[np.float32]]:
     """Point clouds [N, >=3] of up to `limit` scans of `spec` (see open_all) in order: the first
     ones, or with `spread` every k-th scan, so that they span all of them."""
-    sources = open_all(spec)
-    try:
-        chosen = [(source, index) for source in sources for index in range(len(source))]
-        if limit is not None:
-            chosen = chosen[:: max(1, len(chosen) // limit) if spread else 1][:limit]
-        return [source.scan(index).points for source, index in chosen]
-    finally:
-        for source in sources:
-            source.close()
+    return [scan for _, scans in read_drives(spec, limit, spread=spread) for scan in scans]
+
+
+def _spread_columns(statistics: ScanStatistics) -> list[float]:
+    """The spread table's values: points (thousands), valid fraction, range bins, row-fill
+    bands of eight rows."""
+    bands = statistics.row_fill.reshape(-1, 8).mean(axis=1)
+    return [
+        statistics.points / 1000.0,
+        statistics.valid_fraction,
+        *statistics.range_histogram,
+        *bands,
+    ]
+
+
+def format_spread(drives: Sequence[tuple[str, ScanStatistics]], real: ScanStatistics) -> str:
+    """Per-drive statistics as a text table: one row per drive, then the minimum, median and
+    maximum over the drives and the real value of each column."""
+    bins = [f"{low:g}-{high:g}m" for low, high in itertools.pairwise(RANGE_BINS[:-1])]
+    bands = [f"r{start}-{start + 7}" for start in range(0, len(real.row_fill), 8)]
+    header = ["drive", "kpts", "valid", *bins, f">={RANGE_BINS[-2]:g}m", *bands]
+    table = np.array([_spread_columns(statistics) for _, statistics in drives])
+    rows = [(name, table[number]) for number, (name, _) in enumerate(drives)]
+    rows += [
+        ("min", table.min(axis=0)),
+        ("median", np.median(table, axis=0)),
+        ("max", table.max(axis=0)),
+        ("real", np.array(_spread_columns(real))),
+    ]
+    width = max(8, *(len(name) for name, _ in rows))
+    lines = [
+        f"Spread over {len(drives)} simulated drive(s): mean per drive of points (thousands), "
+        "valid pixels, range-bin fractions and row fill by band of 8 rows",
+        f"{header[0]:<{width}}" + "".join(f" {name:>7}" for name in header[1:]),
+    ]
+    for name, values in rows:
+        cells = [f"{values[0]:>7.1f}", *(f"{value:>7.3f}" for value in values[1:])]
+        lines.append(f"{name:<{width}} " + " ".join(cells))
+    return "\n".join(lines)
 
 
 def write_pictures(
@@ -236,7 +295,7 @@ def write_pictures(
 
 @dataclass(frozen=True)
 class RealismReport:
-    """Outcome of `check`: the comparisons, the printed table and the files written."""
+    """Outcome of `check`: the comparisons, the printed tables and the files written."""
 
     comparisons: list[Comparison]
     table: str
@@ -252,15 +311,21 @@ def check(
     simulated_root: Path, real_root: Path | str, report_dir: Path, limit: int = 50
 ) -> RealismReport:
     """Compare up to `limit` scans spread over the simulated KITTI folder with the first `limit`
-    scans of the real source (see open_all); write realism.txt and the pictures (a simulated scan
+    scans of the real source (see open_all), in the mean and drive by drive (format_spread);
+    write realism.txt and the pictures (a simulated scan
     from the middle of the first sequence, the first real scan) into `report_dir`."""
-    simulated = read_scans(simulated_root, limit, spread=True)
+    drives = [
+        (name, [scan_statistics(scan) for scan in scans])
+        for name, scans in read_drives(simulated_root, limit, spread=True)
+    ]
+    simulated = [statistics for _, per_scan in drives for statistics in per_scan]
     real = read_scans(real_root, limit)
-    comparisons = compare(
-        mean_statistics([scan_statistics(s) for s in simulated]),
-        mean_statistics([scan_statistics(r) for r in real]),
+    real_statistics = mean_statistics([scan_statistics(r) for r in real])
+    comparisons = compare(mean_statistics(simulated), real_statistics)
+    spread = format_spread(
+        [(name, mean_statistics(per_scan)) for name, per_scan in drives], real_statistics
     )
-    table = format_table(comparisons, len(simulated), len(real))
+    table = format_table(comparisons, len(simulated), len(real)) + "\n\n" + spread
     with open_all(simulated_root)[0] as first_sequence:
         scan = first_sequence.scan(len(first_sequence) // 2)
     labels = scan.labels if scan.labels is not None else np.zeros(len(scan.points), np.uint32)

@@ -11,6 +11,7 @@ before it.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,12 +23,19 @@ from pcpnet_ros.sim import labels as semantic
 from pcpnet_ros.sim.drive import DriveConfig, plan_drive
 from pcpnet_ros.sim.primitives import Primitives
 from pcpnet_ros.sim.raycast import RayBundle, cast, surface
+from pcpnet_ros.sim.scenes import SceneChoice
 from pcpnet_ros.sim.sensor import SensorConfig, detect
 from pcpnet_ros.sim.streets import SceneConfig, generate_network, populate
 from pcpnet_ros.sim.traffic import TrafficConfig, plan_traffic
 from pcpnet_ros.sim.writer import KittiWriter
 
-__all__ = ["SequenceSimulator", "SimulatedScan", "SimulationConfig", "write_dataset"]
+__all__ = [
+    "SequenceSimulator",
+    "SimulatedScan",
+    "SimulationConfig",
+    "drive_config",
+    "write_dataset",
+]
 
 Float = npt.NDArray[np.float64]
 
@@ -43,6 +51,17 @@ class SimulationConfig:
     scene: SceneConfig = field(default_factory=SceneConfig)
     drive: DriveConfig = field(default_factory=DriveConfig)
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
+
+
+def drive_config(
+    config: SimulationConfig, scenes: SceneChoice, seed: int, sequence: int
+) -> SimulationConfig:
+    """The config of drive `sequence` of dataset `seed` under `scenes`: `config` itself for the
+    default choice (so such drives are exactly those of `config`), else with its scene knobs."""
+    if scenes.is_default:
+        return config
+    scene, traffic = scenes.scene(seed, sequence).configs(config.scene, config.traffic)
+    return dataclasses.replace(config, scene=scene, traffic=traffic)
 
 
 @dataclass(frozen=True)
@@ -206,15 +225,20 @@ def write_dataset(
     *,
     first_sequence: int = 0,
     config: SimulationConfig | None = None,
+    scenes: SceneChoice | None = None,
     progress: Callable[[], None] | None = None,
 ) -> int:
     """Simulate `sequences` drives of `scans` scans into `out` in the KITTI layout (sequence
-    folders named with two digits from `first_sequence`); calls `progress` after every scan and
-    returns the number of points written."""
+    folders named with two digits from `first_sequence`), each in the scene `scenes` gives it
+    (default: `config`'s); calls `progress` after every scan and returns the number of points
+    written."""
     config = config or SimulationConfig()
+    scenes = scenes or SceneChoice()
     total = 0
     for number in range(first_sequence, first_sequence + sequences):
-        simulator = SequenceSimulator(config, seed, number, scans)
+        simulator = SequenceSimulator(
+            drive_config(config, scenes, seed, number), seed, number, scans
+        )
         writer = KittiWriter(out, f"{number:02d}")
         for index in range(scans):
             scan = simulator.scan(index)

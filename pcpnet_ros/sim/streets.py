@@ -49,8 +49,15 @@ class SceneConfig:
     building_width: tuple[float, float] = (8.0, 28.0)
     building_gap_probability: float = 0.06
     parked_car_probability: float = 0.1
+    driveway_car_probability: float = 0.5
+    lot_car_probability: float = 0.6
     street_tree_probability: float = 0.8
     tree_spacing: tuple[float, float] = (6.0, 12.0)
+    gap_tree_probability: float = 0.5
+    garden_trees: int = 2
+    fence_probability: float = 0.4
+    hedge_probability: float = 0.35
+    street_lamps: bool = True
     lamp_spacing: tuple[float, float] = (22.0, 35.0)
     sign_probability: float = 0.5
     pedestrian_density: float = 0.02
@@ -354,7 +361,7 @@ class _Generator:
             width = min(self.uniform(*self.config.building_width), length - along)
             if self.rng.random() < self.config.building_gap_probability:
                 gap = min(self.uniform(3.0, 8.0), width)
-                if self.rng.random() < 0.5:
+                if self.rng.random() < self.config.gap_tree_probability:
                     self.tree(
                         self.point(start, yaw, along + gap / 2, self.uniform(2.0, 5.0)), small=True
                     )
@@ -373,7 +380,7 @@ class _Generator:
         while along < length - 6.0:
             plot = min(self.uniform(14.0, 24.0), length - along)
             drive = self.uniform(3.0, 4.0)
-            if boundary < 0.4:
+            if boundary < self.config.fence_probability:
                 self.shapes.box(
                     self.point(start, yaw, along + (plot - drive) / 2, 0.3),
                     yaw,
@@ -381,7 +388,7 @@ class _Generator:
                     (0.0, self.uniform(1.0, 1.8)),
                     semantic.FENCE,
                 )
-            elif boundary < 0.75:
+            elif boundary < self.config.fence_probability + self.config.hedge_probability:
                 self.shapes.box(
                     self.point(start, yaw, along + (plot - drive) / 2, 0.6),
                     yaw,
@@ -413,12 +420,12 @@ class _Generator:
                     (walls, walls + self.uniform(1.5, 3.0)),
                     semantic.BUILDING,
                 )
-            if self.rng.random() < 0.5:
+            if self.rng.random() < self.config.driveway_car_probability:
                 self.car(
                     self.point(start, yaw, along + plot - drive / 2, self.uniform(3.0, 6.0)),
                     yaw + math.pi / 2,
                 )
-            for _ in range(int(self.rng.integers(0, 3))):
+            for _ in range(int(self.rng.integers(0, self.config.garden_trees + 1))):
                 self.tree(
                     self.point(
                         start, yaw, along + self.uniform(1.0, plot - 1.0), self.uniform(1.5, yard)
@@ -433,7 +440,7 @@ class _Generator:
         for x in np.arange(low[0] + 3.0, high[0] - 3.0, 2.6):
             for y in np.arange(low[1] + 4.0, high[1] - 4.0, 14.0):
                 for row in (0.0, 5.5):
-                    if self.rng.random() < 0.6:
+                    if self.rng.random() < self.config.lot_car_probability:
                         self.car(
                             (float(x), float(y + row)), math.pi / 2 + self.uniform(-0.05, 0.05)
                         )
@@ -459,10 +466,11 @@ class _Generator:
                         yaw + math.pi * float(self.rng.integers(0, 2)) + self.uniform(-0.04, 0.04),
                     )
                 along += slot
-        along = self.uniform(2.0, 10.0)
-        while along < length - 2.0:
-            self.lamp(self.point(start, yaw, along, 0.5), yaw - math.pi / 2)
-            along += self.uniform(*self.config.lamp_spacing)
+        if self.config.street_lamps:
+            along = self.uniform(2.0, 10.0)
+            while along < length - 2.0:
+                self.lamp(self.point(start, yaw, along, 0.5), yaw - math.pi / 2)
+                along += self.uniform(*self.config.lamp_spacing)
         if self.rng.random() < self.config.street_tree_probability:
             along = self.uniform(4.0, 8.0)
             while along < length - 4.0:

@@ -2,6 +2,7 @@
 
 export_model CHECKPOINT --out FILE [--check-input NPZ]
 export_model --random small --seed 0 --out FILE
+export_model --rangenet DIR --out FILE [--check-input NPZ]   (a lidar-bonnetal RangeNet++)
 """
 
 from __future__ import annotations
@@ -19,6 +20,10 @@ from pcpnet_ros.model.config import PRESETS
 from pcpnet_ros.model.errors import ModelError
 from pcpnet_ros.model.export import PARITY_TOLERANCE, export_model
 from pcpnet_ros.model.pcpnet import PCPNet
+from pcpnet_ros.semantics.bonnetal import load_bonnetal
+from pcpnet_ros.semantics.errors import SemanticsError
+from pcpnet_ros.semantics.export import PARITY_TOLERANCE as SEMANTIC_PARITY_TOLERANCE
+from pcpnet_ros.semantics.export import export_semantic_model
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -33,12 +38,19 @@ def _parser() -> argparse.ArgumentParser:
     source.add_argument(
         "--random", choices=sorted(PRESETS), help="untrained, seeded random weights of a preset"
     )
+    source.add_argument(
+        "--rangenet",
+        type=Path,
+        metavar="DIR",
+        help="export the semantic network of a lidar-bonnetal RangeNet++ model directory instead",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed for --random (default 0)")
     parser.add_argument("--out", type=Path, required=True, help="TorchScript file to write")
     parser.add_argument(
         "--check-input",
         type=Path,
-        help="npz whose past_range [P, H, W] the parity self-check runs on (default: synthetic)",
+        help="npz whose past_range [P, H, W] (with --rangenet: range [H, W] or channels "
+        "[5, H, W]) the parity self-check runs on (default: synthetic)",
     )
     return parser
 
@@ -55,9 +67,51 @@ def _check_input(path: Path | None) -> torch.Tensor | None:
     return tensor[None, None] if tensor.dim() == 3 else tensor
 
 
+def _rangenet_check_input(path: Path | None) -> torch.Tensor | None:
+    """The raw channels [1, C, H, W] of an npz's `channels` [C, H, W] or `range` [H, W]."""
+    if path is None:
+        return None
+    try:
+        with np.load(path) as archive:
+            key = "channels" if "channels" in archive.files else "range"
+            values = np.asarray(archive[key], dtype=np.float32)
+    except (OSError, KeyError, ValueError) as error:
+        raise SemanticsError(f"{path}: cannot read channels or range from it: {error}") from None
+    tensor = torch.from_numpy(values)
+    return tensor[None, None] if tensor.dim() == 2 else tensor[None]
+
+
+def _export_rangenet(directory: Path, out: Path, check_input: Path | None) -> int:
+    """export_model --rangenet: a lidar-bonnetal directory in, a semantic TorchScript file out."""
+    try:
+        print(f"[rangenet] reading {directory} (weights only, safe unpickling)")
+        network, model = load_bonnetal(directory)
+        parameters = sum(p.numel() for p in network.parameters())
+        print(
+            f"[rangenet] {model.config.backbone}, input {', '.join(model.channels)}, "
+            f"{model.geometry['height']} x {model.geometry['width']}, "
+            f"{model.config.n_classes} classes, {parameters:,} parameters"
+        )
+        result = export_semantic_model(
+            network, model, out, check_input=_rangenet_check_input(check_input)
+        )
+    except PcpnetError as error:
+        print(f"export_model: error: {error}", file=sys.stderr)
+        return 2
+    size = result.path.stat().st_size / 1e6
+    print(f"[done] wrote {result.path} ({size:.1f} MB)")
+    print(
+        "parity self-check (exported vs eager, fp32, max abs): probabilities "
+        f"{result.max_abs_probability:.2e}, within {SEMANTIC_PARITY_TOLERANCE:g}: OK"
+    )
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console entry point; returns the exit status."""
     args = _parser().parse_args(argv)
+    if args.rangenet is not None:
+        return _export_rangenet(args.rangenet, args.out, args.check_input)
     try:
         if args.random:
             print(f"[model] {args.random} PCPNet with random weights, seed {args.seed} (UNTRAINED)")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -58,6 +59,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     model.add_argument("--model-config", type=Path, help="PCPNetConfig as JSON (to_dict form)")
     model.add_argument("--init", type=Path, help="start from these weights (fine-tuning)")
+    parser.add_argument(
+        "--residual",
+        action="store_true",
+        help="predict the change to the newest scan (starts at repeat-last; with --preset)",
+    )
     parser.add_argument("--epochs", type=int, default=50)
     parser.add_argument("--max-steps", type=int, help="stop after this many optimiser steps")
     parser.add_argument("--batch-size", type=int, default=2, help="windows per process and pass")
@@ -120,8 +126,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _model_config(args: argparse.Namespace) -> PCPNetConfig:
+    if args.init is not None and args.residual:
+        raise TrainingError("--residual goes with --preset (--init keeps its checkpoint's network)")
     if args.model_config is None:
-        return PRESETS[args.preset]
+        return replace(PRESETS[args.preset], residual=args.residual)
+    if args.residual:
+        raise TrainingError("--residual goes with --preset; set residual in --model-config")
     try:
         return PCPNetConfig.from_dict(json.loads(args.model_config.read_text()))
     except (OSError, json.JSONDecodeError) as error:

@@ -46,7 +46,12 @@ KITTI_STD = (9.314, 11.521, 8.262, 0.828, 0.14)
 
 @dataclass(frozen=True)
 class PCPNetConfig:
-    """Everything that determines a PCPNet network and the scaling of its input and output."""
+    """Everything that determines a PCPNet network and the scaling of its input and output.
+
+    `residual` (not in the authors' network, off by default): the range output is a change to
+    the newest past range image and the mask logits get a prior from its hit pixels, so that an
+    untrained network starts at repeat-last and training only learns the motion.
+    """
 
     channels: tuple[int, ...] = (16, 32, 64)
     skip_if_channel_size: tuple[int, ...] = (32, 64)
@@ -59,6 +64,7 @@ class PCPNetConfig:
     future_steps: int = 5
     mask_threshold: float = 0.5
     circular_padding: bool = True
+    residual: bool = False
     geometry: SensorGeometry = KITTI_HDL64
     mean: tuple[float, ...] = field(default=KITTI_MEAN)
     std: tuple[float, ...] = field(default=KITTI_STD)
@@ -196,6 +202,7 @@ class PCPNetConfig:
                 heads=int(model.get("N_HEADS", DEFAULT_HEADS)),
                 feedforward=int(model.get("FEEDFORWARD", DEFAULT_FEEDFORWARD)),
                 dropout=float(model.get("DROPOUT", DEFAULT_DROPOUT)),
+                residual=bool(model.get("RESIDUAL", False)),
                 **sensor,
             )
         except KeyError as error:

@@ -36,7 +36,7 @@ from pcpnet_ros.model.axial_transformer import AxialTransformer
 from pcpnet_ros.model.config import PCPNetConfig
 from pcpnet_ros.model.errors import ModelError
 from pcpnet_ros.model.layers import ECA, NEGATIVE_SLOPE, DownBlock, Norm3d, PaddedConv3d, UpBlock
-from pcpnet_ros.model.pcpnet import EMPTY_RANGE, PCPNet
+from pcpnet_ros.model.pcpnet import EMPTY_RANGE, PCPNet, residual_outputs
 from pcpnet_ros.model.runtime import METADATA_NAME, ModelMetadata
 
 __all__ = ["ExportResult", "build_inference_module", "export_model", "sample_input"]
@@ -429,6 +429,7 @@ class InferencePCPNet(nn.Module):
         self.min_range = config.min_range
         self.range_span = config.max_range - config.min_range
         self.pad = 1 if config.circular_padding else 0
+        self.residual = config.residual
         self.register_buffer("range_mean", model.mean[0].detach().clone())
         self.register_buffer("range_std", model.std[0].detach().clone())
         conv = model.input_layer.conv
@@ -472,6 +473,15 @@ class InferencePCPNet(nn.Module):
         else:  # the last ECA gate folded into the output layer's weights, per (batch, step)
             weight = self.output_weight[None] * gate.to(torch.float32).reshape(b * t, c, 1)
         out = torch.baddbmm(self.output_bias, y, weight).view(b, t, h, w, 2)
+        if self.residual:
+            return residual_outputs(
+                out[..., 0],
+                out[..., 1],
+                past_range,
+                self.range_mean,
+                self.range_std,
+                self.min_range,
+            )
         predicted = self.min_range + torch.sigmoid(out[..., 0]) * self.range_span
         return predicted, out[..., 1].contiguous()
 

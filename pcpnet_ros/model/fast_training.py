@@ -249,8 +249,7 @@ class FastTrainingPCPNet(PCPNet):
             up = cast(UpBlock, layer)
             x = _up(x, up, skips.pop() if up.skip else None)
         x = _conv(x, self.output_layer)
-        span = self.config.max_range - self.config.min_range
-        return self.config.min_range + torch.sigmoid(x[:, :, 0]) * span, x[:, :, 1]
+        return self.outputs(x[:, :, 0], x[:, :, 1], past_range)
 
 
 def fast_training_module(model: PCPNet) -> FastTrainingPCPNet:

@@ -16,10 +16,36 @@ from pcpnet_ros.model.axial_transformer import AxialTransformer
 from pcpnet_ros.model.config import ENCODER_STRIDE, PCPNetConfig
 from pcpnet_ros.model.layers import ECA, DownBlock, PaddedConv3d, UpBlock
 
-__all__ = ["EMPTY_RANGE", "PCPNet"]
+__all__ = ["EMPTY_RANGE", "MASK_PRIOR", "PCPNet", "residual_outputs"]
 
 EMPTY_RANGE = -1.0
 """Input value of a pixel that no point hit."""
+
+RESIDUAL_INIT_SCALE = 1e-3
+"""A residual network's output layer starts at this fraction of PyTorch's default init."""
+
+MASK_PRIOR = 3.0
+"""Mask logit a residual network adds where the newest past pixel is hit (minus where empty)."""
+
+
+def residual_outputs(
+    change: torch.Tensor,
+    logits: torch.Tensor,
+    past_range: torch.Tensor,
+    range_mean: torch.Tensor,
+    range_std: torch.Tensor,
+    min_range: float,
+    empty: float = EMPTY_RANGE,
+    prior: float = MASK_PRIOR,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(range, mask logits) [B, F, H, W] of a residual network from its raw outputs: the newest
+    past range (the mean where empty) plus change * std, at least min_range (no upper bound:
+    the scans hold points beyond max_range), and logits plus the hit prior."""
+    newest = past_range[:, 0, -1:].to(torch.float32)
+    hit = newest != empty
+    base = torch.where(hit, newest, range_mean)
+    predicted = torch.clamp(base + change * range_std, min=min_range)
+    return predicted, logits + torch.where(hit, prior, -prior)
 
 
 class PCPNet(nn.Module):
@@ -58,6 +84,13 @@ class PCPNet(nn.Module):
             for i in reversed(range(config.downsamplings))
         )
         self.output_layer = PaddedConv3d(channels[0], 2, 1, bias=True, circular=circular)
+        if config.residual:  # starts within centimetres of repeat-last (not exactly: a zero
+            # output layer would pass no gradient back, and the body would never learn)
+            output = self.output_layer.conv
+            assert output.bias is not None
+            with torch.no_grad():
+                output.weight.mul_(RESIDUAL_INIT_SCALE)
+                output.bias.zero_()
 
     def normalize(self, past_range: torch.Tensor) -> torch.Tensor:
         """Standardised ranges, 0 where the pixel is empty (-1)."""
@@ -79,5 +112,21 @@ class PCPNet(nn.Module):
         for layer in self.UpLayers:
             x = layer(x, skips.pop() if layer.skip else None)
         x = self.output_layer(x)
-        span = self.config.max_range - self.config.min_range
-        return self.config.min_range + torch.sigmoid(x[:, 0]) * span, x[:, 1]
+        return self.outputs(x[:, 0], x[:, 1], past_range)
+
+    def outputs(
+        self, first: torch.Tensor, second: torch.Tensor, past_range: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(range in metres, mask logits) from the output layer's two channels [B, F, H, W]."""
+        config = self.config
+        if config.residual:
+            return residual_outputs(
+                first,
+                second,
+                past_range,
+                self.mean[0],
+                self.std[0],
+                config.min_range,
+            )
+        span = config.max_range - config.min_range
+        return config.min_range + torch.sigmoid(first) * span, second

@@ -67,6 +67,7 @@ def hyper_parameters(config: PCPNetConfig, training: dict[str, Any]) -> dict[str
         "N_HEADS": config.heads,
         "FEEDFORWARD": config.feedforward,
         "DROPOUT": config.dropout,
+        "RESIDUAL": config.residual,
     }
     data = {
         "HEIGHT": geometry.height,

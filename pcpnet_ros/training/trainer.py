@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from pcpnet_ros.model.checkpoint import read_checkpoint
 from pcpnet_ros.model.export import export_model
+from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.training.config import TrainingConfig
 from pcpnet_ros.training.data import WindowSet, cached_source, load_batch
@@ -172,7 +173,9 @@ def _train(
     if config.init is not None:
         model.load_state_dict(read_checkpoint(config.init, model_config).state_dict)
     model.to(processes.device)
-    net = data_parallel(model, processes)  # new batch norms: before the optimiser takes them
+    # the fast forward shares model's modules, so the synchronised batch norms reach both
+    fast = fast_training_module(model) if processes.device.type == "cpu" else model
+    net = data_parallel(fast, processes)  # new batch norms: before the optimiser takes them
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, config.gamma)
     scaler = torch.amp.GradScaler(processes.device.type, enabled=config.precision == "fp16")

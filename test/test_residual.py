@@ -1,5 +1,5 @@
-"""The residual PCPNet option (the default model's network): starts at repeat-last, and every
-implementation of it (eager, fast training, exported file, checkpoints) agrees."""
+"""The residual PCPNet option (the default model's network): a change to the newest scan, and
+every implementation of it (eager, fast training, exported file, checkpoints) agrees."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 
 from pcpnet_ros.model.checkpoint import read_checkpoint
@@ -30,19 +29,24 @@ def _scene(config: PCPNetConfig, seed: int = 0) -> torch.Tensor:
     return past
 
 
-def test_untrained_residual_network_is_repeat_last_within_centimetres() -> None:
+def test_residual_network_without_change_is_repeat_last() -> None:
+    """A residual network whose output layer is zero predicts the newest scan, far points
+    included, and its mask keeps exactly the pixels that scan hit."""
     torch.manual_seed(0)
     model = PCPNet(RESIDUAL).eval()
+    with torch.no_grad():
+        model.output_layer.conv.weight.zero_()
+        model.output_layer.conv.bias.zero_()
     past = _scene(RESIDUAL)
     with torch.no_grad():
         predicted, logits = model(past)
     newest = past[0, 0, -1]
     hit = newest != EMPTY_RANGE
     assert 0 < int(hit.sum()) < hit.numel()
-    assert torch.all((logits[0] >= 0) == hit)  # the prior keeps exactly the observed pixels
-    assert float((predicted[0] - newest).abs()[:, hit].max()) < 0.05
-    assert float(predicted[0][:, hit].max()) > 100.0  # far points are not clipped to 85 m
-    assert float(logits[0][:, hit].mean()) == pytest.approx(MASK_PRIOR, abs=0.05)
+    assert torch.all((logits[0] >= 0) == hit)
+    assert torch.equal(predicted[0][:, hit], newest[hit].expand(RESIDUAL.future_steps, -1))
+    assert float(predicted[0][:, hit].max()) > 100.0  # not clipped to the 85 m output scaling
+    assert torch.all(logits[0][:, hit] == MASK_PRIOR)
 
 
 def test_plain_network_is_unchanged_by_the_option() -> None:

@@ -49,8 +49,8 @@ class PCPNetConfig:
     """Everything that determines a PCPNet network and the scaling of its input and output.
 
     `residual` (not in the authors' network, off by default): the range output is a change to
-    the newest past range image and the mask logits get a prior from its hit pixels, so that an
-    untrained network starts at repeat-last and training only learns the motion.
+    the newest past range image and the mask logits get a prior from its hit pixels, so that the
+    network learns the motion rather than the scene.
     """
 
     channels: tuple[int, ...] = (16, 32, 64)

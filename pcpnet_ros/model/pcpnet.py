@@ -21,9 +21,6 @@ __all__ = ["EMPTY_RANGE", "MASK_PRIOR", "PCPNet", "residual_outputs"]
 EMPTY_RANGE = -1.0
 """Input value of a pixel that no point hit."""
 
-RESIDUAL_INIT_SCALE = 1e-3
-"""A residual network's output layer starts at this fraction of PyTorch's default init."""
-
 MASK_PRIOR = 3.0
 """Mask logit a residual network adds where the newest past pixel is hit (minus where empty)."""
 
@@ -84,13 +81,6 @@ class PCPNet(nn.Module):
             for i in reversed(range(config.downsamplings))
         )
         self.output_layer = PaddedConv3d(channels[0], 2, 1, bias=True, circular=circular)
-        if config.residual:  # starts within centimetres of repeat-last (not exactly: a zero
-            # output layer would pass no gradient back, and the body would never learn)
-            output = self.output_layer.conv
-            assert output.bias is not None
-            with torch.no_grad():
-                output.weight.mul_(RESIDUAL_INIT_SCALE)
-                output.bias.zero_()
 
     def normalize(self, past_range: torch.Tensor) -> torch.Tensor:
         """Standardised ranges, 0 where the pixel is empty (-1)."""

@@ -42,7 +42,8 @@ FORMAT = "pcpnet_ros.pcpnet_torchscript"
 
 FORMAT_VERSION = 1
 
-PLACEHOLDER_NAME = "pcpnet_placeholder_untrained.pt"
+DEFAULT_NAME = "pcpnet_default.pt"
+"""The packaged trained model (see the README's "The default model" for how it was trained)."""
 
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 """Precision names accepted by ModelRuntime and the dtype the network body computes in."""
@@ -148,8 +149,8 @@ def read_metadata(path: str | Path) -> ModelMetadata:
 
 
 def default_model_path() -> Path:
-    """The packaged placeholder model (untrained, seeded random weights, KITTI geometry)."""
-    return Path(str(resources.files("pcpnet_ros") / "models" / PLACEHOLDER_NAME))
+    """The packaged trained model (KITTI geometry), used wherever no model path is given."""
+    return Path(str(resources.files("pcpnet_ros") / "models" / DEFAULT_NAME))
 
 
 def _check_device(device: str) -> torch.device:

@@ -231,11 +231,15 @@ class InferenceDown(nn.Module):
 
 
 class InferenceUp(nn.Module):
-    """UpBlock: optional skip fusion, fused upsampling, fused 3x3x3 conv."""
+    """UpBlock: optional skip fusion, fused upsampling, fused 3x3x3 conv, computing in the dtype
+    of `dtype_marker` (a runtime keeps the full-resolution block fp32 in reduced precision)."""
+
+    dtype_marker: torch.Tensor
 
     def __init__(self, block: UpBlock, pad: int) -> None:
         super().__init__()
         self.pad = pad
+        self.register_buffer("dtype_marker", torch.zeros(0))
         if block.skip:
             self.skip_conv = FusedConv(
                 block.conv_skip, block.norm_skip, block.channel_attention_skip
@@ -250,6 +254,14 @@ class InferenceUp(nn.Module):
         skip: torch.Tensor | None,
         skip_gate: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        dtype = self.dtype_marker.dtype
+        x = x.to(dtype)
+        if gate is not None:
+            gate = gate.to(dtype)
+        if skip is not None:
+            skip = skip.to(dtype)
+        if skip_gate is not None:
+            skip_gate = skip_gate.to(dtype)
         if hasattr(self, "skip_conv") and skip is not None:
             x, fused_gate = self.skip_conv(_padded([x, skip], [gate, skip_gate], self.pad))
             gate = fused_gate

@@ -153,6 +153,14 @@ def default_model_path() -> Path:
     return Path(str(resources.files("pcpnet_ros") / "models" / DEFAULT_NAME))
 
 
+def _full_resolution_in_fp32(module: torch.jit.ScriptModule) -> None:
+    """Keep the body's last decoder block fp32 (files exported before it could be are left as
+    they are)."""
+    ups = list(module.body.ups.children())
+    if ups and hasattr(ups[-1], "dtype_marker"):
+        ups[-1].to(torch.float32)
+
+
 def _check_device(device: str) -> torch.device:
     if device == "cpu":
         return torch.device("cpu")
@@ -194,8 +202,9 @@ def _check_precision(precision: str, device: torch.device) -> torch.dtype:
 class ModelRuntime:
     """A loaded, warmed-up model file on a device, in a precision.
 
-    precision "bf16"/"fp16" runs the network body in that dtype; the input scaling, the output
-    layer and the range scaling stay fp32 (bf16 has a 0.25 m step at 50 m).
+    precision "bf16"/"fp16" runs the network body in that dtype; the input scaling, the last
+    (full-resolution) decoder block, the output layer and the range scaling stay fp32 (bf16 has
+    a 0.25 m step at 50 m, and trained weights amplify the rounding of the last block).
     """
 
     def __init__(self, path: str | Path, device: str = "cpu", precision: str = "fp32") -> None:
@@ -221,6 +230,8 @@ class ModelRuntime:
                 if hasattr(submodule, "onednn"):
                     submodule.onednn = False
         module.body.to(dtype)
+        if dtype != torch.float32:
+            _full_resolution_in_fp32(module)
         self.module = module.eval()
         self._warm_up()
 

@@ -21,7 +21,6 @@ Only aten operators are used, so any torch build can load the file.
 """
 
 import copy
-import io
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ from pcpnet_ros.model.errors import ModelError
 from pcpnet_ros.model.layers import ECA, NEGATIVE_SLOPE, DownBlock, Norm3d, PaddedConv3d, UpBlock
 from pcpnet_ros.model.pcpnet import EMPTY_RANGE, PCPNet, residual_outputs
 from pcpnet_ros.model.runtime import METADATA_NAME, ModelMetadata
+from pcpnet_ros.model_file import save_checked
 
 __all__ = ["ExportResult", "build_inference_module", "export_model", "sample_input"]
 
@@ -631,15 +631,6 @@ def export_model(
         },
     )
     log("[3/4] serialising with its metadata and checking the saved module reproduces it")
-    buffer = io.BytesIO()
-    torch.jit.save(scripted, buffer, _extra_files={METADATA_NAME: metadata.to_json()})
-    buffer.seek(0)
-    reloaded = torch.jit.load(buffer, map_location="cpu")  # type: ignore[no-untyped-call]
-    with torch.inference_mode():
-        again = reloaded(inputs)
-    if not (torch.equal(again[0], exported[0]) and torch.equal(again[1], exported[1])):
-        raise ModelError("the saved TorchScript module does not reproduce the exported one")
-    log(f"[4/4] writing {out}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_bytes(buffer.getvalue())
+    log(f"[4/4] writing {out} (atomically)")
+    save_checked(scripted, inputs, exported, {METADATA_NAME: metadata.to_json()}, out, ModelError)
     return ExportResult(out, metadata, range_error, mask_error)

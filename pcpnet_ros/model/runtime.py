@@ -9,8 +9,6 @@ project its input. Only torch is needed to load and run it.
 from __future__ import annotations
 
 import json
-import re
-import zipfile
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -21,6 +19,7 @@ import numpy.typing as npt
 import torch
 
 from pcpnet_ros.model.errors import ModelError
+from pcpnet_ros.model_file import check_device, load_module, parse_metadata, read_entry
 from pcpnet_ros.range_image import RangeImageError, SensorGeometry
 
 __all__ = [
@@ -98,17 +97,7 @@ class ModelMetadata:
     @classmethod
     def from_json(cls, text: str | bytes) -> ModelMetadata:
         """Parse a model file's metadata; ModelError on anything malformed."""
-        try:
-            values = json.loads(text)
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise ModelError(f"model metadata is not valid JSON: {error}") from None
-        if not isinstance(values, dict) or values.get("format") != FORMAT:
-            raise ModelError(f"model metadata is not {FORMAT!r} metadata")
-        if values.get("format_version", 0) > FORMAT_VERSION:
-            raise ModelError(
-                f"model metadata format version {values.get('format_version')} is newer than "
-                f"this pcpnet_ros understands ({FORMAT_VERSION})"
-            )
+        values = parse_metadata(text, FORMAT, FORMAT_VERSION, ModelError)
         try:
             return cls(
                 geometry=SensorGeometry.from_dict(values["geometry"]),
@@ -128,20 +117,7 @@ class ModelMetadata:
 def read_metadata(path: str | Path) -> ModelMetadata:
     """The metadata of a model file, read from the archive without loading the weights."""
     path = Path(path)
-    if not path.is_file():
-        raise ModelError(f"{path}: no such model file")
-    try:
-        with zipfile.ZipFile(path) as archive:
-            names = [n for n in archive.namelist() if n.endswith(f"/extra/{METADATA_NAME}")]
-            if not names:
-                raise ModelError(
-                    f"{path}: has no {METADATA_NAME} metadata: not a pcpnet_ros model export"
-                )
-            text = archive.read(names[0])
-    except (zipfile.BadZipFile, OSError, EOFError) as error:
-        raise ModelError(
-            f"{path}: not a TorchScript model file (corrupt or truncated?): {error}"
-        ) from None
+    text = read_entry(path, METADATA_NAME, "model", ModelError)
     try:
         return ModelMetadata.from_json(text)
     except ModelError as error:
@@ -159,22 +135,6 @@ def _full_resolution_in_fp32(module: torch.jit.ScriptModule) -> None:
     ups = list(module.body.ups.children())
     if ups and hasattr(ups[-1], "dtype_marker"):
         ups[-1].to(torch.float32)
-
-
-def _check_device(device: str) -> torch.device:
-    if device == "cpu":
-        return torch.device("cpu")
-    match = re.fullmatch(r"cuda(?::(\d+))?", device)
-    if match is None:
-        raise ModelError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")
-    if not torch.cuda.is_available():
-        raise ModelError(f"device {device!r} asked for, but CUDA is not available here")
-    index = int(match.group(1) or 0)
-    if index >= torch.cuda.device_count():
-        raise ModelError(
-            f"device {device!r} asked for, but only {torch.cuda.device_count()} CUDA devices exist"
-        )
-    return torch.device("cuda", index)
 
 
 def _has_onednn() -> bool:
@@ -209,26 +169,18 @@ class ModelRuntime:
 
     def __init__(self, path: str | Path, device: str = "cpu", precision: str = "fp32") -> None:
         self.path = Path(path)
-        torch_device = _check_device(device)
+        torch_device = check_device(device, ModelError)
         dtype = _check_precision(precision, torch_device)
         self.metadata = read_metadata(self.path)
         self.device = str(torch_device)
         self.precision = precision
-        try:
-            module = torch.jit.load(  # type: ignore[no-untyped-call]
-                str(self.path), map_location=torch_device
-            )
-        except (RuntimeError, ValueError, OSError) as error:
-            first = str(error).strip().splitlines()
-            raise ModelError(
-                f"{self.path}: cannot load the TorchScript module: {first[0] if first else error}"
-            ) from None
+        module = load_module(self.path, torch_device, ModelError)
         if not hasattr(module, "body"):
             raise ModelError(f"{self.path}: the TorchScript module is not a pcpnet_ros export")
         if not _has_onednn():  # then every convolution takes the plain conv3d path
             for submodule in module.modules():
                 if hasattr(submodule, "onednn"):
-                    submodule.onednn = False
+                    setattr(submodule, "onednn", False)  # noqa: B010 (a TorchScript attribute)
         module.body.to(dtype)
         if dtype != torch.float32:
             _full_resolution_in_fp32(module)

@@ -13,8 +13,6 @@ backbone, provenance.
 """
 
 import copy
-import io
-import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +22,7 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from pcpnet_ros import __version__
+from pcpnet_ros.model_file import save_checked
 from pcpnet_ros.semantics.bonnetal import CHANNELS, EMPTY, BonnetalModel
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.rangenet import CAM, Fire, FireUp, RangeNet
@@ -176,20 +175,6 @@ def normalise(channels: torch.Tensor, model: BonnetalModel) -> torch.Tensor:
     return (x - means) / stds * valid
 
 
-def _write_atomically(path: Path, data: bytes) -> None:
-    """Write `data` to a temporary file beside `path`, fsync, rename over `path`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with temporary.open("wb") as stream:
-            stream.write(data)
-            stream.flush()
-            os.fsync(stream.fileno())
-        temporary.replace(path)
-    finally:
-        temporary.unlink(missing_ok=True)
-
-
 def export_semantic_model(
     network: RangeNet,
     model: BonnetalModel,
@@ -243,14 +228,14 @@ def export_semantic_model(
     )
     metadata.validate()
     log("[3/4] serialising with its metadata and checking the saved module reproduces it")
-    buffer = io.BytesIO()
-    torch.jit.save(scripted, buffer, _extra_files={METADATA_NAME: metadata.to_json()})
-    buffer.seek(0)
-    reloaded = torch.jit.load(buffer, map_location="cpu")  # type: ignore[no-untyped-call]
-    with torch.inference_mode():
-        again = reloaded(inputs)
-    if not _max_abs(again, exported) <= PARITY_TOLERANCE / 10:
-        raise SemanticModelError("the saved TorchScript module does not reproduce the exported one")
-    log(f"[4/4] writing {out}")
-    _write_atomically(out, buffer.getvalue())
+    log(f"[4/4] writing {out} (atomically)")
+    save_checked(
+        scripted,
+        inputs,
+        exported,
+        {METADATA_NAME: metadata.to_json()},
+        out,
+        SemanticModelError,
+        tolerance=PARITY_TOLERANCE / 10,
+    )
     return SemanticExportResult(out, metadata, error)

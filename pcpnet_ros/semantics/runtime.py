@@ -9,12 +9,15 @@ needed to load and run it.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from pcpnet_ros.model_file import load_module, parse_metadata, read_entry
 from pcpnet_ros.semantics.bonnetal import CHANNELS, EMPTY
 from pcpnet_ros.semantics.errors import SemanticModelError
 
@@ -88,17 +91,7 @@ class SemanticMetadata:
     @classmethod
     def from_json(cls, text: str | bytes) -> SemanticMetadata:
         """Parse and validate a model file's metadata; SemanticModelError on anything wrong."""
-        try:
-            values = json.loads(text)
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise SemanticModelError(f"metadata is not valid JSON: {error}") from None
-        if not isinstance(values, dict) or values.get("format") != FORMAT:
-            raise SemanticModelError(f"metadata is not {FORMAT!r} metadata")
-        if values.get("format_version", 0) > FORMAT_VERSION:
-            raise SemanticModelError(
-                f"metadata format version {values.get('format_version')} is newer than this "
-                f"pcpnet_ros understands ({FORMAT_VERSION})"
-            )
+        values = parse_metadata(text, FORMAT, FORMAT_VERSION, SemanticModelError)
         try:
             spec = values["input"]
             geometry = {
@@ -148,23 +141,9 @@ class SemanticMetadata:
 def read_semantic_metadata(path: str | Path) -> SemanticMetadata:
     """The metadata of a semantic model file, validated, without building the module."""
     path = Path(path)
-    if not path.is_file():
-        raise SemanticModelError(f"{path}: no such semantic model file")
-    extra = {METADATA_NAME: ""}
+    text = read_entry(path, METADATA_NAME, "semantic model", SemanticModelError)
     try:
-        torch.jit.load(str(path), map_location="cpu", _extra_files=extra)  # type: ignore[no-untyped-call]
-    except (RuntimeError, ValueError, OSError) as error:
-        first = str(error).strip().splitlines()
-        raise SemanticModelError(
-            f"{path}: not a TorchScript model file (corrupt or truncated?): "
-            f"{first[0] if first else error}"
-        ) from None
-    if not extra[METADATA_NAME]:
-        raise SemanticModelError(
-            f"{path}: has no {METADATA_NAME}: not a pcpnet_ros RangeNet export"
-        )
-    try:
-        return SemanticMetadata.from_json(extra[METADATA_NAME])
+        return SemanticMetadata.from_json(text)
     except SemanticModelError as error:
         raise SemanticModelError(f"{path}: {error}") from None
 
@@ -176,45 +155,38 @@ class SemanticModel:
     path: Path
     module: torch.jit.ScriptModule
     metadata: SemanticMetadata
+    onednn_fusion: bool = False
 
     def __call__(self, channels: torch.Tensor) -> torch.Tensor:
         """Class probabilities [B, classes, H, W] from raw channels [B, 1 or 5, H, W]."""
-        with torch.inference_mode():
+        with torch.inference_mode(), _onednn_fusion(self.onednn_fusion):
             result: torch.Tensor = self.module(channels.to(torch.float32))
         return result
+
+
+@contextmanager
+def _onednn_fusion(enabled: bool) -> Iterator[None]:
+    """TorchScript's oneDNN fuser set to `enabled` inside the block, restored after: the flag is
+    process-wide, and a PCPNet file profiled with it on fails ("bad optional access")."""
+    before = torch.jit.onednn_fusion_enabled()  # type: ignore[no-untyped-call]
+    torch.jit.enable_onednn_fusion(enabled)
+    try:
+        yield
+    finally:
+        torch.jit.enable_onednn_fusion(before)
 
 
 def load_semantic_model(path: str | Path, onednn_fusion: bool = True) -> SemanticModel:
     """Load an exported semantic model, validate its metadata and check it runs (warm-up).
 
-    `onednn_fusion` switches on TorchScript's oneDNN graph fuser (fused convolution + ReLU + add,
-    1.6x faster on CPU) where this torch build has oneDNN; the switch is process-wide.
+    `onednn_fusion` runs the network with TorchScript's oneDNN graph fuser (fused convolution +
+    ReLU + add, 1.6x faster on CPU) where this torch build has oneDNN; only during its own calls.
     """
     path = Path(path)
-    if onednn_fusion and torch.backends.mkldnn.is_available():  # type: ignore[no-untyped-call]
-        torch.jit.enable_onednn_fusion(True)
-    if not path.is_file():
-        raise SemanticModelError(f"{path}: no such semantic model file")
-    extra = {METADATA_NAME: ""}
-    try:
-        module = torch.jit.load(  # type: ignore[no-untyped-call]
-            str(path), map_location="cpu", _extra_files=extra
-        )
-    except (RuntimeError, ValueError, OSError) as error:
-        first = str(error).strip().splitlines()
-        raise SemanticModelError(
-            f"{path}: not a TorchScript model file (corrupt or truncated?): "
-            f"{first[0] if first else error}"
-        ) from None
-    if not extra[METADATA_NAME]:
-        raise SemanticModelError(
-            f"{path}: has no {METADATA_NAME}: not a pcpnet_ros RangeNet export"
-        )
-    try:
-        metadata = SemanticMetadata.from_json(extra[METADATA_NAME])
-    except SemanticModelError as error:
-        raise SemanticModelError(f"{path}: {error}") from None
-    loaded = SemanticModel(path, module.eval(), metadata)
+    fused = onednn_fusion and bool(torch.backends.mkldnn.is_available())  # type: ignore[no-untyped-call]
+    metadata = read_semantic_metadata(path)
+    module = load_module(path, torch.device("cpu"), SemanticModelError)
+    loaded = SemanticModel(path, module.eval(), metadata, fused)
     h, w = metadata.geometry["height"], metadata.geometry["width"]
     probe = torch.full((1, metadata.input_channels, int(h), int(w)), EMPTY)
     probe[:, 0] = 10.0

@@ -9,7 +9,9 @@ pcpnet_predictor:
     # TorchScript export (see README, "export_model"); empty = the model installed with the package
     # (until trained weights ship, an UNTRAINED placeholder: it runs, its predictions mean nothing).
     model_path: ""
-    # Semantic segmentation model; empty = none (semantic outputs are not published).
+    # Semantic segmentation model (a RangeNet++ written by `export_model --rangenet DIR --out FILE`)
+    # labelling the predicted range images; empty = none (no semantic outputs, no label fields).
+    # Its range-image geometry must be the prediction model's.
     semantic_model_path: ""
     # cpu, cuda or cuda:N. A CUDA device on a machine without CUDA is an error at start-up.
     device: cpu
@@ -36,6 +38,9 @@ pcpnet_predictor:
     publish_range_images: true
     publish_semantics: true
     publish_labels: true
+    # Predicted steps (1..F) the semantic model labels, in one batch: each adds a network input.
+    # Their clouds carry `label` (raw SemanticKITTI id) and `probability` fields.
+    semantic_steps: [1, 2, 3, 4, 5]
     # Seconds between /diagnostics messages (0.1 .. 10).
     diagnostics_period: 1.0
     # Seconds between two log lines of the same reason (rejections, resets, loss); repeats in

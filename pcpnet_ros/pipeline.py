@@ -2,8 +2,9 @@
 
 `ScanWindow` keeps the last P range images and resets itself when the stream breaks (another frame,
 time going backwards, a gap). `Predictor` turns a full window into a `Prediction`: F masked range
-images and the points re-projected from them. The node, evaluation, benchmarks and training call
-these; none re-implements projection, windowing or re-projection.
+images and the points re-projected from them, and, given a semantic Labeller, their labels. The
+node, evaluation, benchmarks and training call these; none re-implements projection, windowing,
+re-projection or labelling.
 """
 
 from __future__ import annotations
@@ -13,14 +14,17 @@ import math
 import time
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
-from typing import Protocol
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from pcpnet_ros.range_image import EMPTY, SensorGeometry, project, reproject
 from pcpnet_ros.scan import Scan
+
+if TYPE_CHECKING:
+    from pcpnet_ros.semantics.labelling import Labeller, Labelling
 
 __all__ = [
     "Arrival",
@@ -33,6 +37,7 @@ __all__ = [
     "Window",
     "estimate_period_ns",
     "evaluation_windows",
+    "observed_remission",
 ]
 
 
@@ -62,18 +67,29 @@ class Arrival:
     lost: int = 0
 
 
+def observed_remission(
+    index: npt.NDArray[np.int32], intensity: npt.NDArray[np.floating]
+) -> npt.NDArray[np.float32]:
+    """Remission image [H, W] of one scan: the intensity of the point that won each pixel
+    (`index` of its Projection, -1 where none), 0 where no point did."""
+    values = np.append(np.asarray(intensity, dtype=np.float32), np.float32(0.0))
+    return np.take(values, index)  # -1 picks the appended 0
+
+
 @dataclass(frozen=True)
 class Window:
     """P consecutive range images [P, H, W] (oldest first) with the newest scan's stamp and frame;
     `number` counts full windows so a consumer can tell a new window from one already handled.
     Stamps and the scan period are integer nanoseconds: step k of the future is exactly
-    `stamp_ns + k * scan_period_ns`."""
+    `stamp_ns + k * scan_period_ns`. `remission` [H, W] is the newest scan's remission image
+    (0 where it had no point) when its source gave one: a five-channel labeller's input."""
 
     ranges: npt.NDArray[np.float32]
     stamp_ns: int
     frame_id: str
     scan_period_ns: int
     number: int
+    remission: npt.NDArray[np.float32] | None = None
 
     def future_stamp_ns(self, step: int) -> int:
         """Stamp of future step `step` (1..F)."""
@@ -110,6 +126,7 @@ class ScanWindow:
     _spacings: deque[int] = field(default_factory=deque, init=False)
     _frame_id: str | None = field(default=None, init=False)
     _windows: int = field(default=0, init=False)
+    _remission: npt.NDArray[np.float32] | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         if self.past_steps < 1:
@@ -163,9 +180,16 @@ class ScanWindow:
                 return Arrival(reset=ResetReason.SCANS_LOST, lost=max(1, round(periods) - 1))
         return Arrival()
 
-    def push(self, stamp_ns: int, frame_id: str, range_image: npt.NDArray[np.float32]) -> Arrival:
-        """Append one scan's range image (stamp in integer ns) unless it is a duplicate; resets
-        first when the stream broke. Returns what happened."""
+    def push(
+        self,
+        stamp_ns: int,
+        frame_id: str,
+        range_image: npt.NDArray[np.float32],
+        remission: npt.NDArray[np.float32] | None = None,
+    ) -> Arrival:
+        """Append one scan's range image (stamp in integer ns; optionally its remission image,
+        kept for the newest scan only) unless it is a duplicate; resets first when the stream
+        broke. Returns what happened."""
         reason = None
         if self._frame_id is not None:
             last = self._stamps[-1]
@@ -182,6 +206,7 @@ class ScanWindow:
         self._images.append(range_image)
         self._stamps.append(stamp_ns)
         self._frame_id = frame_id
+        self._remission = remission
         arrival = Arrival(reset=reason) if reason is not None else self._trim_gaps()
         if self.full:
             self._windows += 1
@@ -197,6 +222,7 @@ class ScanWindow:
             frame_id=self._frame_id,
             scan_period_ns=self.scan_period_ns or 0,
             number=self._windows,
+            remission=self._remission,
         )
 
 
@@ -214,12 +240,13 @@ class RangeModel(Protocol):
 class Prediction:
     """F future steps: range images with rejected pixels set to -1 and the mask; points are
     re-projected on demand, so steps nobody uses cost nothing. `model_seconds` is the forward pass
-    alone."""
+    alone; `semantics` the labelled steps when the Predictor has a labeller."""
 
     range: npt.NDArray[np.float32]
     mask: npt.NDArray[np.bool_]
     geometry: SensorGeometry
     model_seconds: float = 0.0
+    semantics: Labelling | None = None
 
     @property
     def future_steps(self) -> int:
@@ -237,22 +264,40 @@ class Prediction:
 
 
 class Predictor:
-    """A model plus the geometry and mask threshold that turn its output into clouds."""
+    """A model plus the geometry and mask threshold that turn its output into clouds, and
+    optionally a semantic labeller of the predicted range images."""
 
-    def __init__(self, model: RangeModel, geometry: SensorGeometry, mask_threshold: float) -> None:
+    def __init__(
+        self,
+        model: RangeModel,
+        geometry: SensorGeometry,
+        mask_threshold: float,
+        labeller: Labeller | None = None,
+    ) -> None:
         if not 0.0 < mask_threshold < 1.0:
             raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
         self.model = model
         self.geometry = geometry
         self.mask_threshold = mask_threshold
+        self.labeller = labeller
         # sigmoid(logit) >= threshold  <=>  logit >= log(threshold / (1 - threshold))
         self._logit_threshold = math.log(mask_threshold / (1.0 - mask_threshold))
 
-    def predict(self, past_range: npt.NDArray[np.float32]) -> Prediction:
-        """Run the model on a window [P, H, W] and mask its output."""
+    def predict(
+        self,
+        past_range: npt.NDArray[np.float32],
+        remission: npt.NDArray[np.float32] | None = None,
+        label_steps: Sequence[int] | None = None,
+    ) -> Prediction:
+        """Run the model on a window [P, H, W] and mask its output; with a labeller, label
+        `label_steps` (0-based; default all, empty: none) given the newest scan's remission."""
         start = time.perf_counter()
         ranges, logits = self.model.predict(past_range)
-        return self.from_output(ranges, logits, time.perf_counter() - start)
+        prediction = self.from_output(ranges, logits, time.perf_counter() - start)
+        if self.labeller is None or (label_steps is not None and not label_steps):
+            return prediction
+        semantics = self.labeller.label(prediction.range, label_steps, remission)
+        return replace(prediction, semantics=semantics)
 
     def from_output(
         self,
@@ -316,8 +361,14 @@ def evaluation_windows(
     scan_window = ScanWindow(past_steps, scan_period, max_gap_factor)
     run: deque[_Entry] = deque(maxlen=past_steps + future_steps)
     for index, scan in enumerate(scans):
-        image = project(scan.points, geometry).range
-        arrival = scan_window.push(scan.stamp_ns, scan.frame_id, image)
+        projection = project(scan.points, geometry)
+        image = projection.range
+        remission = (
+            observed_remission(projection.index, scan.points[:, 3])
+            if scan.points.shape[1] > 3
+            else None
+        )
+        arrival = scan_window.push(scan.stamp_ns, scan.frame_id, image, remission)
         if arrival.duplicate:
             continue
         if arrival.reset is not None:  # the window kept only its newest scans: so does the run

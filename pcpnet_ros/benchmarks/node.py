@@ -3,7 +3,9 @@
 The figure is the node's own: from a scan's arrival in the subscription callback to the
 publication of its F-th output, minus the model's forward pass, for real 125k-point scans, with a
 subscriber on every cloud topic (and, in a second run, on every range-image topic as well). The
-model keeps every pixel (the worst case for the clouds: 131,072 points per step).
+model keeps every pixel (the worst case for the clouds: 131,072 points per step). With a semantic
+model, a third run labels all F steps and subscribes to every output (clouds with labels, range,
+probability and label images): its figure subtracts both networks' forward passes.
 """
 
 from __future__ import annotations
@@ -39,16 +41,25 @@ def dense_model(folder: Path, config: PCPNetConfig | None = None, name: str = "d
 
 
 def _run(
-    model: Path, scans: Sequence[npt.NDArray[np.float32]], windows: int, range_images: bool
+    model: Path,
+    scans: Sequence[npt.NDArray[np.float32]],
+    windows: int,
+    range_images: bool,
+    semantic_model: Path | None = None,
 ) -> dict[str, Any]:
     from pcpnet_ros.ros.client import PredictorClient
     from pcpnet_ros.ros.local_graph import local_graph
 
-    with local_graph({"model_path": str(model)}, "pcpnet_benchmark") as (node, client_node):
-        client = PredictorClient(client_node, node.future_steps, ranges=range_images)
+    parameters = {"model_path": str(model), "semantic_model_path": str(semantic_model or "")}
+    semantics = semantic_model is not None
+    with local_graph(parameters, "pcpnet_benchmark") as (node, client_node):
+        client = PredictorClient(
+            client_node, node.future_steps, ranges=range_images, semantics=semantics
+        )
         client.wait_connected(10.0)
         past, period = node.window.past_steps, 100_000_000
-        kinds = ("clouds", "ranges") if range_images else ("clouds",)
+        kinds: tuple[str, ...] = ("clouds", "ranges") if range_images else ("clouds",)
+        kinds += ("semantics", "labels") if semantics else ()
         for number in range(past - 1 + windows):
             client.publish(scans[number % len(scans)], number * period, "velodyne")
             if number >= past - 1:
@@ -57,8 +68,13 @@ def _run(
         return node.statistics()
 
 
-def node_timings(scans: Sequence[npt.NDArray[np.float32]], windows: int = 20) -> list[str]:
-    """Printable rows: callback-to-F-th-output latency minus model time, two output sets."""
+def node_timings(
+    scans: Sequence[npt.NDArray[np.float32]],
+    windows: int = 20,
+    semantic_model: Path | None = None,
+) -> list[str]:
+    """Printable rows: callback-to-F-th-output latency minus model time, two output sets, and
+    with `semantic_model` a third with every output, minus both networks."""
     rows = [f"node end-to-end, {len(scans[0])}-point scans, {windows} windows, dense model"]
     with tempfile.TemporaryDirectory() as folder:
         model = dense_model(Path(folder))
@@ -69,5 +85,15 @@ def node_timings(scans: Sequence[npt.NDArray[np.float32]], windows: int = 20) ->
                 f"(model {result['inference_ms']:.1f} ms, projection {result['projection_ms']:.1f}"
                 f" ms, dropped {result['windows_dropped']}, median of last 50)"
             )
-    rows.append("  semantic outputs: not available yet (no semantic model in this version)")
+        if semantic_model is None:
+            rows.append("  semantic outputs: not measured (pass --semantic-model FILE)")
+            return rows
+        result = _run(model, scans, windows, True, semantic_model)
+        rows.append(
+            f"  {'every output + semantics':<24} end-to-end minus both networks "
+            f"{result['overhead_ms']:7.1f} ms   (model {result['inference_ms']:.1f} ms, "
+            f"semantic network {result['semantic_inference_ms']:.1f} ms, labelling "
+            f"{result['labelling_ms']:.1f} ms in all, projection {result['projection_ms']:.1f} ms,"
+            f" dropped {result['windows_dropped']}, median of last 50)"
+        )
     return rows

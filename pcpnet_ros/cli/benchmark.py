@@ -2,7 +2,9 @@
 
 benchmark [model] [--config default] [--checkpoint CKPT] [--input NPZ] [--threads 2] ...
 benchmark core [--source SOURCE]  projection, PointCloud2 decoding/encoding, Chamfer distance
-benchmark node [--source SOURCE]  the predictor's scan-to-last-output latency minus model time
+benchmark node [--source SOURCE] [--semantic-model FILE]
+                                  the predictor's scan-to-last-output latency minus model time
+                                  (and with semantics, minus both networks; labelling latency)
 benchmark node --processes [--source SEQUENCE_DIR]  delivery and latency across processes
 benchmark evaluate [--source SOURCE] [--model FILE]  evaluate's time per window per method
 benchmark train [--config C]... [--batch N]... [--precision fp32|bf16]... [--input NPZ]
@@ -124,7 +126,7 @@ def _run_node(args: argparse.Namespace) -> int:
     if args.processes:
         return _run_node_processes(args)
     scans = [np.ascontiguousarray(points[:, :3]) for points in _scans(args.source, 10)]
-    print("\n".join(node_timings(scans, windows=args.windows)))
+    print("\n".join(node_timings(scans, args.windows, args.semantic_model)))
     return 0
 
 
@@ -237,6 +239,12 @@ def _add_core_and_node_parsers(
         "sequence folder); Fast DDS defaults against the shipped profile",
     )
     node.add_argument("--scans", type=int, default=100, help="scans to send with --processes")
+    node.add_argument(
+        "--semantic-model",
+        type=Path,
+        help="also time the node with this semantic model (export_model --rangenet) labelling "
+        "every step, all outputs subscribed",
+    )
     node.set_defaults(run=_run_node)
     scoring = subparsers.add_parser("evaluate", help="evaluate's time per window per method")
     scoring.add_argument("--source", metavar="SOURCE", help=_SOURCE_HELP)

@@ -68,12 +68,20 @@ class Output:
 class _Received:
     clouds: dict[int, list[Output]] = field(default_factory=dict)
     ranges: dict[int, list[Output]] = field(default_factory=dict)
+    semantics: dict[int, list[Output]] = field(default_factory=dict)
+    labels: dict[int, list[Output]] = field(default_factory=dict)
     diagnostics: dict[str, str] = field(default_factory=dict)
+
+    def kind(self, name: str) -> dict[int, list[Output]]:
+        """The outputs of one kind: clouds, ranges, semantics or labels."""
+        outputs: dict[int, list[Output]] = getattr(self, name)
+        return outputs
 
 
 class PredictorClient:
-    """Subscriptions to a predictor's outputs (steps 1..F, or only `steps`) and a scan publisher
-    (unless `input_topic` is None) on a node of the caller's; `keep` keeps the points/images."""
+    """Subscriptions to a predictor's outputs (steps 1..F, or only `steps`; `semantics`: its
+    probability and label images too) and a scan publisher (unless `input_topic` is None) on a
+    node of the caller's; `keep` keeps the points and range images."""
 
     def __init__(
         self,
@@ -83,6 +91,7 @@ class PredictorClient:
         steps: Sequence[int] | None = None,
         clouds: bool = True,
         ranges: bool = False,
+        semantics: bool = False,
         keep: bool = False,
         input_topic: str | None = DEFAULT_TOPIC,
         namespace: str = "",
@@ -98,6 +107,9 @@ class PredictorClient:
             self._subscribe(PointCloud2, f"{prefix}/future_cloud_t{k}", self._received.clouds, k)
         for k in self.steps if ranges else ():
             self._subscribe(Image, f"{prefix}/future_range_t{k}", self._received.ranges, k)
+        for k in self.steps if semantics else ():
+            self._subscribe(Image, f"{prefix}/future_semantics_t{k}", self._received.semantics, k)
+            self._subscribe(Image, f"{prefix}/future_labels_t{k}", self._received.labels, k)
         node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
         self.publisher = (
             node.create_publisher(PointCloud2, input_topic, qos_profile_sensor_data)
@@ -114,7 +126,7 @@ class PredictorClient:
             values = None
             if self.keep and isinstance(message, PointCloud2):
                 values = read_xyz(message).copy()
-            elif self.keep:
+            elif self.keep and message.encoding == "32FC1":
                 shape = (message.height, message.width)
                 values = np.frombuffer(message.data, np.float32).reshape(shape).copy()
             size = int(message.width) * int(message.height)
@@ -169,11 +181,13 @@ class PredictorClient:
             return dict(self._received.diagnostics)
 
     def by_window(self, period_ns: int, kind: str = "clouds") -> dict[int, dict[int, Output]]:
-        """Outputs keyed by their window's last scan stamp, then step: stamp - k * period_ns
-        (period 0 for stamp_mode `input`)."""
+        """Outputs of `kind` (clouds, ranges, semantics, labels) keyed by their window's last scan
+        stamp, then step: stamp - k * period_ns (period 0 for stamp_mode `input`)."""
         windows: dict[int, dict[int, Output]] = {}
+        with self._lock:
+            received = {step: list(outputs) for step, outputs in self._received.kind(kind).items()}
         for step in self.steps:
-            for output in self.clouds(step) if kind == "clouds" else self.ranges(step):
+            for output in received.get(step, []):
                 windows.setdefault(output.stamp_ns - step * period_ns, {})[step] = output
         return windows
 

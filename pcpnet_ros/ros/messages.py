@@ -14,7 +14,17 @@ from std_msgs.msg import Header
 
 from pcpnet_ros.pointcloud2 import encode
 
-__all__ = ["cloud", "header", "header_ns", "image", "nanoseconds", "seconds", "stamp", "stamp_ns"]
+__all__ = [
+    "cloud",
+    "header",
+    "header_ns",
+    "image",
+    "image_buffer",
+    "nanoseconds",
+    "seconds",
+    "stamp",
+    "stamp_ns",
+]
 
 _ENCODINGS = {np.dtype(np.float32): "32FC", np.dtype(np.uint8): "8UC"}
 
@@ -50,33 +60,50 @@ def header_ns(frame_id: str, time_ns: int) -> Header:
     return Header(frame_id=frame_id, stamp=stamp_ns(time_ns))
 
 
-def _byte_array(values: npt.NDArray[Any]) -> array.array[int]:
-    data = array.array("B")
-    data.frombytes(memoryview(cast(Any, np.ascontiguousarray(values))).cast("B"))
-    return data
-
-
-def image(message_header: Header, pixels: npt.NDArray[Any], encoding: str | None = None) -> Image:
-    """A sensor_msgs/Image of pixels [H, W] or [H, W, C] (float32 -> 32FC<C>, uint8 -> 8UC<C>,
-    or the given encoding, e.g. rgb8), row-major, little-endian."""
-    if pixels.ndim not in (2, 3):
-        raise ValueError(f"image pixels must be [H, W] or [H, W, C], got shape {pixels.shape}")
-    height, width = pixels.shape[:2]
-    channels = 1 if pixels.ndim == 2 else pixels.shape[2]
+def image_buffer(
+    message_header: Header,
+    shape: tuple[int, int, int],
+    dtype: npt.DTypeLike,
+    encoding: str | None = None,
+    reuse: array.array[int] | None = None,
+) -> tuple[Image, npt.NDArray[Any]]:
+    """A sensor_msgs/Image of [H, W, C] pixels of `dtype` (float32 -> 32FC<C>, uint8 -> 8UC<C>,
+    or the given encoding, e.g. rgb8), row-major, little-endian, with a writable view [H, W, C]
+    of its data: pixels written there (even transposed) go straight into the message. `reuse`
+    is the data of an image already published (publish serialises, so it is free again): a
+    fresh multi-megabyte buffer per message costs more in page faults than filling it."""
+    height, width, channels = shape
+    kind = np.dtype(dtype)
     if encoding is None:
-        prefix = _ENCODINGS.get(pixels.dtype)
+        prefix = _ENCODINGS.get(kind)
         if prefix is None:
-            raise ValueError(f"no image encoding for dtype {pixels.dtype}")
+            raise ValueError(f"no image encoding for dtype {kind}")
         encoding = f"{prefix}{channels}"
-    return Image(
+    size = height * width * channels * kind.itemsize
+    data = reuse if reuse is not None and len(reuse) == size else array.array("B", b"\0") * size
+    message = Image(
         header=message_header,
         height=height,
         width=width,
         encoding=encoding,
         is_bigendian=0,
-        step=width * channels * pixels.dtype.itemsize,
-        data=_byte_array(pixels),
+        step=width * channels * kind.itemsize,
+        data=data,
     )
+    view = np.frombuffer(cast(Any, message.data), dtype=kind).reshape(shape)
+    return message, view
+
+
+def image(message_header: Header, pixels: npt.NDArray[Any], encoding: str | None = None) -> Image:
+    """A sensor_msgs/Image of pixels [H, W] or [H, W, C] (see image_buffer), one copy."""
+    if pixels.ndim not in (2, 3):
+        raise ValueError(f"image pixels must be [H, W] or [H, W, C], got shape {pixels.shape}")
+    channels = 1 if pixels.ndim == 2 else pixels.shape[2]
+    message, view = image_buffer(
+        message_header, (*pixels.shape[:2], channels), pixels.dtype, encoding
+    )
+    np.copyto(view, pixels.reshape(view.shape))
+    return message
 
 
 def cloud(

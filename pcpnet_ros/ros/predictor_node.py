@@ -2,8 +2,9 @@
 
 A thin shell around the core: the subscription callback decodes and projects each scan once into
 the ScanWindow; a worker thread runs the model on the newest full window (a single-slot mailbox, so
-a slow model skips windows instead of queueing them) and publishes clouds and range images; a timer
-publishes diagnostics. Bad input is counted and warned about, never raised into the executor.
+a slow model skips windows instead of queueing them), labels the chosen steps with the semantic
+model if there is one, and publishes clouds, range images and semantics; a timer publishes
+diagnostics. Bad input is counted and warned about, never raised into the executor.
 """
 
 from __future__ import annotations
@@ -13,11 +14,12 @@ import statistics
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (
@@ -31,19 +33,31 @@ from rclpy.exceptions import NameValidationException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.validate_topic_name import validate_topic_name
 from sensor_msgs.msg import Image, PointCloud2
+from std_msgs.msg import String
 
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.memory import release_freed_memory
 from pcpnet_ros.model.runtime import ModelRuntime, default_model_path
-from pcpnet_ros.pipeline import Arrival, Predictor, ResetReason, ScanWindow, Window
-from pcpnet_ros.pointcloud2 import PointCloudError, read_xyz
-from pcpnet_ros.range_image import SCRATCH_POINTS, RangeImageError, project
+from pcpnet_ros.pipeline import (
+    Arrival,
+    Prediction,
+    Predictor,
+    ResetReason,
+    ScanWindow,
+    Window,
+    observed_remission,
+)
+from pcpnet_ros.pointcloud2 import PointCloudError, read_fields, read_xyz
+from pcpnet_ros.range_image import SCRATCH_POINTS, Projection, RangeImageError, project
 from pcpnet_ros.ros import messages
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.transport import use_large_data_profile
+from pcpnet_ros.semantics.errors import SemanticModelError
+from pcpnet_ros.semantics.labelling import Labeller, Labelling, classes_json
+from pcpnet_ros.semantics.runtime import load_semantic_model
 
 __all__ = ["PredictorNode", "PredictorSettings", "main"]
 
@@ -59,6 +73,14 @@ HIGH_LOSS_FRACTION = 0.05
 OUTLIER_POINTS = 4 * SCRATCH_POINTS
 """After a cloud this large the freed heap is handed back to the system (next diagnostics tick)."""
 TRANSPORT_HINT = "see README, section 'Large clouds across processes'"
+CLASSES_PARAMETER = "semantic_classes"
+"""Read-only parameter (and latched topic pcpnet/semantic_classes) with the class list as JSON."""
+CLASSES_QOS = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
+"""Latched: a subscriber that comes late still gets the class list."""
+REMISSION_FIELD = "intensity"
+"""The input field a five-channel semantic model's remission channel is read from."""
 
 
 class SettingsError(PcpnetError, ValueError):
@@ -91,11 +113,13 @@ class PredictorSettings:
     publish_range_images: bool = True
     publish_semantics: bool = True
     publish_labels: bool = True
+    semantic_steps: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5])
     diagnostics_period: float = 1.0
     warning_period: float = 5.0
 
-    def check(self) -> PredictorSettings:
-        """Raise SettingsError naming the first parameter with an invalid value."""
+    def check(self, future_steps: int | None = None) -> PredictorSettings:
+        """Raise SettingsError naming the first parameter with an invalid value (semantic_steps
+        against the model's F once it is known, when a semantic model is set)."""
         if self.stamp_mode not in STAMP_MODES:
             raise SettingsError(f"stamp_mode must be one of {STAMP_MODES}, got {self.stamp_mode!r}")
         if self.precision not in PRECISIONS:
@@ -109,10 +133,14 @@ class PredictorSettings:
             )
         if self.model_path and not Path(self.model_path).is_file():
             raise SettingsError(f"model_path {self.model_path!r}: no such file")
-        if self.semantic_model_path:
+        if self.semantic_model_path and not Path(self.semantic_model_path).is_file():
+            raise SettingsError(f"semantic_model_path {self.semantic_model_path!r}: no such file")
+        steps = self.semantic_steps
+        if not steps or min(steps) < 1 or len(set(steps)) != len(steps):
+            raise SettingsError(f"semantic_steps must be distinct steps 1..F, got {steps}")
+        if self.semantic_model_path and future_steps is not None and max(steps) > future_steps:
             raise SettingsError(
-                "semantic_model_path: semantic models are not supported by this version yet; "
-                "leave it empty"
+                f"semantic_steps {steps}: the model predicts only {future_steps} steps"
             )
         return self
 
@@ -145,6 +173,7 @@ _PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
     "publish_range_images": ("publish pcpnet/future_range_t<k> (32FC1)", False, None),
     "publish_semantics": ("publish pcpnet/future_semantics_t<k> (semantic model)", False, None),
     "publish_labels": ("publish pcpnet/future_labels_t<k> (rgb8, semantic model)", False, None),
+    "semantic_steps": ("predicted steps (1..F) the semantic model labels", False, None),
     "diagnostics_period": ("seconds between /diagnostics messages", True, (0.1, 10.0)),
     "warning_period": ("seconds between two warnings of the same reason", False, (0.1, 600.0)),
 }
@@ -252,11 +281,15 @@ class PredictorNode(Node):
         self.runtime = ModelRuntime(path, self.settings.device, self.settings.precision)
         metadata = self.runtime.metadata
         self.geometry = metadata.geometry
-        self.predictor = Predictor(self.runtime, self.geometry, metadata.mask_threshold)
+        self.future_steps = metadata.future_steps
+        self.settings.check(self.future_steps)
+        self.labeller = self._load_labeller()
+        self.predictor = Predictor(
+            self.runtime, self.geometry, metadata.mask_threshold, self.labeller
+        )
         self.window = ScanWindow(
             metadata.past_steps, self.settings.scan_period, self.settings.max_gap_factor
         )
-        self.future_steps = metadata.future_steps
         if metadata.is_placeholder:
             self.get_logger().warning(
                 f"model {path} is an UNTRAINED placeholder: predictions are not meaningful; "
@@ -279,6 +312,8 @@ class PredictorNode(Node):
         self.resets: collections.Counter[str] = collections.Counter()
         self._last_window_number = 0
         self._release_memory = False
+        # per topic, the data of the last semantic image published: the next one reuses it
+        self._image_data: dict[str, Any] = {}
 
         output_qos = QoSProfile(
             depth=self.settings.output_qos_depth, reliability=ReliabilityPolicy.RELIABLE
@@ -292,6 +327,36 @@ class PredictorNode(Node):
             self.create_publisher(Image, f"{OUTPUT_NAMESPACE}/future_range_t{k}", output_qos)
             for k in steps
         ]
+        self.semantics_publishers = []
+        self.labels_publishers = []
+        self.classes_json = ""
+        if self.labeller is not None:
+            self.semantics_publishers = [
+                self.create_publisher(
+                    Image, f"{OUTPUT_NAMESPACE}/future_semantics_t{k}", output_qos
+                )
+                for k in steps
+            ]
+            self.labels_publishers = [
+                self.create_publisher(Image, f"{OUTPUT_NAMESPACE}/future_labels_t{k}", output_qos)
+                for k in steps
+            ]
+            self._palette = np.asarray(self.labeller.metadata.colours_rgb, dtype=np.uint8)
+            self.classes_json = classes_json(self.labeller.metadata)
+            self.declare_parameter(
+                CLASSES_PARAMETER,
+                self.classes_json,
+                ParameterDescriptor(
+                    name=CLASSES_PARAMETER,
+                    description="the semantic model's classes as JSON: names, learning_map_inv, "
+                    "colours_rgb (fixed: set by the model)",
+                ),
+                ignore_override=True,
+            )
+            self.classes_publisher = self.create_publisher(
+                String, f"{OUTPUT_NAMESPACE}/semantic_classes", CLASSES_QOS
+            )
+            self.classes_publisher.publish(String(data=self.classes_json))
         self.diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.subscription = self.create_subscription(
             PointCloud2, self.settings.input_topic, self._on_cloud, qos_profile_sensor_data
@@ -307,18 +372,41 @@ class PredictorNode(Node):
         self._worker.start()
         self.get_logger().info(f"listening on {self.subscription.topic_name}")
 
+    def _load_labeller(self) -> Labeller | None:
+        """The semantic model of semantic_model_path on this node's geometry (None: none set)."""
+        path = self.settings.semantic_model_path
+        if not path:
+            return None
+        try:
+            model = load_semantic_model(path)
+        except SemanticModelError as error:
+            raise SettingsError(f"semantic_model_path: {error}") from None
+        try:
+            labeller = Labeller(model, self.geometry)
+        except SemanticModelError as error:
+            raise SettingsError(f"semantic_model_path: {path}: {error}") from None
+        semantic = model.metadata
+        self.get_logger().info(
+            f"semantic model {path}: {semantic.backbone}, {semantic.n_classes} classes, input "
+            f"{'range, x, y, z, remission' if labeller.five_channel else 'range'}; labelling "
+            f"steps {self.settings.semantic_steps}"
+        )
+        return labeller
+
     def _read_settings(self, overrides: dict[str, Any] | None = None) -> PredictorSettings:
         """Settings from the declared parameters; overrides of other (standard) parameters such
         as use_sim_time are rclpy's business and ignored here."""
         values = {name: self.get_parameter(name).value for name in _PARAMETERS}
         values.update({k: v for k, v in (overrides or {}).items() if k in _PARAMETERS})
+        values["semantic_steps"] = [int(step) for step in values["semantic_steps"]]
         return PredictorSettings(**values)
 
     def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
         changed = [
             p.name
             for p in parameters
-            if p.name in FIXED and p.value != getattr(self.settings, p.name)
+            if (p.name in FIXED and p.value != getattr(self.settings, p.name))
+            or (p.name == CLASSES_PARAMETER and p.value != self.classes_json)
         ]
         if changed:
             return SetParametersResult(
@@ -326,7 +414,9 @@ class PredictorNode(Node):
                 reason=f"{', '.join(changed)}: fixed once the node runs (restart it to change)",
             )
         try:
-            settings = self._read_settings({p.name: p.value for p in parameters}).check()
+            settings = self._read_settings({p.name: p.value for p in parameters}).check(
+                self.future_steps
+            )
         except (SettingsError, TypeError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         self.settings = settings
@@ -386,8 +476,11 @@ class PredictorNode(Node):
             self._reject("no_valid_points", "no finite point with a range above 0")
             return
         stamp_ns = messages.nanoseconds(message.header.stamp)
+        remission = self._remission(message, projection)
         with self._lock:
-            pushed = self.window.push(stamp_ns, message.header.frame_id, projection.range)
+            pushed = self.window.push(
+                stamp_ns, message.header.frame_id, projection.range, remission
+            )
             window = self.window.window()
             if pushed.duplicate:
                 self.counters["duplicates"] += 1
@@ -410,6 +503,18 @@ class PredictorNode(Node):
         if window is not None:
             self._mailbox.put(window, arrival)
         self._timings.add("projection_ms", (time.perf_counter() - arrival) * 1e3)
+
+    def _remission(
+        self, message: PointCloud2, projection: Projection
+    ) -> npt.NDArray[np.float32] | None:
+        """The scan's remission image when a five-channel semantic model needs it (None: the
+        model reads only ranges, or the cloud has no intensity field and remission is 0)."""
+        if self.labeller is None or not self.labeller.five_channel:
+            return None
+        if not any(f.name == REMISSION_FIELD for f in message.fields):
+            return None
+        intensity = read_fields(message, (REMISSION_FIELD,))[REMISSION_FIELD]
+        return observed_remission(projection.index, intensity)
 
     def _log_reset(self, pushed: Arrival) -> None:
         """Log a window reset, at most once per reason per warning period."""
@@ -438,11 +543,77 @@ class PredictorNode(Node):
                     self.counters["failed"] += 1
                 self._throttle("prediction_failed", self._error, f"prediction failed: {error}")
 
-    def _predict_and_publish(self, window: Window, arrival: float) -> None:
-        prediction = self.predictor.predict(window.ranges)
-        model_ms = prediction.model_seconds * 1e3
+    def _label_steps(self) -> list[int]:
+        """The semantic steps (0-based) someone receives a labelled output of: their cloud (which
+        then carries labels), semantics or label image."""
+        if self.labeller is None:
+            return []
         settings = self.settings
-        clouds = images = 0
+        wanted = []
+        for k in settings.semantic_steps:
+            outputs = (
+                (settings.publish_clouds, self.cloud_publishers[k - 1]),
+                (settings.publish_semantics, self.semantics_publishers[k - 1]),
+                (settings.publish_labels, self.labels_publishers[k - 1]),
+            )
+            if any(on and publisher.get_subscription_count() for on, publisher in outputs):
+                wanted.append(k - 1)
+        return wanted
+
+    def _publish_semantics(
+        self, step: int, step_header: Any, semantics: Labelling
+    ) -> tuple[int, int]:
+        """Publish step `step`'s probability and label images, those someone receives; returns
+        how many of each (0 or 1) were published."""
+        position = semantics.position(step)
+        assert position is not None
+        settings = self.settings
+        semantic = label = 0
+        semantics_publisher = self.semantics_publishers[step]
+        if settings.publish_semantics and semantics_publisher.get_subscription_count():
+            probabilities = semantics.probabilities[position]  # [C, H, W]
+            shape = (*probabilities.shape[1:], len(probabilities))
+            topic = semantics_publisher.topic_name
+            message, pixels = messages.image_buffer(
+                step_header, shape, np.float32, reuse=self._image_data.get(topic)
+            )
+            np.copyto(pixels, probabilities.transpose(1, 2, 0))  # straight into the message
+            semantics_publisher.publish(message)
+            self._image_data[topic] = message.data
+            semantic = 1
+        labels_publisher = self.labels_publishers[step]
+        if settings.publish_labels and labels_publisher.get_subscription_count():
+            classes = semantics.classes[position]
+            topic = labels_publisher.topic_name
+            message, pixels = messages.image_buffer(
+                step_header, (*classes.shape, 3), np.uint8, "rgb8", self._image_data.get(topic)
+            )
+            np.take(self._palette, classes, axis=0, out=pixels)
+            labels_publisher.publish(message)
+            self._image_data[topic] = message.data
+            label = 1
+        return semantic, label
+
+    def _cloud(self, step: int, step_header: Any, prediction: Prediction) -> PointCloud2:
+        """Step `step`'s cloud; with label and probability fields when the step was labelled."""
+        semantics = prediction.semantics
+        position = None if semantics is None else semantics.position(step)
+        if semantics is None or position is None:
+            return messages.cloud(step_header, prediction.cloud(step))
+        kept = prediction.range[step] > 0  # the pixels reproject keeps, in its row-major order
+        fields = {
+            "label": semantics.ids[position][kept],
+            "probability": semantics.confidence[position][kept],
+        }
+        return messages.cloud(step_header, prediction.cloud(step), fields)
+
+    def _predict_and_publish(self, window: Window, arrival: float) -> None:
+        prediction = self.predictor.predict(window.ranges, window.remission, self._label_steps())
+        semantics = prediction.semantics
+        model_ms = prediction.model_seconds * 1e3
+        networks_ms = model_ms + (semantics.network_seconds * 1e3 if semantics else 0.0)
+        settings = self.settings
+        clouds = images = semantic_images = label_images = 0
         for step in range(self.future_steps):
             if self._stop.is_set():
                 return
@@ -454,21 +625,31 @@ class PredictorNode(Node):
             step_header = messages.header_ns(window.frame_id, stamp_ns)
             cloud_publisher = self.cloud_publishers[step]
             if settings.publish_clouds and cloud_publisher.get_subscription_count():
-                cloud_publisher.publish(messages.cloud(step_header, prediction.cloud(step)))
+                cloud_publisher.publish(self._cloud(step, step_header, prediction))
                 clouds += 1
             range_publisher = self.range_publishers[step]
             if settings.publish_range_images and range_publisher.get_subscription_count():
                 kept = np.where(prediction.mask[step], prediction.range[step], np.float32(0.0))
                 range_publisher.publish(messages.image(step_header, kept))
                 images += 1
+            if semantics is not None and step in semantics.steps:
+                semantic, label = self._publish_semantics(step, step_header, semantics)
+                semantic_images += semantic
+                label_images += label
         done = time.perf_counter()
         with self._lock:
             self.counters["predicted"] += 1
             self.counters["clouds_published"] += clouds
             self.counters["range_images_published"] += images
+            self.counters["semantic_images_published"] += semantic_images
+            self.counters["label_images_published"] += label_images
+            self.counters["labelled"] += semantics is not None
         self._timings.add("inference_ms", model_ms)
+        if semantics is not None:
+            self._timings.add("labelling_ms", semantics.seconds * 1e3)
+            self._timings.add("semantic_inference_ms", semantics.network_seconds * 1e3)
         self._timings.add("end_to_end_ms", (done - arrival) * 1e3)
-        self._timings.add("overhead_ms", (done - arrival) * 1e3 - model_ms)
+        self._timings.add("overhead_ms", (done - arrival) * 1e3 - networks_ms)
 
     def recent_loss(self) -> tuple[float, float]:
         """(scans lost per second, lost fraction of the scans sent) over the last LOSS_WINDOW_S."""
@@ -498,6 +679,10 @@ class PredictorNode(Node):
                 "clouds_published": self.counters["clouds_published"],
                 "range_images_published": self.counters["range_images_published"],
             }
+            if self.labeller is not None:
+                values["windows_labelled"] = self.counters["labelled"]
+                values["semantic_images_published"] = self.counters["semantic_images_published"]
+                values["label_images_published"] = self.counters["label_images_published"]
             values.update({f"rejected_{k}": v for k, v in sorted(self.rejections.items())})
             values.update({f"reset_{k.lower()}": v for k, v in sorted(self.resets.items())})
         values.update({k: round(v, 2) for k, v in self._timings.medians().items()})
@@ -515,6 +700,8 @@ class PredictorNode(Node):
             "precision": self.runtime.precision,
             **self.statistics(),
         }
+        if self.labeller is not None:
+            values["semantic_model"] = str(self.labeller.model.path)
         level, problems = DiagnosticStatus.OK, []
         if metadata.is_placeholder:
             level = DiagnosticStatus.WARN

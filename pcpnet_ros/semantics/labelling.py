@@ -1,0 +1,150 @@
+"""Semantic labels of predicted range images: a RangeNet++ run on PCPNet's future steps.
+
+`Labeller` turns the masked range images of a Prediction [F, H, W] (-1 where the mask rejects a
+pixel) into the segmentation network's raw input and runs it once, one batch over the chosen
+steps. A range-only network gets the ranges [S, 1, H, W]; a five-channel one gets range, x, y, z
+(the predicted range times the pixel's re-projection direction, as the predicted cloud is built)
+and remission, which no prediction has: it is taken from the newest observed scan at the same
+pixel (0 where that scan had no point). Pixels the prediction leaves empty hold -1 in every
+channel, as a projection's empty pixels do, and the network ignores them.
+
+load_semantic_model switches TorchScript's oneDNN fuser on process-wide, and a PCPNet export
+warmed up or re-optimised under it fails ("bad optional access"): the Labeller switches it back
+off and on only around its own network's calls, so predictor and labeller share a process.
+
+The softmax is kept whole at every pixel (it sums to 1 even where the prediction is empty); the
+labels, their raw SemanticKITTI ids and their probabilities are set only where the prediction
+keeps a point: class 0 and probability 0 elsewhere.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from pcpnet_ros.range_image import EMPTY, SensorGeometry, reprojection_factors
+from pcpnet_ros.semantics.errors import SemanticModelError
+from pcpnet_ros.semantics.runtime import SemanticMetadata, SemanticModel
+
+__all__ = ["Labeller", "Labelling", "classes_json"]
+
+
+def classes_json(metadata: SemanticMetadata) -> str:
+    """The class list as the node publishes it: names, learning_map_inv (raw SemanticKITTI id of
+    each class index) and RGB colours, one entry per output channel."""
+    classes = range(metadata.n_classes)
+    return json.dumps(
+        {
+            "names": list(metadata.class_names),
+            "learning_map_inv": [metadata.learning_map_inv[c] for c in classes],
+            "colours_rgb": [list(metadata.colours_rgb[c]) for c in classes],
+        }
+    )
+
+
+@dataclass(frozen=True)
+class Labelling:
+    """Semantics of the S labelled steps (`steps`, 0-based, ascending): class probabilities
+    [S, C, H, W], and where the prediction keeps a point the class index `classes` [S, H, W], its
+    raw SemanticKITTI id `ids` (uint16) and its probability `confidence` (0 / 0 / 0 elsewhere).
+    `seconds` is the whole labelling, `network_seconds` the segmentation network alone."""
+
+    steps: tuple[int, ...]
+    probabilities: npt.NDArray[np.float32]
+    classes: npt.NDArray[np.int64]
+    ids: npt.NDArray[np.uint16]
+    confidence: npt.NDArray[np.float32]
+    seconds: float
+    network_seconds: float
+
+    def position(self, step: int) -> int | None:
+        """Index into the arrays of step `step` (0-based), or None when it was not labelled."""
+        return self.steps.index(step) if step in self.steps else None
+
+
+def _check_geometry(metadata: SemanticMetadata, geometry: SensorGeometry) -> None:
+    """SemanticModelError unless the network was trained on the predictions' image geometry."""
+    theirs = metadata.geometry
+    fov = (float(theirs["fov_up_deg"]), float(theirs["fov_down_deg"]))
+    same = (int(theirs["height"]), int(theirs["width"])) == geometry.shape and all(
+        math.isclose(a, b, abs_tol=1e-6)
+        for a, b in zip(fov, (geometry.fov_up_deg, geometry.fov_down_deg), strict=True)
+    )
+    if not same:
+        raise SemanticModelError(
+            f"its range images ({theirs['height']} x {theirs['width']}, fov "
+            f"{theirs['fov_up_deg']} to {theirs['fov_down_deg']} deg) are not the prediction "
+            f"model's ({geometry.height} x {geometry.width}, fov {geometry.fov_up_deg} to "
+            f"{geometry.fov_down_deg} deg)"
+        )
+
+
+class Labeller:
+    """A loaded semantic model applied to predicted range images of `geometry`."""
+
+    def __init__(self, model: SemanticModel, geometry: SensorGeometry) -> None:
+        _check_geometry(model.metadata, geometry)
+        self.model = model
+        self.metadata = model.metadata
+        self.geometry = geometry
+        self.five_channel = model.metadata.input_channels > 1
+        # [3, H, W]: x, y, z = range * direction, channel-first as the network's input is
+        self._directions = np.ascontiguousarray(reprojection_factors(geometry).transpose(2, 0, 1))
+        ids = [model.metadata.learning_map_inv[c] for c in range(model.metadata.n_classes)]
+        self._ids = np.asarray(ids, dtype=np.uint16)
+
+    def inputs(
+        self,
+        ranges: npt.NDArray[np.float32],
+        remission: npt.NDArray[np.float32] | None = None,
+    ) -> npt.NDArray[np.float32]:
+        """The network's raw input [S, 1 or 5, H, W] for masked range images [S, H, W] and the
+        newest observed scan's remission [H, W] (None: 0 everywhere)."""
+        ranges = np.asarray(ranges, dtype=np.float32)
+        if not self.five_channel:
+            return np.ascontiguousarray(ranges[:, None])
+        kept = (ranges > 0)[:, None]  # [S, 1, H, W]
+        channels = np.empty((len(ranges), 5, *self.geometry.shape), dtype=np.float32)
+        channels[:, 0] = ranges
+        np.multiply(ranges[:, None], self._directions[None], out=channels[:, 1:4])
+        channels[:, 4] = 0.0 if remission is None else remission
+        np.copyto(channels[:, 1:], np.float32(EMPTY), where=~kept)
+        return channels
+
+    def label(
+        self,
+        ranges: npt.NDArray[np.float32],
+        steps: Sequence[int] | None = None,
+        remission: npt.NDArray[np.float32] | None = None,
+    ) -> Labelling:
+        """Label `steps` (0-based; default all) of masked range images [F, H, W] in one batch."""
+        start = time.perf_counter()
+        chosen = tuple(sorted(set(range(len(ranges)) if steps is None else steps)))
+        if not chosen or not all(0 <= step < len(ranges) for step in chosen):
+            raise ValueError(f"steps must be non-empty and within 0..{len(ranges) - 1}: {steps}")
+        selected = np.asarray(ranges[list(chosen)], dtype=np.float32)
+        channels = torch.from_numpy(self.inputs(selected, remission))
+        network_start = time.perf_counter()
+        probabilities = self.model(channels)
+        network_seconds = time.perf_counter() - network_start
+        with torch.inference_mode():
+            confidence, classes = probabilities.max(dim=1)
+            empty = torch.from_numpy(selected <= 0)
+            classes.masked_fill_(empty, 0)
+            confidence.masked_fill_(empty, 0.0)
+        return Labelling(
+            steps=chosen,
+            probabilities=probabilities.numpy(),
+            classes=classes.numpy(),
+            ids=np.take(self._ids, classes.numpy()),
+            confidence=confidence.numpy(),
+            seconds=time.perf_counter() - start,
+            network_seconds=network_seconds,
+        )

@@ -1,0 +1,319 @@
+"""Semantic outputs of the predictor node (a RangeNet++ labelling PCPNet's predicted range images)
+on the real KITTI sample, and the labeller's five-channel input built from a prediction."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Image, PointCloud2
+from std_msgs.msg import String
+
+from pcpnet_ros.cli.export_model import main as export_main
+from pcpnet_ros.model.runtime import ModelRuntime
+from pcpnet_ros.pipeline import Predictor, ScanWindow, observed_remission
+from pcpnet_ros.pointcloud2 import read_fields
+from pcpnet_ros.range_image import (
+    EMPTY,
+    KITTI_HDL64,
+    OUSTER_OS1_64,
+    project,
+    reproject,
+    reprojection_factors,
+)
+from pcpnet_ros.ros import messages
+from pcpnet_ros.ros.predictor_node import CLASSES_QOS
+from pcpnet_ros.semantics.errors import SemanticModelError
+from pcpnet_ros.semantics.labelling import Labeller
+from pcpnet_ros.semantics.runtime import load_semantic_model, read_semantic_metadata
+from pcpnet_ros.sources.kitti import KittiSequence
+
+from ros_harness import Graph, ros_graph, wait_for
+
+STAMP0 = 1000.0
+STAMP0_NS = 1_000_000_000_000
+PERIOD_NS = 100_000_000
+H, W = KITTI_HDL64.shape
+UINT16, FLOAT32 = 4, 7  # sensor_msgs/PointField datatypes
+
+
+def _export(shared_dir: Path, directory: str, out: Path) -> Path:
+    assert export_main(["--rangenet", str(shared_dir / directory), "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def range_semantic_model(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The range-only SqueezeSegV2 fixture (seeded random weights, 20 classes) exported."""
+    out = tmp_path_factory.mktemp("semantic") / "squeezesegV2_range.pt"
+    return _export(shared_dir, "fixtures/rangenet_squeezesegV2_range_random", out)
+
+
+@pytest.fixture(scope="module")
+def five_channel_model(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The pretrained five-channel SqueezeSeg (SemanticKITTI) exported."""
+    out = tmp_path_factory.mktemp("semantic") / "squeezeseg.pt"
+    return _export(shared_dir, "models/rangenet_squeezeseg_semantickitti", out)
+
+
+@pytest.fixture(scope="module")
+def sample(shared_dir: Path) -> list[np.ndarray]:
+    """The real scans, x, y, z and intensity."""
+    return [scan.points for scan in KittiSequence(shared_dir / "data" / "kitti_sample", "91")]
+
+
+def _subscribe(graph: Graph, kinds: dict[str, type]) -> None:
+    """Subscribe to pcpnet/<name>_t<k> of every step for each name, and wait until matched."""
+    node = graph.predictor
+    publishers = {
+        "future_cloud": node.cloud_publishers,
+        "future_semantics": node.semantics_publishers,
+        "future_labels": node.labels_publishers,
+    }
+    chosen = [p for name in kinds for p in publishers[name]]
+    for name, kind in kinds.items():
+        for publisher in publishers[name]:
+            graph.subscribe(kind, publisher.topic_name)
+    assert wait_for(
+        lambda: (
+            graph.publisher.get_subscription_count() > 0
+            and all(p.get_subscription_count() for p in chosen)
+        ),
+        10.0,
+    )
+
+
+ALL_OUTPUTS = {"future_cloud": PointCloud2, "future_semantics": Image, "future_labels": Image}
+
+
+def _one_window(graph: Graph, scans: list[np.ndarray]) -> None:
+    for number, points in enumerate(scans[:5]):
+        graph.publish_and_wait(np.ascontiguousarray(points[:, :3]), STAMP0 + 0.1 * number)
+
+
+def _offline(visible_model: Path, semantic_model: Path, scans: list[np.ndarray]) -> Any:
+    """What the core computes for the first window of `scans`: prediction with semantics."""
+    runtime = ModelRuntime(visible_model)
+    geometry = runtime.metadata.geometry
+    labeller = Labeller(load_semantic_model(semantic_model), geometry)
+    predictor = Predictor(runtime, geometry, runtime.metadata.mask_threshold, labeller)
+    window = ScanWindow(runtime.metadata.past_steps)
+    for number, points in enumerate(scans[:5]):
+        window.push(STAMP0_NS + PERIOD_NS * number, "velodyne", project(points).range)
+    full = window.window()
+    assert full is not None
+    return predictor.predict(full.ranges)
+
+
+def test_every_step_gets_probabilities_labels_and_labelled_clouds(
+    visible_model, range_semantic_model, sample
+):
+    parameters = {"semantic_model_path": str(range_semantic_model), "diagnostics_period": 0.2}
+    with ros_graph(visible_model, parameters) as graph:
+        node = graph.predictor
+        future = node.future_steps
+        graph.subscribe(DiagnosticArray, "/diagnostics")
+        _subscribe(graph, ALL_OUTPUTS)
+        _one_window(graph, sample)
+        topics = [f"/pcpnet/{name}_t{k}" for name in ALL_OUTPUTS for k in range(1, future + 1)]
+        assert wait_for(lambda: all(graph.count(t) == 1 for t in topics), 30.0)
+
+        # the class list: a latched topic a late subscriber still gets, and a fixed parameter
+        classes: list[String] = []
+        graph.client.create_subscription(
+            String, "/pcpnet/semantic_classes", classes.append, CLASSES_QOS
+        )
+        assert wait_for(lambda: len(classes) == 1, 10.0)
+        listed = json.loads(classes[0].data)
+        metadata = read_semantic_metadata(range_semantic_model)
+        assert listed["names"] == list(metadata.class_names)
+        assert listed["learning_map_inv"] == [metadata.learning_map_inv[c] for c in range(20)]
+        assert listed["colours_rgb"] == [list(c) for c in metadata.colours_rgb]
+        assert node.get_parameter("semantic_classes").value == classes[0].data
+        refused = node.set_parameters([Parameter("semantic_classes", value="{}")])[0]
+        assert not refused.successful and "fixed" in refused.reason
+        same = Parameter("semantic_classes", value=classes[0].data)
+        assert node.set_parameters([same])[0].successful
+
+        assert wait_for(lambda: graph.last_diagnostics().get("windows_labelled") == "1", 5.0)
+        diagnostics = graph.last_diagnostics()
+        assert diagnostics["semantic_model"] == str(range_semantic_model)
+        assert float(diagnostics["labelling_ms"]) >= float(diagnostics["semantic_inference_ms"]) > 0
+        assert diagnostics["semantic_images_published"] == str(future)
+        assert diagnostics["label_images_published"] == str(future)
+        received = {t: graph.messages(t)[0] for t in topics}
+
+    expected = _offline(visible_model, range_semantic_model, sample)
+    semantics = expected.semantics
+    assert semantics.steps == tuple(range(future))
+    palette = np.asarray(listed["colours_rgb"], dtype=np.uint8)
+    raw_ids = set(listed["learning_map_inv"])
+    for k in range(1, future + 1):
+        stamp_ns = STAMP0_NS + PERIOD_NS * (4 + k)
+        probability_image = received[f"/pcpnet/future_semantics_t{k}"]
+        label_image = received[f"/pcpnet/future_labels_t{k}"]
+        cloud = received[f"/pcpnet/future_cloud_t{k}"]
+        for message in (probability_image, label_image, cloud):
+            assert messages.nanoseconds(message.header.stamp) == stamp_ns
+            assert message.header.frame_id == "velodyne"
+        image = probability_image
+        assert (image.encoding, image.height, image.width) == ("32FC20", H, W)
+        assert (image.step, image.is_bigendian) == (W * 20 * 4, 0)
+        probabilities = np.frombuffer(image.data, np.float32).reshape(H, W, 20)
+        assert np.abs(probabilities.sum(axis=2) - 1.0).max() < 1e-4
+        np.testing.assert_allclose(
+            probabilities, semantics.probabilities[k - 1].transpose(1, 2, 0), atol=1e-6
+        )
+        assert (label_image.encoding, label_image.height, label_image.width) == ("rgb8", H, W)
+        assert label_image.step == W * 3
+        colours = np.frombuffer(label_image.data, np.uint8).reshape(H, W, 3)
+        assert {tuple(c) for c in np.unique(colours.reshape(-1, 3), axis=0)} <= {
+            tuple(c) for c in palette
+        }
+        np.testing.assert_array_equal(colours, palette[semantics.classes[k - 1]])
+        assert [(f.name, f.datatype) for f in cloud.fields] == [
+            ("x", FLOAT32), ("y", FLOAT32), ("z", FLOAT32),
+            ("label", UINT16), ("probability", FLOAT32),
+        ]  # fmt: skip
+        fields = read_fields(cloud, ("label", "probability"))
+        kept = expected.range[k - 1] > 0
+        assert cloud.width == np.count_nonzero(kept) > 1000
+        assert set(np.unique(fields["label"]).tolist()) <= raw_ids
+        np.testing.assert_array_equal(fields["label"], semantics.ids[k - 1][kept])
+        np.testing.assert_allclose(fields["probability"], semantics.confidence[k - 1][kept])
+        assert ((fields["probability"] > 0) & (fields["probability"] <= 1)).all()
+
+
+def test_semantic_steps_label_only_those_steps(visible_model, range_semantic_model, sample):
+    parameters = {"semantic_model_path": str(range_semantic_model), "semantic_steps": [2, 4]}
+    with ros_graph(visible_model, parameters) as graph:
+        node = graph.predictor
+        _subscribe(graph, ALL_OUTPUTS)
+        _one_window(graph, sample)
+        assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t5") == 1, 30.0)
+        assert wait_for(lambda: graph.count("/pcpnet/future_labels_t4") == 1, 10.0)
+        for k in range(1, 6):
+            labelled = k in (2, 4)
+            for name in ("future_semantics", "future_labels"):
+                assert graph.count(f"/pcpnet/{name}_t{k}") == labelled, (name, k)
+            names = [f.name for f in graph.messages(f"/pcpnet/future_cloud_t{k}")[0].fields]
+            assert names == ["x", "y", "z", *(["label", "probability"] if labelled else [])]
+        for steps in ([6], [0], [2, 2]):
+            result = node.set_parameters([Parameter("semantic_steps", value=steps)])[0]
+            assert not result.successful and "semantic_steps" in result.reason, steps
+        assert node.set_parameters([Parameter("semantic_steps", value=[1, 5])])[0].successful
+        assert node.settings.semantic_steps == [1, 5]
+
+
+@pytest.mark.parametrize(
+    ("bad", "says"),
+    [
+        (Path("/nonexistent/semantic.pt"), "no such file"),
+        (None, "not a pcpnet_ros"),  # a PCPNet file where a RangeNet belongs
+    ],
+)
+def test_a_bad_semantic_model_stops_the_node_with_one_line(visible_model, bad, says):
+    path = visible_model if bad is None else bad
+    result = subprocess.run(
+        [sys.executable, "-m", "pcpnet_ros.ros.predictor_node", "--ros-args",
+         "-p", f"model_path:={visible_model}", "-p", f"semantic_model_path:={path}"],
+        capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert result.returncode == 2, result.stdout + result.stderr
+    errors = [line for line in result.stderr.splitlines() if line.startswith("predictor:")]
+    assert len(errors) == 1, result.stderr
+    assert "semantic_model_path" in errors[0] and str(path) in errors[0] and says in errors[0]
+    assert "Traceback" not in result.stderr + result.stdout
+
+
+def test_semantics_of_scans_published_from_another_process(
+    visible_model, range_semantic_model, shared_dir
+):
+    parameters = {"semantic_model_path": str(range_semantic_model), "semantic_steps": [1]}
+    with ros_graph(visible_model, parameters) as graph:
+        for topic in ("/pcpnet/future_semantics_t1", "/pcpnet/future_labels_t1"):
+            graph.subscribe(Image, topic)
+        publishers = (graph.predictor.semantics_publishers[0], graph.predictor.labels_publishers[0])
+        assert wait_for(lambda: all(p.get_subscription_count() for p in publishers), 10.0)
+        sequence = shared_dir / "data" / "kitti_sample" / "sequences" / "91"
+        player = [sys.executable, "-m", "pcpnet_ros.ros.scan_player", str(sequence),
+                  "--scans", "5", "--stamp0-ns", str(STAMP0_NS)]  # fmt: skip
+        subprocess.run(player, check=True, timeout=120, capture_output=True)
+        assert wait_for(lambda: graph.count("/pcpnet/future_labels_t1") == 1, 30.0)
+        image = graph.messages("/pcpnet/future_semantics_t1")[0]
+    assert image.header.frame_id == "velo_link"
+    assert messages.nanoseconds(image.header.stamp) == STAMP0_NS + 5 * PERIOD_NS
+    probabilities = np.frombuffer(image.data, np.float32).reshape(H, W, 20)
+    assert np.abs(probabilities.sum(axis=2) - 1.0).max() < 1e-4
+
+
+def test_a_five_channel_model_keeps_the_newest_scans_intensity_per_pixel(
+    visible_model, five_channel_model, sample
+):
+    parameters = {"semantic_model_path": str(five_channel_model)}
+    with ros_graph(visible_model, parameters) as graph:
+        for number, points in enumerate(sample[:5]):
+            header = messages.header("velodyne", STAMP0 + 0.1 * number)
+            fields = {"intensity": points[:, 3]}
+            graph.publisher.publish(messages.cloud(header, points[:, :3].copy(), fields))
+            assert wait_for(lambda n=number: graph.predictor.statistics()["scans_buffered"] > n, 10)
+        window = graph.predictor.window.window()
+        assert window is not None and window.remission is not None
+        newest = project(sample[4])
+        expected = observed_remission(newest.index, sample[4][:, 3])
+        np.testing.assert_array_equal(window.remission, expected)
+        graph.publish_and_wait(np.ascontiguousarray(sample[5][:, :3]), STAMP0 + 0.5)
+        window = graph.predictor.window.window()
+        assert window is not None and window.remission is None  # no intensity: remission 0
+
+
+def test_five_channel_input_is_the_reprojected_prediction_and_the_newest_remission(
+    five_channel_model, sample
+):
+    labeller = Labeller(load_semantic_model(five_channel_model), KITTI_HDL64)
+    assert labeller.five_channel
+    projections = [project(points) for points in sample[:3]]
+    predicted = np.stack([p.range for p in projections[:2]])  # stand-ins for predicted steps
+    newest = projections[2]
+    remission = observed_remission(newest.index, sample[2][:, 3])
+    observed = newest.index >= 0
+    np.testing.assert_array_equal(remission[observed], sample[2][newest.index[observed], 3])
+    assert (remission[~observed] == 0).all()
+
+    channels = labeller.inputs(predicted, remission)
+    assert channels.shape == (2, 5, H, W) and channels.dtype == np.float32
+    kept = predicted > 0
+    np.testing.assert_array_equal(channels[:, 0], predicted)
+    xyz = np.moveaxis(channels[:, 1:4], 1, -1)
+    direction = reprojection_factors(KITTI_HDL64)
+    np.testing.assert_array_equal(xyz[kept], (predicted[..., None] * direction)[kept])
+    np.testing.assert_array_equal(xyz[0][kept[0]], reproject(predicted[0]))  # the cloud's points
+    newest_remission = np.broadcast_to(remission, kept.shape)
+    np.testing.assert_array_equal(
+        channels[:, 4][kept & observed], newest_remission[kept & observed]
+    )
+    unobserved = kept & ~observed
+    assert unobserved.any() and (channels[:, 4][unobserved] == 0).all()
+    assert (np.moveaxis(channels, 1, -1)[~kept] == EMPTY).all()
+    assert (labeller.inputs(predicted)[:, 4][kept] == 0).all()
+
+    # the trained network reads these channels as it was trained to: the newest scan's own
+    # range image is mostly road, sidewalk, building and vegetation
+    ranges = np.stack([p.range for p in projections])
+    labelling = labeller.label(ranges, [2], remission)
+    assert labelling.steps == (2,)
+    assert labelling.probabilities.shape == (1, 20, H, W)
+    assert np.abs(labelling.probabilities.sum(axis=1) - 1.0).max() < 1e-4
+    points = observed  # the newest scan's pixels
+    ids = labelling.ids[0][points]
+    assert np.isin(ids, [40, 48, 50, 70]).mean() > 0.5
+    assert (labelling.ids[0][~points] == 0).all() and (labelling.confidence[0][~points] == 0).all()
+    with pytest.raises(SemanticModelError, match="not the prediction model's"):
+        Labeller(labeller.model, OUSTER_OS1_64)

@@ -16,6 +16,7 @@ EXECUTABLES = {
     "replay": "pcpnet_ros.ros.replay:main",
     "evaluate": "pcpnet_ros.cli.evaluate:main",
     "train": "pcpnet_ros.cli.train:main",
+    "train_semantic": "pcpnet_ros.cli.train_semantic:main",
 }
 
 

@@ -221,10 +221,10 @@ def test_flip_and_roll_are_a_mirrored_and_rotated_scan() -> None:
     assert np.mean(np.isclose(augmented[0], expected, rtol=0, atol=1e-4)) > 0.97
 
 
-def test_semantic_model_refused_in_one_line(tmp_path: Path) -> None:
+def test_missing_semantic_model_refused_in_one_line(tmp_path: Path) -> None:
     status, _, stderr = run("--train", TRAIN, "--out", str(tmp_path), "--semantic-model", "m")
     assert status == 2
-    assert stderr == "train: error: --semantic-model: arrives with the semantics release\n"
+    assert stderr == "train: error: --semantic-model: m: no such semantic model file\n"
 
 
 def test_bad_source_and_bad_resume_one_line_exit_2(

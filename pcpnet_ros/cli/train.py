@@ -3,7 +3,8 @@
 train --train SOURCE [--train SOURCE ...] [--val SOURCE ...] --out DIR
       [--preset default|small|realtime | --model-config JSON | --init CKPT]
       [--epochs N] [--max-steps N] [--batch-size B] [--accumulate N] [--lr LR] [--gamma G]
-      [--chamfer-weight A] [--checkpoint-every N] [--val-every N] [--resume CKPT] ...
+      [--chamfer-weight A] [--semantic-model FILE [--semantic-weight A]]
+      [--checkpoint-every N] [--val-every N] [--resume CKPT] ...
 torchrun --nproc-per-node 2 -m pcpnet_ros.cli.train ...   (DDP: gloo on CPU, NCCL on CUDA)
 
 SOURCE is a rosbag2 bag, a KITTI sequence folder or sim:seed=S,scans=M. Writes last.ckpt (the
@@ -32,7 +33,7 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="train",
         description="Train PCPNet on windows of P past and F future scans: L = L_R + L_M + "
-        "alpha_C L_C, Adam with exponential decay per epoch, exact resumption.",
+        "alpha_S L_S + alpha_C L_C, Adam with exponential decay per epoch, exact resumption.",
     )
     parser.add_argument(
         "--train",
@@ -121,7 +122,14 @@ def _parser() -> argparse.ArgumentParser:
         default=True,
         help="write the TorchScript model.pt at the end",
     )
-    parser.add_argument("--semantic-model", type=Path, help="the semantic loss L_S (not yet)")
+    parser.add_argument(
+        "--semantic-model",
+        type=Path,
+        help="L_S with this frozen range-only RangeNet++ file (export of train_semantic)",
+    )
+    parser.add_argument(
+        "--semantic-weight", type=float, help="alpha_S (default 1 with --semantic-model)"
+    )
     return parser
 
 
@@ -142,8 +150,6 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status (2 with one line on stderr on a bad input)."""
     args = _parser().parse_args(argv)
     try:
-        if args.semantic_model is not None:
-            raise TrainingError("--semantic-model: arrives with the semantics release")
         config = TrainingConfig(
             train=tuple(args.train),
             out=args.out,
@@ -170,6 +176,8 @@ def main(argv: list[str] | None = None) -> int:
             threads=args.threads,
             resume=args.resume,
             export=args.export,
+            semantic_model=args.semantic_model,
+            semantic_weight=args.semantic_weight,
         )
         result = train(config)
         speaking = not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0

@@ -30,6 +30,7 @@ EXACT_FIELDS = (
     "seed",
     "val_windows",
     "precision",
+    "semantic_weight",
 )
 """Fields a resumed run must share with its checkpoint to continue it exactly."""
 
@@ -70,6 +71,8 @@ class TrainingConfig:
     threads: int | None = None
     resume: Path | None = None
     export: bool = True
+    semantic_model: Path | None = None
+    semantic_weight: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "train", tuple(self.train))
@@ -99,6 +102,13 @@ class TrainingConfig:
                 f"need --lr > 0, 0 < --gamma <= 1 and --chamfer-weight >= 0; got {self.lr}, "
                 f"{self.gamma} and {self.chamfer_weight}"
             )
+        if self.semantic_model is None and self.semantic_weight is not None:
+            raise TrainingError("--semantic-weight: give the network with --semantic-model")
+        if self.semantic_model is not None:  # alpha_S = 1 as the authors' PCPNet-Semantic
+            weight = 1.0 if self.semantic_weight is None else self.semantic_weight
+            if not weight >= 0:
+                raise TrainingError(f"--semantic-weight {weight}: need 0 or more")
+            object.__setattr__(self, "semantic_weight", weight)
         if self.precision not in PRECISIONS:
             raise TrainingError(f"--precision {self.precision}: choose from {PRECISIONS}")
         if self.precision != "fp32" and not self.device.startswith("cuda"):

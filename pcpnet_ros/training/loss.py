@@ -1,34 +1,119 @@
-"""The training loss L = L_R + L_M + alpha_C L_C, differentiable.
+"""The training loss L = L_R + L_M + alpha_S L_S + alpha_C L_C, differentiable.
 
 L_R and L_M are metrics.range_loss and mask_loss on the whole batch. L_C is the squared Chamfer
 distance (both directions, as metrics.chamfer) between the re-projected predicted points (mask >=
 threshold) and the true ones, each cloud first reduced to `points` random pixels (with
 replacement, seeded per window): nearest neighbours are found without gradient, the distances to
 them are differentiated, so the loss is exact for the sampled clouds and cheap in memory.
+
+L_S is the authors' (pcpnet/models/loss.py, loss_semantic): a frozen RangeNet++ (eval mode)
+classifies a random future step of the predicted range image (the raw prediction, no mask) and
+of the true one; L_S = metrics.semantic_loss, the mean L1 between the two softmaxes with both
+set to -1 where the true image is empty. The gradient flows through the network into the
+prediction only. The network is an exported range-only TorchScript file (frozen: constant
+weights, batch norm folded), called outside inference mode so it is differentiable in its
+input. The step is drawn per window from its seed (the authors draw one per batch), so the loss
+does not depend on how windows are split into batches or processes.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+import random
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
-from pcpnet_ros.metrics import mask_loss, range_loss
+from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.metrics import mask_loss, range_loss, semantic_loss
+from pcpnet_ros.model_file import load_module
 from pcpnet_ros.range_image import SensorGeometry, reprojection_factors
+from pcpnet_ros.semantics.errors import SemanticModelError
+from pcpnet_ros.semantics.runtime import read_semantic_metadata
+from pcpnet_ros.training.errors import TrainingError
 
-__all__ = ["LossTerms", "chamfer_loss", "training_loss"]
+__all__ = [
+    "LossTerms",
+    "SemanticTerm",
+    "chamfer_loss",
+    "load_semantic_term",
+    "semantic_term_loss",
+    "training_loss",
+]
 
 
 @dataclass(frozen=True)
 class LossTerms:
-    """The total loss and its terms (chamfer is None when alpha_C = 0: not computed)."""
+    """The total loss and its terms (chamfer is None when alpha_C = 0, semantic without a
+    semantic network: not computed)."""
 
     total: torch.Tensor
     range: torch.Tensor
     mask: torch.Tensor
     chamfer: torch.Tensor | None
+    semantic: torch.Tensor | None = None
+
+
+@dataclass(frozen=True)
+class SemanticTerm:
+    """alpha_S and the frozen segmentation network of L_S (raw ranges [B, 1, H, W] -> softmax
+    [B, classes, H, W]); sha256 identifies its file for resumption."""
+
+    weight: float
+    network: torch.jit.ScriptModule
+    sha256: str
+
+
+def load_semantic_term(
+    path: Path, weight: float, geometry: SensorGeometry, device: torch.device
+) -> SemanticTerm:
+    """The exported RangeNet++ `path` as L_S's network; TrainingError unless it is range-only
+    and made for `geometry`."""
+    try:
+        metadata = read_semantic_metadata(path)
+        network = load_module(path, device, SemanticModelError)
+    except PcpnetError as error:
+        raise TrainingError(f"--semantic-model: {error}") from None
+    if metadata.input_channels != 1:
+        raise TrainingError(
+            f"--semantic-model {path}: a {metadata.input_channels}-channel network needs "
+            "remission, which the training cache (ranges only) does not hold; give a range-only "
+            "one (train_semantic --channels range)"
+        )
+    theirs = metadata.geometry
+    mine = (geometry.height, geometry.width, geometry.fov_up_deg, geometry.fov_down_deg)
+    fits = all(
+        math.isclose(float(theirs[name]), value, abs_tol=1e-6)
+        for name, value in zip(("height", "width", "fov_up_deg", "fov_down_deg"), mine, strict=True)
+    )
+    if not fits:
+        raise TrainingError(
+            f"--semantic-model {path}: made for {theirs['height']} x {theirs['width']} "
+            f"(fov {theirs['fov_up_deg']} / {theirs['fov_down_deg']} deg), the network predicts "
+            f"{geometry.height} x {geometry.width} (fov {geometry.fov_up_deg} / "
+            f"{geometry.fov_down_deg} deg)"
+        )
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    return SemanticTerm(weight, network.eval(), digest)
+
+
+def semantic_term_loss(
+    predicted_range: torch.Tensor,
+    target_range: torch.Tensor,
+    network: torch.jit.ScriptModule,
+    seeds: Sequence[int],
+) -> torch.Tensor:
+    """L_S on outputs and targets [B, F, H, W]: each window's step drawn from its seed."""
+    steps = [random.Random(seed).randrange(predicted_range.shape[1]) for seed in seeds]
+    windows = torch.arange(len(steps), device=predicted_range.device)
+    chosen = torch.tensor(steps, device=predicted_range.device)
+    predicted, target = predicted_range[windows, chosen], target_range[windows, chosen]
+    with torch.no_grad():
+        truth = network(target[:, None])
+    return semantic_loss(network(predicted[:, None]), truth, target)
 
 
 def _sampled(
@@ -89,11 +174,17 @@ def training_loss(
     mask_threshold: float,
     points: int,
     seeds: Sequence[int],
+    semantic: SemanticTerm | None = None,
 ) -> LossTerms:
-    """L_R + L_M + chamfer_weight * L_C on outputs and targets [B, F, H, W] (fp32)."""
+    """L_R + L_M + alpha_S L_S + chamfer_weight * L_C on outputs and targets [B, F, H, W]
+    (fp32); L_S only with a `semantic` term."""
     ranges, logits = predicted_range.float(), mask_logits.float()
     l_r, l_m = range_loss(ranges, target_range), mask_loss(logits, target_range)
-    if chamfer_weight == 0:
-        return LossTerms(l_r + l_m, l_r, l_m, None)
-    l_c = chamfer_loss(ranges, logits, target_range, geometry, mask_threshold, points, seeds)
-    return LossTerms(l_r + l_m + chamfer_weight * l_c, l_r, l_m, l_c)
+    total, l_s, l_c = l_r + l_m, None, None
+    if semantic is not None:
+        l_s = semantic_term_loss(ranges, target_range, semantic.network, seeds)
+        total = total + semantic.weight * l_s
+    if chamfer_weight != 0:
+        l_c = chamfer_loss(ranges, logits, target_range, geometry, mask_threshold, points, seeds)
+        total = total + chamfer_weight * l_c
+    return LossTerms(total, l_r, l_m, l_c, l_s)

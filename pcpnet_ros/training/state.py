@@ -30,6 +30,7 @@ __all__ = [
     "random_state",
     "read_training_checkpoint",
     "restore_random_state",
+    "save_atomically",
     "write_checkpoint",
 ]
 
@@ -87,7 +88,7 @@ def hyper_parameters(config: PCPNetConfig, training: dict[str, Any]) -> dict[str
         "BATCH_SIZE": training["batch_size"],
         "ACC_BATCHES": training["accumulate"],
         "LOSS_WEIGHT_CHAMFER_DISTANCE": training["chamfer_weight"],
-        "LOSS_WEIGHT_SEMANTIC": 0.0,
+        "LOSS_WEIGHT_SEMANTIC": training.get("semantic_weight") or 0.0,
     }
     return {"MODEL": model, "DATA_CONFIG": data, "TRAIN": train}
 
@@ -160,6 +161,11 @@ def write_checkpoint(
             "random_states": random_states,
         },
     }
+    save_atomically(content, path)
+
+
+def save_atomically(content: dict[str, Any], path: Path) -> None:
+    """torch.save `content` to a temporary file, fsync it and rename it over `path`."""
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     with temporary.open("wb") as stream:
@@ -169,8 +175,11 @@ def write_checkpoint(
     temporary.replace(path)
 
 
-def read_training_checkpoint(path: Path) -> dict[str, Any]:
-    """A checkpoint written by write_checkpoint (weights-only unpickling), or TrainingError."""
+def read_training_checkpoint(
+    path: Path, key: str = TRAINING_KEY, tool: str = "train"
+) -> dict[str, Any]:
+    """A checkpoint written by write_checkpoint (or by `tool`, holding `key`; weights-only
+    unpickling), or TrainingError."""
     if not path.is_file():
         raise TrainingError(f"--resume {path}: no such checkpoint file")
     try:
@@ -180,9 +189,7 @@ def read_training_checkpoint(path: Path) -> dict[str, Any]:
         raise TrainingError(
             f"--resume {path}: not a readable checkpoint: {first[0] if first else error}"
         ) from None
-    if not isinstance(content, dict) or TRAINING_KEY not in content:
-        raise TrainingError(
-            f"--resume {path}: not a checkpoint of `train` (no {TRAINING_KEY!r}); to start "
-            "from other weights use --init"
-        )
+    if not isinstance(content, dict) or key not in content:
+        hint = "; to start from other weights use --init" if tool == "train" else ""
+        raise TrainingError(f"--resume {path}: not a checkpoint of `{tool}` (no {key!r}){hint}")
     return content

@@ -32,7 +32,7 @@ from pcpnet_ros.training.data import WindowSet, cached_source, load_batch
 from pcpnet_ros.training.distributed import Processes, data_parallel, start
 from pcpnet_ros.training.errors import TrainingError
 from pcpnet_ros.training.log import TrainingLog, plot_curves
-from pcpnet_ros.training.loss import training_loss
+from pcpnet_ros.training.loss import SemanticTerm, load_semantic_term, training_loss
 from pcpnet_ros.training.state import (
     Position,
     random_state,
@@ -82,13 +82,14 @@ def _step(
     batches: list[tuple[torch.Tensor, list[int]]],
     config: TrainingConfig,
     device: torch.device,
+    semantic: SemanticTerm | None,
 ) -> torch.Tensor:
-    """One optimiser step over accumulated micro-batches; (L, L_R, L_M, L_C) averaged over them
-    (L_C NaN when not computed)."""
+    """One optimiser step over accumulated micro-batches; (L, L_R, L_M, L_C, L_S) averaged over
+    them (L_C, L_S NaN when not computed)."""
     model = config.model
     past = model.past_steps
     optimizer.zero_grad(set_to_none=True)
-    totals = torch.zeros(4)
+    totals = torch.zeros(5)
     dtype = DTYPES[config.precision]
     for number, (batch, seeds) in enumerate(batches):
         images = batch.to(device)
@@ -105,10 +106,13 @@ def _step(
                 model.mask_threshold,
                 config.chamfer_points,
                 seeds,
+                semantic,
             )
             scaler.scale(terms.total / len(batches)).backward()  # type: ignore[no-untyped-call]
-        chamfer = torch.tensor(float("nan")) if terms.chamfer is None else terms.chamfer
-        values = torch.stack([terms.total, terms.range, terms.mask, chamfer]).detach().cpu()
+        missing = torch.tensor(float("nan"))
+        chamfer = missing if terms.chamfer is None else terms.chamfer
+        l_s = missing if terms.semantic is None else terms.semantic
+        values = torch.stack([terms.total, terms.range, terms.mask, chamfer, l_s]).detach().cpu()
         totals += values / len(batches)
     scaler.step(optimizer)
     scaler.update()
@@ -145,6 +149,13 @@ def _train(
         model_config.past_steps,
         model_config.future_steps,
     )
+    semantic = None
+    stored_config = config.to_dict()
+    if config.semantic_model is not None and config.semantic_weight is not None:
+        semantic = load_semantic_term(
+            config.semantic_model, config.semantic_weight, geometry, processes.device
+        )
+        stored_config["semantic_model_sha256"] = semantic.sha256
     if not processes.main:
         processes.barrier()  # rank 0 builds the caches and scores the baselines first
     sources = [cached_source(spec, geometry, past, future, config.cache) for spec in config.train]
@@ -181,7 +192,7 @@ def _train(
     scaler = torch.amp.GradScaler(processes.device.type, enabled=config.precision == "fp16")
     position = Position()
     if config.resume is not None:
-        position = _resume(config, processes, model, optimizer, scheduler, scaler)
+        position = _resume(config, processes, model, optimizer, scheduler, scaler, semantic)
     else:
         _seed(config.seed, processes.rank)
     log(
@@ -219,7 +230,9 @@ def _train(
             for first in range(0, per_step, micro)
         ]
         lr = optimizer.param_groups[0]["lr"]
-        losses = processes.mean(_step(net, optimizer, scaler, batches, config, processes.device))
+        losses = processes.mean(
+            _step(net, optimizer, scaler, batches, config, processes.device, semantic)
+        )
         epoch_end = index == steps_per_epoch - 1
         if epoch_end:
             scheduler.step()
@@ -238,7 +251,7 @@ def _train(
             else None
         )
         processes.barrier()
-        loss, l_r, l_m, l_c = (float(value) for value in losses)
+        loss, l_r, l_m, l_c, l_s = (float(value) for value in losses)
         row = {
             "step": step,
             "epoch": epoch,
@@ -247,6 +260,7 @@ def _train(
             "range_loss": l_r,
             "mask_loss": l_m,
             "chamfer_loss": None if np.isnan(l_c) else l_c,
+            "semantic_loss": None if np.isnan(l_s) else l_s,
             "lr": lr,
             "seconds": position.seconds,
         }
@@ -257,7 +271,7 @@ def _train(
             if processes.main:
                 write_checkpoint(
                     out / CHECKPOINT,
-                    config.to_dict(),
+                    stored_config,
                     model,
                     optimizer,
                     scheduler,
@@ -291,8 +305,10 @@ def _resume(
     optimizer: torch.optim.Optimizer,
     scheduler: torch.optim.lr_scheduler.LRScheduler,
     scaler: torch.amp.GradScaler,
+    semantic: SemanticTerm | None,
 ) -> Position:
-    """Load a checkpoint's weights and states into the run; TrainingError if it differs."""
+    """Load a checkpoint's weights and states into the run; TrainingError if it differs (the
+    semantic network compared by the sha256 of its file)."""
     assert config.resume is not None
     content = read_training_checkpoint(config.resume)
     stored = content["pcpnet_ros_training"]
@@ -301,6 +317,12 @@ def _resume(
         raise TrainingError(
             f"--resume {config.resume}: it was trained with other {', '.join(different)}; "
             "resume with the options it was started with"
+        )
+    digest = None if semantic is None else semantic.sha256
+    if stored["config"].get("semantic_model_sha256") != digest:
+        raise TrainingError(
+            f"--resume {config.resume}: it was trained with another --semantic-model file; "
+            "resume with the one it was started with"
         )
     states = stored["random_states"]
     if len(states) != processes.world:

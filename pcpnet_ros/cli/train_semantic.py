@@ -1,0 +1,163 @@
+"""`train_semantic`: a RangeNet++ trained on labelled scans, alone or under torchrun.
+
+train_semantic --train SOURCE [--train SOURCE ...] [--val SOURCE ...] --out DIR
+      [--backbone squeezesegV2|squeezeseg] [--channels range|all] [--sensor PRESET] [--size HxW]
+      [--epochs N] [--max-steps N] [--batch-size B] [--lr LR] [--gamma G] [--resume CKPT] ...
+torchrun --nproc-per-node 2 -m pcpnet_ros.cli.train_semantic ...   (DDP: gloo on CPU)
+
+SOURCE is a labelled KITTI (SemanticKITTI) sequence folder, a bag with a label field or
+sim:seed=S,scans=M. Writes last.ckpt, semantic.csv, semantic_curves.png, the lidar-bonnetal
+model directory rangenet/ and its TorchScript export semantic.pt (for `train --semantic-model`
+and the node) into DIR.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.range_image import PRESETS, SensorGeometry
+from pcpnet_ros.semantics.rangenet import BACKBONES
+from pcpnet_ros.training import TrainingError
+from pcpnet_ros.training.config import default_cache
+from pcpnet_ros.training.semantic import (
+    CHANNEL_CHOICES,
+    SemanticTrainingConfig,
+    train_semantic,
+)
+
+__all__ = ["main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="train_semantic",
+        description="Train a RangeNet++ on labelled scans as lidar-bonnetal does: class-weighted "
+        "cross-entropy, SGD with momentum, exact resumption; exports semantic.pt at the end.",
+    )
+    parser.add_argument(
+        "--train",
+        action="append",
+        default=[],
+        metavar="SOURCE",
+        required=True,
+        help="labelled training source: KITTI folder with labels/, bag or sim:... (repeat)",
+    )
+    parser.add_argument(
+        "--val", action="append", default=[], metavar="SOURCE", help="validation source (repeat)"
+    )
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--backbone", choices=BACKBONES, default="squeezesegV2")
+    parser.add_argument(
+        "--channels",
+        choices=sorted(CHANNEL_CHOICES),
+        default="range",
+        help="range only (for train --semantic-model) or all: range, x, y, z, remission",
+    )
+    parser.add_argument(
+        "--sensor", choices=sorted(PRESETS), default="kitti_hdl64", help="image geometry"
+    )
+    parser.add_argument("--size", metavar="HxW", help="another image size, the sensor's fov")
+    parser.add_argument("--dropout", type=float, default=0.01)
+    parser.add_argument("--epochs", type=int, default=150)
+    parser.add_argument("--max-steps", type=int, help="stop after this many optimiser steps")
+    parser.add_argument("--batch-size", type=int, default=2, help="scans per process and step")
+    parser.add_argument("--lr", type=float, default=0.002, help="SGD learning rate")
+    parser.add_argument("--momentum", type=float, default=0.9)
+    parser.add_argument("--weight-decay", type=float, default=0.0001)
+    parser.add_argument("--gamma", type=float, default=0.99, help="learning-rate decay per epoch")
+    parser.add_argument(
+        "--epsilon-w",
+        type=float,
+        default=0.001,
+        help="class weight 1 / (frequency + epsilon_w), as lidar-bonnetal",
+    )
+    parser.add_argument("--flip", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--roll", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--checkpoint-every", type=int, default=100, help="steps")
+    parser.add_argument("--val-every", type=int, default=0, help="steps (0: each epoch's end)")
+    parser.add_argument("--val-scans", type=int, default=32, help="validation scans, evenly spaced")
+    parser.add_argument(
+        "--cache", type=Path, default=default_cache(), help="cache folder (default %(default)s)"
+    )
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--threads", type=int, help="torch threads per process")
+    parser.add_argument("--resume", type=Path, help="continue the run of this checkpoint exactly")
+    parser.add_argument(
+        "--export",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="write rangenet/ and semantic.pt at the end",
+    )
+    return parser
+
+
+def _geometry(args: argparse.Namespace) -> SensorGeometry:
+    geometry = PRESETS[args.sensor]
+    if args.size is None:
+        return geometry
+    match = re.fullmatch(r"(\d+)x(\d+)", args.size)
+    if match is None or min(int(match[1]), int(match[2])) < 1:
+        raise TrainingError(f"--size {args.size}: give HxW, e.g. 64x2048")
+    return replace(geometry, height=int(match[1]), width=int(match[2]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status (2 with one line on stderr on a bad input)."""
+    args = _parser().parse_args(argv)
+    try:
+        config = SemanticTrainingConfig(
+            train=tuple(args.train),
+            out=args.out,
+            val=tuple(args.val),
+            backbone=args.backbone,
+            channels=args.channels,
+            geometry=_geometry(args),
+            dropout=args.dropout,
+            epochs=args.epochs,
+            max_steps=args.max_steps,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            momentum=args.momentum,
+            weight_decay=args.weight_decay,
+            gamma=args.gamma,
+            epsilon_w=args.epsilon_w,
+            flip=args.flip,
+            roll=args.roll,
+            seed=args.seed,
+            checkpoint_every=args.checkpoint_every,
+            val_every=args.val_every,
+            val_scans=args.val_scans,
+            cache=args.cache,
+            device=args.device,
+            threads=args.threads,
+            resume=args.resume,
+            export=args.export,
+        )
+        result = train_semantic(config)
+        speaking = not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0
+    except PcpnetError as error:
+        print(f"train_semantic: error: {error}", file=sys.stderr)
+        return 2
+    finally:
+        if torch.distributed.is_initialized():  # started by train_semantic under torchrun
+            torch.distributed.destroy_process_group()
+    if not speaking:
+        return 0
+    if result.scores is not None:
+        miou = result.scores.miou
+        print(f"[val] mean IoU {'undefined' if miou is None else f'{miou:.4f}'}")
+    written = [result.checkpoint, result.log, result.curves, result.model_dir, result.model_file]
+    print(f"[done] step {result.position.step}: wrote {', '.join(str(p) for p in written if p)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""Labelled scans for train_semantic: each scan of a labelled source projected once into a
+memory-mapped cache of lidar-bonnetal's input channels and per-pixel training classes,
+concatenated, sampled and augmented (flip and azimuth roll, x and y turned with the image).
+
+A source's cache folder, named by a hash of its spec, the geometry and the channel count, holds
+channels.npy [scans, C, H, W] float32 (range, or range, x, y, z, remission; -1 where a pixel is
+empty) and labels.npy [scans, H, W] uint8 (SemanticKITTI training classes via LEARNING_MAP, 0 at
+empty pixels). It is built in a temporary folder and renamed into place.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch.utils.data import Dataset
+from tqdm import tqdm
+
+from pcpnet_ros.labels import TABLE_SIZE, learning_map_table
+from pcpnet_ros.range_image import EMPTY, SensorGeometry, project
+from pcpnet_ros.scan import Scan
+from pcpnet_ros.sources import open_source
+from pcpnet_ros.training.errors import TrainingError
+
+__all__ = [
+    "CACHE_VERSION",
+    "LabelledSource",
+    "ScanSet",
+    "augment_scan",
+    "class_frequencies",
+    "labelled_source",
+    "load_scans",
+]
+
+CACHE_VERSION = 1
+"""Bumped whenever the cache layout or the projection changes."""
+
+
+def cache_key(spec: str, scans: int, geometry: SensorGeometry, channels: int) -> str:
+    """Folder name of a labelled source's cache entry."""
+    canonical = spec if spec.partition(":")[0] == "sim" else str(Path(spec).resolve())
+    identity = {
+        "kind": "labelled_scans",
+        "version": CACHE_VERSION,
+        "spec": canonical,
+        "scans": scans,
+        "geometry": geometry.to_dict(),
+        "channels": channels,
+    }
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
+
+
+@dataclass(frozen=True, eq=False)
+class LabelledSource:
+    """One source's cached channels [N, C, H, W] and classes [N, H, W] (read-only maps)."""
+
+    spec: str
+    name: str
+    folder: Path
+    channels: npt.NDArray[np.float32]
+    labels: npt.NDArray[np.uint8]
+
+
+def _project(
+    scan: Scan, geometry: SensorGeometry, count: int, spec: str, number: int
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]]:
+    """One scan's channels [count, H, W] and training classes [H, W]."""
+    if scan.labels is None:
+        raise TrainingError(
+            f"{spec}: scan {number} has no labels (train_semantic needs labelled scans: "
+            "simulated drives, SemanticKITTI labels/ folders, bags with a label field)"
+        )
+    if count > 1 and scan.points.shape[1] < 4:
+        raise TrainingError(
+            f"{spec}: scan {number} has no remission; train a range-only network (--channels range)"
+        )
+    projection = project(scan.points, geometry)
+    kept = projection.index >= 0
+    winners = projection.index[kept]
+    raw = (scan.labels[winners] & 0xFFFF).astype(np.int64)
+    raw[raw >= TABLE_SIZE] = 0
+    classes = np.zeros(geometry.shape, dtype=np.uint8)
+    classes[kept] = learning_map_table()[raw]
+    channels = np.full((count, *geometry.shape), EMPTY, dtype=np.float32)
+    channels[0] = projection.range
+    if count > 1:
+        channels[1:4, kept] = projection.xyz[kept].T
+        channels[4, kept] = scan.points[winners, 3]
+    return channels, classes
+
+
+def _build(spec: str, geometry: SensorGeometry, count: int, cache: Path) -> Path:
+    """The cache folder of `spec`, built first (into a temporary folder) when missing."""
+    with open_source(spec) as source:
+        folder = cache / cache_key(spec, len(source), geometry, count)
+        if (folder / "source.json").is_file():
+            return folder
+        temporary = folder.with_name(f"{folder.name}.tmp-{os.getpid()}")
+        shutil.rmtree(temporary, ignore_errors=True)
+        temporary.mkdir(parents=True)
+        try:
+            shape = (len(source), *geometry.shape)
+            channels = np.lib.format.open_memmap(
+                temporary / "channels.npy", "w+", np.float32, (shape[0], count, *shape[1:])
+            )
+            labels = np.lib.format.open_memmap(temporary / "labels.npy", "w+", np.uint8, shape)
+            if not len(source):
+                raise TrainingError(f"{spec}: no scans")
+            for number in tqdm(range(len(source)), desc=f"cache {spec}", unit="scan", disable=None):
+                channels[number], labels[number] = _project(
+                    source[number], geometry, count, spec, number
+                )
+            channels.flush()
+            labels.flush()
+            del channels, labels
+            meta = {"spec": spec, "name": str(source), "scans": len(source)}
+            (temporary / "source.json").write_text(json.dumps(meta, indent=2))
+            try:
+                temporary.replace(folder)
+            except OSError:  # another process built it meanwhile
+                if not (folder / "source.json").is_file():
+                    raise
+        finally:
+            shutil.rmtree(temporary, ignore_errors=True)
+    return folder
+
+
+def labelled_source(
+    spec: str, geometry: SensorGeometry, channels: int, cache: Path
+) -> LabelledSource:
+    """The cache entry of `spec` with `channels` (1 or 5) input channels; SourceError on a bad
+    spec, TrainingError on scans without labels (or remission, for 5)."""
+    folder = _build(spec, geometry, channels, cache)
+    meta = json.loads((folder / "source.json").read_text())
+    return LabelledSource(
+        spec,
+        meta["name"],
+        folder,
+        np.load(folder / "channels.npy", mmap_mode="r"),
+        np.load(folder / "labels.npy", mmap_mode="r"),
+    )
+
+
+class ScanSet(Dataset[tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]]]):
+    """The scans of several labelled sources, numbered one after the other."""
+
+    def __init__(self, sources: Sequence[LabelledSource]) -> None:
+        self.sources = tuple(sources)
+        self._ends = np.cumsum([len(source.labels) for source in self.sources])
+
+    def __len__(self) -> int:
+        return int(self._ends[-1]) if len(self._ends) else 0
+
+    def __getitem__(self, index: int) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]]:
+        number = int(np.searchsorted(self._ends, index, side="right"))
+        local = index - (int(self._ends[number - 1]) if number else 0)
+        source = self.sources[number]
+        return np.asarray(source.channels[local]), np.asarray(source.labels[local])
+
+
+def augment_scan(
+    channels: npt.NDArray[np.float32],
+    labels: npt.NDArray[np.uint8],
+    rng: np.random.Generator,
+    flip: bool,
+    roll: bool,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]]:
+    """A scan mirrored (columns reversed, y -> -y) with probability 1/2 and rolled by a random
+    whole number of columns (a rotation about z, x and y turned with it)."""
+    mirror, shift = rng.random() < 0.5, int(rng.integers(channels.shape[-1]))
+    channels, labels = np.array(channels), np.array(labels)
+    valid = channels[0] > 0
+    if flip and mirror:
+        channels, labels = channels[..., ::-1].copy(), labels[..., ::-1].copy()
+        valid = valid[..., ::-1]
+        if len(channels) > 1:
+            channels[2] = np.where(valid, -channels[2], channels[2])
+    if roll:
+        channels, labels = np.roll(channels, shift, axis=-1), np.roll(labels, shift, axis=-1)
+        valid = np.roll(valid, shift, axis=-1)
+        if len(channels) > 1:
+            angle = -2.0 * np.pi * shift / channels.shape[-1]
+            cos, sin = np.float32(np.cos(angle)), np.float32(np.sin(angle))
+            x, y = channels[1].copy(), channels[2].copy()
+            channels[1] = np.where(valid, x * cos - y * sin, x)
+            channels[2] = np.where(valid, x * sin + y * cos, y)
+    return np.ascontiguousarray(channels), np.ascontiguousarray(labels)
+
+
+def load_scans(
+    scans: ScanSet, indices: Sequence[int], seed: int, epoch: int, flip: bool, roll: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scans `indices` augmented: channels [B, C, H, W] and classes [B, H, W] (int64); the
+    augmentation depends only on (seed, epoch, scan index)."""
+    channels, labels = [], []
+    for index in indices:
+        rng = np.random.default_rng((seed, epoch, index))
+        image, classes = augment_scan(*scans[index], rng, flip, roll)
+        channels.append(image)
+        labels.append(classes)
+    return torch.from_numpy(np.stack(channels)), torch.from_numpy(np.stack(labels)).long()
+
+
+def class_frequencies(sources: Sequence[LabelledSource], classes: int) -> npt.NDArray[np.float64]:
+    """Fraction of the projected points (valid pixels) of each training class, unlabeled
+    included: lidar-bonnetal's data_cfg `content`, measured on the training data."""
+    counts = np.zeros(classes, dtype=np.int64)
+    for source in sources:
+        for number in range(len(source.labels)):
+            valid = source.channels[number, 0] > 0
+            counts += np.bincount(source.labels[number][valid], minlength=classes)[:classes]
+    total = counts.sum()
+    if total == 0:
+        raise TrainingError("the training scans have no points")
+    frequencies: npt.NDArray[np.float64] = counts / total
+    return frequencies

@@ -15,12 +15,13 @@ import time
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
-from pcpnet_ros.range_image import EMPTY, SensorGeometry, project, reproject
+from pcpnet_ros.labels import TABLE_SIZE, learning_map_table
+from pcpnet_ros.range_image import EMPTY, Projection, SensorGeometry, project, reproject
 from pcpnet_ros.scan import Scan
 
 if TYPE_CHECKING:
@@ -37,7 +38,9 @@ __all__ = [
     "Window",
     "estimate_period_ns",
     "evaluation_windows",
+    "label_image",
     "observed_remission",
+    "scan_channels",
 ]
 
 
@@ -311,6 +314,34 @@ class Predictor:
         return Prediction(masked, mask, self.geometry, model_seconds)
 
 
+_LEARNING_MAP = learning_map_table()
+
+
+def label_image(
+    index: npt.NDArray[np.int32], labels: npt.NDArray[np.uint32]
+) -> npt.NDArray[np.uint8]:
+    """Training-class image [H, W] of one scan, as the reference builds its target labels: the
+    SemanticKITTI label (lower 16 bits) of the point that won each pixel (`index` of its
+    Projection, -1 where none) through learning_map; 0 (unlabeled) where no point won and for
+    raw ids SemanticKITTI lacks."""
+    raw = np.asarray(labels, dtype=np.uint32) & np.uint32(0xFFFF)
+    classes = _LEARNING_MAP[np.where(raw < TABLE_SIZE, raw, 0)].astype(np.uint8)
+    return np.take(np.append(classes, np.uint8(0)), index)  # -1 picks the appended 0
+
+
+def scan_channels(
+    projection: Projection, remission: npt.NDArray[np.float32] | None
+) -> npt.NDArray[np.float32]:
+    """A true scan as a five-channel RangeNet++ sees it [5, H, W], as lidar-bonnetal projects it:
+    range, the winning point's own x, y, z and its remission (0 without one), -1 where empty."""
+    channels = np.empty((5, *projection.range.shape), dtype=np.float32)
+    channels[0] = projection.range
+    channels[1:4] = projection.xyz.transpose(2, 0, 1)
+    channels[4] = 0.0 if remission is None else remission
+    channels[4][~projection.valid] = EMPTY
+    return channels
+
+
 @dataclass(frozen=True)
 class EvaluationWindow:
     """A full window and the F scans that really came next, all P + F consecutive in the source.
@@ -319,7 +350,10 @@ class EvaluationWindow:
     a predictor sees and `past_points` its scans' points [N_i, >=3] (for constant velocity);
     `future_range` holds the true future range images [F, H, W] and `future_points` their
     re-projected pixels [M_k, 3], the truth treated as a prediction is; `poses` [P + F, 4, 4]
-    are the scans' poses when every one of them has a pose, else None.
+    are the scans' poses when every one of them has a pose, else None. `future_labels` [F, H, W]
+    (label_image of each future scan) when every future scan has labels; `future_channels`
+    [F, 5, H, W] (scan_channels, for a labelling network) when asked for and some future scan
+    has no labels.
     """
 
     indices: tuple[int, ...]
@@ -328,6 +362,8 @@ class EvaluationWindow:
     future_range: npt.NDArray[np.float32]
     future_points: tuple[npt.NDArray[np.float32], ...]
     poses: npt.NDArray[np.float64] | None
+    future_labels: npt.NDArray[np.uint8] | None = None
+    future_channels: npt.NDArray[np.float32] | None = None
 
     @property
     def past_poses(self) -> npt.NDArray[np.float64] | None:
@@ -337,7 +373,8 @@ class EvaluationWindow:
 
 @dataclass(frozen=True)
 class _Entry:
-    """One accepted scan of the current run, with the window that ended at it (None if not full)."""
+    """One accepted scan of the current run, with the window that ended at it (None if not full),
+    its label image when it has labels and its channels when asked for and it has none."""
 
     index: int
     points: npt.NDArray[np.float32]
@@ -345,6 +382,14 @@ class _Entry:
     range: npt.NDArray[np.float32]
     truth: npt.NDArray[np.float32]
     window: Window | None
+    labels: npt.NDArray[np.uint8] | None
+    channels: npt.NDArray[np.float32] | None
+
+
+def _stacked(images: list[npt.NDArray[Any] | None]) -> npt.NDArray[Any] | None:
+    """The images stacked, or None unless every one is there."""
+    present = [image for image in images if image is not None]
+    return np.stack(present) if present and len(present) == len(images) else None
 
 
 def evaluation_windows(
@@ -354,10 +399,12 @@ def evaluation_windows(
     geometry: SensorGeometry,
     scan_period: float = 0.0,
     max_gap_factor: float = 1.5,
+    channels: bool = False,
 ) -> Iterator[EvaluationWindow]:
     """Every window of `scans` (in order, each projected once) whose next `future_steps` scans
     arrive without resetting the ScanWindow(past_steps, scan_period, max_gap_factor), in order;
-    duplicates are dropped as the ScanWindow drops them, so a window never spans a reset."""
+    duplicates are dropped as the ScanWindow drops them, so a window never spans a reset. With
+    `channels`, windows whose future scans lack labels carry `future_channels`."""
     scan_window = ScanWindow(past_steps, scan_period, max_gap_factor)
     run: deque[_Entry] = deque(maxlen=past_steps + future_steps)
     for index, scan in enumerate(scans):
@@ -375,17 +422,22 @@ def evaluation_windows(
             for _ in range(len(run) - len(scan_window) + 1):
                 run.popleft()
         truth = reproject(image, geometry)
-        run.append(_Entry(index, scan.points, scan.pose, image, truth, scan_window.window()))
+        labels = None if scan.labels is None else label_image(projection.index, scan.labels)
+        inputs = scan_channels(projection, remission) if channels and labels is None else None
+        window = scan_window.window()
+        run.append(_Entry(index, scan.points, scan.pose, image, truth, window, labels, inputs))
         if len(run) == run.maxlen:
             past, future = list(run)[:past_steps], list(run)[past_steps:]
-            window = past[-1].window
-            assert window is not None  # the run's first P scans filled the window
+            last = past[-1].window
+            assert last is not None  # the run's first P scans filled the window
             poses = [entry.pose for entry in run if entry.pose is not None]
             yield EvaluationWindow(
                 indices=tuple(entry.index for entry in run),
-                past=window,
+                past=last,
                 past_points=tuple(entry.points for entry in past),
                 future_range=np.stack([entry.range for entry in future]),
                 future_points=tuple(entry.truth for entry in future),
                 poses=np.stack(poses) if len(poses) == len(run) else None,
+                future_labels=_stacked([entry.labels for entry in future]),
+                future_channels=_stacked([entry.channels for entry in future]),
             )

@@ -2,6 +2,7 @@
 
 evaluate SOURCE --out DIR [--model FILE] [--methods model,repeat_last,constant_velocity]
          [--workers N] [--window N] [--max-windows N] [--topic TOPIC]
+         [--semantic-model FILE [--label-model FILE]]
 evaluate SOURCE --out DIR --live [--rate R] [--input-topic T]   (a predictor node is running)
 
 SOURCE is a rosbag2 bag, a KITTI sequence folder or sim:seed=S,scans=M. Writes metrics.json,
@@ -37,7 +38,8 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="evaluate",
         description="Score PCPNet, repeat-last and constant velocity on every window of P scans "
-        "followed by F more (Chamfer distance per step, full and 65,536 points, L_R, L_M).",
+        "followed by F more (Chamfer distance per step, full and 65,536 points, L_R, L_M; with "
+        "--semantic-model also L_S and semantic similarity).",
     )
     parser.add_argument("source", metavar="SOURCE", help="bag, KITTI sequence folder or sim:...")
     parser.add_argument("--out", type=Path, required=True, help="folder for tables and pictures")
@@ -56,6 +58,18 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--max-windows", type=int, help="evaluate only the first N windows")
     parser.add_argument("--topic", help="the bag's PointCloud2 topic, when it has several")
+    parser.add_argument(
+        "--semantic-model",
+        type=Path,
+        help="semantic model file (export_model --rangenet) labelling the range images: adds "
+        "L_S and semantic similarity, for the true images too (the upper bound)",
+    )
+    parser.add_argument(
+        "--label-model",
+        type=Path,
+        help="semantic model file labelling the true future scans where the source has no "
+        "labels (default: the source's labels; without either, no semantic similarity)",
+    )
     parser.add_argument(
         "--live",
         action="store_true",
@@ -89,7 +103,12 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     methods = args.methods or (BASELINES if args.live else METHODS)
     try:
-        config = EvaluationConfig(args.model or default_model_path(), methods)
+        config = EvaluationConfig(
+            args.model or default_model_path(),
+            methods,
+            semantic_model_path=args.semantic_model,
+            label_model_path=args.label_model,
+        )
         with open_source(args.source, topic=args.topic) as source:
             if args.live:
                 evaluation = _evaluate_live(args, config, source)

@@ -1,6 +1,7 @@
 """An evaluation written out: metrics.json (every window, method and step, plus the summary),
 metrics.csv (one row per window, method and step), metrics.md (the summary shaped like the
-paper's Table I: one column per method, one row per metric and step, then the mean) and the
+paper's Table I: one column per method, one row per metric and step, then the mean; with a
+semantic model a second table like its Table III, with the ground truth's column) and the
 pictures of `plots`."""
 
 from __future__ import annotations
@@ -15,17 +16,37 @@ import numpy as np
 from pcpnet_ros.evaluation import plots
 from pcpnet_ros.evaluation.methods import BASELINE_MASK_LOGIT
 from pcpnet_ros.evaluation.runner import Evaluation
-from pcpnet_ros.evaluation.scoring import METRICS
+from pcpnet_ros.evaluation.scoring import METRICS, WindowScores
+from pcpnet_ros.evaluation.semantics import (
+    LABELS_FROM_MODEL,
+    LABELS_FROM_SOURCE,
+    SEMANTIC_METRICS,
+    Values,
+)
+from pcpnet_ros.labels import LEARNING_MAP_INV
 
-__all__ = ["LABELS", "markdown", "summary", "timing", "to_json", "write_report"]
+__all__ = [
+    "GROUND_TRUTH",
+    "LABELS",
+    "markdown",
+    "summary",
+    "timing",
+    "to_json",
+    "truth_summary",
+    "write_report",
+]
+
+GROUND_TRUTH = "ground_truth"
+"""The true range images' semantic scores: their name in metrics.json and metrics.csv."""
 
 LABELS = {
     "model": "PCPNet",
     "node": "Node (live)",
     "repeat_last": "Repeat last",
     "constant_velocity": "Constant velocity",
+    GROUND_TRUTH: "Ground truth",
 }
-"""Column titles of the methods."""
+"""Column titles of the methods and of the ground truth."""
 
 NODE_NOTE = (
     "Node (live): what the running predictor published; it publishes masked ranges, not logits, "
@@ -38,42 +59,94 @@ METRIC_TITLES = {
     "chamfer_sampled": "Chamfer distance, {samples:,} points (m²)",
     "range_loss": "L_R (m)",
     "mask_loss": "L_M",
+    "semantic_loss": "L_S",
+    "semantic_similarity": "Semantic similarity",
 }
+
+HIGHER_IS_BETTER = frozenset({"semantic_similarity"})
+"""Metrics whose best value in a row (bold) is the highest; for the others it is the lowest."""
 
 PAPER = (
     "Paper (trained PCPNet, KITTI 08-10): full clouds 0.252 0.302 0.363 0.436 0.514, mean 0.373; "
     "65,536 points mean 0.422; L_R 0.7865 and L_M 0.2932 (validation)."
 )
 
+SEMANTIC_NOTE = (
+    "L_S: mean |p_method - p_true| over the classes and all pixels, p being the semantic "
+    "network's softmax on a method's range images (PCPNet's range before masking, a baseline's "
+    "image) and on the true ones, both set to -1 where the true scan is empty (those pixels "
+    "count as 0); the ground truth's is 0 by definition. Semantic similarity: C / mean over all "
+    "pixels of -log max(p(label), 1e-8), C = {classes} classes, empty pixels labelled 0 "
+    "(unlabeled) as in the reference; higher is better, the ground truth's is the upper bound. "
+    "A five-channel network gets x, y, z re-projected from the range and the newest past "
+    "scan's remission, for the true images as for a prediction; the bold value of a row is the "
+    "best method's."
+)
+
+NO_LABELS_NOTE = (
+    "Semantic similarity: skipped (–), the source has no labels and no --label-model labelled "
+    "its true future scans (e.g. the real RangeNet++: export_model --rangenet "
+    "../shared/models/rangenet_squeezeseg_semantickitti --out FILE)."
+)
+
+SEMANTIC_PAPER = (
+    "Paper (KITTI): L_S 0.0423 (PCPNet, validation); semantic similarity PCPNet 2.876, "
+    "PCPNet-Semantic 2.913, ground truth 3.877."
+)
+
 Summary = dict[str, dict[str, dict[str, Any]]]
+
+
+def _summarise(values: list[Values], metrics: tuple[str, ...]) -> dict[str, dict[str, Any]]:
+    """metric -> {"steps", "mean", "windows"} of one column's values in every window."""
+    result = {}
+    for metric in metrics:
+        columns = zip(*(window[metric] for window in values), strict=True)
+        defined = [[v for v in column if v is not None] for column in columns]
+        steps = [float(np.mean(column)) if column else None for column in defined]
+        known = [v for v in steps if v is not None]
+        result[metric] = {
+            "steps": steps,
+            "mean": float(np.mean(known)) if len(known) == len(steps) else None,
+            "windows": [len(column) for column in defined],
+        }
+    return result
 
 
 def summary(evaluation: Evaluation) -> Summary:
     """method -> metric -> {"steps": F means over the windows where the step is defined (None
     where it is in none), "mean": the mean of those F (None unless all are defined), "windows":
     F counts of windows where defined}."""
-    result: Summary = {}
-    for method in evaluation.windows[0].methods:
-        result[method] = {}
-        for metric in METRICS:
-            columns = zip(
-                *(w.methods[method].values[metric] for w in evaluation.windows), strict=True
-            )
-            defined = [[v for v in column if v is not None] for column in columns]
-            steps = [float(np.mean(values)) if values else None for values in defined]
-            known = [v for v in steps if v is not None]
-            result[method][metric] = {
-                "steps": steps,
-                "mean": float(np.mean(known)) if len(known) == len(steps) else None,
-                "windows": [len(values) for values in defined],
-            }
-    return result
+    windows, metrics = evaluation.windows, evaluation.config.metrics
+    return {
+        method: _summarise([w.methods[method].values for w in windows], metrics)
+        for method in windows[0].methods
+    }
+
+
+def _truth(window: WindowScores) -> Values:
+    assert window.truth is not None  # the evaluation had a semantic model
+    return window.truth
+
+
+def truth_summary(evaluation: Evaluation) -> dict[str, dict[str, Any]] | None:
+    """The true range images' semantic metrics, summarised as a method's are; None without a
+    semantic model."""
+    if evaluation.config.semantic_model_path is None:
+        return None
+    return _summarise([_truth(window) for window in evaluation.windows], SEMANTIC_METRICS)
+
+
+def _path(path: Path | None) -> str | None:
+    return None if path is None else str(path)
 
 
 def to_json(evaluation: Evaluation) -> dict[str, Any]:
-    """metrics.json's content: what was evaluated, the summary and every window's scores (in
-    window order; timings are left out, so that any number of workers gives the same file)."""
+    """metrics.json's content: what was evaluated, the summary (and the ground truth's semantic
+    one) and every window's scores (in window order; timings are left out, so that any number
+    of workers gives the same file)."""
     config, metadata = evaluation.config, evaluation.metadata
+    metrics = config.metrics
     return {
         "source": evaluation.source,
         "scans": evaluation.scans,
@@ -83,18 +156,25 @@ def to_json(evaluation: Evaluation) -> dict[str, Any]:
         "future_steps": metadata.future_steps,
         "sampled_points": config.samples,
         "seed": config.seed,
+        "semantic_model": _path(config.semantic_model_path),
+        "label_model": _path(config.label_model_path),
         "methods": list(evaluation.windows[0].methods),
         "summary": summary(evaluation),
+        GROUND_TRUTH: truth_summary(evaluation),
         "windows": [
             {
                 "window": window.number,
                 "scans": list(window.indices),
                 "stamp_ns": window.stamp_ns,
                 "posed": window.posed,
+                "labels": window.labels,
                 "methods": {
-                    name: {**{m: list(s.values[m]) for m in METRICS}, "points": list(s.points)}
+                    name: {**{m: list(s.values[m]) for m in metrics}, "points": list(s.points)}
                     for name, s in window.methods.items()
                 },
+                GROUND_TRUTH: None
+                if window.truth is None
+                else {m: list(values) for m, values in window.truth.items()},
             }
             for window in evaluation.windows
         ],
@@ -108,8 +188,73 @@ def _cell(value: float | None, count: int, windows: int, best: bool) -> str:
     return text if count == windows else f"{text} ({count}/{windows})"
 
 
+def _table(
+    columns: dict[str, dict[str, dict[str, Any]]],
+    metrics: tuple[str, ...],
+    evaluation: Evaluation,
+    ranked: list[str],
+) -> list[str]:
+    """Markdown rows: one column per entry of `columns`, one row per metric and step, then the
+    mean; the best value of a row among the `ranked` columns (two or more known) in bold."""
+    windows, steps = len(evaluation.windows), evaluation.metadata.future_steps
+    lines = [
+        "| Metric | Step | " + " | ".join(LABELS[name] for name in columns) + " |",
+        "|:--|:-:|" + "--:|" * len(columns),
+    ]
+    for metric in metrics:
+        title = METRIC_TITLES[metric].format(samples=evaluation.config.samples)
+        pick = max if metric in HIGHER_IS_BETTER else min
+        for row in [*range(steps), "mean"]:
+            cells = {}
+            for name, table in columns.items():
+                entry = table[metric]
+                if row == "mean":
+                    cells[name] = (entry["mean"], min(entry["windows"]))
+                else:
+                    cells[name] = (entry["steps"][row], entry["windows"][row])
+            known = [cells[name][0] for name in ranked if cells[name][0] is not None]
+            best = pick(known) if len(known) > 1 else None
+            label = "mean" if row == "mean" else str(row + 1)
+            texts = [
+                _cell(value, count, windows, name in ranked and value == best)
+                for name, (value, count) in cells.items()
+            ]
+            lines.append(f"| {title if row == 0 else ''} | {label} | " + " | ".join(texts) + " |")
+    return lines
+
+
+def _semantics(evaluation: Evaluation, table: Summary) -> list[str]:
+    """The semantic table (methods and the ground truth) with its notes."""
+    config, windows = evaluation.config, evaluation.windows
+    truth = truth_summary(evaluation)
+    assert config.semantic_model_path is not None and truth is not None
+    sources = [window.labels for window in windows]
+    label_model = config.label_model_path
+    origins = {
+        LABELS_FROM_SOURCE: "the source's own",
+        LABELS_FROM_MODEL: f"label model {label_model.name if label_model else ''}'s",
+        None: "none",
+    }
+    origin = [f"{text} in {sources.count(key)}" for key, text in origins.items() if key in sources]
+    columns = {name: {m: table[name][m] for m in SEMANTIC_METRICS} for name in table}
+    return [
+        "",
+        "## Semantics (the paper's Table III)",
+        "",
+        f"Semantic model {config.semantic_model_path.name}; target labels of the {len(windows)} "
+        f"windows: {', '.join(origin)}.",
+        "",
+        *_table({**columns, GROUND_TRUTH: truth}, SEMANTIC_METRICS, evaluation, list(table)),
+        "",
+        SEMANTIC_NOTE.format(classes=len(LEARNING_MAP_INV)),
+        *([NO_LABELS_NOTE] if sources.count(None) else []),
+        SEMANTIC_PAPER,
+    ]
+
+
 def markdown(evaluation: Evaluation) -> str:
-    """metrics.md's content: the summary table (the lowest value of a row in bold) and notes."""
+    """metrics.md's content: the summary table (the best value of a row in bold) and notes, then
+    the semantic table when there is one."""
     table = summary(evaluation)
     methods = list(table)
     windows = len(evaluation.windows)
@@ -122,24 +267,8 @@ def markdown(evaluation: Evaluation) -> str:
         "",
         f"Windows: {windows} of {metadata.past_steps} past -> {steps} future scans; model {model}.",
         "",
-        "| Metric | Step | " + " | ".join(LABELS[m] for m in methods) + " |",
-        "|:--|:-:|" + "--:|" * len(methods),
+        *_table(table, METRICS, evaluation, methods),
     ]
-    for metric in METRICS:
-        title = METRIC_TITLES[metric].format(samples=evaluation.config.samples)
-        for row in [*range(steps), "mean"]:
-            cells = []
-            for method in methods:
-                entry = table[method][metric]
-                if row == "mean":
-                    cells.append((entry["mean"], min(entry["windows"])))
-                else:
-                    cells.append((entry["steps"][row], entry["windows"][row]))
-            known = [value for value, _ in cells if value is not None]
-            lowest = min(known) if len(known) > 1 else None
-            label = "mean" if row == "mean" else str(row + 1)
-            texts = [_cell(v, n, windows, v == lowest) for v, n in cells]
-            lines.append(f"| {title if row == 0 else ''} | {label} | " + " | ".join(texts) + " |")
     posed = sum(window.posed for window in evaluation.windows)
     lines += [
         "",
@@ -155,9 +284,10 @@ def markdown(evaluation: Evaluation) -> str:
         f"{posed} windows and from KISS-ICP over the past scans in {windows - posed}.",
         *([NODE_NOTE] if "node" in methods else []),
         PAPER,
-        "",
     ]
-    return "\n".join(lines)
+    if evaluation.config.semantic_model_path is not None:
+        lines += _semantics(evaluation, table)
+    return "\n".join([*lines, ""])
 
 
 def timing(evaluation: Evaluation) -> str:
@@ -176,13 +306,23 @@ def timing(evaluation: Evaluation) -> str:
 
 
 def _write_csv(evaluation: Evaluation, path: Path) -> None:
+    """One row per window, method and step; with a semantic model also the ground truth's rows
+    (only its semantic metrics, no points)."""
+    metrics = evaluation.config.metrics
     with path.open("w", newline="") as file:
         writer = csv.writer(file)
-        writer.writerow(["window", "first_scan", "last_scan", "method", "step", *METRICS, "points"])
+        writer.writerow(["window", "first_scan", "last_scan", "method", "step", *metrics, "points"])
         for window in evaluation.windows:
-            for name, scores in window.methods.items():
-                for step, points in enumerate(scores.points):
-                    values = [scores.values[metric][step] for metric in METRICS]
+            rows: list[tuple[str, Values, list[int | str]]] = [
+                (name, scores.values, list(scores.points))
+                for name, scores in window.methods.items()
+            ]
+            if window.truth is not None:
+                steps = evaluation.metadata.future_steps
+                rows.append((GROUND_TRUTH, window.truth, [""] * steps))
+            for name, values, points in rows:
+                for step, count in enumerate(points):
+                    cells = [values[m][step] if m in values else None for m in metrics]
                     writer.writerow(
                         [
                             window.number,
@@ -190,8 +330,8 @@ def _write_csv(evaluation: Evaluation, path: Path) -> None:
                             window.indices[-1],
                             name,
                             step + 1,
-                            *("" if value is None else repr(value) for value in values),
-                            points,
+                            *("" if value is None else repr(value) for value in cells),
+                            count,
                         ]
                     )
 

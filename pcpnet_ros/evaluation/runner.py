@@ -23,6 +23,7 @@ from tqdm import tqdm
 from pcpnet_ros.evaluation.errors import EvaluationError
 from pcpnet_ros.evaluation.methods import Method
 from pcpnet_ros.evaluation.scoring import EvaluationConfig, Scorer, WindowImages, WindowScores
+from pcpnet_ros.evaluation.semantics import Semantics
 from pcpnet_ros.model.runtime import ModelMetadata
 from pcpnet_ros.pipeline import EvaluationWindow, evaluation_windows
 from pcpnet_ros.sources import ScanSource
@@ -121,7 +122,11 @@ def evaluate(
         raise EvaluationError(f"--window {picture}: not among the windows evaluated")
     metadata = config.metadata
     past, future = metadata.past_steps, metadata.future_steps
-    windows = filter(only, evaluation_windows(source, past, future, metadata.geometry))
+    if workers > 1 and config.semantic_model_path is not None:  # its faults, here on one line
+        Semantics(config.semantic_model_path, config.label_model_path, metadata.geometry)
+    labelling = config.label_model_path is not None
+    scans = evaluation_windows(source, past, future, metadata.geometry, channels=labelling)
+    windows = filter(only, scans)
     bound = max(0, len(source) - past - future + 1)
     start = time.perf_counter()
     with tqdm(

@@ -3,7 +3,8 @@
 Per step: the Chamfer distance (m^2) of the predicted points (re-projected kept pixels) and the
 true ones (re-projected pixels of the true scan's range image: both sides alike), exact on the
 full clouds and on `samples` random points of each (the paper's 65,536, seeded); L_R on the range
-before masking and L_M on the mask logits, as metrics.range_loss / mask_loss define them.
+before masking and L_M on the mask logits, as metrics.range_loss / mask_loss define them; with a
+semantic model, L_S and semantic similarity (see `semantics`), and the latter of the true images.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from pcpnet_ros.evaluation.errors import EvaluationError
 from pcpnet_ros.evaluation.methods import (
     METHODS,
     Method,
@@ -23,6 +25,7 @@ from pcpnet_ros.evaluation.methods import (
     build_methods,
     check_methods,
 )
+from pcpnet_ros.evaluation.semantics import SEMANTIC_METRICS, Semantics, Values, WindowTruth
 from pcpnet_ros.metrics import PAPER_SAMPLED_POINTS, chamfer_distance, mask_loss, range_loss
 from pcpnet_ros.model.runtime import ModelMetadata, read_metadata
 from pcpnet_ros.pipeline import EvaluationWindow, Prediction
@@ -43,15 +46,30 @@ METRICS = ("chamfer", "chamfer_sampled", "range_loss", "mask_loss")
 @dataclass(frozen=True)
 class EvaluationConfig:
     """What to evaluate: the model file (its geometry, P and F hold for every method), the
-    methods, and the sampled Chamfer distance's points per cloud and seed."""
+    methods, the sampled Chamfer distance's points per cloud and seed, and for the semantic
+    metrics the semantic model file and the label model file (labels of the true future scans
+    of windows whose source has none)."""
 
     model_path: Path
     methods: tuple[str, ...] = METHODS
     samples: int = PAPER_SAMPLED_POINTS
     seed: int = 0
+    semantic_model_path: Path | None = None
+    label_model_path: Path | None = None
 
     def __post_init__(self) -> None:
         check_methods(self.methods)
+        if self.label_model_path is not None and self.semantic_model_path is None:
+            raise EvaluationError(
+                f"--label-model {self.label_model_path}: the semantic metrics need "
+                "--semantic-model (the network that labels the predicted range images)"
+            )
+
+    @property
+    def metrics(self) -> tuple[str, ...]:
+        """The per-step metrics of every method: METRICS, then SEMANTIC_METRICS with a semantic
+        model."""
+        return METRICS + (SEMANTIC_METRICS if self.semantic_model_path is not None else ())
 
     @property
     def metadata(self) -> ModelMetadata:
@@ -83,7 +101,9 @@ class WindowImages:
 class WindowScores:
     """Every method's scores on window `number` (0-based, in source order) of scans `indices`
     (P past, then F future), ending at `stamp_ns`; `posed` when the source gave its poses;
-    `images` for the window chosen for pictures, else None."""
+    `images` for the window chosen for pictures, else None. With a semantic model, `truth` holds
+    the true range images' semantic metrics and `labels` where the target labels came from
+    (semantics.LABELS_FROM_*; None: none, so no semantic similarity)."""
 
     number: int
     indices: tuple[int, ...]
@@ -91,6 +111,8 @@ class WindowScores:
     posed: bool
     methods: dict[str, MethodScores]
     images: WindowImages | None
+    truth: Values | None
+    labels: str | None
 
 
 def _chamfer(
@@ -112,10 +134,18 @@ class Scorer:
 
     def __init__(self, config: EvaluationConfig, extra: Mapping[str, Method] | None = None) -> None:
         self.config = config
+        metadata = config.metadata
         self.methods = {**(extra or {})}
-        self.methods.update(build_methods(config.methods, str(config.model_path), config.metadata))
+        self.methods.update(build_methods(config.methods, str(config.model_path), metadata))
+        self.semantics = (
+            None
+            if config.semantic_model_path is None
+            else Semantics(config.semantic_model_path, config.label_model_path, metadata.geometry)
+        )
 
-    def _score(self, window: EvaluationWindow, output: MethodOutput) -> MethodScores:
+    def _score(
+        self, window: EvaluationWindow, output: MethodOutput, semantic: WindowTruth | None
+    ) -> MethodScores:
         start = time.perf_counter()
         values: dict[str, list[float | None]] = {name: [] for name in METRICS}
         points = []
@@ -129,8 +159,12 @@ class Scorer:
             )
             values["range_loss"].append(float(range_loss(output.range[step], target)))
             values["mask_loss"].append(float(mask_loss(output.mask_logits[step], target)))
+        scores: Values = {name: tuple(value) for name, value in values.items()}
+        if self.semantics is not None and semantic is not None:
+            probabilities = self.semantics.probabilities(output.range, window.past.remission)
+            scores.update(semantic.score(probabilities))
         return MethodScores(
-            {name: tuple(value) for name, value in values.items()},
+            scores,
             tuple(points),
             output.seconds,
             time.perf_counter() - start,
@@ -143,11 +177,14 @@ class Scorer:
         if keep_images:
             predictions = {name: output.prediction for name, output in outputs.items()}
             images = WindowImages(window.future_range, predictions)
+        truth = None if self.semantics is None else self.semantics.truth(window)
         return WindowScores(
             number,
             window.indices,
             window.past.stamp_ns,
             window.poses is not None,
-            {name: self._score(window, output) for name, output in outputs.items()},
+            {name: self._score(window, output, truth) for name, output in outputs.items()},
             images,
+            None if truth is None else truth.score(truth.probabilities),
+            None if truth is None else truth.labels_from,
         )

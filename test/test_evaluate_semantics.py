@@ -1,0 +1,235 @@
+"""evaluate's semantic metrics (the paper's Table III): L_S and semantic similarity per step for
+every method and for the true range images (the upper bound), against the source's labels (a
+simulated drive) or a label model's (the real KITTI sample, which has none), and skipped with a
+note when there are no labels. RangeNet++ files are exported from ../shared: the random
+range-only fixture and the real pretrained five-channel weights."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from pcpnet_ros.cli.evaluate import main
+from pcpnet_ros.cli.export_model import main as export_main
+from pcpnet_ros.evaluation.semantics import (
+    LABELS_FROM_MODEL,
+    LABELS_FROM_SOURCE,
+    SEMANTIC_METRICS,
+    Semantics,
+    WindowTruth,
+)
+from pcpnet_ros.labels import CAR, LEARNING_MAP, ROAD
+from pcpnet_ros.pipeline import evaluation_windows, label_image
+from pcpnet_ros.range_image import KITTI_HDL64
+from pcpnet_ros.sources import open_source
+from pcpnet_ros.sources.kitti import KittiSequence
+
+FUTURE = 5
+
+
+@pytest.fixture(scope="module")
+def sample(shared_dir: Path) -> Path:
+    return shared_dir / "data" / "kitti_sample" / "sequences" / "91"
+
+
+def _export(shared_dir: Path, directory: str, out: Path) -> Path:
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert export_main(["--rangenet", str(shared_dir / directory), "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def random_semantic_model(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The range-only SqueezeSegV2 fixture (random weights)."""
+    out = tmp_path_factory.mktemp("semantic") / "squeezesegV2_range_random.pt"
+    return _export(shared_dir, "fixtures/rangenet_squeezesegV2_range_random", out)
+
+
+@pytest.fixture(scope="module")
+def real_semantic_model(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The real pretrained five-channel SqueezeSeg."""
+    out = tmp_path_factory.mktemp("semantic") / "squeezeseg_semantickitti.pt"
+    return _export(shared_dir, "models/rangenet_squeezeseg_semantickitti", out)
+
+
+def run(*args: str) -> str:
+    """evaluate's stdout; fails unless it exits 0."""
+    output = io.StringIO()
+    with contextlib.redirect_stdout(output):
+        assert main(list(args)) == 0
+    return output.getvalue()
+
+
+def metrics(folder: Path) -> dict[str, Any]:
+    return json.loads((folder / "metrics.json").read_text())
+
+
+def test_l_s_and_similarity_of_a_tiny_example():
+    """One step, two classes, two pixels, the second empty in the truth."""
+    truth = WindowTruth(
+        range=torch.tensor([[[5.0, -1.0]]]),
+        probabilities=torch.tensor([[[[0.8, 0.5]], [[0.2, 0.5]]]]),
+        targets=torch.tensor([[[1, 0]]]),
+        labels_from=LABELS_FROM_SOURCE,
+    )
+    predicted = torch.tensor([[[[0.6, 0.1]], [[0.4, 0.9]]]])
+    scores = truth.score(predicted)
+    # L_S: (|0.6 - 0.8| + |0.4 - 0.2| + 0 + 0) / 4 values; the empty pixel counts as 0
+    assert scores["semantic_loss"] == pytest.approx((0.1,))
+    # similarity: C / mean(-log p(label)) = 2 / ((-log 0.4 - log 0.1) / 2)
+    assert scores["semantic_similarity"] == pytest.approx((4 / math.log(25),))
+    upper = truth.score(truth.probabilities)
+    assert upper["semantic_loss"] == (0.0,)
+    assert upper["semantic_similarity"] == pytest.approx((4 / math.log(10),))
+    unlabelled = WindowTruth(truth.range, truth.probabilities, None, None).score(predicted)
+    assert unlabelled["semantic_similarity"] == (None,)
+
+
+def test_label_image_is_the_winners_labels_through_learning_map():
+    index = np.array([[0, -1], [2, 1]], dtype=np.int32)
+    labels = np.array([ROAD | (7 << 16), CAR, 999], dtype=np.uint32)  # instance bits, unknown id
+    image = label_image(index, labels)
+    assert image.dtype == np.uint8
+    assert image.tolist() == [[LEARNING_MAP[ROAD], 0], [0, LEARNING_MAP[CAR]]]
+
+
+def test_simulated_windows_carry_their_future_labels():
+    with open_source("sim:seed=1,scans=10") as source:
+        (window,) = evaluation_windows(source, 5, 5, KITTI_HDL64, channels=True)
+    labels = window.future_labels
+    assert labels is not None and labels.shape == window.future_range.shape
+    assert window.future_channels is None  # labelled: no label model needed
+    assert not labels[window.future_range <= 0].any()
+    assert labels.max() < len(set(LEARNING_MAP.values()))
+    assert (labels[window.future_range > 0] > 0).mean() > 0.5
+
+
+def test_future_channels_are_the_reference_projection(shared_dir: Path, sample: Path):
+    """Scan 5 (the first future scan) as lidar-bonnetal projects it for the real network."""
+    reference = np.load(shared_dir / "fixtures" / "rangenet_squeezeseg_semantickitti_io.npz")
+    (window,) = evaluation_windows(KittiSequence(sample), 5, 5, KITTI_HDL64, channels=True)
+    assert window.future_labels is None
+    assert window.future_channels is not None
+    np.testing.assert_array_equal(window.future_channels[0], reference["channels"])
+
+
+def test_the_label_model_labels_as_the_reference_network(
+    shared_dir: Path, sample: Path, real_semantic_model: Path
+):
+    reference = np.load(shared_dir / "fixtures" / "rangenet_squeezeseg_semantickitti_io.npz")
+    (window,) = evaluation_windows(KittiSequence(sample), 5, 5, KITTI_HDL64, channels=True)
+    truth = Semantics(real_semantic_model, real_semantic_model, KITTI_HDL64).truth(window)
+    assert truth.labels_from == LABELS_FROM_MODEL and truth.targets is not None
+    valid = reference["channels"][0] > 0
+    expected = reference["softmax"].astype(np.float32).argmax(axis=0)
+    labels = truth.targets[0].numpy()
+    assert (labels[valid] == expected[valid]).mean() > 0.999  # float16 reference: rare ties
+    assert not labels[~valid].any()
+
+
+@pytest.fixture(scope="module")
+def evaluated(
+    sample: Path,
+    placeholder_model: Path,
+    real_semantic_model: Path,
+    tmp_path_factory: pytest.TempPathFactory,
+) -> tuple[Path, str]:
+    """The sample with the real RangeNet++ as semantic and label model: folder and stdout."""
+    out = tmp_path_factory.mktemp("evaluate_semantics") / "sample"
+    stdout = run(
+        str(sample), "--out", str(out), "--model", str(placeholder_model),
+        "--methods", "model,repeat_last",
+        "--semantic-model", str(real_semantic_model), "--label-model", str(real_semantic_model),
+    )  # fmt: skip
+    return out, stdout
+
+
+def test_sample_semantic_metrics_are_present_and_finite(evaluated):
+    out, stdout = evaluated
+    document = metrics(out)
+    (window,) = document["windows"]
+    assert window["labels"] == LABELS_FROM_MODEL
+    columns = [*window["methods"].values(), window["ground_truth"]]
+    for scores in columns:
+        for metric in SEMANTIC_METRICS:
+            assert len(scores[metric]) == FUTURE
+            assert all(math.isfinite(value) for value in scores[metric])
+    summary = document["summary"]["repeat_last"]["semantic_similarity"]
+    assert summary["steps"] == window["methods"]["repeat_last"]["semantic_similarity"]
+    table = (out / "metrics.md").read_text()
+    assert table in stdout
+    assert "| Metric | Step | PCPNet | Repeat last | Ground truth |" in table
+    with (out / "metrics.csv").open() as file:
+        records = list(csv.DictReader(file))
+    assert len(records) == 3 * FUTURE  # two methods and the ground truth
+    truth = [r for r in records if r["method"] == "ground_truth"]
+    assert [float(r["semantic_similarity"]) for r in truth] == window["ground_truth"][
+        "semantic_similarity"
+    ]
+
+
+def test_the_ground_truth_bounds_every_method(evaluated):
+    """With the label model as semantic network, the true images come closest to its labels."""
+    document = metrics(evaluated[0])
+    (window,) = document["windows"]
+    truth = window["ground_truth"]
+    assert truth["semantic_loss"] == [0.0] * FUTURE  # the true images are L_S's reference
+    for scores in window["methods"].values():
+        assert all(value > 0 for value in scores["semantic_loss"])
+        similarity = zip(scores["semantic_similarity"], truth["semantic_similarity"], strict=True)
+        assert all(method < bound for method, bound in similarity)
+
+
+def test_a_labelled_simulated_drive_needs_no_label_model(
+    placeholder_model: Path, random_semantic_model: Path, tmp_path: Path
+):
+    out = tmp_path / "sim"
+    run(
+        "sim:seed=1,scans=10", "--out", str(out), "--model", str(placeholder_model),
+        "--methods", "repeat_last", "--semantic-model", str(random_semantic_model),
+    )  # fmt: skip
+    document = metrics(out)
+    assert document["label_model"] is None
+    (window,) = document["windows"]
+    assert window["labels"] == LABELS_FROM_SOURCE
+    for scores in (window["methods"]["repeat_last"], window["ground_truth"]):
+        assert all(math.isfinite(v) and v > 0 for v in scores["semantic_similarity"])
+    assert "the source's own in 1" in (out / "metrics.md").read_text()
+
+
+def test_without_labels_the_similarity_is_skipped_with_a_note(
+    sample: Path, placeholder_model: Path, random_semantic_model: Path, tmp_path: Path
+):
+    out = tmp_path / "unlabelled"
+    stdout = run(
+        str(sample), "--out", str(out), "--model", str(placeholder_model),
+        "--methods", "repeat_last", "--semantic-model", str(random_semantic_model),
+    )  # fmt: skip
+    (window,) = metrics(out)["windows"]
+    assert window["labels"] is None
+    for scores in (window["methods"]["repeat_last"], window["ground_truth"]):
+        assert scores["semantic_similarity"] == [None] * FUTURE
+    assert all(v > 0 for v in window["methods"]["repeat_last"]["semantic_loss"])
+    assert "Semantic similarity: skipped" in stdout
+
+
+def test_a_label_model_needs_a_semantic_model(
+    sample: Path, placeholder_model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    label_model = tmp_path / "labels.pt"  # refused before it is read
+    status = main(
+        [str(sample), "--out", str(tmp_path), "--model", str(placeholder_model),
+         "--label-model", str(label_model)]
+    )  # fmt: skip
+    assert status == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("evaluate: error: --label-model") and "--semantic-model" in line

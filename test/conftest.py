@@ -32,9 +32,20 @@ def shared_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def placeholder_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained small PCPNet (seeded random weights, marked untrained), as
+    `export_model --random small --seed 0` writes it: its masks are empty."""
+    from pcpnet_ros.cli import export_model
+
+    out = tmp_path_factory.mktemp("models") / "placeholder.pt"
+    assert export_model.main(["--random", "small", "--seed", "0", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
 def visible_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small seeded random PCPNet export whose mask keeps every pixel, so predicted clouds have
-    points (the packaged placeholder may predict empty masks)."""
+    points (the untrained placeholder predicts empty masks)."""
     from pcpnet_ros.benchmarks.node import dense_model
 
     return dense_model(tmp_path_factory.mktemp("models"), name="visible_small")

@@ -1,5 +1,5 @@
 """evaluate on the real KITTI sample (one window, no poses: constant velocity runs KISS-ICP), on
-the same scans as a bag and across a pause, with the visible model or the packaged placeholder
+the same scans as a bag and across a pause, with the visible model or the untrained placeholder
 beside the baselines.
 
 The visible model predicts a near-constant shell of about 34.4 m; the exact Chamfer distance from
@@ -112,10 +112,12 @@ def test_tables_and_pictures(evaluated):
 
 
 @pytest.fixture(scope="module")
-def placeholder(sample: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The sample evaluated with the default model (the untrained placeholder), one process."""
+def placeholder(
+    sample: Path, placeholder_model: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Path:
+    """The sample evaluated with the untrained placeholder model, one process."""
     out = tmp_path_factory.mktemp("evaluate") / "placeholder"
-    run(str(sample), "--out", str(out))
+    run(str(sample), "--out", str(out), "--model", str(placeholder_model))
     return out
 
 
@@ -130,17 +132,21 @@ def test_the_placeholder_predicts_nothing_to_compare(placeholder: Path):
     assert "(UNTRAINED weights)" in (placeholder / "metrics.md").read_text()
 
 
-def test_two_workers_write_the_same_metrics(sample: Path, placeholder: Path):
+def test_two_workers_write_the_same_metrics(
+    sample: Path, placeholder: Path, placeholder_model: Path
+):
     out = placeholder.parent / "two_workers"
-    run(str(sample), "--out", str(out), "--workers", "2")
+    run(str(sample), "--out", str(out), "--workers", "2", "--model", str(placeholder_model))
     assert (out / "metrics.json").read_bytes() == (placeholder / "metrics.json").read_bytes()
 
 
-def test_a_bag_of_the_sample_scores_as_the_folder(sample: Path, placeholder: Path):
+def test_a_bag_of_the_sample_scores_as_the_folder(
+    sample: Path, placeholder: Path, placeholder_model: Path
+):
     bag = placeholder.parent / "bag"
     kitti_to_bag(sample, bag)
     out = placeholder.parent / "from_bag"
-    run(str(bag), "--out", str(out))
+    run(str(bag), "--out", str(out), "--model", str(placeholder_model))
     from_bag, from_folder = metrics(out), metrics(placeholder)
     assert from_bag["source"] != from_folder["source"]
     assert from_bag["summary"] == from_folder["summary"]

@@ -224,29 +224,48 @@ def test_not_a_model_file(tmp_path: Path) -> None:
         ModelMetadata.from_json("{")
 
 
-def test_placeholder_is_packaged_untrained_and_loads() -> None:
+def test_default_model_is_packaged_trained_and_predicts_real_scans(shared_dir: Path) -> None:
+    """The packaged default is trained, small enough to ship, and predicts clouds (not empty
+    masks) from the real sample's scans."""
     path = default_model_path()
-    assert path.name == "pcpnet_placeholder_untrained.pt"
-    assert path.stat().st_size < 10_000_000
+    assert path.name == "pcpnet_default.pt"
+    assert path.stat().st_size < 25_000_000
     metadata = read_metadata(path)
-    assert metadata.is_placeholder
-    assert metadata.weights == {"source": "random", "preset": "small", "seed": 0, "trained": False}
+    assert not metadata.is_placeholder
+    assert metadata.weights["trained"] is True
     assert metadata.geometry == KITTI_HDL64
-    runtime = ModelRuntime(path)
-    predicted, mask_logits = runtime.predict(np.full((5, 64, 2048), 12.0, dtype=np.float32))
+    with np.load(shared_dir / "fixtures" / "pcpnet_official_small_io.npz") as archive:
+        past = np.asarray(archive["past_range"], dtype=np.float32)
+    predicted, mask_logits = ModelRuntime(path).predict(past)
     assert predicted.shape == mask_logits.shape == (5, 64, 2048)
-    assert np.isfinite(predicted).all()
+    kept = (mask_logits >= 0).mean(axis=(1, 2))
+    observed = (past[-1] > 0).mean()
+    assert np.all(kept > 0.5 * observed)  # most of the scan survives every step
+    ranges = predicted[mask_logits >= 0]
+    assert np.isfinite(ranges).all() and ranges.min() >= KITTI_HDL64.min_range
+    # bf16 with these weights: the body in bf16, its full-resolution block kept fp32
+    reduced = ModelRuntime(path, precision="bf16")
+    blocks = list(reduced.module.body.ups.children())
+    assert [block.dtype_marker.dtype for block in blocks] == [torch.bfloat16, torch.float32]
+    reduced_range, reduced_logits = reduced.predict(past)
+    assert np.median(np.abs(reduced_range - predicted)) <= 0.02
+    assert ((reduced_logits >= 0) == (mask_logits >= 0)).mean() >= 0.995
 
 
-def test_placeholder_is_reproducible(tmp_path: Path) -> None:
-    """The documented command regenerates the packaged placeholder's weights exactly."""
+def test_placeholder_export_is_reproducible_and_untrained(
+    tmp_path: Path, placeholder_model: Path
+) -> None:
+    """`export_model --random small --seed 0` (the tests' tiny model) regenerates the same
+    weights and marks them untrained."""
     out = tmp_path / "placeholder.pt"
     assert export_cli.main(["--random", "small", "--seed", "0", "--out", str(out)]) == 0
-    packaged = torch.jit.load(str(default_model_path())).state_dict()
-    regenerated = torch.jit.load(str(out)).state_dict()
-    assert packaged.keys() == regenerated.keys()
-    assert all(torch.equal(packaged[key], regenerated[key]) for key in packaged)
-    assert read_metadata(out).weights == read_metadata(default_model_path()).weights
+    first = torch.jit.load(str(placeholder_model)).state_dict()
+    again = torch.jit.load(str(out)).state_dict()
+    assert first.keys() == again.keys()
+    assert all(torch.equal(first[key], again[key]) for key in first)
+    metadata = read_metadata(out)
+    assert metadata.is_placeholder
+    assert metadata.weights == {"source": "random", "preset": "small", "seed": 0, "trained": False}
 
 
 def test_export_cli_reports_bad_checkpoint(

@@ -14,7 +14,7 @@ from ros2_cli import ros2, start
 REPO = Path(__file__).resolve().parents[1]
 EXECUTABLES = (
     "predictor", "export_model", "benchmark", "simulate", "demo", "kitti_to_bag", "replay",
-    "evaluate", "train",
+    "evaluate", "train", "train_semantic",
 )  # fmt: skip
 
 
@@ -71,8 +71,8 @@ def test_ros2_run_predictor_with_the_installed_parameter_file(
         node.kill()
     log = node.output()
     assert node.process.returncode == 0, log
-    assert str(colcon_install) in log  # the installed placeholder model, not the source tree's
-    assert "UNTRAINED placeholder" in log
+    assert str(colcon_install / "pcpnet_ros") in log  # the installed model, not the source tree's
+    assert "pcpnet_default.pt" in log and "UNTRAINED" not in log
     assert "Fast DDS profile: " in log and "fastdds_large_data.xml" in log
 
 

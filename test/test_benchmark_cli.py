@@ -78,3 +78,14 @@ def test_evaluate_section_prints_time_per_window_per_method(
     output = capsys.readouterr().out
     assert re.search(r"time per window .*model \d+\.\d+ \+ \d+\.\d+ s", output), output
     assert "repeat_last" in output and "constant_velocity" in output
+
+
+def test_semantics_section_prints_eager_and_exported(
+    shared_dir: Path, capsys: pytest.CaptureFixture[str]
+):
+    directory = shared_dir / "fixtures" / "rangenet_squeezesegV2_range_random"
+    arguments = ["semantics", str(directory), "--batch", "2", "--repeats", "1"]
+    assert benchmark.main(arguments) == 0
+    output = capsys.readouterr().out
+    for label in ("eager, batch 1", "eager, batch 2", "exported, batch 2"):
+        assert re.search(re.escape(label) + r".*?\d+\.\d+ s", output), output

@@ -9,6 +9,8 @@ benchmark node --processes [--source SEQUENCE_DIR]  delivery and latency across 
 benchmark evaluate [--source SOURCE] [--model FILE]  evaluate's time per window per method
 benchmark train [--config C]... [--batch N]... [--precision fp32|bf16]... [--input NPZ]
                                   training steps: eager vs FastTrainingPCPNet (not in `all`)
+benchmark semantics DIR [--batch 5] [--repeats 3]
+                                  RangeNet++ (a lidar-bonnetal directory): eager vs exported
 benchmark all                     core, node, model and evaluate, each with its defaults
 """
 
@@ -205,6 +207,26 @@ def _run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_semantics_parser(
+    subparsers: argparse._SubParsersAction[argparse.ArgumentParser],
+) -> None:
+    parser = subparsers.add_parser(
+        "semantics", help="RangeNet++: eager reference-style network vs the exported file"
+    )
+    parser.add_argument("directory", type=Path, help="lidar-bonnetal model directory")
+    parser.add_argument("--batch", type=int, default=5, help="images per batch (default 5 = F)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per case")
+    parser.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    parser.set_defaults(run=_run_semantics)
+
+
+def _run_semantics(args: argparse.Namespace) -> int:
+    from pcpnet_ros.semantics.benchmark import benchmark_semantics
+
+    benchmark_semantics(args.directory, batch=args.batch, repeats=args.repeats)
+    return 0
+
+
 def _run_all(args: argparse.Namespace) -> int:
     del args  # every section runs with its own defaults
     parser = _parser()
@@ -261,6 +283,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_model_parser(subparsers)
     _add_core_and_node_parsers(subparsers)
     _add_train_parser(subparsers)
+    _add_semantics_parser(subparsers)
     return parser
 
 

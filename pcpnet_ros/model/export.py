@@ -22,7 +22,7 @@ Only aten operators are used, so any torch build can load the file.
 
 import copy
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, cast
 
@@ -36,7 +36,14 @@ from pcpnet_ros.model.config import PCPNetConfig
 from pcpnet_ros.model.errors import ModelError
 from pcpnet_ros.model.layers import ECA, NEGATIVE_SLOPE, DownBlock, Norm3d, PaddedConv3d, UpBlock
 from pcpnet_ros.model.pcpnet import EMPTY_RANGE, PCPNet, residual_outputs
-from pcpnet_ros.model.runtime import METADATA_NAME, ModelMetadata
+from pcpnet_ros.model.runtime import (
+    METADATA_NAME,
+    REDUCED_AGREEMENT_LIMIT,
+    REDUCED_MEDIAN_LIMIT,
+    ModelMetadata,
+    ModelRuntime,
+    cpu_bf16_supported,
+)
 from pcpnet_ros.model_file import save_checked
 
 __all__ = ["ExportResult", "build_inference_module", "export_model", "sample_input"]
@@ -564,6 +571,27 @@ def _max_abs(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).abs().max())
 
 
+def _reduced_precision_verdicts(path: Path, inputs: torch.Tensor) -> dict[str, dict[str, Any]]:
+    """bf16 against fp32 on the check input, where this machine runs bf16: median |range
+    difference|, mask agreement, and whether both are within the limits."""
+    if not cpu_bf16_supported():
+        return {}
+    reference = ModelRuntime(path).forward(inputs)
+    reduced = ModelRuntime(path, precision="bf16").forward(inputs)
+    median = float((reduced[0] - reference[0]).abs().median())
+    agreement = float(((reduced[1] >= 0) == (reference[1] >= 0)).float().mean())
+    accepted = median <= REDUCED_MEDIAN_LIMIT and agreement >= REDUCED_AGREEMENT_LIMIT
+    limits = {"median_abs_range": REDUCED_MEDIAN_LIMIT, "mask_agreement": REDUCED_AGREEMENT_LIMIT}
+    return {
+        "bf16": {
+            "median_abs_range": median,
+            "mask_agreement": agreement,
+            "accepted": accepted,
+            "limits": limits,
+        }
+    }
+
+
 def export_model(
     model: PCPNet,
     weights: dict[str, Any],
@@ -633,4 +661,17 @@ def export_model(
     log("[3/4] serialising with its metadata and checking the saved module reproduces it")
     log(f"[4/4] writing {out} (atomically)")
     save_checked(scripted, inputs, exported, {METADATA_NAME: metadata.to_json()}, out, ModelError)
+    verdicts = _reduced_precision_verdicts(out, inputs)
+    for name, verdict in verdicts.items():
+        log(
+            f"      {name} on the check input: median |range diff| "
+            f"{verdict['median_abs_range']:.4f} m, mask agreement "
+            f"{100 * verdict['mask_agreement']:.2f} %: "
+            + ("accepted" if verdict["accepted"] else "REFUSED (the runtime will not run it)")
+        )
+    if verdicts:
+        metadata = replace(metadata, export={**metadata.export, "reduced_precision": verdicts})
+        save_checked(
+            scripted, inputs, exported, {METADATA_NAME: metadata.to_json()}, out, ModelError
+        )
     return ExportResult(out, metadata, range_error, mask_error)

@@ -26,9 +26,12 @@ __all__ = [
     "FORMAT",
     "METADATA_NAME",
     "PRECISIONS",
+    "REDUCED_AGREEMENT_LIMIT",
+    "REDUCED_MEDIAN_LIMIT",
     "ModelError",
     "ModelMetadata",
     "ModelRuntime",
+    "cpu_bf16_supported",
     "default_model_path",
     "read_metadata",
 ]
@@ -43,6 +46,12 @@ FORMAT_VERSION = 1
 
 DEFAULT_NAME = "pcpnet_default.pt"
 """The packaged trained model (see the README's "The default model" for how it was trained)."""
+
+REDUCED_MEDIAN_LIMIT = 0.02
+"""Metres: the largest median |range difference| from fp32 at which bf16 is run."""
+
+REDUCED_AGREEMENT_LIMIT = 0.995
+"""The smallest mask agreement with fp32 at which bf16 is run."""
 
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 """Precision names accepted by ModelRuntime and the dtype the network body computes in."""
@@ -142,7 +151,7 @@ def _has_onednn() -> bool:
     return bool(torch.backends.mkldnn.is_available())  # type: ignore[no-untyped-call]
 
 
-def _cpu_bf16_supported() -> bool:
+def cpu_bf16_supported() -> bool:
     """Whether oneDNN runs bf16 convolutions on this CPU."""
     return _has_onednn() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
@@ -154,7 +163,7 @@ def _check_precision(precision: str, device: torch.device) -> torch.dtype:
         raise ModelError("precision 'fp16' needs a CUDA device; use 'bf16' on CPU")
     if precision == "bf16" and device.type == "cuda" and not torch.cuda.is_bf16_supported():
         raise ModelError(f"precision 'bf16' is not supported by {device}; use 'fp16'")
-    if precision == "bf16" and device.type == "cpu" and not _cpu_bf16_supported():
+    if precision == "bf16" and device.type == "cpu" and not cpu_bf16_supported():
         raise ModelError("precision 'bf16' needs a CPU with AVX-512 (BF16/AMX for speed)")
     return PRECISIONS[precision]
 
@@ -172,6 +181,7 @@ class ModelRuntime:
         torch_device = check_device(device, ModelError)
         dtype = _check_precision(precision, torch_device)
         self.metadata = read_metadata(self.path)
+        self._check_verdict(precision)
         self.device = str(torch_device)
         self.precision = precision
         module = load_module(self.path, torch_device, ModelError)
@@ -186,6 +196,18 @@ class ModelRuntime:
             _full_resolution_in_fp32(module)
         self.module = module.eval()
         self._warm_up()
+
+    def _check_verdict(self, precision: str) -> None:
+        """ModelError when the export measured `precision` outside the limits on this model."""
+        verdict = self.metadata.export.get("reduced_precision", {}).get(precision)
+        if verdict is None or verdict["accepted"]:
+            return
+        raise ModelError(
+            f"{self.path}: precision {precision!r} is refused for this model: at export it "
+            f"differed from fp32 by {verdict['median_abs_range']:.3f} m in median range (limit "
+            f"{REDUCED_MEDIAN_LIMIT} m) and agreed on {100 * verdict['mask_agreement']:.2f} % of "
+            f"the mask (limit {100 * REDUCED_AGREEMENT_LIMIT:g} %); use 'fp32'"
+        )
 
     @property
     def input_shape(self) -> tuple[int, int, int]:

@@ -231,7 +231,9 @@ def test_loop_plays_again_with_the_recorded_qos_until_ctrl_c(synthetic_bag: Path
     }
     once = [raw for _, raw in recorded["/chatter"]]
     assert [raw for _, raw in chatter[:20]] == once + once
-    lap = chatter[10][0] - chatter[0][0]  # the bag lasts 0.9 s at rate 2: laps of 0.45 s
+    # the bag lasts 0.9 s at rate 2: laps of 0.45 s. Laps 2 and 3: the first messages of a
+    # transient-local topic can arrive in one burst when discovery completes late
+    lap = chatter[20][0] - chatter[10][0]
     print(f"loop lap {lap * 1e3:.1f} ms (0.45 s expected)")
     assert lap >= 0.45 - 5e-3  # a lap is never shorter than the bag at that rate
     assert out == ""  # interrupted: no summary, and no traceback

@@ -107,7 +107,8 @@ def _parser() -> argparse.ArgumentParser:
             knob.flag,
             type=_knob_value(knob),
             metavar="X",
-            help=f"{knob.help}, {knob.low:g}-{knob.high:g}; overrides --scene / --vary",
+            help=f"{knob.help.replace('%', '%%')}, {knob.low:g}-{knob.high:g}; overrides --scene "
+            "/ --vary",
         )
     parser.add_argument(
         "--no-motion-distortion",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pcpnet_ros import labels
-from pcpnet_ros.sim import labels as sim_labels
 
 
 def test_learning_maps_are_consistent() -> None:
@@ -24,8 +23,3 @@ def test_simulator_classes_are_semantic_kitti_ones() -> None:
     for semantic_class in labels.CLASSES:
         assert labels.LABEL_NAMES[semantic_class.id] == semantic_class.name
         assert labels.COLOURS_RGB[semantic_class.id] == semantic_class.colour
-
-
-def test_sim_module_reexports_every_name() -> None:
-    for name in sim_labels.__all__:
-        assert getattr(sim_labels, name) is getattr(labels, name)

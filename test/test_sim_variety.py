@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pcpnet_ros import labels as semantic
 from pcpnet_ros.cli import simulate
-from pcpnet_ros.sim import labels as semantic
 from pcpnet_ros.sim import realism
 from pcpnet_ros.sim.scenes import KNOBS, SCENES, VARY_RANGES, Scene, SceneChoice, varied
 from pcpnet_ros.sim.simulator import SequenceSimulator, SimulationConfig, drive_config

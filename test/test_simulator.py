@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from pcpnet_ros import labels as semantic
 from pcpnet_ros.cli import simulate
-from pcpnet_ros.sim import labels as semantic
 from pcpnet_ros.sim import realism
 from pcpnet_ros.sim.primitives import Kind
 from pcpnet_ros.sim.sensor import BEAMS, SensorConfig

@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from pcpnet_ros.labels import colour_table
 from pcpnet_ros.range_image import KITTI_HDL64, project
-from pcpnet_ros.sim.labels import colour_table
 from pcpnet_ros.sources import ScanSource, open_source
 from pcpnet_ros.sources.kitti import KittiSequence
 from pcpnet_ros.visualize import birds_eye, colorize_indexed, colorize_range, save_panels

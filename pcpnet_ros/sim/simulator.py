@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from pcpnet_ros.sim import labels as semantic
+from pcpnet_ros import labels as semantic
 from pcpnet_ros.sim.drive import DriveConfig, plan_drive
 from pcpnet_ros.sim.primitives import Primitives
 from pcpnet_ros.sim.raycast import RayBundle, cast, surface

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from pcpnet_ros.sim import labels as semantic
+from pcpnet_ros import labels as semantic
 from pcpnet_ros.sim.primitives import Facades, PrimitiveBuilder, Primitives
 
 __all__ = ["Road", "RoadNetwork", "SceneConfig", "World", "generate_network", "populate"]

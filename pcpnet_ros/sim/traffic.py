@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from pcpnet_ros.sim import labels as semantic
+from pcpnet_ros import labels as semantic
 from pcpnet_ros.sim.drive import Drive
 from pcpnet_ros.sim.primitives import Kind, Primitives
 from pcpnet_ros.sim.streets import Road

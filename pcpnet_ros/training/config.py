@@ -10,7 +10,14 @@ from typing import Any
 from pcpnet_ros.model.config import DEFAULT, PCPNetConfig
 from pcpnet_ros.training.errors import TrainingError
 
-__all__ = ["EXACT_FIELDS", "PRECISIONS", "TrainingConfig", "default_cache"]
+__all__ = [
+    "EXACT_FIELDS",
+    "PRECISIONS",
+    "TrainingConfig",
+    "check_schedule",
+    "check_sources",
+    "default_cache",
+]
 
 PRECISIONS = ("fp32", "bf16", "fp16")
 """--precision choices; bf16 and fp16 are mixed precision (torch.autocast), on CUDA only."""
@@ -33,6 +40,29 @@ EXACT_FIELDS = (
     "semantic_weight",
 )
 """Fields a resumed run must share with its checkpoint to continue it exactly."""
+
+
+def check_sources(train: tuple[str, ...], val: tuple[str, ...], kind: str) -> None:
+    """TrainingError unless there is a training source and no source is in both splits."""
+    if not train:
+        raise TrainingError(f"--train: give at least one source of {kind}")
+    shared = sorted(set(train) & set(val))
+    if shared:
+        raise TrainingError(f"--val {shared[0]}: also a --train source (split by source)")
+
+
+def check_schedule(
+    counts: dict[str, int], max_steps: int | None, threads: int | None, val_every: int
+) -> None:
+    """TrainingError unless every count (option -> value), --max-steps and --threads (when
+    given) are at least 1 and --val-every is at least 0."""
+    optional = {"--max-steps": max_steps, "--threads": threads}
+    positive = {**counts, **{k: v for k, v in optional.items() if v is not None}}
+    for option, value in positive.items():
+        if value < 1:
+            raise TrainingError(f"{option} {value}: need at least 1")
+    if val_every < 0:
+        raise TrainingError(f"--val-every {val_every}: need 0 (each epoch) or more")
 
 
 def default_cache() -> Path:
@@ -77,26 +107,20 @@ class TrainingConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "train", tuple(self.train))
         object.__setattr__(self, "val", tuple(self.val))
-        if not self.train:
-            raise TrainingError("--train: give at least one source of training scans")
-        shared = sorted(set(self.train) & set(self.val))
-        if shared:
-            raise TrainingError(f"--val {shared[0]}: also a --train source (split by source)")
-        positive = {
-            "--epochs": self.epochs,
-            "--batch-size": self.batch_size,
-            "--accumulate": self.accumulate,
-            "--chamfer-points": self.chamfer_points,
-            "--checkpoint-every": self.checkpoint_every,
-            "--val-windows": self.val_windows,
-            "--max-steps": 1 if self.max_steps is None else self.max_steps,
-            "--threads": 1 if self.threads is None else self.threads,
-        }
-        for option, value in positive.items():
-            if value < 1:
-                raise TrainingError(f"{option} {value}: need at least 1")
-        if self.val_every < 0:
-            raise TrainingError(f"--val-every {self.val_every}: need 0 (each epoch) or more")
+        check_sources(self.train, self.val, "training scans")
+        check_schedule(
+            {
+                "--epochs": self.epochs,
+                "--batch-size": self.batch_size,
+                "--accumulate": self.accumulate,
+                "--chamfer-points": self.chamfer_points,
+                "--checkpoint-every": self.checkpoint_every,
+                "--val-windows": self.val_windows,
+            },
+            self.max_steps,
+            self.threads,
+            self.val_every,
+        )
         if not self.lr > 0 or not 0 < self.gamma <= 1 or self.chamfer_weight < 0:
             raise TrainingError(
                 f"need --lr > 0, 0 < --gamma <= 1 and --chamfer-weight >= 0; got {self.lr}, "

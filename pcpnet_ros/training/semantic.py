@@ -46,7 +46,7 @@ from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
 from pcpnet_ros.semantics.bonnetal import ARCH_CFG, CHANNELS, DATA_CFG, read_bonnetal
 from pcpnet_ros.semantics.export import export_semantic_model
 from pcpnet_ros.semantics.rangenet import BACKBONES, RangeNet, RangeNetConfig
-from pcpnet_ros.training.config import default_cache
+from pcpnet_ros.training.config import check_schedule, check_sources, default_cache
 from pcpnet_ros.training.distributed import Processes, data_parallel, start
 from pcpnet_ros.training.errors import TrainingError
 from pcpnet_ros.training.log import CsvLog, save_figure, series
@@ -152,11 +152,7 @@ class SemanticTrainingConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "train", tuple(self.train))
         object.__setattr__(self, "val", tuple(self.val))
-        if not self.train:
-            raise TrainingError("--train: give at least one source of labelled scans")
-        shared = sorted(set(self.train) & set(self.val))
-        if shared:
-            raise TrainingError(f"--val {shared[0]}: also a --train source (split by source)")
+        check_sources(self.train, self.val, "labelled scans")
         if self.backbone not in BACKBONES:
             raise TrainingError(f"--backbone {self.backbone}: choose from {BACKBONES}")
         if self.channels not in CHANNEL_CHOICES:
@@ -165,19 +161,17 @@ class SemanticTrainingConfig:
             raise TrainingError(
                 f"image width {self.geometry.width}: RangeNet++ needs a multiple of 16"
             )
-        positive = {
-            "--epochs": self.epochs,
-            "--batch-size": self.batch_size,
-            "--checkpoint-every": self.checkpoint_every,
-            "--val-scans": self.val_scans,
-            "--max-steps": 1 if self.max_steps is None else self.max_steps,
-            "--threads": 1 if self.threads is None else self.threads,
-        }
-        for option, value in positive.items():
-            if value < 1:
-                raise TrainingError(f"{option} {value}: need at least 1")
-        if self.val_every < 0:
-            raise TrainingError(f"--val-every {self.val_every}: need 0 (each epoch) or more")
+        check_schedule(
+            {
+                "--epochs": self.epochs,
+                "--batch-size": self.batch_size,
+                "--checkpoint-every": self.checkpoint_every,
+                "--val-scans": self.val_scans,
+            },
+            self.max_steps,
+            self.threads,
+            self.val_every,
+        )
         if not self.lr > 0 or not 0 < self.gamma <= 1 or not self.epsilon_w > 0:
             raise TrainingError(
                 f"need --lr > 0, 0 < --gamma <= 1 and --epsilon-w > 0; got {self.lr}, "

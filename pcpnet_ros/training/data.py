@@ -21,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 from torch.utils.data import Dataset
+from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
 from pcpnet_ros.pipeline import evaluation_windows
@@ -28,7 +29,15 @@ from pcpnet_ros.range_image import SensorGeometry
 from pcpnet_ros.sources import ScanSource, open_source
 from pcpnet_ros.training.errors import TrainingError
 
-__all__ = ["CACHE_VERSION", "CachedSource", "WindowSet", "augment", "cached_source", "load_batch"]
+__all__ = [
+    "CACHE_VERSION",
+    "CachedSource",
+    "StepOrder",
+    "WindowSet",
+    "augment",
+    "cached_source",
+    "load_batch",
+]
 
 CACHE_VERSION = 1
 """Bumped whenever the cache layout or the projection changes."""
@@ -168,3 +177,22 @@ def load_batch(
         images.append(augment(windows[index], rng, flip, roll))
         seeds.append(int(rng.integers(2**62)))
     return torch.from_numpy(np.stack(images)), seeds
+
+
+class StepOrder:
+    """Which dataset indices optimiser step `step` takes: the sampler's order of the step's epoch
+    (drawn once per epoch), `per_step` indices at a time. Depends only on the step, so a resumed
+    run takes the same windows as an uninterrupted one."""
+
+    def __init__(self, sampler: DistributedSampler[int], steps_per_epoch: int, per_step: int):
+        self.sampler, self.steps_per_epoch, self.per_step = sampler, steps_per_epoch, per_step
+        self._epoch = -1
+        self._order: list[int] = []
+
+    def __call__(self, step: int) -> tuple[int, int, list[int]]:
+        """(epoch, step within the epoch, the indices) of `step`."""
+        epoch, index = divmod(step, self.steps_per_epoch)
+        if epoch != self._epoch:
+            self.sampler.set_epoch(epoch)
+            self._order, self._epoch = list(self.sampler), epoch
+        return epoch, index, self._order[index * self.per_step : (index + 1) * self.per_step]

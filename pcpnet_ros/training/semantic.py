@@ -47,6 +47,7 @@ from pcpnet_ros.semantics.bonnetal import ARCH_CFG, CHANNELS, DATA_CFG, read_bon
 from pcpnet_ros.semantics.export import export_semantic_model
 from pcpnet_ros.semantics.rangenet import BACKBONES, RangeNet, RangeNetConfig
 from pcpnet_ros.training.config import check_schedule, check_sources, default_cache
+from pcpnet_ros.training.data import StepOrder
 from pcpnet_ros.training.distributed import Processes, data_parallel, start
 from pcpnet_ros.training.errors import TrainingError
 from pcpnet_ros.training.log import CsvLog, save_figure, series
@@ -63,7 +64,7 @@ from pcpnet_ros.training.state import (
     restore_random_state,
     save_atomically,
 )
-from pcpnet_ros.training.trainer import _deterministic, _seed
+from pcpnet_ros.training.trainer import deterministic, seed_everything
 
 __all__ = [
     "BONNETAL_DIR",
@@ -412,7 +413,7 @@ def train_semantic(
     """Run `config` (continuing config.resume) in every process of a torchrun or initialised
     process group, rank 0 writing. Raises TrainingError (or a source's error) on a bad input."""
     processes = start(config.device)
-    with _threads(config.threads), _deterministic():
+    with _threads(config.threads), deterministic():
         return _train(config, processes, log if processes.main else lambda _: None)
 
 
@@ -464,7 +465,7 @@ def _train(
     if config.resume is not None:
         position = _resume(config, processes, network, optimizer, scheduler)
     else:
-        _seed(config.seed, processes.rank)
+        seed_everything(config.seed, processes.rank)
     log(
         f"[train_semantic] {len(scans)} scans from {len(sources)} source(s), {steps_per_epoch} "
         f"steps of {config.batch_size * processes.world} scans per epoch, steps {position.step} "
@@ -479,8 +480,7 @@ def _train(
         csv_log.append(_row({"step": 0, "epoch": 0, "samples": 0}, scores))
     processes.barrier()
     started = time.perf_counter() - position.seconds
-    order: list[int] = []
-    order_epoch = -1
+    step_order = StepOrder(sampler, steps_per_epoch, config.batch_size)
     bar = tqdm(
         total=total,
         initial=position.step,
@@ -489,11 +489,7 @@ def _train(
         disable=None if processes.main else True,
     )
     while position.step < total:
-        epoch, index = divmod(position.step, steps_per_epoch)
-        if epoch != order_epoch:
-            sampler.set_epoch(epoch)
-            order, order_epoch = list(sampler), epoch
-        chosen = order[index * config.batch_size : (index + 1) * config.batch_size]
+        epoch, index, chosen = step_order(position.step)
         channels, labels = load_scans(scans, chosen, config.seed, epoch, config.flip, config.roll)
         lr = optimizer.param_groups[0]["lr"]
         optimizer.zero_grad(set_to_none=True)

@@ -28,7 +28,7 @@ from pcpnet_ros.model.export import export_model
 from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.training.config import TrainingConfig
-from pcpnet_ros.training.data import WindowSet, cached_source, load_batch
+from pcpnet_ros.training.data import StepOrder, WindowSet, cached_source, load_batch
 from pcpnet_ros.training.distributed import Processes, data_parallel, start
 from pcpnet_ros.training.errors import TrainingError
 from pcpnet_ros.training.log import TrainingLog, plot_curves
@@ -64,7 +64,7 @@ class TrainingResult:
 
 
 @contextlib.contextmanager
-def _deterministic() -> Iterator[None]:
+def deterministic() -> Iterator[None]:
     """torch.use_deterministic_algorithms (warning only) inside, the caller's setting after."""
     enabled = torch.are_deterministic_algorithms_enabled()
     warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
@@ -119,7 +119,8 @@ def _step(
     return totals
 
 
-def _seed(seed: int, rank: int) -> None:
+def seed_everything(seed: int, rank: int) -> None:
+    """Seed python, numpy and torch for process `rank` of a run seeded `seed`."""
     random.seed(seed + rank)
     np.random.seed(seed + rank)  # noqa: NPY002 (the legacy global state, for third-party code)
     torch.manual_seed(seed + 1 + rank)
@@ -134,7 +135,7 @@ def train(config: TrainingConfig, log: Callable[[str], None] = print) -> Trainin
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads or threads)
     try:
-        with _deterministic():
+        with deterministic():
             return _train(config, processes, log if processes.main else lambda _: None)
     finally:
         torch.set_num_threads(threads)
@@ -194,7 +195,7 @@ def _train(
     if config.resume is not None:
         position = _resume(config, processes, model, optimizer, scheduler, scaler, semantic)
     else:
-        _seed(config.seed, processes.rank)
+        seed_everything(config.seed, processes.rank)
     log(
         f"[train] {len(windows)} windows from {len(sources)} source(s), {steps_per_epoch} steps "
         f"of {per_step * processes.world} windows per epoch, steps {position.step} -> {total}, "
@@ -208,8 +209,7 @@ def _train(
         training_log.write({"step": 0, "epoch": 0, "samples": 0}, scores)
     processes.barrier()
     started = time.perf_counter() - position.seconds
-    order: list[int] = []
-    order_epoch = -1
+    step_order = StepOrder(sampler, steps_per_epoch, per_step)
     bar = tqdm(
         total=total,
         initial=position.step,
@@ -218,11 +218,7 @@ def _train(
         disable=None if processes.main else True,
     )
     while position.step < total:
-        epoch, index = divmod(position.step, steps_per_epoch)
-        if epoch != order_epoch:
-            sampler.set_epoch(epoch)
-            order, order_epoch = list(sampler), epoch
-        chosen = order[index * per_step : (index + 1) * per_step]
+        epoch, index, chosen = step_order(position.step)
         batches = [
             load_batch(
                 windows, chosen[first : first + micro], config.seed, epoch, config.flip, config.roll

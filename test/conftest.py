@@ -7,6 +7,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import torch
 
 from pcpnet_ros.ros.transport import use_large_data_profile
 
@@ -29,6 +30,15 @@ def shared_dir() -> Path:
     if not SHARED_DIR.is_dir():
         unavailable(f"{SHARED_DIR} (real KITTI scans, reference fixtures, models) is not present")
     return SHARED_DIR
+
+
+@pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """One torch thread inside the test, as `train --threads 1`; the caller's count after."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="session")

@@ -90,6 +90,12 @@ def test_vegetation_and_clutter_can_be_removed() -> None:
     assert {semantic.VEGETATION, semantic.TRUNK, semantic.POLE} <= green
 
 
+def test_narrowest_sidewalks_still_carry_people() -> None:
+    # sidewalks drawn down to 0 m wide (knob 1.0, spread 1 m) once crashed the people's draw
+    narrow = SceneChoice(overrides=(("sidewalk", 1.0), ("clutter", 2.0)))
+    assert all(semantic.PERSON in _world_labels(narrow, seed) for seed in range(4))
+
+
 def test_presets_and_knobs_set_the_configs() -> None:
     scene, traffic = SCENES["lined"].configs(SceneConfig(), TrafficConfig())
     assert scene.parked_car_probability == 0.9 and scene.main_road_probability == 0.0

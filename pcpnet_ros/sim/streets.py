@@ -479,10 +479,11 @@ class _Generator:
         for corner in (2.0, length - 2.0):
             if self.rng.random() < self.config.sign_probability:
                 self.sign(self.point(start, yaw, corner, 0.4), yaw + self.uniform(-0.3, 0.3))
+        # people keep 0.5 m from the kerb and 0.3 m from the wall; on a sidewalk narrower than
+        # 0.8 m (the lower end of `vary`) they walk down its middle
+        near, far = (0.5, sidewalk - 0.3) if sidewalk >= 0.8 else (sidewalk / 2, sidewalk / 2)
         for _ in range(int(self.rng.poisson(self.config.pedestrian_density * length))):
-            spot = self.point(
-                start, yaw, self.uniform(0.0, length), self.uniform(0.5, sidewalk - 0.3)
-            )
+            spot = self.point(start, yaw, self.uniform(0.0, length), self.uniform(near, far))
             if self.rng.random() < 0.8:
                 self.person(spot)
             else:

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -32,6 +33,7 @@ from pcpnet_ros.training.semantic import (
 )
 from pcpnet_ros.training.semantic_data import (
     ScanSet,
+    augment_scan,
     class_frequencies,
     labelled_source,
     load_scans,
@@ -257,6 +259,26 @@ def test_segmentation_loss_decreases_on_a_fixed_batch(cache: Path) -> None:
     assert losses[-1] < 0.8 * losses[0], losses
 
 
+def test_crop_cuts_consecutive_columns_wrapping_with_their_labels(cache: Path) -> None:
+    source = labelled_source(LABELLED, TINY.geometry, 1, cache)
+    channels, labels = ScanSet([source])[0]
+    width = channels.shape[-1]
+    starts = set()
+    for seed in range(12):
+        cut, classes = augment_scan(
+            channels, labels, np.random.default_rng(seed), False, False, crop=48
+        )
+        assert cut.shape == (1, channels.shape[1], 48) and classes.shape == (labels.shape[0], 48)
+        start = next(s for s in range(width) if np.array_equal(cut[0, :, 0], channels[0, :, s]))
+        columns = (start + np.arange(48)) % width
+        assert np.array_equal(cut, channels[..., columns])
+        assert np.array_equal(classes, labels[..., columns])
+        starts.add(start)
+    assert len(starts) > 6 and any(start > width - 48 for start in starts)  # random, wrapping
+    batch, classes = load_scans(ScanSet([source]), [0, 1], 0, 0, True, True, crop=32)
+    assert batch.shape == (2, 1, channels.shape[1], 32) and classes.shape[-1] == 32
+
+
 def test_train_semantic_bad_inputs_one_line_exit_2(
     semantic_run: tuple[Path, str], tmp_path: Path
 ) -> None:
@@ -269,6 +291,12 @@ def test_train_semantic_bad_inputs_one_line_exit_2(
     status, _, stderr = run(semantic_cli.main, "--train", str(tmp_path / "nowhere"), "--out", "o")
     assert status == 2 and stderr.startswith("train_semantic: error: ")
     assert stderr.count("\n") == 1 and "no such file or folder" in stderr
+    status, _, stderr = run(semantic_cli.main, *base, "--size", SIZE, "--crop-width", "40")
+    assert (status, stderr) == (
+        2,
+        "train_semantic: error: --crop-width 40: give a multiple of 16 up to the image width "
+        "128\n",
+    )
     status, _, stderr = run(semantic_cli.main, *base, "--size", "16")
     assert status == 2 and "--size 16: give HxW" in stderr and stderr.count("\n") == 1
     status, _, stderr = run(

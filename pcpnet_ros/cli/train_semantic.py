@@ -80,6 +80,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--flip", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--roll", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument(
+        "--crop-width",
+        type=int,
+        help="train on this many consecutive columns from a random azimuth (multiple of 16; "
+        "validation and the exported network use the full width)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--checkpoint-every", type=int, default=100, help="steps")
     parser.add_argument("--val-every", type=int, default=0, help="steps (0: each epoch's end)")
@@ -131,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             epsilon_w=args.epsilon_w,
             flip=args.flip,
             roll=args.roll,
+            crop_width=args.crop_width,
             seed=args.seed,
             checkpoint_every=args.checkpoint_every,
             val_every=args.val_every,

@@ -109,6 +109,7 @@ EXACT_FIELDS = (
     "epsilon_w",
     "flip",
     "roll",
+    "crop_width",
     "seed",
     "val_scans",
 )
@@ -140,6 +141,7 @@ class SemanticTrainingConfig:
     epsilon_w: float = 0.001
     flip: bool = True
     roll: bool = True
+    crop_width: int | None = None
     seed: int = 0
     checkpoint_every: int = 100
     val_every: int = 0
@@ -161,6 +163,13 @@ class SemanticTrainingConfig:
         if self.geometry.width % 16:
             raise TrainingError(
                 f"image width {self.geometry.width}: RangeNet++ needs a multiple of 16"
+            )
+        if self.crop_width is not None and (
+            self.crop_width % 16 or not 16 <= self.crop_width <= self.geometry.width
+        ):
+            raise TrainingError(
+                f"--crop-width {self.crop_width}: give a multiple of 16 up to the image width "
+                f"{self.geometry.width}"
             )
         check_schedule(
             {
@@ -490,7 +499,9 @@ def _train(
     )
     while position.step < total:
         epoch, index, chosen = step_order(position.step)
-        channels, labels = load_scans(scans, chosen, config.seed, epoch, config.flip, config.roll)
+        channels, labels = load_scans(
+            scans, chosen, config.seed, epoch, config.flip, config.roll, config.crop_width
+        )
         lr = optimizer.param_groups[0]["lr"]
         optimizer.zero_grad(set_to_none=True)
         loss = segmentation_loss(

@@ -172,9 +172,11 @@ def augment_scan(
     rng: np.random.Generator,
     flip: bool,
     roll: bool,
+    crop: int | None = None,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]]:
-    """A scan mirrored (columns reversed, y -> -y) with probability 1/2 and rolled by a random
-    whole number of columns (a rotation about z, x and y turned with it)."""
+    """A scan mirrored (columns reversed, y -> -y) with probability 1/2, rolled by a random
+    whole number of columns (a rotation about z, x and y turned with it) and, with `crop`, cut
+    to that many consecutive columns from a random azimuth (wrapping around)."""
     mirror, shift = rng.random() < 0.5, int(rng.integers(channels.shape[-1]))
     channels, labels = np.array(channels), np.array(labels)
     valid = channels[0] > 0
@@ -192,18 +194,27 @@ def augment_scan(
             x, y = channels[1].copy(), channels[2].copy()
             channels[1] = np.where(valid, x * cos - y * sin, x)
             channels[2] = np.where(valid, x * sin + y * cos, y)
+    if crop is not None and crop < channels.shape[-1]:
+        columns = (int(rng.integers(channels.shape[-1])) + np.arange(crop)) % channels.shape[-1]
+        channels, labels = channels[..., columns], labels[..., columns]
     return np.ascontiguousarray(channels), np.ascontiguousarray(labels)
 
 
 def load_scans(
-    scans: ScanSet, indices: Sequence[int], seed: int, epoch: int, flip: bool, roll: bool
+    scans: ScanSet,
+    indices: Sequence[int],
+    seed: int,
+    epoch: int,
+    flip: bool,
+    roll: bool,
+    crop: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Scans `indices` augmented: channels [B, C, H, W] and classes [B, H, W] (int64); the
-    augmentation depends only on (seed, epoch, scan index)."""
+    """Scans `indices` augmented (and cut to `crop` columns): channels [B, C, H, W] and classes
+    [B, H, W] (int64); the augmentation depends only on (seed, epoch, scan index)."""
     channels, labels = [], []
     for index in indices:
         rng = np.random.default_rng((seed, epoch, index))
-        image, classes = augment_scan(*scans[index], rng, flip, roll)
+        image, classes = augment_scan(*scans[index], rng, flip, roll, crop)
         channels.append(image)
         labels.append(classes)
     return torch.from_numpy(np.stack(channels)), torch.from_numpy(np.stack(labels)).long()

@@ -1,4 +1,5 @@
-"""PCPNet's metrics and losses: Chamfer distance, L_R, L_M, L_S and semantic similarity.
+"""PCPNet's metrics and losses: Chamfer distance, L_R, L_M, L_S and semantic similarity, and a
+segmentation network's IoU.
 
 Each follows the reference implementation's arithmetic (where the paper's wording is looser, the
 reference wins: its numbers are what users compare against). The losses take tensors, so training
@@ -24,11 +25,14 @@ __all__ = [
     "SHELL_RANGES",
     "ChamferResult",
     "MetricError",
+    "SegmentationScores",
     "chamfer",
     "chamfer_distance",
     "chamfer_timings",
+    "confusion_matrix",
     "mask_loss",
     "range_loss",
+    "segmentation_scores",
     "semantic_loss",
     "semantic_similarity",
 ]
@@ -348,3 +352,42 @@ def semantic_similarity(
         torch.log(probs.clamp(min=1e-8)), targets, ignore_index=ignore_index
     )
     return float(probs.shape[1] / negative_log)
+
+
+@dataclass(frozen=True)
+class SegmentationScores:
+    """Mean IoU, pixel accuracy (labelled pixels) and each class's IoU (None where the class is
+    neither in the labels nor predicted, and for class 0, unlabeled)."""
+
+    miou: float | None
+    accuracy: float | None
+    iou: tuple[float | None, ...]
+
+
+def confusion_matrix(
+    predicted: torch.Tensor, labels: torch.Tensor, classes: int
+) -> npt.NDArray[np.int64]:
+    """[classes, classes] counts of (true, predicted) class pairs over the labelled pixels
+    (labels > 0: class 0 is unlabeled, as lidar-bonnetal ignores it)."""
+    kept = labels > 0
+    pairs = labels[kept].long() * classes + predicted[kept].long()
+    counts = torch.bincount(pairs, minlength=classes * classes)
+    matrix: npt.NDArray[np.int64] = counts.view(classes, classes).numpy().astype(np.int64)
+    return matrix
+
+
+def segmentation_scores(confusion: npt.NDArray[np.int64]) -> SegmentationScores:
+    """IoU tp / (tp + fp + fn) per class, their mean over the classes 1.. that occur in the
+    labels or predictions (lidar-bonnetal averages over all, absent ones counting 0), accuracy."""
+    tp = np.diag(confusion).astype(np.float64)
+    union = confusion.sum(axis=0) + confusion.sum(axis=1) - tp
+    iou = tuple(
+        None if union[c] == 0 or c == 0 else float(tp[c] / union[c]) for c in range(len(tp))
+    )
+    present = [value for value in iou if value is not None]
+    labelled = confusion.sum()
+    return SegmentationScores(
+        float(np.mean(present)) if present else None,
+        float(tp.sum() / labelled) if labelled else None,
+        iou,
+    )

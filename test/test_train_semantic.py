@@ -241,6 +241,22 @@ def test_train_semantic_resume_equals_uninterrupted(
     assert [[row[c] for c in columns] for row in rows(out / "semantic.csv")] == expected
 
 
+def test_adam_run_keeps_adam_state_and_resumes_only_with_adam(cache: Path, tmp_path: Path) -> None:
+    out = tmp_path / "adam"
+    args = _semantic_args(out, cache, "--max-steps", "2", "--optimizer", "adam", "--lr", "1e-3")
+    status, _, stderr = run(semantic_cli.main, *args, "--no-export")
+    assert status == 0, stderr
+    state = torch.load(out / "last.ckpt", weights_only=True)["optimizer_states"][0]["state"]
+    assert state and all("exp_avg_sq" in entry for entry in state.values())
+    status, _, stderr = run(
+        semantic_cli.main,
+        *_semantic_args(out, cache, "--max-steps", "3", "--lr", "1e-3"),
+        "--resume",
+        str(out / "last.ckpt"),
+    )
+    assert status == 2 and "trained with other optimizer" in stderr and stderr.count("\n") == 1
+
+
 def test_segmentation_loss_decreases_on_a_fixed_batch(cache: Path) -> None:
     source = labelled_source(LABELLED, TINY.geometry, 1, cache)
     channels, labels = load_scans(ScanSet([source]), [0, 1], 0, 0, False, False)
@@ -294,8 +310,7 @@ def test_train_semantic_bad_inputs_one_line_exit_2(
     status, _, stderr = run(semantic_cli.main, *base, "--size", SIZE, "--crop-width", "40")
     assert (status, stderr) == (
         2,
-        "train_semantic: error: --crop-width 40: give a multiple of 16 up to the image width "
-        "128\n",
+        "train_semantic: error: --crop-width 40: give a multiple of 16 up to the image width 128\n",
     )
     status, _, stderr = run(semantic_cli.main, *base, "--size", "16")
     assert status == 2 and "--size 16: give HxW" in stderr and stderr.count("\n") == 1

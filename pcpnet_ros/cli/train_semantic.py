@@ -28,6 +28,7 @@ from pcpnet_ros.training import TrainingError
 from pcpnet_ros.training.config import default_cache
 from pcpnet_ros.training.semantic import (
     CHANNEL_CHOICES,
+    OPTIMIZERS,
     SemanticTrainingConfig,
     train_semantic,
 )
@@ -68,8 +69,14 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--epochs", type=int, default=150)
     parser.add_argument("--max-steps", type=int, help="stop after this many optimiser steps")
     parser.add_argument("--batch-size", type=int, default=2, help="scans per process and step")
-    parser.add_argument("--lr", type=float, default=0.002, help="SGD learning rate")
-    parser.add_argument("--momentum", type=float, default=0.9)
+    parser.add_argument("--lr", type=float, default=0.002, help="learning rate")
+    parser.add_argument(
+        "--optimizer",
+        choices=OPTIMIZERS,
+        default="sgd",
+        help="sgd (with momentum, as lidar-bonnetal) or adam",
+    )
+    parser.add_argument("--momentum", type=float, default=0.9, help="SGD momentum")
     parser.add_argument("--weight-decay", type=float, default=0.0001)
     parser.add_argument("--gamma", type=float, default=0.99, help="learning-rate decay per epoch")
     parser.add_argument(
@@ -131,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             max_steps=args.max_steps,
             batch_size=args.batch_size,
             lr=args.lr,
+            optimizer=args.optimizer,
             momentum=args.momentum,
             weight_decay=args.weight_decay,
             gamma=args.gamma,

@@ -1,17 +1,17 @@
 """Training a RangeNet++ (SqueezeSegV2 or SqueezeSeg) on labelled scans, as lidar-bonnetal does:
 cross-entropy (NLL of the clamped softmax) weighted per class by 1 / (frequency + epsilon_w),
-the frequencies measured on the training scans and unlabeled weighted 0; SGD with momentum and
-weight decay, learning rate decayed per epoch. The run's machinery is train's (training/): the
-processes and synchronised batch norm of distributed.py, the Position and random states of
-state.py (written atomically, resumed bit for bit), the CSV log of log.py and a progress bar.
+the frequencies measured on the training scans and unlabeled weighted 0; SGD with momentum (or
+Adam) and weight decay, learning rate decayed per epoch. The run's machinery is train's
+(training/): the processes and synchronised batch norm of distributed.py, the Position and
+random states of state.py (written atomically, resumed bit for bit), the CSV log of log.py and a
+progress bar.
 
 Written into the output folder: last.ckpt (the three lidar-bonnetal state dicts under their file
 names, optimiser, scheduler, config, class weights, position, every rank's random states),
 semantic.csv and semantic_curves.png, at the end the lidar-bonnetal model directory rangenet/
 (arch_cfg.yaml, data_cfg.yaml, backbone, segmentation_decoder, segmentation_head: bonnetal.py
 and lidar-bonnetal read it) and its TorchScript export semantic.pt (export_semantic_model).
-Validation: mean IoU over the classes other than unlabeled that occur in the validation labels
-or predictions (lidar-bonnetal averages over all 19, absent ones counting 0), pixel accuracy.
+Validation: metrics.segmentation_scores (mean IoU over the classes that occur), pixel accuracy.
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ from pcpnet_ros.labels import (
     LEARNING_MAP_INV,
     TRAINING_CLASSES,
 )
+from pcpnet_ros.metrics import SegmentationScores, confusion_matrix, segmentation_scores
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
 from pcpnet_ros.semantics.bonnetal import ARCH_CFG, CHANNELS, DATA_CFG, read_bonnetal
 from pcpnet_ros.semantics.export import export_semantic_model
@@ -69,13 +70,12 @@ from pcpnet_ros.training.trainer import deterministic, seed_everything
 __all__ = [
     "BONNETAL_DIR",
     "CHANNEL_CHOICES",
+    "OPTIMIZERS",
     "SEMANTIC_KEY",
     "InputScaling",
-    "SemanticScores",
     "SemanticTrainingConfig",
     "SemanticTrainingResult",
     "class_weights",
-    "scores_from_confusion",
     "segmentation_loss",
     "train_semantic",
 ]
@@ -103,6 +103,7 @@ EXACT_FIELDS = (
     "dropout",
     "batch_size",
     "lr",
+    "optimizer",
     "momentum",
     "weight_decay",
     "gamma",
@@ -116,6 +117,9 @@ EXACT_FIELDS = (
 """Fields a resumed run must share with its checkpoint to continue it exactly."""
 
 CLASSES = len(TRAINING_CLASSES)
+
+OPTIMIZERS = ("sgd", "adam")
+"""--optimizer: lidar-bonnetal's SGD with momentum, or Adam (far fewer steps on a small budget)."""
 
 
 @dataclass(frozen=True)
@@ -135,6 +139,7 @@ class SemanticTrainingConfig:
     max_steps: int | None = None
     batch_size: int = 2
     lr: float = 0.002
+    optimizer: str = "sgd"
     momentum: float = 0.9
     weight_decay: float = 0.0001
     gamma: float = 0.99
@@ -187,6 +192,8 @@ class SemanticTrainingConfig:
                 f"need --lr > 0, 0 < --gamma <= 1 and --epsilon-w > 0; got {self.lr}, "
                 f"{self.gamma} and {self.epsilon_w}"
             )
+        if self.optimizer not in OPTIMIZERS:
+            raise TrainingError(f"--optimizer {self.optimizer}: choose from {OPTIMIZERS}")
         if not 0 <= self.dropout < 1 or self.momentum < 0 or self.weight_decay < 0:
             raise TrainingError(
                 f"need 0 <= --dropout < 1, --momentum >= 0 and --weight-decay >= 0; got "
@@ -214,16 +221,6 @@ class SemanticTrainingConfig:
 
 
 @dataclass(frozen=True)
-class SemanticScores:
-    """Validation: mean IoU, pixel accuracy (labelled pixels) and each class's IoU (None where
-    the class is neither in the labels nor predicted)."""
-
-    miou: float | None
-    accuracy: float | None
-    iou: tuple[float | None, ...]
-
-
-@dataclass(frozen=True)
 class SemanticTrainingResult:
     """What a run wrote and where it ended; `scores` are the last validation's, if any."""
 
@@ -233,7 +230,7 @@ class SemanticTrainingResult:
     log: Path
     curves: Path
     position: Position
-    scores: SemanticScores | None
+    scores: SegmentationScores | None
 
 
 def class_weights(frequencies: npt.NDArray[np.float64], epsilon_w: float) -> torch.Tensor:
@@ -269,29 +266,6 @@ def segmentation_loss(
     return losses / weights[labels].sum().clamp(min=1e-12)
 
 
-def _confusion(predicted: torch.Tensor, labels: torch.Tensor) -> npt.NDArray[np.int64]:
-    """[classes, classes] counts (true, predicted) over labelled pixels."""
-    kept = labels > 0
-    pairs = labels[kept] * CLASSES + predicted[kept]
-    return torch.bincount(pairs, minlength=CLASSES * CLASSES).view(CLASSES, CLASSES).numpy()
-
-
-def scores_from_confusion(confusion: npt.NDArray[np.int64]) -> SemanticScores:
-    """IoU per class tp / (tp + fp + fn), their mean over classes 1.. that occur, accuracy."""
-    tp = np.diag(confusion).astype(np.float64)
-    union = confusion.sum(axis=0) + confusion.sum(axis=1) - tp
-    iou = tuple(
-        None if union[c] == 0 or c == 0 else float(tp[c] / union[c]) for c in range(CLASSES)
-    )
-    present = [value for value in iou if value is not None]
-    labelled = confusion.sum()
-    return SemanticScores(
-        float(np.mean(present)) if present else None,
-        float(tp.sum() / labelled) if labelled else None,
-        iou,
-    )
-
-
 class SemanticValidation:
     """`count` scans evenly spaced over the validation sources, scored on demand."""
 
@@ -299,7 +273,7 @@ class SemanticValidation:
         picks = np.linspace(0, len(scans) - 1, min(count, len(scans))).round().astype(int)
         self.scans, self.indices, self.batch = scans, sorted(set(picks.tolist())), batch
 
-    def __call__(self, network: nn.Module, device: torch.device) -> SemanticScores:
+    def __call__(self, network: nn.Module, device: torch.device) -> SegmentationScores:
         """The network's scores (eval mode, left in train mode)."""
         network.eval()
         confusion = np.zeros((CLASSES, CLASSES), dtype=np.int64)
@@ -309,9 +283,9 @@ class SemanticValidation:
             labels = torch.from_numpy(np.stack([self.scans[i][1] for i in chosen])).long()
             with torch.inference_mode():
                 predicted = network(channels.to(device)).argmax(dim=1).cpu()
-            confusion += _confusion(predicted, labels)
+            confusion += confusion_matrix(predicted, labels, CLASSES)
         network.train()
-        return scores_from_confusion(confusion)
+        return segmentation_scores(confusion)
 
 
 def _columns() -> list[str]:
@@ -319,7 +293,9 @@ def _columns() -> list[str]:
     return ["step", "epoch", "samples", "loss", "lr", "seconds", "val_miou", "val_accuracy", *names]
 
 
-def _row(values: dict[str, float | int | None], scores: SemanticScores | None) -> dict[str, Any]:
+def _row(
+    values: dict[str, float | int | None], scores: SegmentationScores | None
+) -> dict[str, Any]:
     if scores is None:
         return values
     per_class = zip(TRAINING_CLASSES[1:], scores.iou[1:], strict=True)
@@ -406,6 +382,20 @@ def _write_bonnetal(
     return folder
 
 
+def _optimizer(config: SemanticTrainingConfig, network: nn.Module) -> torch.optim.Optimizer:
+    """SGD with momentum (lidar-bonnetal's) or Adam, both with the run's weight decay."""
+    if config.optimizer == "adam":
+        return torch.optim.Adam(
+            network.parameters(), lr=config.lr, weight_decay=config.weight_decay
+        )
+    return torch.optim.SGD(
+        network.parameters(),
+        lr=config.lr,
+        momentum=config.momentum,
+        weight_decay=config.weight_decay,
+    )
+
+
 @contextlib.contextmanager
 def _threads(count: int | None) -> Iterator[None]:
     before = torch.get_num_threads()
@@ -463,12 +453,7 @@ def _train(
     network = RangeNet(config.network_config()).to(processes.device)
     model = nn.Sequential(InputScaling(count), network).to(processes.device)
     net = data_parallel(model, processes)
-    optimizer = torch.optim.SGD(
-        network.parameters(),
-        lr=config.lr,
-        momentum=config.momentum,
-        weight_decay=config.weight_decay,
-    )
+    optimizer = _optimizer(config, network)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, config.gamma)
     position = Position()
     if config.resume is not None:

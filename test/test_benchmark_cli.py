@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from pcpnet_ros.cli import benchmark
+from pcpnet_ros.cli import benchmark, export_model
 
 NUMBER = r"(\d+\.\d+) ms"
 
@@ -41,6 +41,21 @@ def test_node_section_prints_latency_minus_model(
     output = capsys.readouterr().out
     assert _figure(output, "clouds                   end-to-end minus model") > 0
     assert _figure(output, "clouds + range images    end-to-end minus model") > 0
+    assert "node in its own process" in output
+
+
+def test_node_section_with_a_semantic_model_times_every_output(
+    shared_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    fixture = shared_dir / "fixtures" / "rangenet_squeezesegV2_range_random"
+    semantic = tmp_path / "semantic.pt"
+    assert export_model.main(["--rangenet", str(fixture), "--out", str(semantic)]) == 0
+    kitti = shared_dir / "data" / "kitti_sample"
+    arguments = ["node", "--kitti", str(kitti), "--windows", "1", "--semantic-model", str(semantic)]
+    assert benchmark.main(arguments) == 0
+    output = capsys.readouterr().out
+    assert _figure(output, "every output + semantics end-to-end minus both networks") > 0
+    assert re.search(r"semantic network \d+\.\d+ ms, labelling \d+\.\d+ ms in all", output)
 
 
 def test_node_section_across_processes_compares_fast_dds_defaults_with_the_profile(

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image, PointCloud2
@@ -31,7 +32,7 @@ from pcpnet_ros.range_image import (
 from pcpnet_ros.ros import messages
 from pcpnet_ros.ros.predictor_node import CLASSES_QOS
 from pcpnet_ros.semantics.errors import SemanticModelError
-from pcpnet_ros.semantics.labelling import Labeller
+from pcpnet_ros.semantics.labelling import Labeller, most_likely
 from pcpnet_ros.semantics.runtime import load_semantic_model, read_semantic_metadata
 from pcpnet_ros.sources.kitti import KittiSequence
 
@@ -231,6 +232,51 @@ def test_a_bad_semantic_model_stops_the_node_with_one_line(visible_model, bad, s
     assert len(errors) == 1, result.stderr
     assert "semantic_model_path" in errors[0] and str(path) in errors[0] and says in errors[0]
     assert "Traceback" not in result.stderr + result.stdout
+
+
+def test_the_next_window_is_written_into_the_messages_published_before(
+    visible_model, range_semantic_model, sample
+):
+    parameters = {"semantic_model_path": str(range_semantic_model), "semantic_steps": [1]}
+    topics = {"future_semantics": Image, "future_labels": Image, "future_cloud": PointCloud2}
+    with ros_graph(visible_model, parameters) as graph:
+        _subscribe(graph, topics)
+        for number, points in enumerate(sample[:6]):
+            graph.publish_and_wait(np.ascontiguousarray(points[:, :3]), STAMP0 + 0.1 * number)
+        names = [f"/pcpnet/{name}_t1" for name in topics]
+        assert wait_for(lambda: all(graph.count(t) == 2 for t in names), 30.0)
+        received = {name: graph.messages(t) for name, t in zip(topics, names, strict=True)}
+    palette = np.asarray(read_semantic_metadata(range_semantic_model).colours_rgb, np.uint8)
+    for window, (semantics, labels, cloud) in enumerate(zip(*received.values(), strict=True)):
+        expected = _offline(visible_model, range_semantic_model, sample[window:])
+        labelling = expected.semantics
+        for message in (semantics, labels, cloud):
+            stamp_ns = STAMP0_NS + (5 + window) * PERIOD_NS
+            assert messages.nanoseconds(message.header.stamp) == stamp_ns
+        probabilities = np.frombuffer(semantics.data, np.float32).reshape(H, W, 20)
+        np.testing.assert_allclose(
+            probabilities, labelling.probabilities[0].transpose(1, 2, 0), atol=1e-6
+        )
+        colours = np.frombuffer(labels.data, np.uint8).reshape(H, W, 3)
+        np.testing.assert_array_equal(colours, palette[labelling.classes[0]])
+        kept = expected.range[0] > 0
+        ids = read_fields(cloud, ("label",))["label"]
+        np.testing.assert_array_equal(ids, labelling.ids[0][kept])
+    first, second = (np.frombuffer(m.data, np.float32) for m in received["future_semantics"])
+    assert not np.array_equal(first, second)  # another window, not the first one again
+
+
+def test_most_likely_is_torch_max_over_the_classes_first_on_ties():
+    generator = torch.Generator().manual_seed(0)
+    probabilities = torch.softmax(torch.randn(3, 20, 8, 64, generator=generator) * 3, dim=1)
+    probabilities[0, 7, 0] = probabilities[0, 3, 0]  # ties: the first class wins, as in argmax
+    probabilities[1, :, 1] = 0.05
+    confidence, classes = most_likely(probabilities.numpy())
+    expected_confidence, expected_classes = probabilities.max(dim=1)
+    assert classes.dtype == np.uint16 and classes.shape == (3, 8, 64)
+    np.testing.assert_array_equal(classes, expected_classes.numpy())
+    np.testing.assert_array_equal(confidence, expected_confidence.numpy())
+    assert (classes[1, 1] == 0).all()
 
 
 def test_semantics_of_scans_published_from_another_process(

@@ -6,20 +6,33 @@ subscriber on every cloud topic (and, in a second run, on every range-image topi
 model keeps every pixel (the worst case for the clouds: 131,072 points per step). With a semantic
 model, a third run labels all F steps and subscribes to every output (clouds with labels, range,
 probability and label images): its figure subtracts both networks' forward passes.
+
+The node runs in a process of its own, as deployed (`ros2 run pcpnet_ros predictor`), with the
+shipped Fast DDS profile unless one is set; the scans are published and the outputs received in
+this process, one window at a time, and the figures come from the node's /diagnostics. A
+subscriber in the node's own process would compete with it for the GIL and charge the receiving
+of 52 MB of probabilities a window to the node.
 """
 
 from __future__ import annotations
 
+import os
+import sys
 import tempfile
+import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
 if TYPE_CHECKING:
     from pcpnet_ros.model.config import PCPNetConfig
+
+DIAGNOSTICS_PERIOD = 0.2
+START_TIMEOUT = 120.0
+"""Seconds the node process may take to come up (loading torch and both models on a busy CPU)."""
 
 
 def dense_model(folder: Path, config: PCPNetConfig | None = None, name: str = "dense") -> Path:
@@ -46,26 +59,57 @@ def _run(
     windows: int,
     range_images: bool,
     semantic_model: Path | None = None,
-) -> dict[str, Any]:
-    from pcpnet_ros.ros.client import PredictorClient
-    from pcpnet_ros.ros.local_graph import local_graph
+) -> dict[str, float]:
+    """The node's diagnostics (numbers) after `windows` windows, each awaited in full by a client
+    in this process before the next scan is sent."""
+    from pcpnet_ros.benchmarks.processes import predictor_process
+    from pcpnet_ros.model.runtime import read_metadata
+    from pcpnet_ros.ros.client import ClientTimeoutError, PredictorClient, wait_for
+    from pcpnet_ros.ros.local_graph import spun_node
 
-    parameters = {"model_path": str(model), "semantic_model_path": str(semantic_model or "")}
+    metadata = read_metadata(model)
+    command = [
+        sys.executable, "-m", "pcpnet_ros.ros.predictor_node", "--ros-args",
+        "-p", f"model_path:={model}", "-p", f"diagnostics_period:={DIAGNOSTICS_PERIOD}",
+    ]  # fmt: skip
+    if semantic_model is not None:
+        command += ["-p", f"semantic_model_path:={semantic_model}"]
     semantics = semantic_model is not None
-    with local_graph(parameters, "pcpnet_benchmark") as (node, client_node):
-        client = PredictorClient(
-            client_node, node.future_steps, ranges=range_images, semantics=semantics
-        )
-        client.wait_connected(10.0)
-        past, period = node.window.past_steps, 100_000_000
-        kinds: tuple[str, ...] = ("clouds", "ranges") if range_images else ("clouds",)
-        kinds += ("semantics", "labels") if semantics else ()
-        for number in range(past - 1 + windows):
-            client.publish(scans[number % len(scans)], number * period, "velodyne")
-            if number >= past - 1:
-                for kind in kinds:
-                    client.wait_window(number * period, period, 30.0, kind)
-        return node.statistics()
+    with tempfile.TemporaryDirectory() as folder:
+        log = Path(folder) / "predictor.log"
+        with predictor_process(command, os.environ, log), spun_node("pcpnet_benchmark") as node:
+            client = PredictorClient(
+                node, metadata.future_steps, ranges=range_images, semantics=semantics
+            )
+            try:
+                client.wait_connected(START_TIMEOUT)
+            except ClientTimeoutError as error:
+                raise ClientTimeoutError(f"{error}; its log:\n{log.read_text()}") from None
+            past, period = metadata.past_steps, 100_000_000
+            kinds: tuple[str, ...] = ("clouds", "ranges") if range_images else ("clouds",)
+            kinds += ("semantics", "labels") if semantics else ()
+            for number in range(past - 1 + windows):
+                client.publish(scans[number % len(scans)], number * period, "velodyne")
+                if number >= past - 1:
+                    for kind in kinds:
+                        client.wait_window(number * period, period, 30.0, kind)
+
+            def counted() -> bool:
+                return client.diagnostics().get("windows_predicted") == str(windows)
+
+            if not wait_for(counted, 10.0, 0.01):
+                raise ClientTimeoutError(f"no diagnostics counting {windows} windows in 10 s")
+            time.sleep(2 * DIAGNOSTICS_PERIOD)  # the last window's timings follow its counters
+            values = client.diagnostics()
+    return {key: float(value) for key, value in values.items() if _is_number(value)}
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def node_timings(
@@ -75,7 +119,13 @@ def node_timings(
 ) -> list[str]:
     """Printable rows: callback-to-F-th-output latency minus model time, two output sets, and
     with `semantic_model` a third with every output, minus both networks."""
-    rows = [f"node end-to-end, {len(scans[0])}-point scans, {windows} windows, dense model"]
+    from pcpnet_ros.ros.transport import use_large_data_profile
+
+    profile = use_large_data_profile()  # this process and the node's, before any participant
+    rows = [
+        f"node end-to-end, {len(scans[0])}-point scans, {windows} windows, dense model; node in "
+        f"its own process, Fast DDS profile {profile or 'none (not Fast DDS)'}"
+    ]
     with tempfile.TemporaryDirectory() as folder:
         model = dense_model(Path(folder))
         for range_images, label in ((False, "clouds"), (True, "clouds + range images")):
@@ -83,7 +133,7 @@ def node_timings(
             rows.append(
                 f"  {label:<24} end-to-end minus model {result['overhead_ms']:7.1f} ms   "
                 f"(model {result['inference_ms']:.1f} ms, projection {result['projection_ms']:.1f}"
-                f" ms, dropped {result['windows_dropped']}, median of last 50)"
+                f" ms, dropped {result['windows_dropped']:.0f}, median of last 50)"
             )
         if semantic_model is None:
             rows.append("  semantic outputs: not measured (pass --semantic-model FILE)")
@@ -94,6 +144,6 @@ def node_timings(
             f"{result['overhead_ms']:7.1f} ms   (model {result['inference_ms']:.1f} ms, "
             f"semantic network {result['semantic_inference_ms']:.1f} ms, labelling "
             f"{result['labelling_ms']:.1f} ms in all, projection {result['projection_ms']:.1f} ms,"
-            f" dropped {result['windows_dropped']}, median of last 50)"
+            f" dropped {result['windows_dropped']:.0f}, median of last 50)"
         )
     return rows

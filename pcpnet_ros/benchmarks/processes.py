@@ -19,7 +19,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from pcpnet_ros.ros.client import Output
 
-__all__ = ["StreamRun", "run_stream", "stream_timings"]
+__all__ = ["StreamRun", "predictor_process", "run_stream", "stream_timings"]
 
 FUTURE_STEPS = 5
 
@@ -53,6 +53,29 @@ class StreamRun:
         return sorted(o.stamp_ns - step * self.period_ns for o in self.clouds[step])
 
 
+@contextlib.contextmanager
+def predictor_process(
+    command: Sequence[str], environment: Mapping[str, str], log: Path
+) -> Iterator[subprocess.Popen[bytes]]:
+    """Run `command` (a predictor) in a session of its own, its output going to `log`; interrupt it
+    afterwards (SIGINT as Ctrl-C does, SIGKILL if it has not ended 10 s later)."""
+    with log.open("w") as log_file:
+        process = subprocess.Popen(
+            list(command), env=dict(environment), stdout=log_file, stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )  # fmt: skip
+    try:
+        yield process
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGINT)
+            try:
+                process.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(process.pid, signal.SIGKILL)
+                process.wait()
+
+
 def run_stream(
     predictor: Sequence[str],
     environment: Mapping[str, str],
@@ -71,38 +94,28 @@ def run_stream(
 
     workdir = Path(tempfile.mkdtemp(prefix="pcpnet_stream_"))
     node_log = workdir / "predictor.log"
-    with node_log.open("w") as log_file:
-        process = subprocess.Popen(
-            list(predictor), env=dict(environment), stdout=log_file, stderr=subprocess.STDOUT,
-            start_new_session=True,
+    with (
+        predictor_process(predictor, environment, node_log),
+        spun_node("pcpnet_stream_collector") as node,
+    ):
+        client = PredictorClient(node, FUTURE_STEPS, steps=steps, input_topic=None)
+        try:
+            client.wait_connected(timeout)
+        except ClientTimeoutError as error:
+            raise ClientTimeoutError(f"{error}; its log:\n{node_log.read_text()}") from None
+        record = workdir / "sent.json"
+        player = [
+            sys.executable, "-m", "pcpnet_ros.ros.scan_player", str(sequence),
+            "--rate", str(rate), "--scans", str(scans), "--drop-every", str(drop_every),
+            "--log", str(record),
+        ]  # fmt: skip
+        subprocess.run(
+            player, env=dict(environment), check=True, timeout=timeout + scans / rate,
+            capture_output=True,
         )  # fmt: skip
-    try:
-        with spun_node("pcpnet_stream_collector") as node:
-            client = PredictorClient(node, FUTURE_STEPS, steps=steps, input_topic=None)
-            try:
-                client.wait_connected(timeout)
-            except ClientTimeoutError as error:
-                raise ClientTimeoutError(f"{error}; its log:\n{node_log.read_text()}") from None
-            record = workdir / "sent.json"
-            player = [
-                sys.executable, "-m", "pcpnet_ros.ros.scan_player", str(sequence),
-                "--rate", str(rate), "--scans", str(scans), "--drop-every", str(drop_every),
-                "--log", str(record),
-            ]  # fmt: skip
-            subprocess.run(
-                player, env=dict(environment), check=True, timeout=timeout + scans / rate,
-                capture_output=True,
-            )  # fmt: skip
-            sent = json.loads(record.read_text())
-            with contextlib.suppress(ClientTimeoutError):  # what arrived is the result
-                client.wait_settled(20.0)
-    finally:
-        if process.poll() is None:
-            os.killpg(process.pid, signal.SIGINT)
-            try:
-                process.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(process.pid, signal.SIGKILL)
+        sent = json.loads(record.read_text())
+        with contextlib.suppress(ClientTimeoutError):  # what arrived is the result
+            client.wait_settled(20.0)
     run = StreamRun(
         sent={int(k): v for k, v in sent["sent"].items()},
         period_ns=int(sent["period_ns"]),

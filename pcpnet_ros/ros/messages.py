@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import array
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, cast
 
 import numpy as np
@@ -60,18 +60,34 @@ def header_ns(frame_id: str, time_ns: int) -> Header:
     return Header(frame_id=frame_id, stamp=stamp_ns(time_ns))
 
 
+def _kept_data(message_type: type) -> Callable[..., Any]:
+    """A constructor of `message_type` that keeps an array.array('B') `data` as it is. The
+    generated constructor copies it (`array.array('B', data)`), and so does the `data` setter
+    unless the message checks its fields: then an array of type code 'B' is taken as it is. A
+    needless copy, and a fresh allocation, of megabytes per message otherwise."""
+
+    def build(**fields: Any) -> Any:
+        data = fields.pop("data")
+        message = message_type(check_fields=True, **fields)
+        message.data = data
+        return message
+
+    return build
+
+
 def image_buffer(
     message_header: Header,
     shape: tuple[int, int, int],
     dtype: npt.DTypeLike,
     encoding: str | None = None,
-    reuse: array.array[int] | None = None,
+    reuse: Image | None = None,
 ) -> tuple[Image, npt.NDArray[Any]]:
     """A sensor_msgs/Image of [H, W, C] pixels of `dtype` (float32 -> 32FC<C>, uint8 -> 8UC<C>,
     or the given encoding, e.g. rgb8), row-major, little-endian, with a writable view [H, W, C]
-    of its data: pixels written there (even transposed) go straight into the message. `reuse`
-    is the data of an image already published (publish serialises, so it is free again): a
-    fresh multi-megabyte buffer per message costs more in page faults than filling it."""
+    of its data: pixels written there (even transposed) go straight into the message. `reuse` is
+    an image already published (publish serialises, so it is free again): when its layout is
+    the same, it comes back with the new header; a fresh multi-megabyte buffer per message costs
+    more in page faults than filling it."""
     height, width, channels = shape
     kind = np.dtype(dtype)
     if encoding is None:
@@ -79,17 +95,21 @@ def image_buffer(
         if prefix is None:
             raise ValueError(f"no image encoding for dtype {kind}")
         encoding = f"{prefix}{channels}"
-    size = height * width * channels * kind.itemsize
-    data = reuse if reuse is not None and len(reuse) == size else array.array("B", b"\0") * size
-    message = Image(
-        header=message_header,
-        height=height,
-        width=width,
-        encoding=encoding,
-        is_bigendian=0,
-        step=width * channels * kind.itemsize,
-        data=data,
-    )
+    step = width * channels * kind.itemsize
+    layout = (height, width, encoding, step)
+    if reuse is not None and (reuse.height, reuse.width, reuse.encoding, reuse.step) == layout:
+        message = reuse
+        message.header = message_header
+    else:
+        message = _kept_data(Image)(
+            header=message_header,
+            height=height,
+            width=width,
+            encoding=encoding,
+            is_bigendian=0,
+            step=step,
+            data=array.array("B", b"\0") * (height * step),
+        )
     view = np.frombuffer(cast(Any, message.data), dtype=kind).reshape(shape)
     return message, view
 
@@ -112,5 +132,6 @@ def cloud(
     fields: Mapping[str, npt.NDArray[Any]] | None = None,
 ) -> PointCloud2:
     """An rclpy PointCloud2 of float32 x, y, z [N, 3] plus optional per-point fields."""
-    message: PointCloud2 = encode(xyz, message_header, PointCloud2, PointField, fields)
+    build = cast(type, _kept_data(PointCloud2))
+    message: PointCloud2 = encode(xyz, message_header, build, PointField, fields)
     return message

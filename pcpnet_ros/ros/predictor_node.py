@@ -10,6 +10,7 @@ diagnostics. Bad input is counted and warned about, never raised into the execut
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import statistics
 import sys
 import threading
@@ -33,6 +34,7 @@ from rclpy.exceptions import NameValidationException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.validate_topic_name import validate_topic_name
 from sensor_msgs.msg import Image, PointCloud2
@@ -198,6 +200,18 @@ def _descriptor(name: str, default: Any) -> ParameterDescriptor:
     return descriptor
 
 
+_CLOUD, _RANGE, _SEMANTICS, _LABELS = "clouds", "range_images", "semantic_images", "label_images"
+"""Output kinds; `<kind>_published` counts each in the diagnostics."""
+
+
+@dataclass(frozen=True)
+class _Output:
+    """One output of one step: its kind and its publisher."""
+
+    kind: str
+    publisher: Publisher
+
+
 class _LatestWindow:
     """Single-slot mailbox: the worker always gets the newest window; replaced ones are counted."""
 
@@ -312,8 +326,8 @@ class PredictorNode(Node):
         self.resets: collections.Counter[str] = collections.Counter()
         self._last_window_number = 0
         self._release_memory = False
-        # per topic, the data of the last semantic image published: the next one reuses it
-        self._image_data: dict[str, Any] = {}
+        # per topic, the last semantic image published: the next one is written into it
+        self._images: dict[str, Image] = {}
 
         output_qos = QoSProfile(
             depth=self.settings.output_qos_depth, reliability=ReliabilityPolicy.RELIABLE
@@ -368,6 +382,8 @@ class PredictorNode(Node):
             self._publish_diagnostics,
             clock=Clock(clock_type=ClockType.STEADY_TIME),
         )
+        # builds step k + 1's messages while the worker publishes step k's
+        self._builder = concurrent.futures.ThreadPoolExecutor(1, "pcpnet-outputs")
         self._worker = threading.Thread(target=self._work, name="pcpnet-inference", daemon=True)
         self._worker.start()
         self.get_logger().info(f"listening on {self.subscription.topic_name}")
@@ -560,39 +576,70 @@ class PredictorNode(Node):
                 wanted.append(k - 1)
         return wanted
 
-    def _publish_semantics(
-        self, step: int, step_header: Any, semantics: Labelling
-    ) -> tuple[int, int]:
-        """Publish step `step`'s probability and label images, those someone receives; returns
-        how many of each (0 or 1) were published."""
+    def _outputs(self, step: int, semantics: Labelling | None) -> list[_Output]:
+        """The outputs of step `step` (0-based) to build: enabled and received by someone. Asked
+        in the worker thread; the builder thread only fills messages."""
+        settings = self.settings
+        labelled = semantics is not None and step in semantics.steps
+        chosen = [
+            _Output(kind, publishers[step])
+            for kind, on, publishers in (
+                (_CLOUD, settings.publish_clouds, self.cloud_publishers),
+                (_RANGE, settings.publish_range_images, self.range_publishers),
+                (_SEMANTICS, settings.publish_semantics and labelled, self.semantics_publishers),
+                (_LABELS, settings.publish_labels and labelled, self.labels_publishers),
+            )
+            if on
+        ]
+        return [output for output in chosen if output.publisher.get_subscription_count()]
+
+    def _build(
+        self,
+        step: int,
+        stamp_ns: int,
+        frame_id: str,
+        prediction: Prediction,
+        outputs: list[_Output],
+    ) -> list[tuple[_Output, Any]]:
+        """The messages of `outputs` for step `step`, not yet published (runs in the builder
+        thread: numpy's copies there overlap the worker's publishing, which holds the GIL)."""
+        step_header = messages.header_ns(frame_id, stamp_ns)
+        built: list[tuple[_Output, Any]] = []
+        for output in outputs:
+            if output.kind == _CLOUD:
+                message = self._cloud(step, step_header, prediction)
+            elif output.kind == _RANGE:
+                kept = np.where(prediction.mask[step], prediction.range[step], np.float32(0.0))
+                message = messages.image(step_header, kept)
+            else:
+                assert prediction.semantics is not None
+                message = self._semantic_image(output, step, step_header, prediction.semantics)
+            built.append((output, message))
+        return built
+
+    def _semantic_image(
+        self, output: _Output, step: int, step_header: Any, semantics: Labelling
+    ) -> Image:
+        """Step `step`'s probability (32FC<C>) or label (rgb8) image, written into the message
+        this topic published last time."""
         position = semantics.position(step)
         assert position is not None
-        settings = self.settings
-        semantic = label = 0
-        semantics_publisher = self.semantics_publishers[step]
-        if settings.publish_semantics and semantics_publisher.get_subscription_count():
+        topic = output.publisher.topic_name
+        if output.kind == _SEMANTICS:
             probabilities = semantics.probabilities[position]  # [C, H, W]
             shape = (*probabilities.shape[1:], len(probabilities))
-            topic = semantics_publisher.topic_name
             message, pixels = messages.image_buffer(
-                step_header, shape, np.float32, reuse=self._image_data.get(topic)
+                step_header, shape, np.float32, reuse=self._images.get(topic)
             )
             np.copyto(pixels, probabilities.transpose(1, 2, 0))  # straight into the message
-            semantics_publisher.publish(message)
-            self._image_data[topic] = message.data
-            semantic = 1
-        labels_publisher = self.labels_publishers[step]
-        if settings.publish_labels and labels_publisher.get_subscription_count():
+        else:
             classes = semantics.classes[position]
-            topic = labels_publisher.topic_name
             message, pixels = messages.image_buffer(
-                step_header, (*classes.shape, 3), np.uint8, "rgb8", self._image_data.get(topic)
+                step_header, (*classes.shape, 3), np.uint8, "rgb8", self._images.get(topic)
             )
             np.take(self._palette, classes, axis=0, out=pixels)
-            labels_publisher.publish(message)
-            self._image_data[topic] = message.data
-            label = 1
-        return semantic, label
+        self._images[topic] = message
+        return message
 
     def _cloud(self, step: int, step_header: Any, prediction: Prediction) -> PointCloud2:
         """Step `step`'s cloud; with label and probability fields when the step was labelled."""
@@ -612,37 +659,31 @@ class PredictorNode(Node):
         semantics = prediction.semantics
         model_ms = prediction.model_seconds * 1e3
         networks_ms = model_ms + (semantics.network_seconds * 1e3 if semantics else 0.0)
-        settings = self.settings
-        clouds = images = semantic_images = label_images = 0
+        future = self.settings.stamp_mode == "future"
+
+        def build(step: int) -> concurrent.futures.Future[list[tuple[_Output, Any]]]:
+            stamp_ns = window.future_stamp_ns(step + 1) if future else window.stamp_ns
+            outputs = self._outputs(step, semantics)
+            return self._builder.submit(
+                self._build, step, stamp_ns, window.frame_id, prediction, outputs
+            )
+
+        published: collections.Counter[str] = collections.Counter()
+        pending = build(0)
         for step in range(self.future_steps):
+            built = pending.result()
+            if step + 1 < self.future_steps:
+                pending = build(step + 1)  # built while this step is published
             if self._stop.is_set():
                 return
-            stamp_ns = (
-                window.future_stamp_ns(step + 1)
-                if settings.stamp_mode == "future"
-                else window.stamp_ns
-            )
-            step_header = messages.header_ns(window.frame_id, stamp_ns)
-            cloud_publisher = self.cloud_publishers[step]
-            if settings.publish_clouds and cloud_publisher.get_subscription_count():
-                cloud_publisher.publish(self._cloud(step, step_header, prediction))
-                clouds += 1
-            range_publisher = self.range_publishers[step]
-            if settings.publish_range_images and range_publisher.get_subscription_count():
-                kept = np.where(prediction.mask[step], prediction.range[step], np.float32(0.0))
-                range_publisher.publish(messages.image(step_header, kept))
-                images += 1
-            if semantics is not None and step in semantics.steps:
-                semantic, label = self._publish_semantics(step, step_header, semantics)
-                semantic_images += semantic
-                label_images += label
+            for output, message in built:
+                output.publisher.publish(message)
+                published[output.kind] += 1
         done = time.perf_counter()
         with self._lock:
             self.counters["predicted"] += 1
-            self.counters["clouds_published"] += clouds
-            self.counters["range_images_published"] += images
-            self.counters["semantic_images_published"] += semantic_images
-            self.counters["label_images_published"] += label_images
+            for kind, count in published.items():
+                self.counters[f"{kind}_published"] += count
             self.counters["labelled"] += semantics is not None
         self._timings.add("inference_ms", model_ms)
         if semantics is not None:
@@ -734,6 +775,7 @@ class PredictorNode(Node):
         self._stop.set()
         self._mailbox.wake()
         self._worker.join(timeout)
+        self._builder.shutdown(wait=False, cancel_futures=True)
         self.destroy_node()
 
 

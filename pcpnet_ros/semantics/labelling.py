@@ -14,7 +14,9 @@ off and on only around its own network's calls, so predictor and labeller share 
 
 The softmax is kept whole at every pixel (it sums to 1 even where the prediction is empty); the
 labels, their raw SemanticKITTI ids and their probabilities are set only where the prediction
-keeps a point: class 0 and probability 0 elsewhere.
+keeps a point: class 0 and probability 0 elsewhere. The most likely class is found with whole-image
+numpy passes over the channels (`most_likely`): torch.max over the channel axis of [S, C, H, W]
+takes four times as long on a CPU, and that time is the node's own overhead.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from pcpnet_ros.range_image import EMPTY, SensorGeometry, reprojection_factors
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.runtime import SemanticMetadata, SemanticModel
 
-__all__ = ["Labeller", "Labelling", "classes_json"]
+__all__ = ["Labeller", "Labelling", "classes_json", "most_likely"]
 
 
 def classes_json(metadata: SemanticMetadata) -> str:
@@ -49,16 +51,40 @@ def classes_json(metadata: SemanticMetadata) -> str:
     )
 
 
+def most_likely(
+    probabilities: npt.NDArray[np.float32],
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint16]]:
+    """Per pixel of [S, C, H, W] the highest probability and its class [S, H, W], the first one
+    on ties (as argmax), exactly. A max over the channels and, per class, three vectorised passes
+    (equal, scale, maximum) per step, which stays in the cache: argmax over a non-last axis walks
+    the pixels one by one."""
+    count = probabilities.shape[1]
+    best = probabilities.max(axis=1)
+    # per pixel, count - c of the first class c that reaches the maximum (0: none, NaN only)
+    key = np.zeros(best.shape, np.uint16)
+    hit = np.empty(best.shape[1:], np.bool_)
+    term = np.empty(best.shape[1:], np.uint16)
+    for step, step_key in enumerate(key):
+        for c in range(count):
+            np.equal(probabilities[step, c], best[step], out=hit)
+            np.multiply(hit, np.uint16(count - c), out=term)
+            np.maximum(step_key, term, out=step_key)
+    classes = np.subtract(np.uint16(count), key)
+    classes[key == 0] = 0  # a NaN pixel (none from a softmax) gets class 0, not one past the end
+    return best, classes
+
+
 @dataclass(frozen=True)
 class Labelling:
     """Semantics of the S labelled steps (`steps`, 0-based, ascending): class probabilities
-    [S, C, H, W], and where the prediction keeps a point the class index `classes` [S, H, W], its
-    raw SemanticKITTI id `ids` (uint16) and its probability `confidence` (0 / 0 / 0 elsewhere).
+    [S, C, H, W], and where the prediction keeps a point the class index `classes` [S, H, W]
+    (uint16), its raw SemanticKITTI id `ids` (uint16) and its probability `confidence` (0 / 0 / 0
+    elsewhere).
     `seconds` is the whole labelling, `network_seconds` the segmentation network alone."""
 
     steps: tuple[int, ...]
     probabilities: npt.NDArray[np.float32]
-    classes: npt.NDArray[np.int64]
+    classes: npt.NDArray[np.uint16]
     ids: npt.NDArray[np.uint16]
     confidence: npt.NDArray[np.float32]
     seconds: float
@@ -132,19 +158,18 @@ class Labeller:
         selected = np.asarray(ranges[list(chosen)], dtype=np.float32)
         channels = torch.from_numpy(self.inputs(selected, remission))
         network_start = time.perf_counter()
-        probabilities = self.model(channels)
+        probabilities = self.model(channels).numpy()
         network_seconds = time.perf_counter() - network_start
-        with torch.inference_mode():
-            confidence, classes = probabilities.max(dim=1)
-            empty = torch.from_numpy(selected <= 0)
-            classes.masked_fill_(empty, 0)
-            confidence.masked_fill_(empty, 0.0)
+        confidence, classes = most_likely(probabilities)
+        kept = selected > 0
+        np.multiply(confidence, kept, out=confidence)  # arithmetic: a masked copy is 50x slower
+        np.multiply(classes, kept, out=classes)
         return Labelling(
             steps=chosen,
-            probabilities=probabilities.numpy(),
-            classes=classes.numpy(),
-            ids=np.take(self._ids, classes.numpy()),
-            confidence=confidence.numpy(),
+            probabilities=probabilities,
+            classes=classes,
+            ids=np.take(self._ids, classes),
+            confidence=confidence,
             seconds=time.perf_counter() - start,
             network_seconds=network_seconds,
         )

@@ -1,5 +1,6 @@
 """RangeNet++ (semantics/): architecture against the reference schema, safe loading of
-lidar-bonnetal directories, and exported files reproducing the reference softmax."""
+lidar-bonnetal directories, the inference rewrites equal to what they replace, and exported files
+reproducing the reference softmax."""
 
 from __future__ import annotations
 
@@ -14,8 +15,15 @@ import torch
 from pcpnet_ros.cli.export_model import main as export_main
 from pcpnet_ros.semantics.bonnetal import WEIGHT_FILES, load_bonnetal, read_bonnetal
 from pcpnet_ros.semantics.errors import BonnetalError, SemanticModelError
-from pcpnet_ros.semantics.export import normalise
-from pcpnet_ros.semantics.rangenet import RangeNet, RangeNetConfig
+from pcpnet_ros.semantics.export import fold_batch_norm, normalise
+from pcpnet_ros.semantics.inference import (
+    InferenceNetwork,
+    SplitConv,
+    UpsampleConv,
+    merge_expands,
+    skip_head,
+)
+from pcpnet_ros.semantics.rangenet import Fire, RangeNet, RangeNetConfig
 from pcpnet_ros.semantics.runtime import SemanticModel, load_semantic_model
 
 V2_DIR = "fixtures/rangenet_squeezesegV2_range_random"
@@ -160,3 +168,76 @@ def test_non_model_files_are_refused_by_the_loader(tmp_path: Path) -> None:
     (tmp_path / "junk.pt").write_bytes(b"not a model")
     with pytest.raises(SemanticModelError, match=r"junk\.pt"):
         load_semantic_model(tmp_path / "junk.pt")
+
+
+def _channels_last(tensor: torch.Tensor) -> torch.Tensor:
+    return tensor.contiguous(memory_format=torch.channels_last)
+
+
+def test_merged_expands_equal_the_concatenated_pair() -> None:
+    torch.manual_seed(0)
+    fire = Fire(32, 16, 24, 40, batch_norm=False).eval()
+    x = torch.randn(2, 16, 8, 32)
+    merged = merge_expands(fire.expand1x1, fire.expand3x3)
+    with torch.no_grad():
+        want = torch.cat((fire.expand1x1(x), fire.expand3x3(x)), dim=1)
+        torch.testing.assert_close(merged(x), want, atol=1e-5, rtol=0)
+
+
+def test_upsample_conv_equals_the_transposed_convolution() -> None:
+    torch.manual_seed(0)
+    upconv = torch.nn.ConvTranspose2d(8, 8, (1, 4), (1, 2), (0, 1)).eval()
+    x = torch.randn(2, 8, 4, 16) - 0.5  # negative values: the ReLU matters
+    with torch.no_grad():
+        want = torch.relu(upconv(x))
+        for layout in (lambda t: t, _channels_last):  # exact in NCHW; a free view in NHWC
+            got = UpsampleConv(upconv)(layout(x))
+            assert got.shape == want.shape == (2, 8, 4, 32)
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="not a"):
+        UpsampleConv(torch.nn.ConvTranspose2d(8, 8, (1, 2), (1, 2)))
+
+
+def test_split_convolution_equals_the_convolution_of_the_concatenation() -> None:
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(48, 20, 3, padding=1).eval()
+    parts = [torch.randn(1, 16, 6, 12), torch.randn(1, 32, 6, 12)]
+    with torch.no_grad():
+        torch.testing.assert_close(
+            SplitConv(conv, [16, 32])(parts), conv(torch.cat(parts, dim=1)), atol=1e-5, rtol=0
+        )
+
+
+def test_skip_head_equals_the_head_of_conv1b_at_borders_too() -> None:
+    torch.manual_seed(0)
+    head, conv1b = torch.nn.Conv2d(64, 20, 3, padding=1), torch.nn.Conv2d(5, 64, 1)
+    x = torch.randn(1, 5, 6, 10)
+    x[:, :, 0, :3] = 0.0  # empty pixels (normalised to 0) still see conv1b's bias
+    with torch.no_grad():
+        want = head(conv1b(x)) - head.bias.view(1, -1, 1, 1)
+        got = skip_head(head, conv1b)(torch.cat((x, torch.ones_like(x[:, :1])), dim=1))
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize(("backbone", "in_channels"), [("squeezesegV2", 1), ("squeezeseg", 5)])
+def test_inference_network_equals_the_eager_logits(backbone: str, in_channels: int) -> None:
+    torch.manual_seed(0)
+    network = RangeNet(RangeNetConfig(backbone, in_channels=in_channels)).eval()
+    with torch.no_grad():  # batch norm statistics that are not the identity
+        for module in network.modules():
+            if isinstance(module, torch.nn.BatchNorm2d):
+                module.running_mean.uniform_(-0.5, 0.5)
+                module.running_var.uniform_(0.5, 2.0)
+                module.weight.uniform_(0.5, 1.5)
+                module.bias.uniform_(-0.2, 0.2)
+    x = torch.randn(2, in_channels, 16, 64)
+    x[:, :, :, :5] = 0.0  # an empty band, as normalise() leaves it
+    rewritten = InferenceNetwork(fold_batch_norm(network)).eval()
+    with torch.no_grad():
+        want = network.logits(x)
+        torch.testing.assert_close(rewritten(x), want, atol=1e-4, rtol=0)
+        frozen = torch.jit.freeze(torch.jit.script(rewritten.to(memory_format=torch.channels_last)))
+        torch.testing.assert_close(frozen(_channels_last(x)), want, atol=1e-4, rtol=0)
+    if network.config.batch_norm:
+        with pytest.raises(ValueError, match="fold the batch norms first"):
+            InferenceNetwork(network)

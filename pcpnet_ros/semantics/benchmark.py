@@ -43,8 +43,8 @@ def benchmark_semantics(
     repeats: int = 3,
     log: Callable[[str], None] = print,
 ) -> dict[str, float]:
-    """Print and return seconds of eager batch 1, eager batch `batch` and exported batch `batch`
-    for the lidar-bonnetal model in `directory`."""
+    """Print and return seconds of the eager and the exported network at batch 1 and at batch
+    `batch` for the lidar-bonnetal model in `directory`."""
     network, model = load_bonnetal(directory)
     inputs = sample_channels(model, batch)
     with tempfile.TemporaryDirectory() as scratch:
@@ -55,6 +55,7 @@ def benchmark_semantics(
         timings = _median_seconds(
             {
                 "eager, batch 1": lambda: network(normalise(inputs[:1], model)),
+                "exported, batch 1": lambda: exported(inputs[:1]),
                 f"eager, batch {batch}": lambda: network(normalise(inputs, model)),
                 f"exported, batch {batch}": lambda: exported(inputs),
             },
@@ -67,6 +68,7 @@ def benchmark_semantics(
     )
     for label, seconds in timings.items():
         log(f"  {label:<20} {seconds:8.3f} s")
-    ratio = timings[f"eager, batch {batch}"] / timings[f"exported, batch {batch}"]
-    log(f"  speed-up at batch {batch}: {ratio:.1f}x")
+    for size in sorted({1, batch}):
+        ratio = timings[f"eager, batch {size}"] / timings[f"exported, batch {size}"]
+        log(f"  speed-up at batch {size}: {ratio:.1f}x")
     return timings

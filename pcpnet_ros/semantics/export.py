@@ -4,12 +4,13 @@ The exported module takes what the projection gives (metres and reflectance, -1 
 empty), applies lidar-bonnetal's input scaling itself ((x - img_mean) / img_std per channel, 0 at
 empty pixels, emptiness read from the range channel) and returns the softmax over the classes.
 Rewrites for speed, none changing the function: batch norm folded into the preceding
-convolution; weights and activations channels-last, the layout oneDNN's convolutions and
-pools are fastest in (2x over NCHW here); the module scripted and frozen (weights become
-constants, dropouts vanish), so that the loader's oneDNN graph fuser (runtime.py) can fuse
-convolution + ReLU + add chains (another 1.6x). `semantics.json` in the archive describes the
-file: sensor geometry, input channels and their scaling, class names, learning_map_inv, colours,
-backbone, provenance.
+convolution; the network restructured by inference.py (no concatenations, transposed
+convolutions as convolutions, the full-resolution skip folded into the head: 1.4x at batch 5);
+weights and activations channels-last, the layout oneDNN's convolutions and pools are fastest in
+(2x over NCHW here); the module scripted and frozen (weights become constants, dropouts vanish),
+so that the loader's oneDNN graph fuser (runtime.py) can fuse convolution + ReLU + add chains
+(another 1.6x). `semantics.json` in the archive describes the file: sensor geometry, input
+channels and their scaling, class names, learning_map_inv, colours, backbone, provenance.
 """
 
 import copy
@@ -25,6 +26,7 @@ from pcpnet_ros import __version__
 from pcpnet_ros.model_file import save_checked
 from pcpnet_ros.semantics.bonnetal import CHANNELS, EMPTY, BonnetalModel
 from pcpnet_ros.semantics.errors import SemanticModelError
+from pcpnet_ros.semantics.inference import InferenceNetwork
 from pcpnet_ros.semantics.rangenet import CAM, Fire, FireUp, RangeNet
 from pcpnet_ros.semantics.runtime import METADATA_NAME, SemanticMetadata
 
@@ -46,6 +48,9 @@ PARITY_TOLERANCE = 1e-4
 REWRITES = (
     "input scaling inside (x - mean) / std, 0 where the range is empty",
     "batch norm folded into convolutions",
+    "fire expands kept apart instead of concatenated (convolutions split by input part)",
+    "transposed convolutions as (1, 3) convolutions and a view",
+    "skip conv1b folded into the head",
     "channels-last weights and activations",
     "scripted and frozen (weights constant, dropouts removed)",
 )
@@ -93,7 +98,7 @@ class InferenceRangeNet(nn.Module):
 
     def __init__(self, network: RangeNet, model: BonnetalModel) -> None:
         super().__init__()
-        self.network = fold_batch_norm(network).to(
+        self.network = InferenceNetwork(fold_batch_norm(network)).to(
             memory_format=torch.channels_last  # type: ignore[call-overload]
         )
         indices = list(model.channel_indices)
@@ -121,7 +126,7 @@ class InferenceRangeNet(nn.Module):
         selected = x if self.range_only else x[:, self.indices]
         normalised = ((selected - self.means) / self.stds) * valid
         normalised = normalised.contiguous(memory_format=torch.channels_last)
-        return torch.softmax(self.network.logits(normalised), dim=1).contiguous()
+        return torch.softmax(self.network(normalised), dim=1).contiguous()
 
 
 def build_inference_module(network: RangeNet, model: BonnetalModel) -> torch.jit.ScriptModule:

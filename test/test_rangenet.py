@@ -102,7 +102,9 @@ def test_exported_file_reproduces_the_reference_softmax(
         raw, want = io[key], io["softmax"].astype(np.float32)
     tensor = torch.from_numpy(raw)
     probabilities = exported[name](tensor[None, None] if tensor.dim() == 2 else tensor[None])
+    assert probabilities.is_contiguous(memory_format=torch.channels_last)  # [B, C, H, W] shape
     got = probabilities[0].numpy()
+    assert got.transpose(1, 2, 0).flags.c_contiguous  # a step's [H, W, C] image is a view
     assert np.abs(got - want).max() <= 2e-3
     np.testing.assert_allclose(got.sum(axis=0), 1.0, atol=1e-5)
     assert (got.argmax(axis=0) == want.argmax(axis=0)).mean() > 0.999

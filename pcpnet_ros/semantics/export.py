@@ -2,7 +2,10 @@
 
 The exported module takes what the projection gives (metres and reflectance, -1 where a pixel is
 empty), applies lidar-bonnetal's input scaling itself ((x - img_mean) / img_std per channel, 0 at
-empty pixels, emptiness read from the range channel) and returns the softmax over the classes.
+empty pixels, emptiness read from the range channel) and returns the softmax over the classes,
+shape [B, C, H, W] in channels-last memory (strides of [B, H, W, C]), as the network computes it:
+converting it to NCHW cost as much as the softmax itself, and its users want each pixel's classes
+together (a 32FC<C> image is [H, W, C]; the arg-max reduces over them).
 Rewrites for speed, none changing the function: batch norm folded into the preceding
 convolution; the network restructured by inference.py (no concatenations, transposed
 convolutions as convolutions, the full-resolution skip folded into the head: 1.4x at batch 5);
@@ -52,6 +55,7 @@ REWRITES = (
     "transposed convolutions as (1, 3) convolutions and a view",
     "skip conv1b folded into the head",
     "channels-last weights and activations",
+    "softmax over the contiguous class axis, probabilities returned channels-last",
     "scripted and frozen (weights constant, dropouts removed)",
 )
 """What build_inference_module changes, as recorded in the metadata."""
@@ -87,7 +91,8 @@ def fold_batch_norm(network: RangeNet) -> RangeNet:
 
 
 class InferenceRangeNet(nn.Module):
-    """forward(channels [B, 1 or 5, H, W], raw, -1 empty) -> probabilities [B, classes, H, W].
+    """forward(channels [B, 1 or 5, H, W], raw, -1 empty) -> probabilities [B, classes, H, W]
+    (channels-last memory).
 
     A range-only network takes [B, 1, H, W] ranges; any other takes all five projected channels
     (range, x, y, z, remission) and reads the ones it was trained on.
@@ -126,7 +131,9 @@ class InferenceRangeNet(nn.Module):
         selected = x if self.range_only else x[:, self.indices]
         normalised = ((selected - self.means) / self.stds) * valid
         normalised = normalised.contiguous(memory_format=torch.channels_last)
-        return torch.softmax(self.network(normalised), dim=1).contiguous()
+        # over the last axis of the contiguous [B, H, W, C] view: softmax(dim=1) would convert
+        logits = self.network(normalised).permute(0, 2, 3, 1)
+        return torch.softmax(logits, dim=-1).permute(0, 3, 1, 2)
 
 
 def build_inference_module(network: RangeNet, model: BonnetalModel) -> torch.jit.ScriptModule:

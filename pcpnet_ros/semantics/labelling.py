@@ -14,9 +14,10 @@ off and on only around its own network's calls, so predictor and labeller share 
 
 The softmax is kept whole at every pixel (it sums to 1 even where the prediction is empty); the
 labels, their raw SemanticKITTI ids and their probabilities are set only where the prediction
-keeps a point: class 0 and probability 0 elsewhere. The most likely class is found with whole-image
-numpy passes over the channels (`most_likely`): torch.max over the channel axis of [S, C, H, W]
-takes four times as long on a CPU, and that time is the node's own overhead.
+keeps a point: class 0 and probability 0 elsewhere. The probabilities stay as the network gives
+them, [S, C, H, W] in channels-last memory (strides of [S, H, W, C]): a step's [H, W, C] image,
+what a 32FC<C> message holds, is a contiguous view, and the most likely class (`most_likely`) is a
+reduction over each pixel's contiguous classes.
 """
 
 from __future__ import annotations
@@ -54,32 +55,20 @@ def classes_json(metadata: SemanticMetadata) -> str:
 def most_likely(
     probabilities: npt.NDArray[np.float32],
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint16]]:
-    """Per pixel of [S, C, H, W] the highest probability and its class [S, H, W], the first one
-    on ties (as argmax), exactly. A max over the channels and, per class, three vectorised passes
-    (equal, scale, maximum) per step, which stays in the cache: argmax over a non-last axis walks
-    the pixels one by one."""
-    count = probabilities.shape[1]
-    best = probabilities.max(axis=1)
-    # per pixel, count - c of the first class c that reaches the maximum (0: none, NaN only)
-    key = np.zeros(best.shape, np.uint16)
-    hit = np.empty(best.shape[1:], np.bool_)
-    term = np.empty(best.shape[1:], np.uint16)
-    for step, step_key in enumerate(key):
-        for c in range(count):
-            np.equal(probabilities[step, c], best[step], out=hit)
-            np.multiply(hit, np.uint16(count - c), out=term)
-            np.maximum(step_key, term, out=step_key)
-    classes = np.subtract(np.uint16(count), key)
-    classes[key == 0] = 0  # a NaN pixel (none from a softmax) gets class 0, not one past the end
-    return best, classes
+    """Per pixel of [S, C, H, W] the highest probability and its class [S, H, W]: torch.max over
+    the classes (the first one on ties, as argmax). Fastest on the exported model's channels-last
+    memory, where each pixel's classes are contiguous (numpy's reductions over that short last
+    axis are as slow, and planar passes over its strided planes 2x slower)."""
+    best, index = torch.max(torch.from_numpy(probabilities), dim=1)
+    return best.numpy(), index.to(torch.uint16).numpy()
 
 
 @dataclass(frozen=True)
 class Labelling:
     """Semantics of the S labelled steps (`steps`, 0-based, ascending): class probabilities
-    [S, C, H, W], and where the prediction keeps a point the class index `classes` [S, H, W]
-    (uint16), its raw SemanticKITTI id `ids` (uint16) and its probability `confidence` (0 / 0 / 0
-    elsewhere).
+    [S, C, H, W] (channels-last memory: `probabilities[k].transpose(1, 2, 0)` is contiguous), and
+    where the prediction keeps a point the class index `classes` [S, H, W] (uint16), its raw
+    SemanticKITTI id `ids` (uint16) and its probability `confidence` (0 / 0 / 0 elsewhere).
     `seconds` is the whole labelling, `network_seconds` the segmentation network alone."""
 
     steps: tuple[int, ...]

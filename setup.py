@@ -15,6 +15,7 @@ EXECUTABLES = {
     "kitti_to_bag": "pcpnet_ros.cli.kitti_to_bag:main",
     "replay": "pcpnet_ros.ros.replay:main",
     "evaluate": "pcpnet_ros.cli.evaluate:main",
+    "evaluate_semantic": "pcpnet_ros.cli.evaluate_semantic:main",
     "train": "pcpnet_ros.cli.train:main",
     "train_semantic": "pcpnet_ros.cli.train_semantic:main",
 }

@@ -14,7 +14,7 @@ from ros2_cli import ros2, start
 REPO = Path(__file__).resolve().parents[1]
 EXECUTABLES = (
     "predictor", "export_model", "benchmark", "simulate", "demo", "kitti_to_bag", "replay",
-    "evaluate", "train", "train_semantic",
+    "evaluate", "evaluate_semantic", "train", "train_semantic",
 )  # fmt: skip
 
 

@@ -2,16 +2,21 @@
 #   ros2 run pcpnet_ros predictor --ros-args --params-file config/predictor.yaml
 # Fixed once the node runs (nobody on the network can swap the model; setting one to its current
 # value succeeds, so `ros2 param load` of a `ros2 param dump` works): model_path,
-# semantic_model_path, device, precision, input_topic, output_qos_depth, diagnostics_period.
+# semantics, semantic_model_path, device, precision, input_topic, output_qos_depth,
+# diagnostics_period.
 # Standard node parameters (use_sim_time, ...) are accepted as for any ROS 2 node.
 pcpnet_predictor:
   ros__parameters:
     # TorchScript export (see README, "export_model"); empty = the model installed with the package
-    # (until trained weights ship, an UNTRAINED placeholder: it runs, its predictions mean nothing).
+    # (pcpnet_default.pt, trained on simulated drives).
     model_path: ""
-    # Semantic segmentation model (a RangeNet++ written by `export_model --rangenet DIR --out FILE`)
-    # labelling the predicted range images; empty = none (no semantic outputs, no label fields).
-    # Its range-image geometry must be the prediction model's.
+    # Label the predicted range images with a semantic segmentation network (false: no semantic
+    # outputs, no label fields, no network loaded).
+    semantics: true
+    # The segmentation network (a RangeNet++ written by `export_model --rangenet DIR --out FILE`
+    # or `train_semantic`); empty = the one installed with the package (rangenet_default.pt, a
+    # range-only SqueezeSegV2 trained on simulated labels). Its range-image geometry must be the
+    # prediction model's.
     semantic_model_path: ""
     # cpu, cuda or cuda:N. A CUDA device on a machine without CUDA is an error at start-up.
     device: cpu
@@ -38,8 +43,13 @@ pcpnet_predictor:
     publish_range_images: true
     publish_semantics: true
     publish_labels: true
-    # Predicted steps (1..F) the semantic model labels, in one batch: each adds a network input.
-    # Their clouds carry `label` (raw SemanticKITTI id) and `probability` fields.
+    # The clouds of labelled steps carry `label` (raw SemanticKITTI id) and `probability` fields.
+    # Off by default: a cloud subscriber then makes the node label every window, and on a CPU the
+    # segmentation network (about 1 s for five images) sets the prediction rate. The network runs
+    # only while someone receives a labelled output (semantics or label images, or clouds here).
+    cloud_labels: false
+    # Predicted steps (1..F) the semantic model labels: each adds a network call (0.14 s on a
+    # 2-core CPU, 64 x 2048).
     semantic_steps: [1, 2, 3, 4, 5]
     # Seconds between /diagnostics messages (0.1 .. 10).
     diagnostics_period: 1.0

@@ -33,7 +33,11 @@ from pcpnet_ros.ros import messages
 from pcpnet_ros.ros.predictor_node import CLASSES_QOS
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.labelling import Labeller, most_likely
-from pcpnet_ros.semantics.runtime import load_semantic_model, read_semantic_metadata
+from pcpnet_ros.semantics.runtime import (
+    default_semantic_model_path,
+    load_semantic_model,
+    read_semantic_metadata,
+)
 from pcpnet_ros.sources.kitti import KittiSequence
 
 from ros_harness import Graph, ros_graph, wait_for
@@ -116,7 +120,11 @@ def _offline(visible_model: Path, semantic_model: Path, scans: list[np.ndarray])
 def test_every_step_gets_probabilities_labels_and_labelled_clouds(
     visible_model, range_semantic_model, sample
 ):
-    parameters = {"semantic_model_path": str(range_semantic_model), "diagnostics_period": 0.2}
+    parameters = {
+        "semantic_model_path": str(range_semantic_model),
+        "cloud_labels": True,
+        "diagnostics_period": 0.2,
+    }
     with ros_graph(visible_model, parameters) as graph:
         node = graph.predictor
         future = node.future_steps
@@ -193,7 +201,11 @@ def test_every_step_gets_probabilities_labels_and_labelled_clouds(
 
 
 def test_semantic_steps_label_only_those_steps(visible_model, range_semantic_model, sample):
-    parameters = {"semantic_model_path": str(range_semantic_model), "semantic_steps": [2, 4]}
+    parameters = {
+        "semantic_model_path": str(range_semantic_model),
+        "semantic_steps": [2, 4],
+        "cloud_labels": True,
+    }
     with ros_graph(visible_model, parameters) as graph:
         node = graph.predictor
         _subscribe(graph, ALL_OUTPUTS)
@@ -211,6 +223,40 @@ def test_semantic_steps_label_only_those_steps(visible_model, range_semantic_mod
             assert not result.successful and "semantic_steps" in result.reason, steps
         assert node.set_parameters([Parameter("semantic_steps", value=[1, 5])])[0].successful
         assert node.settings.semantic_steps == [1, 5]
+
+
+def test_the_packaged_network_labels_by_default_and_clouds_alone_do_not_label(
+    visible_model, sample
+):
+    with ros_graph(visible_model, {"diagnostics_period": 0.2}) as graph:
+        node = graph.predictor
+        assert node.labeller is not None
+        assert node.labeller.model.path == default_semantic_model_path()
+        assert node.settings.semantics and not node.settings.cloud_labels
+        _subscribe(graph, {"future_cloud": PointCloud2})
+        _one_window(graph, sample)
+        assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t5") == 1, 30.0)
+        cloud = graph.messages("/pcpnet/future_cloud_t1")[0]
+        assert [f.name for f in cloud.fields] == ["x", "y", "z"] and cloud.width > 1000
+        assert node.counters["labelled"] == 0  # nobody receives a labelled output
+        _subscribe(graph, {"future_semantics": Image})
+        graph.publish_and_wait(np.ascontiguousarray(sample[5][:, :3]), STAMP0 + 0.5)
+        assert wait_for(lambda: graph.count("/pcpnet/future_semantics_t5") == 1, 60.0)
+        assert node.counters["labelled"] == 1
+        image = graph.messages("/pcpnet/future_semantics_t1")[0]
+    assert image.encoding == "32FC20" and (image.height, image.width) == (H, W)
+    probabilities = np.frombuffer(image.data, np.float32).reshape(H, W, 20)
+    assert np.abs(probabilities.sum(axis=2) - 1.0).max() < 1e-4
+    assert len(np.unique(probabilities.argmax(axis=2))) > 1  # not a constant network
+
+
+def test_semantics_off_loads_no_network_and_publishes_no_semantic_topics(visible_model):
+    with ros_graph(visible_model, {"semantics": False}) as graph:
+        node = graph.predictor
+        assert node.labeller is None
+        assert not node.semantics_publishers and not node.labels_publishers
+        topics = {name for name, _ in node.get_topic_names_and_types()}
+        assert not any("semantic" in topic or "future_labels" in topic for topic in topics)
 
 
 @pytest.mark.parametrize(
@@ -237,7 +283,11 @@ def test_a_bad_semantic_model_stops_the_node_with_one_line(visible_model, bad, s
 def test_the_next_window_is_written_into_the_messages_published_before(
     visible_model, range_semantic_model, sample
 ):
-    parameters = {"semantic_model_path": str(range_semantic_model), "semantic_steps": [1]}
+    parameters = {
+        "semantic_model_path": str(range_semantic_model),
+        "semantic_steps": [1],
+        "cloud_labels": True,
+    }
     topics = {"future_semantics": Image, "future_labels": Image, "future_cloud": PointCloud2}
     with ros_graph(visible_model, parameters) as graph:
         _subscribe(graph, topics)
@@ -266,12 +316,16 @@ def test_the_next_window_is_written_into_the_messages_published_before(
     assert not np.array_equal(first, second)  # another window, not the first one again
 
 
-def test_most_likely_is_torch_max_over_the_classes_first_on_ties():
+@pytest.mark.parametrize("memory_format", [torch.contiguous_format, torch.channels_last])
+def test_most_likely_is_torch_max_over_the_classes_first_on_ties(
+    memory_format: torch.memory_format,
+) -> None:
     generator = torch.Generator().manual_seed(0)
     probabilities = torch.softmax(torch.randn(3, 20, 8, 64, generator=generator) * 3, dim=1)
     probabilities[0, 7, 0] = probabilities[0, 3, 0]  # ties: the first class wins, as in argmax
     probabilities[1, :, 1] = 0.05
-    confidence, classes = most_likely(probabilities.numpy())
+    laid_out = probabilities.contiguous(memory_format=memory_format)  # the model's: channels-last
+    confidence, classes = most_likely(laid_out.numpy())
     expected_confidence, expected_classes = probabilities.max(dim=1)
     assert classes.dtype == np.uint16 and classes.shape == (3, 8, 64)
     np.testing.assert_array_equal(classes, expected_classes.numpy())

@@ -72,8 +72,10 @@ def _run(
         sys.executable, "-m", "pcpnet_ros.ros.predictor_node", "--ros-args",
         "-p", f"model_path:={model}", "-p", f"diagnostics_period:={DIAGNOSTICS_PERIOD}",
     ]  # fmt: skip
-    if semantic_model is not None:
-        command += ["-p", f"semantic_model_path:={semantic_model}"]
+    if semantic_model is None:
+        command += ["-p", "semantics:=false"]
+    else:  # every output: clouds with label fields too
+        command += ["-p", f"semantic_model_path:={semantic_model}", "-p", "cloud_labels:=true"]
     semantics = semantic_model is not None
     with tempfile.TemporaryDirectory() as folder:
         log = Path(folder) / "predictor.log"

@@ -59,7 +59,7 @@ from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.transport import use_large_data_profile
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.labelling import Labeller, Labelling, classes_json
-from pcpnet_ros.semantics.runtime import load_semantic_model
+from pcpnet_ros.semantics.runtime import default_semantic_model_path, load_semantic_model
 
 __all__ = ["PredictorNode", "PredictorSettings", "main"]
 
@@ -102,6 +102,7 @@ class PredictorSettings:
     """The node's parameters, validated (see config/predictor.yaml for each one's meaning)."""
 
     model_path: str = ""
+    semantics: bool = True
     semantic_model_path: str = ""
     device: str = "cpu"
     precision: str = "fp32"
@@ -115,6 +116,7 @@ class PredictorSettings:
     publish_range_images: bool = True
     publish_semantics: bool = True
     publish_labels: bool = True
+    cloud_labels: bool = False
     semantic_steps: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5])
     diagnostics_period: float = 1.0
     warning_period: float = 5.0
@@ -140,7 +142,7 @@ class PredictorSettings:
         steps = self.semantic_steps
         if not steps or min(steps) < 1 or len(set(steps)) != len(steps):
             raise SettingsError(f"semantic_steps must be distinct steps 1..F, got {steps}")
-        if self.semantic_model_path and future_steps is not None and max(steps) > future_steps:
+        if self.semantics and future_steps is not None and max(steps) > future_steps:
             raise SettingsError(
                 f"semantic_steps {steps}: the model predicts only {future_steps} steps"
             )
@@ -150,7 +152,12 @@ class PredictorSettings:
 # name -> (description, fixed once running, range (min, max) or None)
 _PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
     "model_path": ("TorchScript model file; empty = the packaged model", True, None),
-    "semantic_model_path": ("semantic segmentation model; empty = none", True, None),
+    "semantics": ("label the predictions with a semantic segmentation model", True, None),
+    "semantic_model_path": (
+        "semantic segmentation model (with semantics); empty = the packaged one",
+        True,
+        None,
+    ),
     "device": ("cpu, cuda or cuda:N", True, None),
     "precision": ("fp32, bf16 (CPU with AMX or CUDA) or fp16 (CUDA)", True, None),
     "input_topic": ("PointCloud2 topic to predict from (remappable)", True, None),
@@ -175,6 +182,12 @@ _PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
     "publish_range_images": ("publish pcpnet/future_range_t<k> (32FC1)", False, None),
     "publish_semantics": ("publish pcpnet/future_semantics_t<k> (semantic model)", False, None),
     "publish_labels": ("publish pcpnet/future_labels_t<k> (rgb8, semantic model)", False, None),
+    "cloud_labels": (
+        "clouds of labelled steps carry label and probability fields (their subscribers then "
+        "make the node label)",
+        False,
+        None,
+    ),
     "semantic_steps": ("predicted steps (1..F) the semantic model labels", False, None),
     "diagnostics_period": ("seconds between /diagnostics messages", True, (0.1, 10.0)),
     "warning_period": ("seconds between two warnings of the same reason", False, (0.1, 600.0)),
@@ -389,10 +402,16 @@ class PredictorNode(Node):
         self.get_logger().info(f"listening on {self.subscription.topic_name}")
 
     def _load_labeller(self) -> Labeller | None:
-        """The semantic model of semantic_model_path on this node's geometry (None: none set)."""
-        path = self.settings.semantic_model_path
-        if not path:
+        """The semantic model of semantic_model_path (empty: the packaged one) on this node's
+        geometry; None with semantics off."""
+        if not self.settings.semantics:
             return None
+        path = self.settings.semantic_model_path or str(default_semantic_model_path())
+        if not Path(path).is_file():
+            raise SettingsError(
+                f"semantic_model_path: the packaged segmentation network {path} is missing; "
+                "name a file or set semantics:=false"
+            )
         try:
             model = load_semantic_model(path)
         except SemanticModelError as error:
@@ -560,15 +579,15 @@ class PredictorNode(Node):
                 self._throttle("prediction_failed", self._error, f"prediction failed: {error}")
 
     def _label_steps(self) -> list[int]:
-        """The semantic steps (0-based) someone receives a labelled output of: their cloud (which
-        then carries labels), semantics or label image."""
+        """The semantic steps (0-based) someone receives a labelled output of: their semantics
+        or label image, or their cloud with cloud_labels."""
         if self.labeller is None:
             return []
         settings = self.settings
         wanted = []
         for k in settings.semantic_steps:
             outputs = (
-                (settings.publish_clouds, self.cloud_publishers[k - 1]),
+                (settings.publish_clouds and settings.cloud_labels, self.cloud_publishers[k - 1]),
                 (settings.publish_semantics, self.semantics_publishers[k - 1]),
                 (settings.publish_labels, self.labels_publishers[k - 1]),
             )
@@ -626,12 +645,13 @@ class PredictorNode(Node):
         assert position is not None
         topic = output.publisher.topic_name
         if output.kind == _SEMANTICS:
-            probabilities = semantics.probabilities[position]  # [C, H, W]
+            probabilities = semantics.probabilities[position]  # [C, H, W], channels-last memory
             shape = (*probabilities.shape[1:], len(probabilities))
             message, pixels = messages.image_buffer(
                 step_header, shape, np.float32, reuse=self._images.get(topic)
             )
-            np.copyto(pixels, probabilities.transpose(1, 2, 0))  # straight into the message
+            # the [H, W, C] view is contiguous: one memcpy straight into the message
+            np.copyto(pixels, probabilities.transpose(1, 2, 0))
         else:
             classes = semantics.classes[position]
             message, pixels = messages.image_buffer(
@@ -642,10 +662,11 @@ class PredictorNode(Node):
         return message
 
     def _cloud(self, step: int, step_header: Any, prediction: Prediction) -> PointCloud2:
-        """Step `step`'s cloud; with label and probability fields when the step was labelled."""
+        """Step `step`'s cloud; with label and probability fields when the step was labelled and
+        cloud_labels is on."""
         semantics = prediction.semantics
         position = None if semantics is None else semantics.position(step)
-        if semantics is None or position is None:
+        if semantics is None or position is None or not self.settings.cloud_labels:
             return messages.cloud(step_header, prediction.cloud(step))
         kept = prediction.range[step] > 0  # the pixels reproject keeps, in its row-major order
         fields = {

@@ -1,12 +1,13 @@
 """Semantic labels of predicted range images: a RangeNet++ run on PCPNet's future steps.
 
 `Labeller` turns the masked range images of a Prediction [F, H, W] (-1 where the mask rejects a
-pixel) into the segmentation network's raw input and runs it once, one batch over the chosen
-steps. A range-only network gets the ranges [S, 1, H, W]; a five-channel one gets range, x, y, z
-(the predicted range times the pixel's re-projection direction, as the predicted cloud is built)
-and remission, which no prediction has: it is taken from the newest observed scan at the same
-pixel (0 where that scan had no point). Pixels the prediction leaves empty hold -1 in every
-channel, as a projection's empty pixels do, and the network ignores them.
+pixel) into the segmentation network's raw input and runs it on the chosen steps, one image
+per call (faster than one batch on a CPU). A range-only network gets the ranges [S, 1, H, W];
+a five-channel one gets range, x, y, z (the predicted range times the pixel's re-projection
+direction, as the predicted cloud is built) and remission, which no prediction has: it is taken
+from the newest observed scan at the same pixel (0 where that scan had no point). Pixels the
+prediction leaves empty hold -1 in every channel, as a projection's empty pixels do, and the
+network ignores them.
 
 load_semantic_model switches TorchScript's oneDNN fuser on process-wide, and a PCPNet export
 warmed up or re-optimised under it fails ("bad optional access"): the Labeller switches it back
@@ -139,7 +140,9 @@ class Labeller:
         steps: Sequence[int] | None = None,
         remission: npt.NDArray[np.float32] | None = None,
     ) -> Labelling:
-        """Label `steps` (0-based; default all) of masked range images [F, H, W] in one batch."""
+        """Label `steps` (0-based; default all) of masked range images [F, H, W], one image per
+        network call: on a CPU five calls of one image take 0.71 s, one call of five 1.19 s
+        (2 threads, 64 x 2048: one image's activations stay in cache)."""
         start = time.perf_counter()
         chosen = tuple(sorted(set(range(len(ranges)) if steps is None else steps)))
         if not chosen or not all(0 <= step < len(ranges) for step in chosen):
@@ -147,7 +150,8 @@ class Labeller:
         selected = np.asarray(ranges[list(chosen)], dtype=np.float32)
         channels = torch.from_numpy(self.inputs(selected, remission))
         network_start = time.perf_counter()
-        probabilities = self.model(channels).numpy()
+        images = [self.model(channels[i : i + 1]) for i in range(len(channels))]
+        probabilities = torch.cat(images).numpy()  # channels-last in, channels-last out
         network_seconds = time.perf_counter() - network_start
         confidence, classes = most_likely(probabilities)
         kept = selected > 0

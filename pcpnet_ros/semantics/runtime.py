@@ -12,6 +12,7 @@ import json
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -22,10 +23,12 @@ from pcpnet_ros.semantics.bonnetal import CHANNELS, EMPTY
 from pcpnet_ros.semantics.errors import SemanticModelError
 
 __all__ = [
+    "DEFAULT_SEMANTIC_NAME",
     "FORMAT",
     "METADATA_NAME",
     "SemanticMetadata",
     "SemanticModel",
+    "default_semantic_model_path",
     "load_semantic_model",
     "read_semantic_metadata",
 ]
@@ -37,6 +40,14 @@ FORMAT = "pcpnet_ros.rangenet_torchscript"
 """Value of the metadata's "format" field."""
 
 FORMAT_VERSION = 1
+
+DEFAULT_SEMANTIC_NAME = "rangenet_default.pt"
+"""The segmentation network installed with the package (pcpnet_ros/models/)."""
+
+
+def default_semantic_model_path() -> Path:
+    """Where the installed segmentation network lies (trained on simulated labels)."""
+    return Path(str(resources.files("pcpnet_ros") / "models" / DEFAULT_SEMANTIC_NAME))
 
 
 @dataclass(frozen=True)
@@ -158,7 +169,8 @@ class SemanticModel:
     onednn_fusion: bool = False
 
     def __call__(self, channels: torch.Tensor) -> torch.Tensor:
-        """Class probabilities [B, classes, H, W] from raw channels [B, 1 or 5, H, W]."""
+        """Class probabilities [B, classes, H, W] (channels-last memory, as the export returns
+        them) from raw channels [B, 1 or 5, H, W]."""
         with torch.inference_mode(), _onednn_fusion(self.onednn_fusion):
             result: torch.Tensor = self.module(channels.to(torch.float32))
         return result

@@ -145,10 +145,10 @@ def test_every_step_gets_probabilities_labels_and_labelled_clouds(
         assert listed["names"] == list(metadata.class_names)
         assert listed["learning_map_inv"] == [metadata.learning_map_inv[c] for c in range(20)]
         assert listed["colours_rgb"] == [list(c) for c in metadata.colours_rgb]
-        assert node.get_parameter("semantic_classes").value == classes[0].data
-        refused = node.set_parameters([Parameter("semantic_classes", value="{}")])[0]
+        assert node.get_parameter("semantic_classes").value == listed["names"]
+        refused = node.set_parameters([Parameter("semantic_classes", value=["car"])])[0]
         assert not refused.successful and "fixed" in refused.reason
-        same = Parameter("semantic_classes", value=classes[0].data)
+        same = Parameter("semantic_classes", value=listed["names"])
         assert node.set_parameters([same])[0].successful
 
         assert wait_for(lambda: graph.last_diagnostics().get("windows_labelled") == "1", 5.0)

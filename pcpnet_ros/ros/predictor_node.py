@@ -76,7 +76,9 @@ OUTLIER_POINTS = 4 * SCRATCH_POINTS
 """After a cloud this large the freed heap is handed back to the system (next diagnostics tick)."""
 TRANSPORT_HINT = "see README, section 'Large clouds across processes'"
 CLASSES_PARAMETER = "semantic_classes"
-"""Read-only parameter (and latched topic pcpnet/semantic_classes) with the class list as JSON."""
+"""Read-only parameter with the class names in channel order (a string array: a JSON string
+would not survive `ros2 param load`, which parses string values as YAML); the latched topic
+pcpnet/semantic_classes has names, ids and colours as JSON."""
 CLASSES_QOS = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )
@@ -357,6 +359,7 @@ class PredictorNode(Node):
         self.semantics_publishers = []
         self.labels_publishers = []
         self.classes_json = ""
+        self.class_names: list[str] = []
         if self.labeller is not None:
             self.semantics_publishers = [
                 self.create_publisher(
@@ -370,13 +373,14 @@ class PredictorNode(Node):
             ]
             self._palette = np.asarray(self.labeller.metadata.colours_rgb, dtype=np.uint8)
             self.classes_json = classes_json(self.labeller.metadata)
+            self.class_names = list(self.labeller.metadata.class_names)
             self.declare_parameter(
                 CLASSES_PARAMETER,
-                self.classes_json,
+                self.class_names,
                 ParameterDescriptor(
                     name=CLASSES_PARAMETER,
-                    description="the semantic model's classes as JSON: names, learning_map_inv, "
-                    "colours_rgb (fixed: set by the model)",
+                    description="the semantic model's class names, channel order (fixed: set by "
+                    "the model; ids and colours on pcpnet/semantic_classes)",
                 ),
                 ignore_override=True,
             )
@@ -441,7 +445,7 @@ class PredictorNode(Node):
             p.name
             for p in parameters
             if (p.name in FIXED and p.value != getattr(self.settings, p.name))
-            or (p.name == CLASSES_PARAMETER and p.value != self.classes_json)
+            or (p.name == CLASSES_PARAMETER and list(p.value or []) != self.class_names)
         ]
         if changed:
             return SetParametersResult(

@@ -52,6 +52,34 @@ def placeholder_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def _export_rangenet(shared_dir: Path, directory: str, out: Path) -> Path:
+    """`export_model --rangenet ../shared/DIRECTORY --out OUT`, its output swallowed."""
+    import contextlib
+    import io
+
+    from pcpnet_ros.cli import export_model
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert (
+            export_model.main(["--rangenet", str(shared_dir / directory), "--out", str(out)]) == 0
+        )
+    return out
+
+
+@pytest.fixture(scope="session")
+def range_semantic_model(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The range-only SqueezeSegV2 fixture (seeded random weights, 20 classes) exported."""
+    out = tmp_path_factory.mktemp("semantic") / "squeezesegV2_range.pt"
+    return _export_rangenet(shared_dir, "fixtures/rangenet_squeezesegV2_range_random", out)
+
+
+@pytest.fixture(scope="session")
+def five_channel_model(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The real pretrained five-channel SqueezeSeg (SemanticKITTI) exported."""
+    out = tmp_path_factory.mktemp("semantic") / "squeezeseg.pt"
+    return _export_rangenet(shared_dir, "models/rangenet_squeezeseg_semantickitti", out)
+
+
 @pytest.fixture(scope="session")
 def visible_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small seeded random PCPNet export whose mask keeps every pixel, so predicted clouds have

@@ -15,7 +15,6 @@ import pytest
 import torch
 
 from pcpnet_ros.cli.evaluate_semantic import main
-from pcpnet_ros.cli.export_model import main as export_main
 from pcpnet_ros.pipeline import label_image
 from pcpnet_ros.range_image import KITTI_HDL64, project
 from pcpnet_ros.semantics.runtime import load_semantic_model
@@ -24,27 +23,9 @@ from pcpnet_ros.sources import open_source
 DRIVE = "sim:seed=3,scans=2"
 
 
-def _export(shared_dir: Path, directory: str, out: Path) -> Path:
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert export_main(["--rangenet", str(shared_dir / directory), "--out", str(out)]) == 0
-    return out
-
-
 @pytest.fixture(scope="module")
 def sample(shared_dir: Path) -> Path:
     return shared_dir / "data" / "kitti_sample" / "sequences" / "91"
-
-
-@pytest.fixture(scope="module")
-def random_model(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("semantic") / "random.pt"
-    return _export(shared_dir, "fixtures/rangenet_squeezesegV2_range_random", out)
-
-
-@pytest.fixture(scope="module")
-def real_model(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("semantic") / "real.pt"
-    return _export(shared_dir, "models/rangenet_squeezeseg_semantickitti", out)
 
 
 def run(*args: str) -> tuple[int, str, str]:
@@ -54,12 +35,16 @@ def run(*args: str) -> tuple[int, str, str]:
     return status, out.getvalue(), err.getvalue()
 
 
-def test_scores_against_labels_match_a_direct_count(random_model: Path, tmp_path: Path) -> None:
-    status, stdout, stderr = run(DRIVE, "--model", str(random_model), "--out", str(tmp_path))
+def test_scores_against_labels_match_a_direct_count(
+    range_semantic_model: Path, tmp_path: Path
+) -> None:
+    status, stdout, stderr = run(
+        DRIVE, "--model", str(range_semantic_model), "--out", str(tmp_path)
+    )
     assert status == 0, stderr
     assert "| **mean IoU** |" in stdout and "against the source's labels" in stdout
     report = json.loads((tmp_path / "segmentation.json").read_text())
-    model = load_semantic_model(random_model)
+    model = load_semantic_model(range_semantic_model)
     hits = labelled = 0
     counts = np.zeros(20, dtype=np.int64)
     with open_source(DRIVE) as source:
@@ -78,31 +63,39 @@ def test_scores_against_labels_match_a_direct_count(random_model: Path, tmp_path
     assert list(report["target_pixels"].values()) == counts.tolist()
     assert 0 <= report["miou"] < 1 and report["scans"] == [0, 1]
     assert (tmp_path / "segmentation.png").stat().st_size > 10_000
-    assert (tmp_path / "segmentation.md").read_text().startswith("random.pt on simulated drive")
+    assert (
+        (tmp_path / "segmentation.md")
+        .read_text()
+        .startswith(f"{range_semantic_model.name} on simulated drive")
+    )
 
 
 def test_agreement_with_a_reference_on_real_scans(
-    real_model: Path, random_model: Path, sample: Path, tmp_path: Path
+    five_channel_model: Path, range_semantic_model: Path, sample: Path, tmp_path: Path
 ) -> None:
     status, _, stderr = run(
-        str(sample), "--model", str(real_model), "--reference", str(real_model),
+        str(sample), "--model", str(five_channel_model), "--reference", str(five_channel_model),
         "--max-scans", "2", "--out", str(tmp_path / "self"),
     )  # fmt: skip
     assert status == 0, stderr
     itself = json.loads((tmp_path / "self" / "segmentation.json").read_text())
     assert itself["miou"] == 1.0 and itself["accuracy"] == 1.0 and itself["scans"] == [0, 9]
     status, _, stderr = run(
-        str(sample), "--model", str(random_model), "--reference", str(real_model),
+        str(sample), "--model", str(range_semantic_model), "--reference", str(five_channel_model),
         "--max-scans", "1", "--out", str(tmp_path / "random"),
     )  # fmt: skip
     assert status == 0, stderr
     other = json.loads((tmp_path / "random" / "segmentation.json").read_text())
-    assert other["accuracy"] < 0.5 and other["target"] == str(real_model)
+    assert other["accuracy"] < 0.5 and other["target"] == str(five_channel_model)
     assert sum(other["target_pixels"].values()) > 90_000  # scan 0 has 99,545 valid pixels
 
 
-def test_bad_inputs_one_line_exit_2(random_model: Path, sample: Path, tmp_path: Path) -> None:
-    status, _, stderr = run(str(sample), "--model", str(random_model), "--out", str(tmp_path))
+def test_bad_inputs_one_line_exit_2(
+    range_semantic_model: Path, sample: Path, tmp_path: Path
+) -> None:
+    status, _, stderr = run(
+        str(sample), "--model", str(range_semantic_model), "--out", str(tmp_path)
+    )
     assert status == 2 and stderr.count("\n") == 1
     assert "has no labels; give --reference MODEL" in stderr
     status, _, stderr = run(DRIVE, "--model", str(tmp_path / "none.pt"), "--out", str(tmp_path))

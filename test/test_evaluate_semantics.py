@@ -19,7 +19,6 @@ import pytest
 import torch
 
 from pcpnet_ros.cli.evaluate import main
-from pcpnet_ros.cli.export_model import main as export_main
 from pcpnet_ros.evaluation.semantics import (
     LABELS_FROM_MODEL,
     LABELS_FROM_SOURCE,
@@ -39,26 +38,6 @@ FUTURE = 5
 @pytest.fixture(scope="module")
 def sample(shared_dir: Path) -> Path:
     return shared_dir / "data" / "kitti_sample" / "sequences" / "91"
-
-
-def _export(shared_dir: Path, directory: str, out: Path) -> Path:
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert export_main(["--rangenet", str(shared_dir / directory), "--out", str(out)]) == 0
-    return out
-
-
-@pytest.fixture(scope="module")
-def random_semantic_model(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The range-only SqueezeSegV2 fixture (random weights)."""
-    out = tmp_path_factory.mktemp("semantic") / "squeezesegV2_range_random.pt"
-    return _export(shared_dir, "fixtures/rangenet_squeezesegV2_range_random", out)
-
-
-@pytest.fixture(scope="module")
-def real_semantic_model(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The real pretrained five-channel SqueezeSeg."""
-    out = tmp_path_factory.mktemp("semantic") / "squeezeseg_semantickitti.pt"
-    return _export(shared_dir, "models/rangenet_squeezeseg_semantickitti", out)
 
 
 def run(*args: str) -> str:
@@ -123,11 +102,11 @@ def test_future_channels_are_the_reference_projection(shared_dir: Path, sample: 
 
 
 def test_the_label_model_labels_as_the_reference_network(
-    shared_dir: Path, sample: Path, real_semantic_model: Path
+    shared_dir: Path, sample: Path, five_channel_model: Path
 ):
     reference = np.load(shared_dir / "fixtures" / "rangenet_squeezeseg_semantickitti_io.npz")
     (window,) = evaluation_windows(KittiSequence(sample), 5, 5, KITTI_HDL64, channels=True)
-    truth = Semantics(real_semantic_model, real_semantic_model, KITTI_HDL64).truth(window)
+    truth = Semantics(five_channel_model, five_channel_model, KITTI_HDL64).truth(window)
     assert truth.labels_from == LABELS_FROM_MODEL and truth.targets is not None
     valid = reference["channels"][0] > 0
     expected = reference["softmax"].astype(np.float32).argmax(axis=0)
@@ -140,7 +119,7 @@ def test_the_label_model_labels_as_the_reference_network(
 def evaluated(
     sample: Path,
     placeholder_model: Path,
-    real_semantic_model: Path,
+    five_channel_model: Path,
     tmp_path_factory: pytest.TempPathFactory,
 ) -> tuple[Path, str]:
     """The sample with the real RangeNet++ as semantic and label model: folder and stdout."""
@@ -148,7 +127,7 @@ def evaluated(
     stdout = run(
         str(sample), "--out", str(out), "--model", str(placeholder_model),
         "--methods", "model,repeat_last",
-        "--semantic-model", str(real_semantic_model), "--label-model", str(real_semantic_model),
+        "--semantic-model", str(five_channel_model), "--label-model", str(five_channel_model),
     )  # fmt: skip
     return out, stdout
 
@@ -190,12 +169,12 @@ def test_the_ground_truth_bounds_every_method(evaluated):
 
 
 def test_a_labelled_simulated_drive_needs_no_label_model(
-    placeholder_model: Path, random_semantic_model: Path, tmp_path: Path
+    placeholder_model: Path, range_semantic_model: Path, tmp_path: Path
 ):
     out = tmp_path / "sim"
     run(
         "sim:seed=1,scans=10", "--out", str(out), "--model", str(placeholder_model),
-        "--methods", "repeat_last", "--semantic-model", str(random_semantic_model),
+        "--methods", "repeat_last", "--semantic-model", str(range_semantic_model),
     )  # fmt: skip
     document = metrics(out)
     assert document["label_model"] is None
@@ -207,12 +186,12 @@ def test_a_labelled_simulated_drive_needs_no_label_model(
 
 
 def test_without_labels_the_similarity_is_skipped_with_a_note(
-    sample: Path, placeholder_model: Path, random_semantic_model: Path, tmp_path: Path
+    sample: Path, placeholder_model: Path, range_semantic_model: Path, tmp_path: Path
 ):
     out = tmp_path / "unlabelled"
     stdout = run(
         str(sample), "--out", str(out), "--model", str(placeholder_model),
-        "--methods", "repeat_last", "--semantic-model", str(random_semantic_model),
+        "--methods", "repeat_last", "--semantic-model", str(range_semantic_model),
     )  # fmt: skip
     (window,) = metrics(out)["windows"]
     assert window["labels"] is None

@@ -17,7 +17,6 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image, PointCloud2
 from std_msgs.msg import String
 
-from pcpnet_ros.cli.export_model import main as export_main
 from pcpnet_ros.model.runtime import ModelRuntime
 from pcpnet_ros.pipeline import Predictor, ScanWindow, observed_remission
 from pcpnet_ros.pointcloud2 import read_fields
@@ -47,25 +46,6 @@ STAMP0_NS = 1_000_000_000_000
 PERIOD_NS = 100_000_000
 H, W = KITTI_HDL64.shape
 UINT16, FLOAT32 = 4, 7  # sensor_msgs/PointField datatypes
-
-
-def _export(shared_dir: Path, directory: str, out: Path) -> Path:
-    assert export_main(["--rangenet", str(shared_dir / directory), "--out", str(out)]) == 0
-    return out
-
-
-@pytest.fixture(scope="session")
-def range_semantic_model(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The range-only SqueezeSegV2 fixture (seeded random weights, 20 classes) exported."""
-    out = tmp_path_factory.mktemp("semantic") / "squeezesegV2_range.pt"
-    return _export(shared_dir, "fixtures/rangenet_squeezesegV2_range_random", out)
-
-
-@pytest.fixture(scope="module")
-def five_channel_model(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The pretrained five-channel SqueezeSeg (SemanticKITTI) exported."""
-    out = tmp_path_factory.mktemp("semantic") / "squeezeseg.pt"
-    return _export(shared_dir, "models/rangenet_squeezeseg_semantickitti", out)
 
 
 @pytest.fixture(scope="module")

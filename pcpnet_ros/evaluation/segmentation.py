@@ -26,6 +26,8 @@ from pcpnet_ros.labels import LEARNING_MAP_INV, TRAINING_CLASSES
 from pcpnet_ros.metrics import SegmentationScores, confusion_matrix, segmentation_scores
 from pcpnet_ros.pipeline import label_image, observed_remission, scan_channels
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry, project
+from pcpnet_ros.semantics.errors import SemanticModelError
+from pcpnet_ros.semantics.labelling import check_geometry
 from pcpnet_ros.semantics.runtime import SemanticModel, load_semantic_model
 from pcpnet_ros.sources import ScanSource
 from pcpnet_ros.visualize import colorize_indexed, colorize_range, save_panels
@@ -111,14 +113,11 @@ def evaluate_segmentation(
     model = _model(model_path, "--model")
     geometry = _geometry(model)
     reference = None if reference_path is None else _model(reference_path, "--reference")
-    if reference is not None and _geometry(reference) != geometry:
-        theirs = _geometry(reference)
-        raise EvaluationError(
-            f"--reference {reference_path}: its images ({theirs.height} x {theirs.width}, fov "
-            f"{theirs.fov_up_deg} to {theirs.fov_down_deg} deg) are not the model's "
-            f"({geometry.height} x {geometry.width}, fov {geometry.fov_up_deg} to "
-            f"{geometry.fov_down_deg} deg)"
-        )
+    if reference is not None:
+        try:
+            check_geometry(reference.metadata, geometry)
+        except SemanticModelError as error:
+            raise EvaluationError(f"--reference {reference_path}: {error}") from None
     chosen = tuple(range(len(source)) if scans is None else scans)
     if not chosen:
         raise EvaluationError(f"{source}: no scans to score")

@@ -37,7 +37,7 @@ from pcpnet_ros.range_image import EMPTY, SensorGeometry, reprojection_factors
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.runtime import SemanticMetadata, SemanticModel
 
-__all__ = ["Labeller", "Labelling", "classes_json", "most_likely"]
+__all__ = ["Labeller", "Labelling", "check_geometry", "classes_json", "most_likely"]
 
 
 def classes_json(metadata: SemanticMetadata) -> str:
@@ -85,7 +85,7 @@ class Labelling:
         return self.steps.index(step) if step in self.steps else None
 
 
-def _check_geometry(metadata: SemanticMetadata, geometry: SensorGeometry) -> None:
+def check_geometry(metadata: SemanticMetadata, geometry: SensorGeometry) -> None:
     """SemanticModelError unless the network was trained on the predictions' image geometry."""
     theirs = metadata.geometry
     fov = (float(theirs["fov_up_deg"]), float(theirs["fov_down_deg"]))
@@ -106,7 +106,7 @@ class Labeller:
     """A loaded semantic model applied to predicted range images of `geometry`."""
 
     def __init__(self, model: SemanticModel, geometry: SensorGeometry) -> None:
-        _check_geometry(model.metadata, geometry)
+        check_geometry(model.metadata, geometry)
         self.model = model
         self.metadata = model.metadata
         self.geometry = geometry

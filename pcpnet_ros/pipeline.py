@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 __all__ = [
     "Arrival",
     "EvaluationWindow",
+    "PeriodTracker",
     "Prediction",
     "Predictor",
     "RangeModel",
@@ -51,6 +52,9 @@ class ResetReason(enum.Enum):
     STAMP_BACKWARDS = "stamp went backwards (a bag looped?)"
     SCANS_LOST = "scans missing from the stream (a gap of more than max_gap_factor scan periods)"
     PAUSED = "stream paused or jumped forward (a gap of more than 10 scan periods)"
+    SCAN_REJECTED = "a scan of the stream was rejected (see the rejection warning)"
+    TOO_SOON = "a scan came far sooner than the scan period (a burst, or the sensor's rate changed)"
+    PERIOD_CHANGED = "the stream's scan period changed"
 
 
 PAUSE_PERIODS = 10
@@ -58,6 +62,19 @@ PAUSE_PERIODS = 10
 
 SPACING_HISTORY = 50
 """How many recent stamp spacings the scan period is estimated from."""
+
+SETTLING_SPACINGS = 5
+"""Spacings estimated freely before the period counts as established; from then on only
+spacings near it refine it, and another period must prove itself (see PeriodTracker)."""
+
+RIVAL_SPACINGS = 3
+"""Consecutive agreeing spacings away from the established period that make it a rival."""
+
+TOO_SOON_FRACTION = 0.5
+"""A spacing below this fraction of the period cannot be the next scan of the same sensor."""
+
+AGREEMENT = 0.1
+"""Relative tolerance within which spacings agree with each other or with a period's multiple."""
 
 
 @dataclass(frozen=True)
@@ -111,22 +128,92 @@ def estimate_period_ns(spacings: Sequence[int]) -> int | None:
     return int(np.median(single)) if single else floor
 
 
+def _agree(a: float, b: float) -> bool:
+    return abs(a - b) <= AGREEMENT * max(a, b)
+
+
+class PeriodTracker:
+    """The scan period estimated from stamp spacings, which neither lost scans nor bursts move.
+
+    The first SETTLING_SPACINGS spacings are estimated freely (estimate_period_ns); then the period
+    is established and only spacings near it refine it. RIVAL_SPACINGS agreeing spacings in a row
+    away from it make a rival, which replaces it only where lost scans cannot explain it: shorter,
+    not near a multiple, beyond PAUSE_PERIODS, or a period the stream had before. A rival near a
+    small multiple (every other scan lost, or the sensor slowed: stamps cannot tell which) is only
+    reported, as `doubted_ns`, while it lasts.
+    """
+
+    def __init__(self) -> None:
+        self._spacings: deque[int] = deque(maxlen=SPACING_HISTORY)
+        self._run: deque[int] = deque(maxlen=SPACING_HISTORY)
+        self._previous: deque[int] = deque(maxlen=4)
+        self._established = False
+        self.doubted_ns: int | None = None
+        """A sustained spacing near a multiple of the period, kept from replacing it."""
+
+    @property
+    def period_ns(self) -> int | None:
+        """The current estimate (None before any spacing)."""
+        return estimate_period_ns(self._spacings)
+
+    @property
+    def established(self) -> bool:
+        """True once the period no longer follows every spacing."""
+        return self._established
+
+    def add(self, spacing_ns: int, gap_factor: float) -> bool:
+        """Take one spacing (a spacing above `gap_factor` periods is a gap); True when a rival
+        period has just replaced the established one."""
+        period = self.period_ns
+        if not self._established or period is None:
+            self._spacings.append(spacing_ns)
+            self._established = len(self._spacings) >= SETTLING_SPACINGS
+            return False
+        if TOO_SOON_FRACTION * period <= spacing_ns <= gap_factor * period:
+            self._spacings.append(spacing_ns)
+            self._run.clear()
+            self.doubted_ns = None
+            return False
+        if self._run and not _agree(spacing_ns, float(np.median(self._run))):
+            self._run.clear()
+        self._run.append(spacing_ns)
+        if len(self._run) < RIVAL_SPACINGS:
+            return False
+        rival = int(np.median(self._run))
+        if self._lost_scans_explain(rival, period):
+            self.doubted_ns = rival
+            return False
+        self._previous.append(period)
+        self._spacings.clear()
+        self._spacings.extend(self._run)
+        self._run.clear()
+        self.doubted_ns = None
+        return True
+
+    def _lost_scans_explain(self, rival: int, period: int) -> bool:
+        if any(_agree(rival, before) for before in self._previous):
+            return False
+        multiple = rival / period
+        return 2 <= round(multiple) <= PAUSE_PERIODS and abs(multiple - round(multiple)) <= 0.1
+
+
 @dataclass
 class ScanWindow:
     """The last `past_steps` range images of one uninterrupted stream of consecutive scans.
 
-    `scan_period` (s) is the sensor's period, or 0 to estimate it from the stamps. A scan more than
-    `max_gap_factor` periods after the previous one means scans were lost: the window restarts
-    from it, so a window only ever holds consecutive scans. A repeated stamp is a duplicate and
-    dropped; an earlier stamp or another frame restarts the window.
+    `scan_period` (s) is the sensor's period, or 0 to estimate it from the stamps (PeriodTracker).
+    A scan more than `max_gap_factor` periods after the previous one means scans were lost: the
+    window restarts from it, so a window only ever holds consecutive scans. A repeated stamp is a
+    duplicate and dropped; an earlier stamp, another frame, a rejected scan (`skip`), a scan far
+    sooner than the period and a change of the estimated period restart the window.
     """
 
     past_steps: int
     scan_period: float = 0.0
     max_gap_factor: float = 1.5
-    _images: deque[npt.NDArray[np.float32]] = field(default_factory=deque, init=False)
+    _images: deque[npt.NDArray[np.float32] | None] = field(default_factory=deque, init=False)
     _stamps: deque[int] = field(default_factory=deque, init=False)
-    _spacings: deque[int] = field(default_factory=deque, init=False)
+    _tracker: PeriodTracker = field(default_factory=PeriodTracker, init=False)
     _frame_id: str | None = field(default=None, init=False)
     _windows: int = field(default=0, init=False)
     _remission: npt.NDArray[np.float32] | None = field(default=None, init=False)
@@ -138,22 +225,33 @@ class ScanWindow:
             raise ValueError(f"scan_period must be >= 0 (0: estimate), got {self.scan_period}")
         self._images = deque(maxlen=self.past_steps)
         self._stamps = deque(maxlen=self.past_steps)
-        self._spacings = deque(maxlen=SPACING_HISTORY)
 
     @property
     def scan_period_ns(self) -> int | None:
         """The configured period, else the estimate from recent spacings (None before any)."""
         if self.scan_period > 0:
             return round(self.scan_period * 1e9)
-        return estimate_period_ns(self._spacings)
+        return self._tracker.period_ns
+
+    @property
+    def doubted_period_ns(self) -> int | None:
+        """While every recent spacing is near a multiple of the estimated period: that spacing
+        (scans lost, or the sensor slowed; the period is kept: set scan_period to be sure)."""
+        return None if self.scan_period > 0 else self._tracker.doubted_ns
 
     def __len__(self) -> int:
-        return len(self._images)
+        """The consecutive scans buffered since the last break."""
+        count = 0
+        for image in reversed(self._images):
+            if image is None:
+                break
+            count += 1
+        return count
 
     @property
     def full(self) -> bool:
         """True once P consecutive scans of one stream are buffered."""
-        return len(self._images) == self.past_steps
+        return len(self) == self.past_steps
 
     def reset(self) -> None:
         """Forget all buffered scans (the period estimate is kept: the sensor is the same)."""
@@ -183,6 +281,49 @@ class ScanWindow:
                 return Arrival(reset=ResetReason.SCANS_LOST, lost=max(1, round(periods) - 1))
         return Arrival()
 
+    def _follow(self, stamp_ns: int, frame_id: str) -> Arrival | None:
+        """Check a new stamp against the stream so far: Arrival(duplicate=True) to drop it, an
+        Arrival with the reason to restart the window before it, or None to append it."""
+        if self._frame_id is None:
+            return None
+        last = self._stamps[-1]
+        if frame_id != self._frame_id:
+            return Arrival(reset=ResetReason.FRAME_CHANGED)
+        if stamp_ns == last:
+            return Arrival(duplicate=True)
+        if stamp_ns < last:
+            return Arrival(reset=ResetReason.STAMP_BACKWARDS)
+        spacing = stamp_ns - last
+        period = self._tracker.period_ns
+        too_soon = (
+            self._tracker.established
+            and period is not None
+            and spacing < TOO_SOON_FRACTION * period
+        )
+        changed = self._tracker.add(spacing, self.max_gap_factor)
+        if self.scan_period > 0:  # configured: the estimate is kept up only for a later 0
+            return None
+        if changed:
+            return Arrival(reset=ResetReason.PERIOD_CHANGED)
+        return Arrival(reset=ResetReason.TOO_SOON) if too_soon else None
+
+    def _append(
+        self,
+        stamp_ns: int,
+        frame_id: str,
+        image: npt.NDArray[np.float32] | None,
+        reset: Arrival | None,
+    ) -> Arrival:
+        if reset is not None:
+            self.reset()
+        self._images.append(image)
+        self._stamps.append(stamp_ns)
+        self._frame_id = frame_id
+        arrival = reset if reset is not None else self._trim_gaps()
+        if self.full:
+            self._windows += 1
+        return arrival
+
     def push(
         self,
         stamp_ns: int,
@@ -193,26 +334,23 @@ class ScanWindow:
         """Append one scan's range image (stamp in integer ns; optionally its remission image,
         kept for the newest scan only) unless it is a duplicate; resets first when the stream
         broke. Returns what happened."""
-        reason = None
-        if self._frame_id is not None:
-            last = self._stamps[-1]
-            if frame_id != self._frame_id:
-                reason = ResetReason.FRAME_CHANGED
-            elif stamp_ns == last:
-                return Arrival(duplicate=True)
-            elif stamp_ns < last:
-                reason = ResetReason.STAMP_BACKWARDS
-            else:
-                self._spacings.append(stamp_ns - last)
-        if reason is not None:
-            self.reset()
-        self._images.append(range_image)
-        self._stamps.append(stamp_ns)
-        self._frame_id = frame_id
+        verdict = self._follow(stamp_ns, frame_id)
+        if verdict is not None and verdict.duplicate:
+            return verdict
         self._remission = remission
-        arrival = Arrival(reset=reason) if reason is not None else self._trim_gaps()
-        if self.full:
-            self._windows += 1
+        return self._append(stamp_ns, frame_id, range_image, verdict)
+
+    def skip(self, stamp_ns: int, frame_id: str) -> Arrival:
+        """A scan of the stream that was rejected: no window spans it, and the spacing to the
+        next scan is not taken for lost scans. Returns what happened (a reset for SCAN_REJECTED
+        when buffered scans were dropped)."""
+        verdict = self._follow(stamp_ns, frame_id)
+        if verdict is not None and verdict.duplicate:
+            return verdict
+        had_scans = len(self) > 0 and verdict is None
+        arrival = self._append(stamp_ns, frame_id, None, verdict)
+        if arrival.reset is None and had_scans:
+            return Arrival(reset=ResetReason.SCAN_REJECTED)
         return arrival
 
     def window(self) -> Window | None:
@@ -220,7 +358,7 @@ class ScanWindow:
         if not self.full or self._frame_id is None:
             return None
         return Window(
-            ranges=np.stack(self._images),
+            ranges=np.stack([image for image in self._images if image is not None]),
             stamp_ns=self._stamps[-1],
             frame_id=self._frame_id,
             scan_period_ns=self.scan_period_ns or 0,

@@ -18,15 +18,19 @@ import numpy as np
 import numpy.typing as npt
 
 from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.scan import Scan
 
 __all__ = [
     "DATATYPES",
+    "LABEL_FIELD",
+    "REMISSION_FIELD",
     "FieldSpec",
     "PointCloudError",
     "decode",
     "encode",
     "read_fields",
     "read_xyz",
+    "to_scan",
 ]
 
 DATATYPES: dict[int, np.dtype[Any]] = {
@@ -43,10 +47,21 @@ DATATYPES: dict[int, np.dtype[Any]] = {
 
 _DATATYPE_OF = {dtype: code for code, dtype in DATATYPES.items()}
 _XYZ = ("x", "y", "z")
+REMISSION_FIELD = "intensity"
+"""The field a scan's remission (4th point column) is read from."""
+LABEL_FIELD = "label"
+"""The field per-point SemanticKITTI labels are read from."""
 
 
 class PointCloudError(PcpnetError, ValueError):
-    """A PointCloud2 that cannot be decoded, or points that cannot be encoded; says why."""
+    """A PointCloud2 that cannot be decoded, or points that cannot be encoded; says why.
+
+    `cause` names the kind of fault (e.g. "short_data", "no_z") so that a log throttled per
+    cause hears every kind, whatever numbers its message carries."""
+
+    def __init__(self, message: str, cause: str = "invalid") -> None:
+        super().__init__(message)
+        self.cause = cause
 
 
 class _PointField(Protocol):
@@ -66,6 +81,10 @@ class _Cloud(Protocol):
     data: Any
 
 
+class _StampedCloud(_Cloud, Protocol):
+    header: Any
+
+
 @dataclass(frozen=True)
 class FieldSpec:
     """One named field of a cloud: byte offset in the point, numpy dtype, element count."""
@@ -81,12 +100,15 @@ def _field_specs(cloud: _Cloud) -> list[FieldSpec]:
     for field in cloud.fields:
         dtype = DATATYPES.get(int(field.datatype))
         if dtype is None:
-            raise PointCloudError(f"field {field.name!r} has unknown datatype {field.datatype}")
+            raise PointCloudError(
+                f"field {field.name!r} has unknown datatype {field.datatype}", "datatype"
+            )
         count = max(int(field.count), 1)
         if field.offset < 0 or field.offset + dtype.itemsize * count > cloud.point_step:
             raise PointCloudError(
                 f"field {field.name!r} (offset {field.offset}, {count} x {dtype.name}) "
-                f"does not fit in point_step {cloud.point_step}"
+                f"does not fit in point_step {cloud.point_step}",
+                "field_outside_point",
             )
         specs.append(FieldSpec(field.name, int(field.offset), dtype, count))
     return specs
@@ -119,16 +141,17 @@ def _layout(cloud: _Cloud) -> _Layout:
     point_step, row_step = int(cloud.point_step), int(cloud.row_step)
     if height < 0 or width < 0 or point_step <= 0:
         raise PointCloudError(
-            f"bad layout: height {height}, width {width}, point_step {point_step}"
+            f"bad layout: height {height}, width {width}, point_step {point_step}", "layout"
         )
     if height > 1 and row_step < width * point_step:
         raise PointCloudError(
-            f"row_step {row_step} is smaller than width {width} x point_step {point_step}"
+            f"row_step {row_step} is smaller than width {width} x point_step {point_step}",
+            "row_step_short",
         )
     specs = _field_specs(cloud)
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
-        raise PointCloudError(f"duplicate field names in {names}")
+        raise PointCloudError(f"duplicate field names in {names}", "duplicate_fields")
     order: Literal["<", ">"] = ">" if cloud.is_bigendian else "<"
     formats = [
         (s.dtype.newbyteorder(order), (s.count,)) if s.count > 1 else s.dtype.newbyteorder(order)
@@ -140,21 +163,20 @@ def _layout(cloud: _Cloud) -> _Layout:
     )
     buffer = _buffer(cloud)
     row_stride = row_step if height > 1 else width * point_step
-    needed = max(height * row_step, (height - 1) * row_stride + width * point_step) if width else 0
+    points_end = (height - 1) * row_stride + width * point_step if width else 0
+    needed = max(height * row_step, points_end) if width else 0
     if len(buffer) < needed:
+        long_rows = len(buffer) >= points_end
         raise PointCloudError(
             f"data holds {len(buffer)} bytes but the header claims {needed} "
-            f"(height {height} x row_step {row_step}, width {width} x point_step {point_step})"
+            f"(height {height} x row_step {row_step}, width {width} x point_step {point_step}"
+            f"{'; the points fit: row_step runs past the data' if long_rows else ''})",
+            "row_step_long" if long_rows else "short_data",
         )
     return _Layout(dtype, buffer, height, width, point_step, row_stride)
 
 
-def decode(cloud: _Cloud) -> npt.NDArray[np.void]:
-    """All points of a cloud as a structured array [height, width] viewing the message's buffer.
-
-    Raises PointCloudError when the header's sizes and the data disagree or a field does not fit.
-    """
-    layout = _layout(cloud)
+def _records(layout: _Layout) -> npt.NDArray[np.void]:
     if not layout.height or not layout.width:
         return np.zeros((layout.height, layout.width), dtype=layout.dtype)
     return np.ndarray(
@@ -165,43 +187,91 @@ def decode(cloud: _Cloud) -> npt.NDArray[np.void]:
     )
 
 
-def read_xyz(cloud: _Cloud) -> npt.NDArray[np.float32]:
-    """x, y, z of every point as float32 [height * width, 3]; a view of the buffer when the cloud is
-    native float32 with x, y, z adjacent and rows unpadded, else one copy. NaNs are kept."""
-    layout = _layout(cloud)
-    fields: Mapping[str, tuple[Any, ...]] = layout.dtype.fields or {}
-    missing = [name for name in _XYZ if name not in fields]
+def decode(cloud: _Cloud) -> npt.NDArray[np.void]:
+    """All points of a cloud as a structured array [height, width] viewing the message's buffer.
+
+    Raises PointCloudError when the header's sizes and the data disagree or a field does not fit.
+    """
+    return _records(_layout(cloud))
+
+
+def _require(fields: Mapping[str, Any], names: tuple[str, ...]) -> None:
+    missing = [name for name in names if name not in fields]
     if missing:
-        raise PointCloudError(f"cloud has no {', '.join(missing)} field (fields: {list(fields)})")
+        raise PointCloudError(
+            f"cloud has no {', '.join(missing)} field (fields: {list(fields)})",
+            "no_" + "_".join(missing),
+        )
+
+
+def _float32_columns(layout: _Layout, names: tuple[str, ...]) -> npt.NDArray[np.float32]:
+    """Fields `names` of every point as float32 [height * width, len(names)]: a view of the buffer
+    when they are native float32, adjacent in that order and rows unpadded, else one copy."""
+    fields: Mapping[str, tuple[Any, ...]] = layout.dtype.fields or {}
     count = layout.height * layout.width
     if not count:
-        return np.empty((0, 3), dtype=np.float32)
-    first = fields["x"][1]
-    adjacent = [fields[name][1] for name in _XYZ] == [first, first + 4, first + 8]
-    native = all(fields[name][0] == np.dtype(np.float32) for name in _XYZ)
+        return np.empty((0, len(names)), dtype=np.float32)
+    first = fields[names[0]][1]
+    adjacent = [fields[name][1] for name in names] == [first + 4 * i for i in range(len(names))]
+    native = all(fields[name][0] == np.dtype(np.float32) for name in names)
     if adjacent and native and layout.rows_contiguous:
         return np.ndarray(
-            shape=(count, 3),
+            shape=(count, len(names)),
             dtype=np.float32,
             buffer=layout.buffer,
             offset=first,
             strides=(layout.point_step, 4),
         )
-    points = decode(cloud).reshape(-1)
-    xyz = np.empty((count, 3), dtype=np.float32)
-    for column, name in enumerate(_XYZ):
-        xyz[:, column] = points[name]
-    return xyz
+    points = _records(layout).reshape(-1)
+    columns = np.empty((count, len(names)), dtype=np.float32)
+    for column, name in enumerate(names):
+        columns[:, column] = points[name]
+    return columns
+
+
+def read_xyz(cloud: _Cloud) -> npt.NDArray[np.float32]:
+    """x, y, z of every point as float32 [height * width, 3]; a view of the buffer when the cloud is
+    native float32 with x, y, z adjacent and rows unpadded, else one copy. NaNs are kept."""
+    layout = _layout(cloud)
+    _require(layout.dtype.fields or {}, _XYZ)
+    return _float32_columns(layout, _XYZ)
 
 
 def read_fields(cloud: _Cloud, names: tuple[str, ...]) -> dict[str, npt.NDArray[Any]]:
     """Named fields as native-endian flat arrays [height * width] (copies); missing ones raise."""
     points = decode(cloud).reshape(-1)
-    fields: Mapping[str, tuple[Any, ...]] = points.dtype.fields or {}
-    missing = [name for name in names if name not in fields]
-    if missing:
-        raise PointCloudError(f"cloud has no {', '.join(missing)} field (fields: {list(fields)})")
+    _require(points.dtype.fields or {}, names)
     return {name: points[name].astype(points[name].dtype.newbyteorder("=")) for name in names}
+
+
+def to_scan(
+    cloud: _StampedCloud,
+    *,
+    intensity: bool = True,
+    pose: npt.NDArray[np.float64] | None = None,
+) -> Scan:
+    """The Scan of a cloud (rclpy or rosbags message), its layout checked once: points x, y, z
+    plus `intensity` when asked for and present (float32 [N, 3 or 4], a view of the buffer where
+    the fields allow, see read_xyz), labels from a `label` field (uint32), stamp and frame from
+    the header. Raises PointCloudError (its `cause` says which fault)."""
+    layout = _layout(cloud)
+    fields: Mapping[str, tuple[Any, ...]] = layout.dtype.fields or {}
+    _require(fields, _XYZ)
+    names = (*_XYZ, REMISSION_FIELD) if intensity and REMISSION_FIELD in fields else _XYZ
+    labels = None
+    if LABEL_FIELD in fields:
+        kind = fields[LABEL_FIELD][0]
+        if kind.kind not in "ui":
+            raise PointCloudError(f"label field is {kind.newbyteorder('=')}", "label_type")
+        labels = _records(layout).reshape(-1)[LABEL_FIELD].astype(np.uint32)
+    stamp = cloud.header.stamp
+    return Scan(
+        int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec),
+        str(cloud.header.frame_id),
+        _float32_columns(layout, names),
+        labels,
+        pose,
+    )
 
 
 def _packed_dtype(

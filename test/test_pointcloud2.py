@@ -11,7 +11,14 @@ from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
-from pcpnet_ros.pointcloud2 import PointCloudError, decode, encode, read_fields, read_xyz
+from pcpnet_ros.pointcloud2 import (
+    PointCloudError,
+    decode,
+    encode,
+    read_fields,
+    read_xyz,
+    to_scan,
+)
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 BAG_CLOUD = TYPESTORE.types["sensor_msgs/msg/PointCloud2"]
@@ -237,3 +244,66 @@ def test_encoded_fields_are_aligned_and_typed():
     assert message.point_step == 20
     assert message.row_step == 120
     np.testing.assert_array_equal(read_fields(message, ("probability",))["probability"], 0.25)
+
+
+def test_to_scan_reads_points_intensity_labels_stamp_and_frame_once(scan):
+    """The one PointCloud2 -> Scan of the node and the bag source, on both message kinds."""
+    labels = np.arange(len(scan), dtype=np.uint32) % 260
+    for cloud_type, field_type, header in (
+        (PointCloud2, PointField, Header(frame_id="velodyne")),
+        (BAG_CLOUD, BAG_FIELD, BAG_HEADER(stamp=BAG_TIME(sec=0, nanosec=0), frame_id="velodyne")),
+    ):
+        header.stamp.sec, header.stamp.nanosec = 1_700_000_000, 123_456_789
+        message = encode(
+            scan[:, :3], header, cloud_type, field_type,
+            {"intensity": scan[:, 3], "label": labels},
+        )  # fmt: skip
+        result = to_scan(message)
+        assert (result.stamp_ns, result.frame_id) == (1_700_000_000_123_456_789, "velodyne")
+        np.testing.assert_array_equal(result.points, scan)
+        assert not result.points.flags.owndata  # x, y, z, intensity adjacent: a view
+        np.testing.assert_array_equal(result.labels, labels)
+        assert result.labels is not None and result.labels.dtype == np.uint32
+        xyz_only = to_scan(message, intensity=False)
+        assert xyz_only.points.shape == (len(scan), 3)
+        np.testing.assert_array_equal(xyz_only.points, scan[:, :3])
+
+
+def test_to_scan_converts_other_layouts_and_refuses_float_labels():
+    dtype = np.dtype({"names": ["intensity", "x", "y", "z"], "offsets": [0, 4, 12, 20],
+                      "formats": [">u2", ">f8", ">f8", ">f8"], "itemsize": 32})  # fmt: skip
+    records = np.zeros(4, dtype)
+    records["x"], records["intensity"] = np.arange(4), [10, 20, 30, 40]
+    fields = [("intensity", 0, UINT16), ("x", 4, FLOAT64), ("y", 12, FLOAT64), ("z", 20, FLOAT64)]
+    message = _rclpy_cloud(records, fields, 1, 32 * 4, big=True)
+    points = to_scan(message).points
+    assert points.dtype == np.float32 and points.shape == (4, 4)
+    np.testing.assert_array_equal(points[:, 0], np.arange(4))
+    np.testing.assert_array_equal(points[:, 3], [10, 20, 30, 40])
+    labelled = encode(np.zeros((3, 3)), Header(), PointCloud2, PointField,
+                      {"label": np.zeros(3, np.float32)})  # fmt: skip
+    with pytest.raises(PointCloudError, match="label field is float32") as raised:
+        to_scan(labelled)
+    assert raised.value.cause == "label_type"
+
+
+@pytest.mark.parametrize(
+    ("fields", "data", "height", "row_step", "cause"),
+    [
+        ([("X", 0, FLOAT32), ("Y", 4, FLOAT32), ("Z", 8, FLOAT32)], 120, 1, 120, "no_x_y_z"),
+        ([("x", 0, FLOAT32), ("y", 4, FLOAT32)], 120, 1, 120, "no_z"),
+        ([("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, FLOAT32)], 119, 1, 120, "short_data"),
+        ([("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, FLOAT32)], 120, 1, 121, "row_step_long"),
+        ([("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, FLOAT32)], 240, 2, 8, "row_step_short"),
+        ([("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, 99)], 120, 1, 120, "datatype"),
+        ([("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 10, FLOAT32)], 120, 1, 120,
+         "field_outside_point"),
+    ],
+)  # fmt: skip
+def test_every_malformed_kind_has_a_cause_of_its_own(fields, data, height, row_step, cause):
+    """What a log throttled per cause keys on: two kinds never share a cause."""
+    message = _rclpy_cloud(np.zeros(data, np.uint8), fields, height, row_step, big=False)
+    message.width, message.point_step = 10, 12
+    with pytest.raises(PointCloudError) as raised:
+        to_scan(message)
+    assert raised.value.cause == cause, str(raised.value)

@@ -159,28 +159,11 @@ class BagSource(ScanSource):
             raise BagError(
                 f"{self.path}: cannot read scan {index} of {self.topic} ({error})"
             ) from None
-        names = {field.name for field in cloud.fields}
         try:
-            xyz = pointcloud2.read_xyz(cloud)
-            fields = pointcloud2.read_fields(cloud, tuple(names & {"intensity", "label"}))
+            scan = pointcloud2.to_scan(cloud, pose=self.poses[index])
         except pointcloud2.PointCloudError as error:
             raise BagError(f"{self.path}: scan {index} of {self.topic}: {error}") from None
-        if "intensity" in fields:
-            points = np.column_stack([xyz, fields["intensity"]]).astype(np.float32, copy=False)
-        else:
-            points = np.ascontiguousarray(xyz)
-        labels = fields.get("label")
-        if labels is not None and labels.dtype.kind not in "ui":
-            raise BagError(
-                f"{self.path}: scan {index} of {self.topic}: label field is {labels.dtype}"
-            )
-        return Scan(
-            int(self.stamps_ns[index]),
-            self.frame_ids[index],
-            points,
-            None if labels is None else labels.astype(np.uint32, copy=False),
-            self.poses[index],
-        )
+        return scan
 
     def close(self) -> None:
         """Close the bag's files."""

@@ -32,6 +32,7 @@ __all__ = [
     "EvaluationWindow",
     "PeriodTracker",
     "Prediction",
+    "ProjectedScan",
     "Predictor",
     "RangeModel",
     "ResetReason",
@@ -41,6 +42,7 @@ __all__ = [
     "evaluation_windows",
     "label_image",
     "observed_remission",
+    "project_scan",
     "scan_channels",
 ]
 
@@ -94,6 +96,27 @@ def observed_remission(
     (`index` of its Projection, -1 where none), 0 where no point did."""
     values = np.append(np.asarray(intensity, dtype=np.float32), np.float32(0.0))
     return np.take(values, index)  # -1 picks the appended 0
+
+
+@dataclass(frozen=True)
+class ProjectedScan:
+    """One scan projected once: its Projection and, when its points carry intensity (a 4th
+    column), its remission image; what ScanWindow.push_scan takes."""
+
+    scan: Scan
+    projection: Projection
+    remission: npt.NDArray[np.float32] | None
+
+
+def project_scan(scan: Scan, geometry: SensorGeometry) -> ProjectedScan:
+    """Project `scan` (RangeImageError when it cannot be) and make its remission image."""
+    projection = project(scan.points, geometry)
+    remission = (
+        observed_remission(projection.index, scan.points[:, 3])
+        if scan.points.shape[1] > 3
+        else None
+    )
+    return ProjectedScan(scan, projection, remission)
 
 
 @dataclass(frozen=True)
@@ -340,6 +363,13 @@ class ScanWindow:
         self._remission = remission
         return self._append(stamp_ns, frame_id, range_image, verdict)
 
+    def push_scan(self, projected: ProjectedScan) -> Arrival:
+        """Push a projected scan (see push): its range image, remission image, stamp and frame."""
+        scan = projected.scan
+        return self.push(
+            scan.stamp_ns, scan.frame_id, projected.projection.range, projected.remission
+        )
+
     def skip(self, stamp_ns: int, frame_id: str) -> Arrival:
         """A scan of the stream that was rejected: no window spans it, and the spacing to the
         next scan is not taken for lost scans. Returns what happened (a reset for SCAN_REJECTED
@@ -546,14 +576,10 @@ def evaluation_windows(
     scan_window = ScanWindow(past_steps, scan_period, max_gap_factor)
     run: deque[_Entry] = deque(maxlen=past_steps + future_steps)
     for index, scan in enumerate(scans):
-        projection = project(scan.points, geometry)
+        projected = project_scan(scan, geometry)
+        projection, remission = projected.projection, projected.remission
         image = projection.range
-        remission = (
-            observed_remission(projection.index, scan.points[:, 3])
-            if scan.points.shape[1] > 3
-            else None
-        )
-        arrival = scan_window.push(scan.stamp_ns, scan.frame_id, image, remission)
+        arrival = scan_window.push_scan(projected)
         if arrival.duplicate:
             continue
         if arrival.reset is not None:  # the window kept only its newest scans: so does the run

@@ -78,6 +78,9 @@ def test_open_source_says_what_it_accepts(tmp_path: Path) -> None:
     (tmp_path / "broken.mcap").write_bytes(b"\x89MCAP0\r\n not really")
     with pytest.raises(BagError, match=r"broken\.mcap"):
         open_source(tmp_path / "broken.mcap")
+    # a bag's fault is a source's fault: callers of open_source catch one error for every kind
+    with pytest.raises(SourceError, match=r"broken\.mcap"):
+        open_source(tmp_path / "broken.mcap")
 
 
 def test_the_interface_on_kitti(sample: Path) -> None:

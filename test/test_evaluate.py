@@ -181,3 +181,22 @@ def test_bad_source_is_one_line_and_exit_2(tmp_path: Path):
     assert result.stdout == ""
     (line,) = result.stderr.splitlines()
     assert line.startswith("evaluate: error: ") and str(missing) in line
+
+
+def test_the_command_line_does_not_load_ros():
+    """Offline evaluation needs no ROS: the tool imports rclpy only for --live."""
+    loaded = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import sys, pcpnet_ros.cli.evaluate; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'sensor_msgs')))",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert loaded.stdout == "[]\n"
+    from pcpnet_ros.ros import predictor_node, topics
+
+    assert topics.DEFAULT_TOPIC == predictor_node.DEFAULT_TOPIC

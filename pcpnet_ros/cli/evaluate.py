@@ -26,7 +26,7 @@ from pcpnet_ros.evaluation import (
     write_report,
 )
 from pcpnet_ros.model.runtime import default_model_path
-from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
+from pcpnet_ros.ros.topics import DEFAULT_TOPIC
 from pcpnet_ros.sources import ScanSource, open_source
 
 __all__ = ["main"]

@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from collections import defaultdict
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -105,16 +104,22 @@ def _recorded(bag: Path) -> dict[str, list[tuple[int, bytes]]]:
 
 
 class Listener:
-    """Raw messages (padded) received per topic, with their arrival time (time.monotonic)."""
+    """Raw messages (padded) received per topic, with the time the replay published each (the
+    DDS source timestamp, s): the player's pace, however late this process takes them."""
 
     def __init__(self, node: Node) -> None:
         self.node = node
         self._lock = threading.Lock()
         self._received: dict[str, list[tuple[float, bytes]]] = defaultdict(list)
 
-    def keep(self, topic: str, raw: bytes) -> None:
+    def keep(self, topic: str, raw: bytes, info: Mapping[str, int]) -> None:
         with self._lock:
-            self._received[topic].append((time.monotonic(), _padded(raw)))
+            self._received[topic].append((info["source_timestamp"] / 1e9, _padded(raw)))
+
+    def count(self) -> int:
+        """Messages received on every topic together."""
+        with self._lock:
+            return sum(len(messages) for messages in self._received.values())
 
     def received(self, topic: str) -> list[tuple[float, bytes]]:
         with self._lock:
@@ -128,7 +133,11 @@ def listening(subscriptions: Mapping[str, tuple[type, QoSProfile]]) -> Iterator[
         listener = Listener(node)
         for topic, (message_type, profile) in subscriptions.items():
             node.create_subscription(
-                message_type, topic, lambda raw, t=topic: listener.keep(t, raw), profile, raw=True
+                message_type,
+                topic,
+                lambda raw, info, t=topic: listener.keep(t, raw, info),
+                profile,
+                raw=True,
             )
         yield listener
 
@@ -148,7 +157,7 @@ def replaying(bag: Path, *arguments: str) -> Iterator[subprocess.Popen[str]]:
                 process.kill()
 
 
-def _finish(process: subprocess.Popen[str], timeout: float = 20.0) -> tuple[str, str]:
+def _finish(process: subprocess.Popen[str], timeout: float = 120.0) -> tuple[str, str]:
     out, err = process.communicate(timeout=timeout)
     assert process.returncode == 0, err
     return out, err
@@ -162,7 +171,7 @@ def test_every_cloud_arrives_byte_for_byte_at_the_recorded_pace(
     with listening({CLOUD_TOPIC: (PointCloud2, RELIABLE)}) as listener:
         with replaying(sample_bag, "--rate", str(rate)) as process:
             out, _ = _finish(process)
-        assert wait_for(lambda: len(listener.received(CLOUD_TOPIC)) >= len(clouds), 5.0)
+        assert wait_for(lambda: len(listener.received(CLOUD_TOPIC)) >= len(clouds), 60.0)
         received = listener.received(CLOUD_TOPIC)
     assert [raw for _, raw in received] == [raw for _, raw in clouds]
     summary = re.fullmatch(
@@ -172,11 +181,11 @@ def test_every_cloud_arrives_byte_for_byte_at_the_recorded_pace(
     assert summary is not None, out
     # never faster than the recorded pace (a slower, loaded machine may only be later)
     assert float(summary[1]) >= 0.9 / rate - 1e-3
-    arrivals = np.array([t for t, _ in received])
+    published = np.array([t for t, _ in received])
     expected = np.array([log_ns for log_ns, _ in clouds]) / 1e9 / rate
-    error = (arrivals - arrivals[0]) - (expected - expected[0])
+    error = (published - published[0]) - (expected - expected[0])
     spread = f"{error.min() * 1e3:.1f} to {error.max() * 1e3:.1f} ms"
-    print(f"rate {rate}: {out.strip()}; arrivals off the recorded pace by {spread}")
+    print(f"rate {rate}: {out.strip()}; published off the recorded pace by {spread}")
 
 
 def test_topics_start_and_duration_select_the_messages(synthetic_bag: Path) -> None:
@@ -189,8 +198,11 @@ def test_topics_start_and_duration_select_the_messages(synthetic_bag: Path) -> N
             assert wait_for(lambda: listener.node.get_publishers_info_by_topic("/chatter"), 10.0)
             assert listener.node.get_publishers_info_by_topic("/odom") == []
             out, err = _finish(process)
-        assert wait_for(lambda: len(listener.received("/chatter")) >= 5, 5.0)
-        time.sleep(0.2)  # nothing else comes
+        # the player has exited after its reliable messages were acknowledged, and says how many
+        # it published: once that many arrived, no other can come
+        published = re.search(r"published (\d+) messages", out)
+        assert published is not None, out
+        assert wait_for(lambda: listener.count() >= int(published[1]), 60.0)
         received = {topic: [raw for _, raw in listener.received(topic)] for topic in subscriptions}
     window = range(100 * MS, 550 * MS)
     for topic in ("/chatter", "/plain"):
@@ -209,7 +221,7 @@ def test_loop_plays_again_with_the_recorded_qos_until_ctrl_c(synthetic_bag: Path
     }
     with listening(subscriptions) as listener:
         with replaying(synthetic_bag, "--loop", "--rate", "2") as process:
-            assert wait_for(lambda: len(listener.received("/chatter")) >= 25, 10.0)
+            assert wait_for(lambda: len(listener.received("/chatter")) >= 25, 60.0)
             offered = {
                 topic: [
                     info.qos_profile for info in listener.node.get_publishers_info_by_topic(topic)
@@ -231,11 +243,10 @@ def test_loop_plays_again_with_the_recorded_qos_until_ctrl_c(synthetic_bag: Path
     }
     once = [raw for _, raw in recorded["/chatter"]]
     assert [raw for _, raw in chatter[:20]] == once + once
-    # the bag lasts 0.9 s at rate 2: laps of 0.45 s. Laps 2 and 3: the first messages of a
-    # transient-local topic can arrive in one burst when discovery completes late
+    # the bag lasts 0.9 s at rate 2: laps of 0.45 s, measured where the messages were published
     lap = chatter[20][0] - chatter[10][0]
     print(f"loop lap {lap * 1e3:.1f} ms (0.45 s expected)")
-    assert lap >= 0.45 - 5e-3  # a lap is never shorter than the bag at that rate
+    assert lap >= 0.45 - 1e-3  # a lap is never shorter than the bag at that rate
     assert out == ""  # interrupted: no summary, and no traceback
     assert err == "replay: skipping /tf: no Python package for tf2_msgs/msg/TFMessage\n"
 

@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 from torch.nn import functional
 
 from pcpnet_ros.errors import PcpnetError
-from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry, reproject
+from pcpnet_ros.range_image import EMPTY, KITTI_HDL64, SensorGeometry, reproject
 
 __all__ = [
     "PAPER_SAMPLED_POINTS",
@@ -39,8 +39,6 @@ __all__ = [
 
 PAPER_SAMPLED_POINTS = 65536
 """Points per cloud in the paper's second table (Chamfer distance on random subsets)."""
-
-EMPTY = -1.0
 
 
 class MetricError(PcpnetError, ValueError):

@@ -13,8 +13,9 @@ from pcpnet_ros.model.checkpoint import read_checkpoint
 from pcpnet_ros.model.config import PCPNetConfig
 from pcpnet_ros.model.export import build_inference_module, export_model, sample_input
 from pcpnet_ros.model.fast_training import fast_training_module
-from pcpnet_ros.model.pcpnet import EMPTY_RANGE, MASK_PRIOR, PCPNet
+from pcpnet_ros.model.pcpnet import MASK_PRIOR, PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime, read_metadata
+from pcpnet_ros.range_image import EMPTY
 from pcpnet_ros.training.state import hyper_parameters
 
 from model_presets import TINY
@@ -41,7 +42,7 @@ def test_residual_network_without_change_is_repeat_last() -> None:
     with torch.no_grad():
         predicted, logits = model(past)
     newest = past[0, 0, -1]
-    hit = newest != EMPTY_RANGE
+    hit = newest != EMPTY
     assert 0 < int(hit.sum()) < hit.numel()
     assert torch.all((logits[0] >= 0) == hit)
     assert torch.equal(predicted[0][:, hit], newest[hit].expand(RESIDUAL.future_steps, -1))

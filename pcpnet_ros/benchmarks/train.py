@@ -32,11 +32,13 @@ from pcpnet_ros.model.config import PRESETS, PCPNetConfig
 from pcpnet_ros.model.export import sample_input
 from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import PCPNet
+from pcpnet_ros.precision import CPU_PRECISIONS
 
 __all__ = ["StepResult", "peak_step_memory", "train_step", "train_timings"]
 
-PRECISIONS = ("fp32", "bf16")
-"""fp32, or the forward under CPU bf16 autocast (the loss and the optimizer stay fp32)."""
+PRECISIONS = CPU_PRECISIONS
+"""fp32, or the forward under CPU bf16 autocast (the loss and the optimizer stay fp32): the
+precisions a CPU runs (fp16 needs CUDA)."""
 
 
 def train_step(

@@ -31,6 +31,7 @@ from pcpnet_ros.model.checkpoint import load_model
 from pcpnet_ros.model.config import PRESETS
 from pcpnet_ros.model.export import sample_input
 from pcpnet_ros.model.pcpnet import PCPNet
+from pcpnet_ros.precision import CPU_PRECISIONS, REDUCED_PRECISIONS
 
 
 def _add_model_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -62,7 +63,7 @@ def _add_model_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
     parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     parser.add_argument(
         "--precision",
-        choices=["bf16", "fp16", "none"],
+        choices=[*REDUCED_PRECISIONS, "none"],
         help="reduced precision to compare (default: bf16 on CPU, fp16 on CUDA)",
     )
     parser.add_argument("--json", type=Path, help="also write the results to this JSON file")
@@ -178,7 +179,7 @@ def _add_train_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
         "--batch", type=int, action="append", help="batch size, repeatable (default: 1, 2, 4)"
     )
     parser.add_argument(
-        "--precision", choices=["fp32", "bf16"], action="append",
+        "--precision", choices=CPU_PRECISIONS, action="append",
         help="fp32 or bf16 autocast, repeatable (default: both)",
     )  # fmt: skip
     parser.add_argument("--repeats", type=int, default=3, help="timed steps per case")
@@ -198,7 +199,7 @@ def _run_train(args: argparse.Namespace) -> int:
     lines = train_timings(
         args.config or ("small", "default"),
         args.batch or (1, 2, 4),
-        args.precision or ("fp32", "bf16"),
+        args.precision or CPU_PRECISIONS,
         repeats=args.repeats,
         threads=args.threads,
         past_range=past,

@@ -2,6 +2,8 @@
 
 All three run on the same input in one process, interleaved; each is reported as the median (and
 spread) of several runs after warm-up, and the exported outputs are compared with the eager one.
+Where the runtime refuses the reduced precision (the device lacks it, or the export measured it
+outside the limits on this model), the report gives the refusal instead of its timing.
 """
 
 from __future__ import annotations
@@ -17,9 +19,12 @@ from typing import Any
 import torch
 from torch import nn
 
+from pcpnet_ros.model.errors import ModelError
 from pcpnet_ros.model.export import export_model
 from pcpnet_ros.model.pcpnet import PCPNet
-from pcpnet_ros.model.runtime import ModelRuntime
+from pcpnet_ros.model.runtime import ModelRuntime, verdict_refusal
+from pcpnet_ros.model_file import check_device
+from pcpnet_ros.precision import unavailable_reason
 
 __all__ = [
     "ModelBenchmark",
@@ -108,12 +113,16 @@ class ModelBenchmark:
     reduced_median_abs_range: float | None
     reduced_max_abs_range: float | None
     reduced_mask_agreement: float | None
+    reduced_refusal: str | None = None
+    """Why the reduced precision asked for was not run (then `reduced` is None)."""
 
     def lines(self) -> list[str]:
         """Human-readable report."""
         lines = [self.description, self.eager.line(), self.exported.line()]
         if self.reduced is not None:
             lines.append(self.reduced.line())
+        if self.reduced_refusal is not None:
+            lines.append(f"reduced precision not run: {self.reduced_refusal}")
         lines.append(
             f"speed-up exported fp32 vs eager: {self.eager.median / self.exported.median:.2f}x"
         )
@@ -146,6 +155,7 @@ class ModelBenchmark:
             "reduced_median_abs_range": self.reduced_median_abs_range,
             "reduced_max_abs_range": self.reduced_max_abs_range,
             "reduced_mask_agreement": self.reduced_mask_agreement,
+            "reduced_refusal": self.reduced_refusal,
         }
 
 
@@ -159,14 +169,23 @@ def benchmark_model(
     precision: str | None = "bf16",
 ) -> ModelBenchmark:
     """Time the eager module, its exported file in fp32 and in `precision` (None: skip) on
-    `past_range` [B, 1, P, H, W]; the exported file goes through a temporary directory."""
+    `past_range` [B, 1, P, H, W]; the exported file goes through a temporary directory. A
+    precision the runtime refuses is reported as `reduced_refusal`, not timed."""
     model = model.eval()
+    runtime_device = check_device(device, ModelError)
     inputs = past_range.to(device)
     eager_label, exported_label = "eager (reference-style) fp32", "exported fp32"
     reduced_label = f"exported {precision}"
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "model.pt"
-        export_model(model, weights, path, check_input=past_range.cpu(), log=lambda _: None)
+        exported = export_model(
+            model, weights, path, check_input=past_range.cpu(), log=lambda _: None
+        )
+        refusal = None
+        if precision is not None:
+            refusal = unavailable_reason(precision, runtime_device) or verdict_refusal(
+                exported.metadata, precision
+            )
         eager_model = model.to(device)
         runtime = ModelRuntime(path, device=device)
         with torch.inference_mode():
@@ -175,7 +194,7 @@ def benchmark_model(
                 exported_label: (lambda: runtime.forward(inputs), repeats),
             }
             reduced_output = None
-            if precision is not None:
+            if precision is not None and refusal is None:
                 fast = ModelRuntime(path, device=device, precision=precision)
                 calls[reduced_label] = (lambda: fast.forward(inputs), repeats)
                 reduced_output = fast.forward(inputs)
@@ -209,4 +228,5 @@ def benchmark_model(
         reduced_median_abs_range=differences["median"],
         reduced_max_abs_range=differences["max"],
         reduced_mask_agreement=differences["agreement"],
+        reduced_refusal=refusal,
     )

@@ -15,11 +15,9 @@ from torch import nn
 from pcpnet_ros.model.axial_transformer import AxialTransformer
 from pcpnet_ros.model.config import ENCODER_STRIDE, PCPNetConfig
 from pcpnet_ros.model.layers import ECA, DownBlock, PaddedConv3d, UpBlock
+from pcpnet_ros.range_image import EMPTY
 
-__all__ = ["EMPTY_RANGE", "MASK_PRIOR", "PCPNet", "residual_outputs"]
-
-EMPTY_RANGE = -1.0
-"""Input value of a pixel that no point hit."""
+__all__ = ["MASK_PRIOR", "PCPNet", "residual_outputs"]
 
 MASK_PRIOR = 3.0
 """Mask logit a residual network adds where the newest past pixel is hit (minus where empty)."""
@@ -32,7 +30,7 @@ def residual_outputs(
     range_mean: torch.Tensor,
     range_std: torch.Tensor,
     min_range: float,
-    empty: float = EMPTY_RANGE,
+    empty: float = EMPTY,
     prior: float = MASK_PRIOR,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(range, mask logits) [B, F, H, W] of a residual network from its raw outputs: the newest
@@ -83,8 +81,8 @@ class PCPNet(nn.Module):
         self.output_layer = PaddedConv3d(channels[0], 2, 1, bias=True, circular=circular)
 
     def normalize(self, past_range: torch.Tensor) -> torch.Tensor:
-        """Standardised ranges, 0 where the pixel is empty (-1)."""
-        valid = past_range != EMPTY_RANGE
+        """Standardised ranges, 0 where the pixel is empty (EMPTY)."""
+        valid = past_range != EMPTY
         return (past_range - self.mean[0]) / self.std[0] * valid
 
     def forward(self, past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

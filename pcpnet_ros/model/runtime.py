@@ -20,20 +20,20 @@ import torch
 
 from pcpnet_ros.model.errors import ModelError
 from pcpnet_ros.model_file import check_device, load_module, parse_metadata, read_entry
+from pcpnet_ros.precision import DTYPES, PRECISIONS, has_onednn, unavailable_reason
 from pcpnet_ros.range_image import RangeImageError, SensorGeometry
 
 __all__ = [
     "FORMAT",
     "METADATA_NAME",
-    "PRECISIONS",
     "REDUCED_AGREEMENT_LIMIT",
     "REDUCED_MEDIAN_LIMIT",
     "ModelError",
     "ModelMetadata",
     "ModelRuntime",
-    "cpu_bf16_supported",
     "default_model_path",
     "read_metadata",
+    "verdict_refusal",
 ]
 
 METADATA_NAME = "pcpnet.json"
@@ -52,9 +52,6 @@ REDUCED_MEDIAN_LIMIT = 0.02
 
 REDUCED_AGREEMENT_LIMIT = 0.995
 """The smallest mask agreement with fp32 at which bf16 is run."""
-
-PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
-"""Precision names accepted by ModelRuntime and the dtype the network body computes in."""
 
 
 @dataclass(frozen=True)
@@ -146,26 +143,30 @@ def _full_resolution_in_fp32(module: torch.jit.ScriptModule) -> None:
         ups[-1].to(torch.float32)
 
 
-def _has_onednn() -> bool:
-    """Whether this torch build has oneDNN (the exported convolutions' fast CPU path)."""
-    return bool(torch.backends.mkldnn.is_available())  # type: ignore[no-untyped-call]
-
-
-def cpu_bf16_supported() -> bool:
-    """Whether oneDNN runs bf16 convolutions on this CPU."""
-    return _has_onednn() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-
-
 def _check_precision(precision: str, device: torch.device) -> torch.dtype:
+    """The body's dtype for `precision`; ModelError where the name is unknown or `device`
+    cannot run it."""
     if precision not in PRECISIONS:
         raise ModelError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
-    if precision == "fp16" and device.type != "cuda":
-        raise ModelError("precision 'fp16' needs a CUDA device; use 'bf16' on CPU")
-    if precision == "bf16" and device.type == "cuda" and not torch.cuda.is_bf16_supported():
-        raise ModelError(f"precision 'bf16' is not supported by {device}; use 'fp16'")
-    if precision == "bf16" and device.type == "cpu" and not cpu_bf16_supported():
-        raise ModelError("precision 'bf16' needs a CPU with AVX-512 (BF16/AMX for speed)")
-    return PRECISIONS[precision]
+    reason = unavailable_reason(precision, device)
+    if reason is not None:
+        raise ModelError(reason)
+    return DTYPES[precision]
+
+
+def verdict_refusal(metadata: ModelMetadata, precision: str) -> str | None:
+    """Why ModelRuntime refuses `precision` for this model: the export measured it outside the
+    limits; None where it was accepted or not measured (files exported before verdicts were, on
+    a machine that could not run it, or fp32)."""
+    verdict = metadata.export.get("reduced_precision", {}).get(precision)
+    if verdict is None or not verdict.get("measured", True) or verdict["accepted"]:
+        return None
+    return (
+        f"precision {precision!r} is refused for this model: at export it differed from fp32 by "
+        f"{verdict['median_abs_range']:.3f} m in median range (limit {REDUCED_MEDIAN_LIMIT} m) "
+        f"and agreed on {100 * verdict['mask_agreement']:.2f} % of the mask (limit "
+        f"{100 * REDUCED_AGREEMENT_LIMIT:g} %); use 'fp32'"
+    )
 
 
 class ModelRuntime:
@@ -181,13 +182,15 @@ class ModelRuntime:
         torch_device = check_device(device, ModelError)
         dtype = _check_precision(precision, torch_device)
         self.metadata = read_metadata(self.path)
-        self._check_verdict(precision)
+        refusal = verdict_refusal(self.metadata, precision)
+        if refusal is not None:
+            raise ModelError(f"{self.path}: {refusal}")
         self.device = str(torch_device)
         self.precision = precision
         module = load_module(self.path, torch_device, ModelError)
         if not hasattr(module, "body"):
             raise ModelError(f"{self.path}: the TorchScript module is not a pcpnet_ros export")
-        if not _has_onednn():  # then every convolution takes the plain conv3d path
+        if not has_onednn():  # then every convolution takes the plain conv3d path
             for submodule in module.modules():
                 if hasattr(submodule, "onednn"):
                     setattr(submodule, "onednn", False)  # noqa: B010 (a TorchScript attribute)
@@ -196,18 +199,6 @@ class ModelRuntime:
             _full_resolution_in_fp32(module)
         self.module = module.eval()
         self._warm_up()
-
-    def _check_verdict(self, precision: str) -> None:
-        """ModelError when the export measured `precision` outside the limits on this model."""
-        verdict = self.metadata.export.get("reduced_precision", {}).get(precision)
-        if verdict is None or verdict["accepted"]:
-            return
-        raise ModelError(
-            f"{self.path}: precision {precision!r} is refused for this model: at export it "
-            f"differed from fp32 by {verdict['median_abs_range']:.3f} m in median range (limit "
-            f"{REDUCED_MEDIAN_LIMIT} m) and agreed on {100 * verdict['mask_agreement']:.2f} % of "
-            f"the mask (limit {100 * REDUCED_AGREEMENT_LIMIT:g} %); use 'fp32'"
-        )
 
     @property
     def input_shape(self) -> tuple[int, int, int]:

@@ -53,6 +53,7 @@ from pcpnet_ros.pipeline import (
     observed_remission,
 )
 from pcpnet_ros.pointcloud2 import PointCloudError, read_fields, read_xyz
+from pcpnet_ros.precision import PRECISIONS
 from pcpnet_ros.range_image import SCRATCH_POINTS, Projection, RangeImageError, project
 from pcpnet_ros.ros import messages
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
@@ -64,7 +65,6 @@ from pcpnet_ros.semantics.runtime import default_semantic_model_path, load_seman
 __all__ = ["PredictorNode", "PredictorSettings", "main"]
 
 STAMP_MODES = ("future", "input")
-PRECISIONS = ("fp32", "bf16", "fp16")
 DEFAULT_TOPIC = "/kitti/velo/pointcloud"
 OUTPUT_NAMESPACE = "pcpnet"
 """Outputs are relative names (pcpnet/future_cloud_t<k>): a node started in a namespace keeps its

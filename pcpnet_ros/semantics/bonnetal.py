@@ -29,7 +29,6 @@ __all__ = [
     "ARCH_CFG",
     "CHANNELS",
     "DATA_CFG",
-    "EMPTY",
     "WEIGHT_FILES",
     "BonnetalModel",
     "load_bonnetal",
@@ -46,9 +45,6 @@ CHANNELS = ("range", "x", "y", "z", "remission")
 
 _DEPTH_KEYS = {"range": (0,), "xyz": (1, 2, 3), "remission": (4,)}
 """arch_cfg.yaml `input_depth` switches -> the channel indices they select."""
-
-EMPTY = -1.0
-"""Value of an empty pixel in every channel of a projected scan."""
 
 
 @dataclass(frozen=True)

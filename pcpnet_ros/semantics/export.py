@@ -27,7 +27,8 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from pcpnet_ros import __version__
 from pcpnet_ros.model_file import save_checked
-from pcpnet_ros.semantics.bonnetal import CHANNELS, EMPTY, BonnetalModel
+from pcpnet_ros.range_image import EMPTY
+from pcpnet_ros.semantics.bonnetal import CHANNELS, BonnetalModel
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.inference import InferenceNetwork
 from pcpnet_ros.semantics.rangenet import CAM, Fire, FireUp, RangeNet

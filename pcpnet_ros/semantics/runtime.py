@@ -19,7 +19,8 @@ from typing import Any
 import torch
 
 from pcpnet_ros.model_file import load_module, parse_metadata, read_entry
-from pcpnet_ros.semantics.bonnetal import CHANNELS, EMPTY
+from pcpnet_ros.range_image import EMPTY
+from pcpnet_ros.semantics.bonnetal import CHANNELS
 from pcpnet_ros.semantics.errors import SemanticModelError
 
 __all__ = [

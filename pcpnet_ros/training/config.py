@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from pcpnet_ros.model.config import DEFAULT, PCPNetConfig
+from pcpnet_ros.precision import PRECISIONS
 from pcpnet_ros.training.errors import TrainingError
 
 __all__ = [
@@ -18,9 +19,6 @@ __all__ = [
     "check_sources",
     "default_cache",
 ]
-
-PRECISIONS = ("fp32", "bf16", "fp16")
-"""--precision choices; bf16 and fp16 are mixed precision (torch.autocast), on CUDA only."""
 
 EXACT_FIELDS = (
     "train",

@@ -27,6 +27,7 @@ from pcpnet_ros.model.checkpoint import read_checkpoint
 from pcpnet_ros.model.export import export_model
 from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import PCPNet
+from pcpnet_ros.precision import DTYPES
 from pcpnet_ros.training.config import TrainingConfig
 from pcpnet_ros.training.data import StepOrder, WindowSet, cached_source, load_batch
 from pcpnet_ros.training.distributed import Processes, data_parallel, start
@@ -46,9 +47,6 @@ __all__ = ["CHECKPOINT", "CURVES", "LOG", "MODEL_FILE", "TrainingResult", "train
 
 CHECKPOINT, MODEL_FILE, LOG, CURVES = "last.ckpt", "model.pt", "training.csv", "curves.png"
 """File names in the output folder."""
-
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
-
 
 @dataclass(frozen=True)
 class TrainingResult:

@@ -4,7 +4,14 @@ Conventions (see PCPNet's reference implementation): yaw = -atan2(y, x), pitch =
 column = floor(0.5 * (yaw / pi + 1) * W), row = floor((1 - (pitch + |fov_down|) / fov) * H), both
 clamped to the image; the nearest point wins a pixel; empty pixels hold -1. Points are not filtered
 by range (min/max range only scale the network output), but r = 0 and non-finite points are dropped.
-Arithmetic is float32 in the reference's order so that pixel assignments match it bit for bit.
+
+A point gets the same pixel on every CPU: the floor of its column and row coordinates computed in
+float64 (pcpnet_ros.angles: an arc tangent from basic operations only, whose bits do not depend on
+the CPU's SIMD code). Most points take a float32 shortcut in the reference's order (numpy's
+atan2 / asin, which differ in the last bit between CPUs): a coordinate further than EDGE_MARGIN
+of the image size from a pixel edge floors to the same pixel whatever those bits; the few nearer
+ones are recomputed in float64. Pixels therefore equal the reference's (float32 on whatever CPU
+it ran) except where a point lies within float32 rounding of a pixel edge.
 """
 
 from __future__ import annotations
@@ -18,9 +25,11 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from pcpnet_ros.angles import atan2, atan2_torch
 from pcpnet_ros.errors import PcpnetError
 
 __all__ = [
+    "EDGE_MARGIN",
     "EMPTY",
     "KITTI_HDL64",
     "NUSCENES_HDL32",
@@ -42,6 +51,11 @@ __all__ = [
 
 EMPTY = -1.0
 """Value of a range-image pixel that no point hit."""
+
+EDGE_MARGIN = 2.0**-18
+"""Fraction of the image's width (height) within which a float32 column (row) coordinate counts
+as near a pixel edge and is recomputed in float64: float32 coordinates are within 2^-22 of the
+size of the exact ones (atan2 / asin within a few ulps on any CPU), 16x less."""
 
 
 class RangeImageError(PcpnetError, ValueError):
@@ -195,7 +209,7 @@ class _Scratch:
         self.capacity = capacity
         self.coordinates = np.empty((4, capacity + 1), dtype=np.float32)
         self.rows = np.empty((capacity + 1, 3), dtype=np.float32)
-        self.angles = np.empty((2, capacity), dtype=np.float32)
+        self.angles = np.empty((3, capacity), dtype=np.float32)
         self.pixel = np.empty(capacity, dtype=np.int32)
         self.column = np.empty(capacity, dtype=np.int32)
         self.nearest = np.empty(pixels, dtype=np.float32)
@@ -225,12 +239,41 @@ def _scratch_for(count: int, pixels: int) -> _Scratch:
     return scratch
 
 
+def _near_edge(
+    coordinate: npt.NDArray[np.float32], size: int, distance: npt.NDArray[np.float32]
+) -> npt.NDArray[np.bool_]:
+    """Which float32 coordinates lie within EDGE_MARGIN * size of an integer (`distance` is
+    scratch of the same length)."""
+    np.rint(coordinate, out=distance)
+    distance -= coordinate
+    np.abs(distance, out=distance)
+    near: npt.NDArray[np.bool_] = distance < np.float32(EDGE_MARGIN * size)
+    return near
+
+
+def _exact_coordinates(
+    x: npt.NDArray[np.float32],
+    y: npt.NDArray[np.float32],
+    z: npt.NDArray[np.float32],
+    geometry: SensorGeometry,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Column and row coordinates of points in float64, the same bits on every CPU: yaw from
+    `atan2`, pitch = asin(z / r) as atan2(z, sqrt(x^2 + y^2))."""
+    x64, y64, z64 = (np.asarray(v, dtype=np.float64) for v in (x, y, z))
+    yaw = -atan2(y64, x64)
+    pitch = atan2(z64, np.sqrt(x64 * x64 + y64 * y64))
+    column = 0.5 * (yaw / math.pi + 1.0) * geometry.width
+    row = (1.0 - (pitch + abs(geometry.fov_down)) / geometry.fov) * geometry.height
+    return column, row
+
+
 def project(points: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64) -> Projection:
     """Project one scan ((N, >=3) array, x, y, z first) to a range image; the nearest point wins.
 
     Instead of the reference's full argsort by depth, each pixel's minimum depth is found with one
     unbuffered scatter-min, and the winners are the points whose depth equals their pixel's minimum.
-    Arithmetic is float32 in the reference's order ((x^2 + y^2) + z^2 as np.linalg.norm sums it).
+    Depth is float32 in the reference's order ((x^2 + y^2) + z^2 as np.linalg.norm sums it); pixels
+    are those of the float64 coordinates (see the module's docstring).
     """
     xyz = _check_points(points)
     height, width = geometry.shape
@@ -251,7 +294,7 @@ def project(points: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64) -> Pr
     else:
         kept_index = None
     count = len(depth)
-    column, row = scratch.angles[:, :count]
+    column, row, distance = scratch.angles[:, :count]
 
     np.arctan2(y, x, out=column)
     column *= np.float32(-1.0)
@@ -268,8 +311,15 @@ def project(points: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64) -> Pr
     # clamp(floor(v), 0, size - 1): truncation equals floor once negatives are clamped to 0
     pixel, column_index = scratch.pixel[:count], scratch.column[:count]
     np.clip(row, 0, height - 1, out=pixel, casting="unsafe")
-    pixel *= width
     np.clip(column, 0, width - 1, out=column_index, casting="unsafe")
+    near = _near_edge(column, width, distance)
+    near |= _near_edge(row, height, distance)
+    (edge,) = np.nonzero(near)
+    if len(edge):
+        exact_column, exact_row = _exact_coordinates(x[edge], y[edge], z[edge], geometry)
+        column_index[edge] = np.clip(np.floor(exact_column), 0, width - 1)
+        pixel[edge] = np.clip(np.floor(exact_row), 0, height - 1)
+    pixel *= width
     pixel += column_index
 
     nearest, winner = scratch.nearest, scratch.winner
@@ -294,14 +344,31 @@ def project(points: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64) -> Pr
     return Projection(range=range_image, xyz=xyz_image, index=index.reshape(height, width))
 
 
+def _near_edge_torch(coordinate: torch.Tensor, size: int) -> torch.Tensor:
+    """`_near_edge` for tensors (NaN coordinates are not near)."""
+    return (coordinate - torch.round(coordinate)).abs() < EDGE_MARGIN * size
+
+
+def _exact_coordinates_torch(
+    xyz: torch.Tensor, geometry: SensorGeometry
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """`_exact_coordinates` of points [M, 3] on their device, with the same bits."""
+    x, y, z = xyz.to(torch.float64).unbind(-1)
+    yaw = -atan2_torch(y, x)
+    pitch = atan2_torch(z, torch.sqrt(x * x + y * y))
+    column = 0.5 * (yaw / math.pi + 1.0) * geometry.width
+    row = (1.0 - (pitch + abs(geometry.fov_down)) / geometry.fov) * geometry.height
+    return column, row
+
+
 def project_batch(
     points: torch.Tensor, geometry: SensorGeometry = KITTI_HDL64, counts: torch.Tensor | None = None
 ) -> torch.Tensor:
     """Range images [B, H, W] (-1 empty) of a batch of scans, with torch on the points' device.
 
     points is [B, N, >=3]; counts [B], if given, is the number of real points of each scan (the rest
-    is padding). Agrees with `project` except at the few pixel borders where torch's atan2/asin
-    differ from numpy's by one ulp.
+    is padding). Equal to `project`: the same float32 depth, and pixels floored from the same
+    float64 coordinates (torch's float32 atan2 / asin decide only away from pixel edges).
     """
     if points.dim() != 3 or points.shape[-1] < 3:
         raise RangeImageError(f"points must be a [B, N, >=3] tensor, got {tuple(points.shape)}")
@@ -318,6 +385,11 @@ def project_batch(
     pitch = torch.asin(torch.nan_to_num(xyz[..., 2]) / safe_depth)
     column = 0.5 * (yaw / math.pi + 1.0) * geometry.width
     row = (1.0 - (pitch + abs(geometry.fov_down)) / geometry.fov) * geometry.height
+    edge = (
+        keep & (_near_edge_torch(column, geometry.width) | _near_edge_torch(row, geometry.height))
+    ).nonzero(as_tuple=True)
+    exact_column, exact_row = _exact_coordinates_torch(xyz[edge], geometry)
+    column[edge], row[edge] = exact_column.floor().float(), exact_row.floor().float()
     columns = torch.nan_to_num(torch.floor(column)).clamp(0, geometry.width - 1).long()
     rows = torch.nan_to_num(torch.floor(row)).clamp(0, geometry.height - 1).long()
     pixels = geometry.height * geometry.width

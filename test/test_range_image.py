@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from projection_edges import edge_points, exact_coordinates
 
 from pcpnet_ros.range_image import (
     EMPTY,
@@ -35,18 +36,27 @@ def sample(shared_dir: Path) -> KittiSequence:
 
 @pytest.mark.parametrize("scan_number", [0, 9])
 def test_projection_matches_reference(official, sample, scan_number):
+    """Equal to the reference's pixels except where a point lies within float32 rounding of a
+    pixel edge (there the reference's float32 atan2 / asin decided, on its CPU)."""
     scan = sample.scan(scan_number)
     projection = project(scan.points)
     reference_range = official[f"range_{scan_number}"]
     reference_index = official[f"index_{scan_number}"]
-    np.testing.assert_allclose(projection.range, reference_range, atol=1e-6, rtol=0)
-    assert np.array_equal(projection.valid, reference_range > 0)
+    edges, unsettled = edge_points(scan.points, KITTI_HDL64)
+    assert 0 < edges < 0.005 * len(scan.points)
+
+    differs = ~np.isclose(projection.range, reference_range, atol=1e-6, rtol=0)
+    assert not (differs & ~unsettled).any()
+    assert differs.sum() <= 2 * edges  # a point that moved changes at most its two pixels
+    assert differs.sum() < 20
+    settled = ~unsettled
+    np.testing.assert_array_equal(projection.valid[settled], reference_range[settled] > 0)
 
     depth = np.linalg.norm(scan.points[:, :3], axis=1)
     same = projection.index == reference_index
     # Where the winners differ, both are points at exactly the pixel's range: a tie the
     # reference breaks by its (unstable) sort order, so the nearest point is not unique there.
-    for row, column in np.argwhere(~same):
+    for row, column in np.argwhere(~same & settled):
         ours, theirs = projection.index[row, column], reference_index[row, column]
         assert depth[ours] == depth[theirs] == projection.range[row, column]
     assert same.mean() > 0.9999
@@ -54,6 +64,74 @@ def test_projection_matches_reference(official, sample, scan_number):
         projection.xyz[same], official[f"xyz_{scan_number}"][same], atol=1e-6, rtol=0
     )
     np.testing.assert_array_equal(projection.xyz[~projection.valid], EMPTY)
+
+
+def _edge_straddling_points(geometry: SensorGeometry) -> list[np.ndarray]:
+    """For every column edge and every row edge, a float32 point at its direction rounded, so
+    within a few float32 ulps of it, and points exactly on an edge (x = y, y = 0): three groups,
+    each point alone in its pixel within its group (column edges on alternate rows)."""
+    height, width = geometry.shape
+    column = np.arange(1, width)
+    yaw = np.pi * (2.0 * column / width - 1.0)
+    pitch = (1.0 - (np.arange(height) + 0.5) / height) * geometry.fov - abs(geometry.fov_down)
+    row_pitch = pitch[column % 2 * (height // 2) + column % (height // 2)]
+    across = np.stack(
+        [np.cos(row_pitch) * np.cos(-yaw), np.cos(row_pitch) * np.sin(-yaw), np.sin(row_pitch)],
+        axis=1,
+    )
+    edge_pitch = (1.0 - np.arange(1, height) / height) * geometry.fov - abs(geometry.fov_down)
+    yaw_mid = np.pi * (2.0 * (np.arange(1, height) * 37 % width + 0.5) / width - 1.0)
+    down = np.stack(
+        [np.cos(edge_pitch) * np.cos(-yaw_mid), np.cos(edge_pitch) * np.sin(-yaw_mid),
+         np.sin(edge_pitch)],
+        axis=1,
+    )  # fmt: skip
+    exact = np.array([[7.0, 7.0, 0.0], [5.0, 0.0, 0.0]])
+    return [(group * 20.0).astype(np.float32) for group in (across, down, exact)]
+
+
+@pytest.mark.parametrize("geometry", [KITTI_HDL64, NUSCENES_HDL32], ids=["hdl64", "hdl32"])
+def test_points_on_pixel_edges_get_the_pixel_of_their_exact_coordinates(geometry):
+    """The pixel is the floor of the float64 coordinates, which do not depend on the CPU's atan2 /
+    asin; a float32 projection puts many of these points on the other side."""
+    groups = _edge_straddling_points(geometry)
+    points = np.concatenate(groups)
+    column, row = exact_coordinates(points, geometry)
+    expected = np.stack(
+        [
+            np.clip(np.floor(row), 0, geometry.height - 1),
+            np.clip(np.floor(column), 0, geometry.width - 1),
+        ],
+        axis=1,
+    ).astype(int)
+    # numpy's float64 functions may differ from project's in the last bit: skip points that
+    # close to an edge (only the exact ones, checked below)
+    ambiguous = (np.abs(column - np.rint(column)) < 1e-9 * geometry.width) | (
+        np.abs(row - np.rint(row)) < 1e-9 * geometry.height
+    )
+    landed = []
+    for group in groups:
+        projection = project(group, geometry)
+        pixels = np.full((len(group), 2), -1)
+        pixels[projection.index[projection.valid]] = np.argwhere(projection.valid)
+        assert (pixels >= 0).all()  # every point alone in its pixel
+        landed.append(pixels)
+    landed = np.concatenate(landed)
+    np.testing.assert_array_equal(landed[~ambiguous], expected[~ambiguous])
+    # on an edge exactly: x = y (yaw -pi/4, a quarter turn from column W/2) and y = 0
+    assert landed[-2:, 1].tolist() == [geometry.width * 3 // 8, geometry.width // 2]
+    # the float32 formula in the reference's order floors many of them to the other side
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    depth = np.linalg.norm(points, axis=1)
+    column32 = (np.float32(0.5) * (-np.arctan2(y, x) / np.float32(np.pi) + np.float32(1.0))) * (
+        np.float32(geometry.width)
+    )
+    row32 = (
+        np.float32(1.0)
+        - (np.arcsin(z / depth) + np.float32(abs(geometry.fov_down))) / np.float32(geometry.fov)
+    ) * np.float32(geometry.height)
+    moved = (np.floor(column32) != np.floor(column)) | (np.floor(row32) != np.floor(row))
+    assert moved[~ambiguous].sum() > 0
 
 
 def test_reprojection_factors_match_reference(official):
@@ -120,11 +198,13 @@ def test_batch_projection_equals_single_scan_projection(sample):
     counts = torch.tensor([len(s) for s in scans])
     images = project_batch(batch, KITTI_HDL64, counts).numpy()
     for number, points in enumerate(scans):
-        expected = project(points).range
-        equal = images[number] == expected
-        # torch's atan2 differs from numpy's by an ulp on a few points at a pixel border
-        assert equal.mean() > 0.9999
-        assert (images[number] > 0).sum() == pytest.approx((expected > 0).sum(), abs=10)
+        # torch's float32 atan2 / asin differ from numpy's in the last bit, but not where it
+        # decides a pixel: the same pixels, the same float32 depths
+        np.testing.assert_array_equal(images[number], project(points).range)
+    on_edges = torch.from_numpy(np.concatenate(_edge_straddling_points(KITTI_HDL64)))
+    np.testing.assert_array_equal(
+        project_batch(on_edges[None]).numpy()[0], project(on_edges.numpy()).range
+    )
 
 
 def test_presets():

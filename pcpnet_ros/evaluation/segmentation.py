@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,13 +22,12 @@ import numpy.typing as npt
 import torch
 
 from pcpnet_ros.evaluation.errors import EvaluationError
-from pcpnet_ros.labels import LEARNING_MAP_INV, TRAINING_CLASSES
+from pcpnet_ros.evaluation.semantics import open_network
+from pcpnet_ros.labels import TRAINING_CLASSES
 from pcpnet_ros.metrics import SegmentationScores, confusion_matrix, segmentation_scores
 from pcpnet_ros.pipeline import label_image, observed_remission, scan_channels
-from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry, project
-from pcpnet_ros.semantics.errors import SemanticModelError
-from pcpnet_ros.semantics.labelling import check_geometry
-from pcpnet_ros.semantics.runtime import SemanticModel, load_semantic_model
+from pcpnet_ros.range_image import project
+from pcpnet_ros.semantics.runtime import SemanticModel
 from pcpnet_ros.sources import ScanSource
 from pcpnet_ros.visualize import colorize_indexed, colorize_range, save_panels
 
@@ -73,26 +72,6 @@ class SegmentationEvaluation:
         }
 
 
-def _geometry(model: SemanticModel) -> SensorGeometry:
-    """The image geometry a network was trained on (KITTI's range limits where it names none)."""
-    given = model.metadata.geometry
-    return replace(
-        KITTI_HDL64,
-        height=int(given["height"]),
-        width=int(given["width"]),
-        fov_up_deg=float(given["fov_up_deg"]),
-        fov_down_deg=float(given["fov_down_deg"]),
-    )
-
-
-def _model(path: Path, option: str) -> SemanticModel:
-    """A semantic model predicting SemanticKITTI's 20 training classes; EvaluationError else."""
-    model = load_semantic_model(path)
-    if model.metadata.learning_map_inv != LEARNING_MAP_INV:
-        raise EvaluationError(f"{option} {path}: its classes are not SemanticKITTI's 20")
-    return model
-
-
 def _classes(model: SemanticModel, channels: npt.NDArray[np.float32]) -> torch.Tensor:
     """The model's arg-max [H, W] on five-channel input [5, H, W] (it takes its own depth)."""
     depth = model.metadata.input_channels
@@ -110,14 +89,11 @@ def evaluate_segmentation(
     """Score the model file on `scans` of `source` (default all) against the source's labels, or
     against the reference model's labels when given; EvaluationError on scans without labels
     (and no reference) or models that do not fit."""
-    model = _model(model_path, "--model")
-    geometry = _geometry(model)
-    reference = None if reference_path is None else _model(reference_path, "--reference")
-    if reference is not None:
-        try:
-            check_geometry(reference.metadata, geometry)
-        except SemanticModelError as error:
-            raise EvaluationError(f"--reference {reference_path}: {error}") from None
+    network = open_network(model_path, "--model")
+    model, geometry = network.model, network.geometry
+    reference = None
+    if reference_path is not None:
+        reference = open_network(reference_path, "--reference", geometry).model
     chosen = tuple(range(len(source)) if scans is None else scans)
     if not chosen:
         raise EvaluationError(f"{source}: no scans to score")

@@ -23,13 +23,11 @@ import numpy.typing as npt
 import torch
 
 from pcpnet_ros.evaluation.errors import EvaluationError
-from pcpnet_ros.labels import LEARNING_MAP_INV
 from pcpnet_ros.metrics import semantic_loss, semantic_similarity
 from pcpnet_ros.pipeline import EvaluationWindow
 from pcpnet_ros.range_image import SensorGeometry
 from pcpnet_ros.semantics.errors import SemanticModelError
-from pcpnet_ros.semantics.labelling import Labeller
-from pcpnet_ros.semantics.runtime import load_semantic_model
+from pcpnet_ros.semantics.labelling import Labeller, open_labeller
 
 __all__ = [
     "LABELS_FROM_MODEL",
@@ -38,6 +36,7 @@ __all__ = [
     "Semantics",
     "Values",
     "WindowTruth",
+    "open_network",
 ]
 
 SEMANTIC_METRICS = ("semantic_loss", "semantic_similarity")
@@ -84,21 +83,14 @@ class WindowTruth:
         return {"semantic_loss": losses, "semantic_similarity": similarity}
 
 
-def _labeller(path: Path, geometry: SensorGeometry, option: str) -> Labeller:
-    """The semantic model file at `path` for range images of `geometry`; EvaluationError unless
-    its images are of `geometry` and it predicts SemanticKITTI's training classes (those of
-    pcpnet_ros.labels)."""
-    model = load_semantic_model(path)
+def open_network(path: Path, option: str, geometry: SensorGeometry | None = None) -> Labeller:
+    """The segmentation network at `path` (semantics.labelling.open_labeller) on `geometry`
+    (None: its own), predicting the SemanticKITTI classes that labels are compared in;
+    EvaluationError naming the command-line option and the file otherwise."""
     try:
-        labeller = Labeller(model, geometry)
+        return open_labeller(path, geometry, semantic_kitti_classes=True)
     except SemanticModelError as error:
-        raise EvaluationError(f"{option} {path}: {error}") from None
-    if labeller.metadata.learning_map_inv != LEARNING_MAP_INV:
-        raise EvaluationError(
-            f"{option} {path}: its classes are not SemanticKITTI's 20 training classes, which "
-            "the labels are compared in"
-        )
-    return labeller
+        raise EvaluationError(f"{option} {error}") from None
 
 
 class Semantics:
@@ -108,9 +100,9 @@ class Semantics:
     def __init__(
         self, semantic_model: Path, label_model: Path | None, geometry: SensorGeometry
     ) -> None:
-        self.labeller = _labeller(semantic_model, geometry, "--semantic-model")
+        self.labeller = open_network(semantic_model, "--semantic-model", geometry)
         self.label_model = (
-            None if label_model is None else _labeller(label_model, geometry, "--label-model")
+            None if label_model is None else open_network(label_model, "--label-model", geometry)
         )
 
     def probabilities(

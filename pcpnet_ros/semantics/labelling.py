@@ -27,17 +27,31 @@ import json
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 import torch
 
-from pcpnet_ros.range_image import EMPTY, SensorGeometry, reprojection_factors
+from pcpnet_ros.range_image import EMPTY, KITTI_HDL64, SensorGeometry, reprojection_factors
 from pcpnet_ros.semantics.errors import SemanticModelError
-from pcpnet_ros.semantics.runtime import SemanticMetadata, SemanticModel
+from pcpnet_ros.semantics.runtime import (
+    SemanticMetadata,
+    SemanticModel,
+    load_semantic_model,
+    require_semantic_kitti_classes,
+)
 
-__all__ = ["Labeller", "Labelling", "check_geometry", "classes_json", "most_likely"]
+__all__ = [
+    "Labeller",
+    "Labelling",
+    "check_geometry",
+    "classes_json",
+    "most_likely",
+    "network_geometry",
+    "open_labeller",
+]
 
 
 def classes_json(metadata: SemanticMetadata) -> str:
@@ -100,6 +114,41 @@ def check_geometry(metadata: SemanticMetadata, geometry: SensorGeometry) -> None
             f"model's ({geometry.height} x {geometry.width}, fov {geometry.fov_up_deg} to "
             f"{geometry.fov_down_deg} deg)"
         )
+
+
+def network_geometry(metadata: SemanticMetadata) -> SensorGeometry:
+    """The image geometry a network was trained on (KITTI's range limits: it names none)."""
+    given = metadata.geometry
+    return replace(
+        KITTI_HDL64,
+        height=int(given["height"]),
+        width=int(given["width"]),
+        fov_up_deg=float(given["fov_up_deg"]),
+        fov_down_deg=float(given["fov_down_deg"]),
+    )
+
+
+def open_labeller(
+    path: str | Path,
+    geometry: SensorGeometry | None = None,
+    *,
+    semantic_kitti_classes: bool = False,
+) -> Labeller:
+    """The one way to open a segmentation network: the semantic model file at `path`, loaded
+    and warmed up, as a Labeller of range images of `geometry` (None: the network's own).
+
+    Raises SemanticModelError whose message starts with the path: the file is missing, corrupt
+    or inconsistent, its images are not of `geometry`, or (with `semantic_kitti_classes`, for
+    scores against labels) its classes are not SemanticKITTI's 20 training classes.
+    """
+    path = Path(path)
+    model = load_semantic_model(path)  # its errors name the path already
+    try:
+        if semantic_kitti_classes:
+            require_semantic_kitti_classes(model.metadata)
+        return Labeller(model, network_geometry(model.metadata) if geometry is None else geometry)
+    except SemanticModelError as error:
+        raise SemanticModelError(f"{path}: {error}") from None
 
 
 class Labeller:

@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from pcpnet_ros.labels import LEARNING_MAP_INV
 from pcpnet_ros.model_file import load_module, parse_metadata, read_entry
 from pcpnet_ros.range_image import EMPTY
 from pcpnet_ros.semantics.bonnetal import CHANNELS
@@ -32,6 +33,7 @@ __all__ = [
     "default_semantic_model_path",
     "load_semantic_model",
     "read_semantic_metadata",
+    "require_semantic_kitti_classes",
 ]
 
 METADATA_NAME = "semantics.json"
@@ -148,6 +150,16 @@ class SemanticMetadata:
             problems.append("image size must be positive")
         if problems:
             raise SemanticModelError("inconsistent metadata: " + "; ".join(problems))
+
+
+def require_semantic_kitti_classes(metadata: SemanticMetadata) -> None:
+    """SemanticModelError unless the network predicts SemanticKITTI's 20 training classes (those
+    of pcpnet_ros.labels, in their order): what scores against labels compare in."""
+    if metadata.learning_map_inv != LEARNING_MAP_INV:
+        raise SemanticModelError(
+            f"its classes are not SemanticKITTI's {len(LEARNING_MAP_INV)} training classes, "
+            "which the labels are compared in"
+        )
 
 
 def read_semantic_metadata(path: str | Path) -> SemanticMetadata:

@@ -45,14 +45,13 @@ pcpnet_predictor:
     publish_labels: true
     # The clouds of labelled steps carry `label` (raw SemanticKITTI id) and `probability` fields.
     # Off by default: a cloud subscriber then makes the node label every window, and on a CPU the
-    # segmentation network (about 1 s for five images) sets the prediction rate. The network runs
-    # only while someone receives a labelled output (semantics or label images, or clouds here).
+    # segmentation network sets the prediction rate. The network runs only while someone
+    # receives a labelled output (semantics or label images, or clouds here).
     cloud_labels: false
-    # Predicted steps (1..F) the semantic model labels: each adds a network call (0.14 s on a
-    # 2-core CPU, 64 x 2048).
+    # Predicted steps (1..F) the semantic model labels: each adds a network call.
     semantic_steps: [1, 2, 3, 4, 5]
     # Seconds between /diagnostics messages (0.1 .. 10).
     diagnostics_period: 1.0
-    # Seconds between two log lines of the same reason (rejections, resets, loss); repeats in
-    # between are counted into the next line (0.1 .. 600).
+    # Seconds between two log lines of the same cause (each rejection reason and fault kind,
+    # resets, loss); repeats in between are counted into the next line (0.1 .. 600).
     warning_period: 5.0

@@ -1,4 +1,5 @@
-"""rclpy message helpers: stamps <-> seconds, images and clouds built without per-byte copies."""
+"""rclpy message helpers: stamps <-> seconds, images and clouds built without per-byte copies,
+and the predicted range image's encoding on the wire with its decoding."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from sensor_msgs.msg import Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
 from pcpnet_ros.pointcloud2 import encode
+from pcpnet_ros.range_image import EMPTY
 
 __all__ = [
     "cloud",
@@ -21,6 +23,8 @@ __all__ = [
     "image",
     "image_buffer",
     "nanoseconds",
+    "range_image",
+    "range_values",
     "seconds",
     "stamp",
     "stamp_ns",
@@ -124,6 +128,23 @@ def image(message_header: Header, pixels: npt.NDArray[Any], encoding: str | None
     )
     np.copyto(view, pixels.reshape(view.shape))
     return message
+
+
+def range_image(
+    message_header: Header, ranges: npt.NDArray[np.float32], kept: npt.NDArray[np.bool_]
+) -> Image:
+    """A predicted range image [H, W] on the wire (32FC1): the range where `kept`, 0 elsewhere
+    (the core's empty value, -1, is not sent; range_values reads it back)."""
+    return image(message_header, np.where(kept, ranges, np.float32(0.0)))
+
+
+def range_values(message: Image) -> npt.NDArray[np.float32]:
+    """The range image [H, W] of a range_image message, EMPTY (-1) where it holds no range: what
+    the core's Prediction.range holds (a copy)."""
+    values = np.frombuffer(cast(Any, message.data), np.float32).reshape(
+        message.height, message.width
+    )
+    return np.where(values > 0, values, np.float32(EMPTY))
 
 
 def cloud(

@@ -1,0 +1,184 @@
+"""The predictor's diagnostics: counters, recent loss, latency medians and the DiagnosticStatus.
+
+Thread-safe: the subscription callback, the worker and the diagnostics timer all count here.
+"""
+
+from __future__ import annotations
+
+import collections
+import statistics
+import threading
+import time
+from typing import Any
+
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
+from pcpnet_ros.pipeline import Arrival
+
+__all__ = [
+    "HIGH_LOSS_FRACTION",
+    "LOSS_WINDOW_S",
+    "TRANSPORT_HINT",
+    "Diagnostics",
+    "Timings",
+]
+
+LOSS_WINDOW_S = 10.0
+"""Scans lost per second and the loss fraction are measured over this many recent seconds."""
+HIGH_LOSS_FRACTION = 0.05
+TRANSPORT_HINT = "see README, section 'Large clouds across processes'"
+STATUS_NAME = "pcpnet_ros: predictor"
+
+
+class Timings:
+    """Rolling medians of the last few latencies, in milliseconds."""
+
+    def __init__(self, size: int = 50) -> None:
+        self._values: dict[str, collections.deque[float]] = collections.defaultdict(
+            lambda: collections.deque(maxlen=size)
+        )
+        self._lock = threading.Lock()
+
+    def add(self, name: str, milliseconds: float) -> None:
+        with self._lock:
+            self._values[name].append(milliseconds)
+
+    def medians(self) -> dict[str, float]:
+        with self._lock:
+            return {name: statistics.median(v) for name, v in self._values.items() if v}
+
+
+class _RecentCounts:
+    """Event counts over the last `window_s` seconds (monotonic clock)."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self._events: collections.deque[tuple[float, str, int]] = collections.deque()
+        self._lock = threading.Lock()
+
+    def add(self, name: str, count: int = 1) -> None:
+        with self._lock:
+            self._events.append((time.monotonic(), name, count))
+
+    def totals(self) -> collections.Counter[str]:
+        horizon = time.monotonic() - self.window_s
+        with self._lock:
+            while self._events and self._events[0][0] < horizon:
+                self._events.popleft()
+            totals: collections.Counter[str] = collections.Counter()
+            for _, name, count in self._events:
+                totals[name] += count
+        return totals
+
+
+class Diagnostics:
+    """What the node counts (scans, rejections by reason, resets by reason, windows, outputs,
+    transport loss, memory trims) and its latency medians; `statistics` is /diagnostics' table."""
+
+    def __init__(self, semantics: bool) -> None:
+        self.semantics = semantics
+        self.timings = Timings()
+        self._recent = _RecentCounts(LOSS_WINDOW_S)
+        self._lock = threading.Lock()
+        self._counters: collections.Counter[str] = collections.Counter()
+        self._rejections: collections.Counter[str] = collections.Counter()
+        self._resets: collections.Counter[str] = collections.Counter()
+
+    def count(self, name: str, number: int = 1) -> None:
+        """Add `number` to counter `name` (received, failed, transport_lost, memory_trims)."""
+        with self._lock:
+            self._counters[name] += number
+
+    def reject(self, reason: str) -> None:
+        with self._lock:
+            self._rejections[reason] += 1
+
+    def arrival(self, pushed: Arrival, kept: bool = True) -> None:
+        """Count what pushing (`kept`) or skipping a scan into the window did."""
+        with self._lock:
+            if pushed.duplicate:
+                self._counters["duplicates"] += 1
+            elif kept:
+                self._counters["buffered"] += 1
+            self._counters["lost"] += pushed.lost
+            if pushed.reset is not None:
+                self._resets[pushed.reset.name] += 1
+        self._recent.add("buffered", int(kept and not pushed.duplicate))
+        self._recent.add("lost", pushed.lost)
+
+    def window_done(self, published: collections.Counter[str], labelled: bool) -> None:
+        """Count one predicted window and the outputs of each kind it published."""
+        with self._lock:
+            self._counters["predicted"] += 1
+            for kind, count in published.items():
+                self._counters[f"{kind}_published"] += count
+            self._counters["labelled"] += labelled
+
+    def recent_loss(self) -> tuple[float, float]:
+        """(scans lost per second, lost fraction of the scans sent) over the last LOSS_WINDOW_S."""
+        totals = self._recent.totals()
+        lost, kept = totals["lost"], totals["buffered"]
+        return lost / LOSS_WINDOW_S, lost / (lost + kept) if lost + kept else 0.0
+
+    def statistics(
+        self, period_ns: int | None, windows_dropped: int, model_trained: bool
+    ) -> dict[str, Any]:
+        """Counters and latency medians, as reported on /diagnostics."""
+        lost_per_s, lost_fraction = self.recent_loss()
+        with self._lock:
+            counters = self._counters
+            values: dict[str, Any] = {
+                "scans_received": counters["received"],
+                "scans_buffered": counters["buffered"],
+                "scans_rejected": sum(self._rejections.values()),
+                "scans_duplicate": counters["duplicates"],
+                "scans_lost": counters["lost"],
+                "scans_lost_per_s": round(lost_per_s, 2),
+                "scans_lost_fraction": round(lost_fraction, 4),
+                "scans_lost_in_transport": counters["transport_lost"],
+                "scan_period_s": period_ns / 1e9 if period_ns else 0.0,
+                "windows_predicted": counters["predicted"],
+                "windows_dropped": windows_dropped,
+                "windows_failed": counters["failed"],
+                "model_trained": model_trained,
+                "buffer_resets": sum(self._resets.values()),
+                "memory_trims": counters["memory_trims"],
+                "clouds_published": counters["clouds_published"],
+                "range_images_published": counters["range_images_published"],
+            }
+            if self.semantics:
+                values["windows_labelled"] = counters["labelled"]
+                values["semantic_images_published"] = counters["semantic_images_published"]
+                values["label_images_published"] = counters["label_images_published"]
+            values.update({f"rejected_{k}": v for k, v in sorted(self._rejections.items())})
+            values.update({f"reset_{k.lower()}": v for k, v in sorted(self._resets.items())})
+        values.update({k: round(v, 2) for k, v in self.timings.medians().items()})
+        return values
+
+
+def status(values: dict[str, Any], placeholder: bool, hardware_id: str) -> tuple[Any, str | None]:
+    """The DiagnosticStatus of `values` (level WARN for an untrained model or high loss) and the
+    loss warning to log, if any."""
+    level, problems, loss = DiagnosticStatus.OK, [], None
+    if placeholder:
+        level = DiagnosticStatus.WARN
+        problems.append("untrained placeholder model")
+    lost_fraction = values["scans_lost_fraction"]
+    if lost_fraction > HIGH_LOSS_FRACTION:
+        level = DiagnosticStatus.WARN
+        loss = (
+            f"losing {lost_fraction:.0%} of scans ({values['scans_lost_per_s']}/s): "
+            f"{TRANSPORT_HINT}"
+        )
+        problems.append(loss)
+    summary = "; ".join(problems) or (
+        "waiting for scans" if values["scans_received"] == 0 else "predicting"
+    )
+    message = DiagnosticStatus(
+        level=level,
+        name=STATUS_NAME,
+        message=summary,
+        hardware_id=hardware_id,
+        values=[KeyValue(key=k, value=str(v)) for k, v in values.items()],
+    )
+    return message, loss

@@ -1,0 +1,190 @@
+"""The predictor's outputs: publishers and QoS, which outputs a window needs, and their messages
+(clouds with optional label fields, range images, probability and label images written into the
+message each topic published last time)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
+from rclpy.publisher import Publisher
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image, PointCloud2
+from std_msgs.msg import String
+
+from pcpnet_ros.pipeline import Prediction
+from pcpnet_ros.ros import messages
+from pcpnet_ros.semantics.labelling import Labeller, Labelling, classes_json
+
+__all__ = [
+    "CLASSES_QOS",
+    "CLOUD",
+    "LABELS",
+    "OUTPUT_NAMESPACE",
+    "RANGE",
+    "SEMANTICS",
+    "Output",
+    "Outputs",
+    "Toggles",
+]
+
+OUTPUT_NAMESPACE = "pcpnet"
+"""Outputs are relative names (pcpnet/future_cloud_t<k>): a node started in a namespace keeps its
+outputs apart from another predictor's."""
+CLASSES_QOS = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
+"""Latched: a subscriber that comes late still gets the class list."""
+
+CLOUD, RANGE, SEMANTICS, LABELS = "clouds", "range_images", "semantic_images", "label_images"
+"""Output kinds; `<kind>_published` counts each in the diagnostics."""
+
+
+@dataclass(frozen=True)
+class Output:
+    """One output of one step: its kind and its publisher."""
+
+    kind: str
+    publisher: Publisher
+
+
+@dataclass(frozen=True)
+class Toggles:
+    """Which outputs are switched on (the publish_* parameters and cloud_labels)."""
+
+    clouds: bool
+    range_images: bool
+    semantics: bool
+    labels: bool
+    cloud_labels: bool
+
+
+class Outputs:
+    """The F steps' publishers (clouds, range images and, with a labeller, probability and label
+    images), the latched class list, /diagnostics, and the messages they publish."""
+
+    def __init__(
+        self, node: Node, future_steps: int, depth: int, labeller: Labeller | None
+    ) -> None:
+        qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+        steps = range(1, future_steps + 1)
+
+        def publishers(kind: type, name: str) -> list[Publisher]:
+            topic = f"{OUTPUT_NAMESPACE}/{name}_t"
+            return [node.create_publisher(kind, f"{topic}{k}", qos) for k in steps]
+
+        self.clouds = publishers(PointCloud2, "future_cloud")
+        self.ranges = publishers(Image, "future_range")
+        self.semantics: list[Publisher] = []
+        self.labels: list[Publisher] = []
+        self._labelled = labeller is not None
+        # per topic, the last semantic image published: the next one is written into it
+        self._images: dict[str, Image] = {}
+        if labeller is not None:
+            self.semantics = publishers(Image, "future_semantics")
+            self.labels = publishers(Image, "future_labels")
+            self._palette = np.asarray(labeller.metadata.colours_rgb, dtype=np.uint8)
+            classes = node.create_publisher(
+                String, f"{OUTPUT_NAMESPACE}/semantic_classes", CLASSES_QOS
+            )
+            classes.publish(String(data=classes_json(labeller.metadata)))
+        self.diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+    def label_steps(self, toggles: Toggles, semantic_steps: list[int]) -> list[int]:
+        """The semantic steps (0-based) someone receives a labelled output of: their semantics
+        or label image, or their cloud with cloud_labels."""
+        if not self._labelled:
+            return []
+        wanted = []
+        for k in semantic_steps:
+            outputs = (
+                (toggles.clouds and toggles.cloud_labels, self.clouds[k - 1]),
+                (toggles.semantics, self.semantics[k - 1]),
+                (toggles.labels, self.labels[k - 1]),
+            )
+            if any(on and publisher.get_subscription_count() for on, publisher in outputs):
+                wanted.append(k - 1)
+        return wanted
+
+    def chosen(self, step: int, toggles: Toggles, semantics: Labelling | None) -> list[Output]:
+        """The outputs of step `step` (0-based) to build: enabled and received by someone."""
+        labelled = semantics is not None and step in semantics.steps
+        chosen = [
+            Output(kind, publishers[step])
+            for kind, on, publishers in (
+                (CLOUD, toggles.clouds, self.clouds),
+                (RANGE, toggles.range_images, self.ranges),
+                (SEMANTICS, toggles.semantics and labelled, self.semantics),
+                (LABELS, toggles.labels and labelled, self.labels),
+            )
+            if on
+        ]
+        return [output for output in chosen if output.publisher.get_subscription_count()]
+
+    def build(
+        self,
+        step: int,
+        stamp_ns: int,
+        frame_id: str,
+        prediction: Prediction,
+        outputs: list[Output],
+        cloud_labels: bool,
+    ) -> list[tuple[Output, Any]]:
+        """The messages of `outputs` for step `step`, not yet published."""
+        step_header = messages.header_ns(frame_id, stamp_ns)
+        built: list[tuple[Output, Any]] = []
+        for output in outputs:
+            if output.kind == CLOUD:
+                message = _cloud(step, step_header, prediction, cloud_labels)
+            elif output.kind == RANGE:
+                message = messages.range_image(
+                    step_header, prediction.range[step], prediction.mask[step]
+                )
+            else:
+                assert prediction.semantics is not None
+                message = self._semantic_image(output, step, step_header, prediction.semantics)
+            built.append((output, message))
+        return built
+
+    def _semantic_image(
+        self, output: Output, step: int, step_header: Any, semantics: Labelling
+    ) -> Image:
+        """Step `step`'s probability (32FC<C>) or label (rgb8) image, written into the message
+        this topic published last time."""
+        position = semantics.position(step)
+        assert position is not None
+        topic = output.publisher.topic_name
+        if output.kind == SEMANTICS:
+            probabilities = semantics.probabilities[position]  # [C, H, W], channels-last memory
+            shape = (*probabilities.shape[1:], len(probabilities))
+            message, pixels = messages.image_buffer(
+                step_header, shape, np.float32, reuse=self._images.get(topic)
+            )
+            # the [H, W, C] view is contiguous: one memcpy straight into the message
+            np.copyto(pixels, probabilities.transpose(1, 2, 0))
+        else:
+            classes = semantics.classes[position]
+            message, pixels = messages.image_buffer(
+                step_header, (*classes.shape, 3), np.uint8, "rgb8", self._images.get(topic)
+            )
+            np.take(self._palette, classes, axis=0, out=pixels)
+        self._images[topic] = message
+        return message
+
+
+def _cloud(step: int, step_header: Any, prediction: Prediction, cloud_labels: bool) -> PointCloud2:
+    """Step `step`'s cloud; with label and probability fields when the step was labelled and
+    cloud_labels is on."""
+    semantics = prediction.semantics
+    position = None if semantics is None else semantics.position(step)
+    if semantics is None or position is None or not cloud_labels:
+        return messages.cloud(step_header, prediction.cloud(step))
+    kept = prediction.range[step] > 0  # the pixels reproject keeps, in its row-major order
+    fields = {
+        "label": semantics.ids[position][kept],
+        "probability": semantics.confidence[position][kept],
+    }
+    return messages.cloud(step_header, prediction.cloud(step), fields)

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
+from rcl_interfaces.msg import Log
+from rclpy.qos import QoSProfile
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
@@ -44,31 +46,46 @@ def _cloud(
 XYZ = [("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, FLOAT32)]
 
 
-def _bad_cloud(rng: np.random.Generator) -> tuple[PointCloud2, str]:
-    """One invalid cloud and the rejection reason the node must count it under."""
-    kind = int(rng.integers(8))
+MALFORMED_LOGS = {
+    0: "x point_step 12)",  # data short of the points: the message ends there
+    1: "cloud has no z field",
+    2: "does not fit in point_step",
+    3: "unknown datatype",
+    4: "is smaller than width",
+    7: "row_step runs past the data",
+    8: "cloud has no x, y, z field",
+}
+"""Per malformed kind, the text its rejection warning carries: each is its own cause."""
+
+
+def _bad_cloud(rng: np.random.Generator) -> tuple[PointCloud2, str, int]:
+    """One invalid cloud, the rejection reason the node must count it under, and its kind."""
+    kind = int(rng.integers(9))
     count = int(rng.integers(1, 400))
     points = rng.normal(0, 20, (count, 3)).astype(np.float32)
     raw = points.tobytes()
     if kind == 0:  # data shorter than the header claims
-        return _cloud(XYZ, raw[: int(rng.integers(0, len(raw)))], count, 12), "malformed"
+        return _cloud(XYZ, raw[: int(rng.integers(0, len(raw)))], count, 12), "malformed", kind
     if kind == 1:  # no z field
-        return _cloud(XYZ[:2], raw, count, 12), "malformed"
+        return _cloud(XYZ[:2], raw, count, 12), "malformed", kind
     if kind == 2:  # a field beyond point_step
-        return _cloud([*XYZ[:2], ("z", 10, FLOAT32)], raw, count, 12), "malformed"
+        return _cloud([*XYZ[:2], ("z", 10, FLOAT32)], raw, count, 12), "malformed", kind
     if kind == 3:  # unknown datatype
-        return _cloud([*XYZ[:2], ("z", 8, 99)], raw, count, 12), "malformed"
+        return _cloud([*XYZ[:2], ("z", 8, 99)], raw, count, 12), "malformed", kind
     if kind == 4:  # organized with a row_step smaller than a row
-        return _cloud(XYZ, raw * 2, count, 12, height=2, row_step=8), "malformed"
+        return _cloud(XYZ, raw * 2, count, 12, height=2, row_step=8), "malformed", kind
     if kind == 5:  # empty
-        return _cloud(XYZ, b"", 0, 12), "empty"
+        return _cloud(XYZ, b"", 0, 12), "empty", kind
     if kind == 6:  # only NaN / inf / zero points
         junk = np.full((count, 3), np.nan, np.float32)
         junk[::3] = np.inf
         junk[1::3] = 0.0
-        return _cloud(XYZ, junk.tobytes(), count, 12), "no_valid_points"
-    random_bytes = rng.integers(0, 256, 16 * count, dtype=np.uint8).tobytes()
-    return _cloud(XYZ, random_bytes, count, 16, row_step=16 * count + 1), "malformed"
+        return _cloud(XYZ, junk.tobytes(), count, 12), "no_valid_points", kind
+    if kind == 7:  # random bytes, row_step one byte beyond the data
+        random_bytes = rng.integers(0, 256, 16 * count, dtype=np.uint8).tobytes()
+        return _cloud(XYZ, random_bytes, count, 16, row_step=16 * count + 1), "malformed", kind
+    upper = [(name.upper(), offset, datatype) for name, offset, datatype in XYZ]
+    return _cloud(upper, raw, count, 12), "malformed", kind
 
 
 def _valid_variant(points: np.ndarray, variant: int, stamp: float) -> PointCloud2:
@@ -94,19 +111,27 @@ def _valid_variant(points: np.ndarray, variant: int, stamp: float) -> PointCloud
 
 
 def test_fuzzed_stream(visible_model: Path, shared_dir: Path):
+    """Every bad cloud counted under its reason, every malformed kind in the log (the throttle
+    is per cause: one kind never hides another), predictions go on, memory stays bounded."""
     rng = np.random.default_rng(7)
     sequence = KittiSequence(shared_dir / "data" / "kitti_sample", "91")
     scans = [scan.points[:, :3] for scan in sequence]
     expected: collections.Counter[str] = collections.Counter()
     valid_sent = 0
     process = psutil.Process()
+    kinds: set[int] = set()
     with ros_graph(visible_model) as graph:
+        logs: list[str] = []
+        graph.client.create_subscription(
+            Log, "/rosout", lambda m: logs.append(m.msg), QoSProfile(depth=1000)
+        )
         graph.subscribe_outputs()
         baseline_rss = None
         for round_number in range(3):
             for number, points in enumerate(scans):
                 for _ in range(100):
-                    bad, reason = _bad_cloud(rng)
+                    bad, reason, kind = _bad_cloud(rng)
+                    kinds.add(kind)
                     received = graph.predictor.statistics()["scans_received"]
                     graph.publisher.publish(bad)
                     expected[reason] += 1
@@ -142,6 +167,10 @@ def test_fuzzed_stream(visible_model: Path, shared_dir: Path):
         assert statistics["windows_failed"] == 0
         growth_mb = (process.memory_info().rss - baseline_rss) / 2**20
         assert growth_mb < 50, f"memory grew by {growth_mb:.0f} MB"
+        assert kinds >= set(MALFORMED_LOGS)
+        rejected = [line for line in list(logs) if line.startswith("rejected a cloud (malformed)")]
+        for kind, text in MALFORMED_LOGS.items():
+            assert any(text in line for line in rejected), (kind, text, rejected)
 
 
 @pytest.mark.parametrize("variant", [1, 2])

@@ -1,0 +1,70 @@
+"""The core's latest-only worker: newest item wins, replaced ones are counted, stop waits for a
+handler in progress and an exception does not end the worker."""
+
+from __future__ import annotations
+
+import threading
+
+from pcpnet_ros.ros.client import wait_for
+from pcpnet_ros.worker import LatestWorker
+
+
+def test_a_busy_handler_gets_the_newest_item_and_the_replaced_ones_are_counted():
+    release, busy, second = threading.Event(), threading.Event(), threading.Event()
+    handled: list[int] = []
+
+    def handle(item: int) -> None:
+        handled.append(item)
+        if item == 0:
+            busy.set()
+            release.wait()
+        else:
+            second.set()
+
+    worker: LatestWorker[int] = LatestWorker(handle, print)
+    worker.start()
+    worker.put(0)
+    assert busy.wait(30)
+    for item in range(1, 5):  # the handler is busy with 0: each replaces the one before
+        worker.put(item)
+    assert worker.replaced == 3
+    release.set()
+    assert second.wait(30)
+    worker.stop()
+    assert handled == [0, 4]
+
+
+def test_stop_waits_for_the_handler_and_errors_go_to_on_error():
+    errors: list[Exception] = []
+    failed, started, finish = threading.Event(), threading.Event(), threading.Event()
+    finished: list[bool] = []
+
+    def handle(item: str) -> None:
+        started.set()
+        finish.wait()
+        finished.append(worker.cancelled)  # the handler sees the cancel flag
+
+    def on_error(error: Exception) -> None:
+        errors.append(error)
+        failed.set()
+
+    def fail(item: str) -> None:
+        raise ValueError(f"bad {item}")
+
+    worker: LatestWorker[str] = LatestWorker(
+        lambda item: fail(item) if item == "item" else handle(item), on_error
+    )
+    worker.start()
+    worker.put("item")
+    assert failed.wait(30)
+    worker.put("long")  # the worker goes on after the error
+    assert started.wait(30)
+    stopper = threading.Thread(target=worker.stop)
+    stopper.start()
+    assert wait_for(lambda: worker.cancelled, 30)
+    assert not finished and stopper.is_alive()  # stop waits while the handler runs
+    finish.set()
+    stopper.join(30)
+    assert not stopper.is_alive()
+    assert finished == [True]
+    assert [str(error) for error in errors] == ["bad item"]

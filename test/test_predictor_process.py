@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import yaml
 from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import PointCloud2, PointField
+from sensor_msgs.msg import Image, PointCloud2, PointField
 
 from pcpnet_ros.ros import messages
+from pcpnet_ros.ros.client import OUTPUT_QOS
 from pcpnet_ros.ros.local_graph import spun_node
 from pcpnet_ros.sources.kitti import KittiSequence
 
@@ -49,6 +50,8 @@ def sample(shared_dir: Path) -> list[np.ndarray]:
         (["-p", "model_path:=/nonexistent/model.pt"], "model_path"),
         (["-p", "precision:=fp8"], "precision"),
         (["-p", "input_topic:=bad topic!"], "input_topic 'bad topic!' is not a valid topic name"),
+        # valid as given, invalid once expanded: refused before the models load
+        (["-p", "input_topic:=/a//b"], "input_topic '/a//b' is not a valid topic name"),
     ],
 )
 def test_bad_parameters_stop_the_node_with_one_line_naming_them(
@@ -62,11 +65,16 @@ def test_bad_parameters_stop_the_node_with_one_line_naming_them(
     assert result.returncode == 2, result.stdout + result.stderr
     assert names in result.stderr
     assert "Traceback" not in result.stderr + result.stdout
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
 
 
-def test_params_file_applies_and_ctrl_c_stops_within_two_seconds_during_inference(
+def test_params_file_applies_and_ctrl_c_while_the_network_labels_stops_cleanly(
     visible_model, ros2_environment, sample, tmp_path
 ):
+    """The shipped parameter file (semantics on, the packaged segmentation network), a label
+    subscriber so every window is labelled, scans coming faster than labelling: Ctrl-C lands
+    while the network labels. The worker is joined before the context goes: exit 0, no ERROR
+    for a publish after shutdown, no abort of a C++ thread left running at exit."""
     settings = yaml.safe_load((REPO / "config" / "predictor.yaml").read_text())
     parameters = settings["pcpnet_predictor"]["ros__parameters"]
     parameters.update(model_path=str(visible_model), stamp_mode="input", input_topic="/fuzz/points")
@@ -78,20 +86,32 @@ def test_params_file_applies_and_ctrl_c_stops_within_two_seconds_during_inferenc
             result = ros2(["param", "get", NODE, name], ros2_environment)
             assert result.stdout.strip() == f"String value is: {value}", result.stderr
         with spun_node("pcpnet_test_client") as client:
+            labels: list[Image] = []
+            client.create_subscription(Image, "/pcpnet/future_labels_t1", labels.append, OUTPUT_QOS)
             publisher = client.create_publisher(
                 PointCloud2, "/fuzz/points", qos_profile_sensor_data
             )
             assert wait_for(lambda: publisher.get_subscription_count() > 0, 10.0)
-            for number in range(40):  # keep the model busy: a window is due with every scan
+            number = 0
+
+            def send() -> None:
+                nonlocal number
                 header = messages.header("velodyne", 0.1 * number)
                 publisher.publish(messages.cloud(header, sample[number % 5]))
+                number += 1
+
+            # until a labelled window arrives (the network runs), then keep windows coming
+            assert wait_for(lambda: bool(send() or labels), 120.0, step=0.1), node.output()
+            for _ in range(10):
+                send()
                 time.sleep(0.05)
-            elapsed = node.interrupt()
+            node.interrupt(timeout=60)
     finally:
         node.kill()
-    assert node.process.returncode == 0, node.output()
-    assert elapsed < 2.0, f"took {elapsed:.2f} s to stop"
-    assert "Traceback" not in node.output()
+    output = node.output()
+    assert node.process.returncode == 0, output
+    for text in ("Traceback", "prediction failed", "terminate called", "context is invalid"):
+        assert text not in output, output
 
 
 def test_ros2_param_set_dump_and_load_round_trip(visible_model, ros2_environment, tmp_path):

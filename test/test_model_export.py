@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import io
 import json
+import re
 import subprocess
 import sys
 import textwrap
@@ -16,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 
+from pcpnet_ros import precision
 from pcpnet_ros.cli import export_model as export_cli
 from pcpnet_ros.model import export
 from pcpnet_ros.model.checkpoint import load_model
@@ -28,12 +30,31 @@ from pcpnet_ros.model.runtime import (
     ModelRuntime,
     default_model_path,
     read_metadata,
+    verdict_refusal,
 )
+from pcpnet_ros.precision import cpu_bf16_supported
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
 
 from model_presets import TINY
 
 TOLERANCE = 1e-4
+
+NO_CPU_BF16 = "precision 'bf16' needs a CPU with AVX-512 (BF16/AMX for speed)"
+"""The runtime's refusal, and the export's recorded reason, where the CPU lacks bf16."""
+
+needs_cpu_bf16 = pytest.mark.skipif(
+    not cpu_bf16_supported(), reason="this CPU has no bf16 (its refusal is tested below)"
+)
+needs_cuda = pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="no CUDA device (fp16's refusal is tested below)"
+)
+
+
+@pytest.fixture
+def without_cpu_bf16(monkeypatch: pytest.MonkeyPatch) -> None:
+    """This CPU as one without bf16 (an AVX2-only CPU such as AMD Zen 3), through the
+    capability check that the runtime and the export ask."""
+    monkeypatch.setattr(precision, "cpu_bf16_supported", lambda: False)
 
 
 @pytest.fixture(scope="module")
@@ -187,7 +208,10 @@ def test_runtime_predict_fp32(
         runtime.predict(fixture_io["past_range"][:4])
 
 
-def test_runtime_bf16(small_export: tuple[Path, str], fixture_io: dict[str, np.ndarray]) -> None:
+@needs_cpu_bf16
+def test_runtime_bf16_where_the_cpu_runs_it(
+    small_export: tuple[Path, str], fixture_io: dict[str, np.ndarray]
+) -> None:
     runtime = ModelRuntime(small_export[0], precision="bf16")
     predicted, mask_logits = runtime.predict(fixture_io["past_range"])
     assert predicted.dtype == np.float32
@@ -196,10 +220,97 @@ def test_runtime_bf16(small_export: tuple[Path, str], fixture_io: dict[str, np.n
     assert agreement >= 0.995
 
 
+@pytest.mark.usefixtures("without_cpu_bf16")
+def test_runtime_refuses_bf16_where_the_cpu_lacks_it(small_export: tuple[Path, str]) -> None:
+    with pytest.raises(ModelError, match=re.escape(NO_CPU_BF16)):
+        ModelRuntime(small_export[0], precision="bf16")
+    assert ModelRuntime(small_export[0]).precision == "fp32"
+
+
+def test_export_records_each_reduced_precision_or_why_it_was_not_measured(
+    small_export: tuple[Path, str],
+) -> None:
+    """On this machine: bf16 measured where the CPU runs it (else the CPU's reason), fp16
+    where CUDA exists (else that there was none)."""
+    verdicts = read_metadata(small_export[0]).export["reduced_precision"]
+    assert sorted(verdicts) == ["bf16", "fp16"]
+    bf16, fp16 = verdicts["bf16"], verdicts["fp16"]
+    assert bf16["measured"] is cpu_bf16_supported()
+    if not bf16["measured"]:
+        assert bf16 == {"measured": False, "reason": NO_CPU_BF16}
+    assert fp16["measured"] is torch.cuda.is_available()
+    if not fp16["measured"]:
+        assert fp16 == {
+            "measured": False,
+            "reason": "precision 'fp16' runs on CUDA and this machine had no CUDA device",
+        }
+    _, printed = small_export
+    for name, verdict in verdicts.items():
+        assert (f"{name} not measured: " in printed) is not verdict["measured"]
+
+
+@pytest.mark.usefixtures("without_cpu_bf16")
+def test_export_without_cpu_bf16_records_the_reason_and_the_runtime_refuses(
+    tmp_path: Path,
+) -> None:
+    torch.manual_seed(0)
+    logged: list[str] = []
+    out = tmp_path / "tiny.pt"
+    export.export_model(PCPNet(TINY).eval(), {"source": "test"}, out, log=logged.append)
+    verdict = read_metadata(out).export["reduced_precision"]["bf16"]
+    assert verdict == {"measured": False, "reason": NO_CPU_BF16}
+    assert f"      bf16 not measured: {NO_CPU_BF16}" in logged
+    assert verdict_refusal(read_metadata(out), "bf16") is None  # no verdict to refuse on
+    with pytest.raises(ModelError, match=re.escape(NO_CPU_BF16)):
+        ModelRuntime(out, precision="bf16")
+
+
+@needs_cuda
+def test_fp16_verdict_and_runtime_where_cuda_exists(
+    small_export: tuple[Path, str], fixture_io: dict[str, np.ndarray]
+) -> None:
+    verdict = read_metadata(small_export[0]).export["reduced_precision"]["fp16"]
+    assert verdict["measured"] and verdict["device"] == "cuda"
+    assert verdict["accepted"] is (
+        verdict["median_abs_range"] <= 0.02 and verdict["mask_agreement"] >= 0.995
+    )
+    runtime = ModelRuntime(small_export[0], device="cuda", precision="fp16")
+    predicted, _ = runtime.predict(fixture_io["past_range"])
+    assert np.median(np.abs(predicted - fixture_io["rv"])) <= 0.02
+
+
+def test_fp16_is_refused_on_cpu_and_cuda_without_a_gpu(small_export: tuple[Path, str]) -> None:
+    with pytest.raises(ModelError, match="precision 'fp16' needs a CUDA device; use 'bf16'"):
+        ModelRuntime(small_export[0], precision="fp16")
+    if not torch.cuda.is_available():
+        with pytest.raises(ModelError, match="CUDA is not available"):
+            ModelRuntime(small_export[0], device="cuda", precision="fp16")
+
+
+def test_verdicts_of_every_metadata_format(small_export: tuple[Path, str]) -> None:
+    """Refused only for a measured verdict outside the limits; the packaged model's older
+    verdicts (no "measured" field) read as measured."""
+    metadata = read_metadata(small_export[0])
+    measured = {"median_abs_range": 0.036, "mask_agreement": 0.9875}
+
+    def refusal(verdict: dict[str, object]) -> str | None:
+        export = {**metadata.export, "reduced_precision": {"bf16": verdict}}
+        return verdict_refusal(dataclasses.replace(metadata, export=export), "bf16")
+
+    assert refusal({**measured, "accepted": True}) is None
+    assert refusal({"measured": False, "reason": NO_CPU_BF16}) is None
+    refused = {**measured, "accepted": False}
+    for verdict in (refused, {**refused, "measured": True}):
+        assert refusal(verdict) == (
+            "precision 'bf16' is refused for this model: at export it differed from fp32 by "
+            "0.036 m in median range (limit 0.02 m) and agreed on 98.75 % of the mask (limit "
+            "99.5 %); use 'fp32'"
+        )
+    assert verdict_refusal(dataclasses.replace(metadata, export={}), "bf16") is None
+
+
 def test_runtime_rejects_bad_device_and_precision(small_export: tuple[Path, str]) -> None:
     path = small_export[0]
-    with pytest.raises(ModelError, match="fp16"):
-        ModelRuntime(path, precision="fp16")
     with pytest.raises(ModelError, match="precision must be"):
         ModelRuntime(path, precision="int8")
     with pytest.raises(ModelError, match="device must be"):
@@ -243,19 +354,32 @@ def test_default_model_is_packaged_trained_and_predicts_real_scans(shared_dir: P
     assert np.all(kept > 0.5 * observed)  # most of the scan survives every step
     ranges = predicted[mask_logits >= 0]
     assert np.isfinite(ranges).all() and ranges.min() >= KITTI_HDL64.min_range
-    # bf16 on these weights misses the limits (measured at export on the real sample): refused
-    verdict = metadata.export["reduced_precision"]["bf16"]
-    assert verdict["accepted"] is (verdict["median_abs_range"] <= 0.02)
-    if not verdict["accepted"]:
-        with pytest.raises(ModelError, match="precision 'bf16' is refused for this model"):
-            ModelRuntime(path, precision="bf16")
 
 
+@needs_cpu_bf16
+def test_default_model_bf16_is_refused_by_its_export_verdict() -> None:
+    """bf16 on these weights misses the limits (measured at export, on a bf16 CPU, on the real
+    sample; the verdict is in the older format, without "measured")."""
+    verdict = read_metadata(default_model_path()).export["reduced_precision"]["bf16"]
+    assert not verdict["accepted"] and verdict["median_abs_range"] > 0.02
+    refused = r"precision 'bf16' is refused for this model: .* 0\.036 m"
+    with pytest.raises(ModelError, match=refused):
+        ModelRuntime(default_model_path(), precision="bf16")
+
+
+@pytest.mark.usefixtures("without_cpu_bf16")
+def test_default_model_bf16_is_refused_for_the_cpu_where_it_lacks_bf16() -> None:
+    with pytest.raises(ModelError, match=re.escape(NO_CPU_BF16)):
+        ModelRuntime(default_model_path(), precision="bf16")
+
+
+@needs_cpu_bf16
 def test_reduced_precision_keeps_the_full_resolution_block_fp32_and_is_measured_at_export(
     small_export: tuple[Path, str],
 ) -> None:
     metadata = read_metadata(small_export[0])
     verdict = metadata.export["reduced_precision"]["bf16"]
+    assert verdict["measured"] and verdict["device"] == "cpu"
     assert verdict["accepted"] and verdict["median_abs_range"] <= 0.02
     runtime = ModelRuntime(small_export[0], precision="bf16")
     blocks = list(runtime.module.body.ups.children())

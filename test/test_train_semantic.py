@@ -26,11 +26,7 @@ from pcpnet_ros.semantics.runtime import load_semantic_model
 from pcpnet_ros.training import TrainingConfig, train
 from pcpnet_ros.training.data import WindowSet, cached_source, load_batch
 from pcpnet_ros.training.loss import load_semantic_term, semantic_term_loss
-from pcpnet_ros.training.semantic import (
-    InputScaling,
-    class_weights,
-    segmentation_loss,
-)
+from pcpnet_ros.training.semantic import InputScaling
 from pcpnet_ros.training.semantic_data import (
     ScanSet,
     augment_scan,
@@ -38,6 +34,7 @@ from pcpnet_ros.training.semantic_data import (
     labelled_source,
     load_scans,
 )
+from pcpnet_ros.training.semantic_loss import class_weights, segmentation_loss
 
 from model_presets import TINY
 

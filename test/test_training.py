@@ -16,7 +16,8 @@ import pytest
 import torch
 from PIL import Image
 
-from pcpnet_ros.cli import export_model
+from pcpnet_ros.cli import export_model, train_semantic
+from pcpnet_ros.cli import train as train_cli
 from pcpnet_ros.cli.train import main
 from pcpnet_ros.model.checkpoint import read_checkpoint
 from pcpnet_ros.model.pcpnet import PCPNet
@@ -27,6 +28,9 @@ from pcpnet_ros.sources import open_source
 from pcpnet_ros.training import TrainingConfig, train
 from pcpnet_ros.training.data import augment, cached_source
 from pcpnet_ros.training.loss import training_loss
+from pcpnet_ros.training.options import run_options
+from pcpnet_ros.training.run_control import RunControl
+from pcpnet_ros.training.semantic_config import SemanticTrainingConfig
 from pcpnet_ros.training.validation import BASELINES
 
 from model_presets import TINY
@@ -241,3 +245,14 @@ def test_bad_source_and_bad_resume_one_line_exit_2(
     )
     assert status == 2
     assert "trained with other val, model, lr;" in stderr and stderr.count("\n") == 1
+
+
+@pytest.mark.parametrize(
+    ("cli", "config"), [(train_cli, TrainingConfig), (train_semantic, SemanticTrainingConfig)]
+)
+def test_run_options_default_to_the_tools_config(cli: object, config: type[RunControl]) -> None:
+    """Both tools declare the run-control options once (training/options.py), each defaulting
+    to its config class: PCPNet's 50 epochs at 1e-3, RangeNet++'s 150 at 0.002."""
+    args = cli._parser().parse_args(["--train", TRAIN, "--out", "o"])  # type: ignore[attr-defined]
+    assert config(**run_options(args)) == config(train=(TRAIN,), out=Path("o"))
+    assert (args.epochs, args.lr) == ((50, 1e-3) if config is TrainingConfig else (150, 0.002))

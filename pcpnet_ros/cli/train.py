@@ -24,9 +24,21 @@ import torch
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.model.config import PRESETS, PCPNetConfig
 from pcpnet_ros.training import TrainingConfig, TrainingError, train
-from pcpnet_ros.training.config import PRECISIONS, default_cache
+from pcpnet_ros.training.config import PRECISIONS
+from pcpnet_ros.training.options import RunHelp, add_run_options, config_defaults, run_options
 
 __all__ = ["main"]
+
+HELP = RunHelp(
+    train="training source: bag, KITTI sequence folder or sim:... (repeat)",
+    val="validation source (repeat); none: no validation",
+    batch_size="windows per process and pass",
+    lr="Adam learning rate",
+    cache="range-image cache folder (default %(default)s)",
+    export="write the TorchScript model.pt at the end",
+    flip="mirror windows (y -> -y) with probability 1/2",
+    roll="rotate windows about z by a random number of columns",
+)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -35,22 +47,8 @@ def _parser() -> argparse.ArgumentParser:
         description="Train PCPNet on windows of P past and F future scans: L = L_R + L_M + "
         "alpha_S L_S + alpha_C L_C, Adam with exponential decay per epoch, exact resumption.",
     )
-    parser.add_argument(
-        "--train",
-        action="append",
-        default=[],
-        metavar="SOURCE",
-        required=True,
-        help="training source: bag, KITTI sequence folder or sim:... (repeat)",
-    )
-    parser.add_argument(
-        "--val",
-        action="append",
-        default=[],
-        metavar="SOURCE",
-        help="validation source (repeat); none: no validation",
-    )
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    add_run_options(parser, TrainingConfig, HELP)
+    default = config_defaults(TrainingConfig)
     model = parser.add_mutually_exclusive_group()
     model.add_argument(
         "--preset",
@@ -65,62 +63,32 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="predict the change to the newest scan (starts at repeat-last; with --preset)",
     )
-    parser.add_argument("--epochs", type=int, default=50)
-    parser.add_argument("--max-steps", type=int, help="stop after this many optimiser steps")
-    parser.add_argument("--batch-size", type=int, default=2, help="windows per process and pass")
-    parser.add_argument("--accumulate", type=int, default=1, help="passes per optimiser step")
-    parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
-    parser.add_argument("--gamma", type=float, default=0.99, help="learning-rate decay per epoch")
+    parser.add_argument(
+        "--accumulate", type=int, default=default["accumulate"], help="passes per optimiser step"
+    )
     parser.add_argument(
         "--chamfer-weight",
         type=float,
-        default=0.0,
+        default=default["chamfer_weight"],
         help="alpha_C: 0 for pre-training, 1 for fine-tuning",
     )
     parser.add_argument(
-        "--chamfer-points", type=int, default=4096, help="points sampled per cloud for L_C"
+        "--chamfer-points",
+        type=int,
+        default=default["chamfer_points"],
+        help="points sampled per cloud for L_C",
     )
-    parser.add_argument(
-        "--flip",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="mirror windows (y -> -y) with probability 1/2",
-    )
-    parser.add_argument(
-        "--roll",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="rotate windows about z by a random number of columns",
-    )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--checkpoint-every", type=int, default=100, help="steps")
-    parser.add_argument("--val-every", type=int, default=0, help="steps (0: each epoch's end)")
     parser.add_argument(
         "--val-windows",
         type=int,
-        default=32,
+        default=default["val_windows"],
         help="validation windows, evenly spaced over the --val sources",
     )
     parser.add_argument(
-        "--cache",
-        type=Path,
-        default=default_cache(),
-        help="range-image cache folder (default %(default)s)",
-    )
-    parser.add_argument("--device", default="cpu", help="cpu or cuda")
-    parser.add_argument(
         "--precision",
         choices=PRECISIONS,
-        default="fp32",
+        default=default["precision"],
         help="bf16 / fp16: mixed precision (CUDA)",
-    )
-    parser.add_argument("--threads", type=int, help="torch threads per process")
-    parser.add_argument("--resume", type=Path, help="continue the run of this checkpoint exactly")
-    parser.add_argument(
-        "--export",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="write the TorchScript model.pt at the end",
     )
     parser.add_argument(
         "--semantic-model",
@@ -151,31 +119,14 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         config = TrainingConfig(
-            train=tuple(args.train),
-            out=args.out,
-            val=tuple(args.val),
+            **run_options(args),
             model=_model_config(args),
             init=args.init,
-            epochs=args.epochs,
-            max_steps=args.max_steps,
-            batch_size=args.batch_size,
             accumulate=args.accumulate,
-            lr=args.lr,
-            gamma=args.gamma,
             chamfer_weight=args.chamfer_weight,
             chamfer_points=args.chamfer_points,
-            flip=args.flip,
-            roll=args.roll,
-            seed=args.seed,
-            checkpoint_every=args.checkpoint_every,
-            val_every=args.val_every,
             val_windows=args.val_windows,
-            cache=args.cache,
-            device=args.device,
             precision=args.precision,
-            threads=args.threads,
-            resume=args.resume,
-            export=args.export,
             semantic_model=args.semantic_model,
             semantic_weight=args.semantic_weight,
         )

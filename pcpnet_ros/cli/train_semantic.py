@@ -17,7 +17,6 @@ import argparse
 import re
 import sys
 from dataclasses import replace
-from pathlib import Path
 
 import torch
 
@@ -25,15 +24,24 @@ from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.range_image import PRESETS, SensorGeometry
 from pcpnet_ros.semantics.rangenet import BACKBONES
 from pcpnet_ros.training import TrainingError
-from pcpnet_ros.training.config import default_cache
-from pcpnet_ros.training.semantic import (
+from pcpnet_ros.training.options import RunHelp, add_run_options, config_defaults, run_options
+from pcpnet_ros.training.semantic import train_semantic
+from pcpnet_ros.training.semantic_config import (
     CHANNEL_CHOICES,
     OPTIMIZERS,
     SemanticTrainingConfig,
-    train_semantic,
 )
 
 __all__ = ["main"]
+
+HELP = RunHelp(
+    train="labelled training source: KITTI folder with labels/, bag or sim:... (repeat)",
+    val="validation source (repeat)",
+    batch_size="scans per process and step",
+    lr="learning rate",
+    cache="cache folder (default %(default)s)",
+    export="write rangenet/ and semantic.pt at the end",
+)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -42,72 +50,45 @@ def _parser() -> argparse.ArgumentParser:
         description="Train a RangeNet++ on labelled scans as lidar-bonnetal does: class-weighted "
         "cross-entropy, SGD with momentum, exact resumption; exports semantic.pt at the end.",
     )
-    parser.add_argument(
-        "--train",
-        action="append",
-        default=[],
-        metavar="SOURCE",
-        required=True,
-        help="labelled training source: KITTI folder with labels/, bag or sim:... (repeat)",
-    )
-    parser.add_argument(
-        "--val", action="append", default=[], metavar="SOURCE", help="validation source (repeat)"
-    )
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
-    parser.add_argument("--backbone", choices=BACKBONES, default="squeezesegV2")
+    add_run_options(parser, SemanticTrainingConfig, HELP)
+    default = config_defaults(SemanticTrainingConfig)
+    parser.add_argument("--backbone", choices=BACKBONES, default=default["backbone"])
     parser.add_argument(
         "--channels",
         choices=sorted(CHANNEL_CHOICES),
-        default="range",
+        default=default["channels"],
         help="range only (for train --semantic-model) or all: range, x, y, z, remission",
     )
     parser.add_argument(
         "--sensor", choices=sorted(PRESETS), default="kitti_hdl64", help="image geometry"
     )
     parser.add_argument("--size", metavar="HxW", help="another image size, the sensor's fov")
-    parser.add_argument("--dropout", type=float, default=0.01)
-    parser.add_argument("--epochs", type=int, default=150)
-    parser.add_argument("--max-steps", type=int, help="stop after this many optimiser steps")
-    parser.add_argument("--batch-size", type=int, default=2, help="scans per process and step")
-    parser.add_argument("--lr", type=float, default=0.002, help="learning rate")
+    parser.add_argument("--dropout", type=float, default=default["dropout"])
     parser.add_argument(
         "--optimizer",
         choices=OPTIMIZERS,
-        default="sgd",
+        default=default["optimizer"],
         help="sgd (with momentum, as lidar-bonnetal) or adam",
     )
-    parser.add_argument("--momentum", type=float, default=0.9, help="SGD momentum")
-    parser.add_argument("--weight-decay", type=float, default=0.0001)
-    parser.add_argument("--gamma", type=float, default=0.99, help="learning-rate decay per epoch")
+    parser.add_argument("--momentum", type=float, default=default["momentum"], help="SGD momentum")
+    parser.add_argument("--weight-decay", type=float, default=default["weight_decay"])
     parser.add_argument(
         "--epsilon-w",
         type=float,
-        default=0.001,
+        default=default["epsilon_w"],
         help="class weight 1 / (frequency + epsilon_w), as lidar-bonnetal",
     )
-    parser.add_argument("--flip", action=argparse.BooleanOptionalAction, default=True)
-    parser.add_argument("--roll", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument(
         "--crop-width",
         type=int,
         help="train on this many consecutive columns from a random azimuth (multiple of 16; "
         "validation and the exported network use the full width)",
     )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--checkpoint-every", type=int, default=100, help="steps")
-    parser.add_argument("--val-every", type=int, default=0, help="steps (0: each epoch's end)")
-    parser.add_argument("--val-scans", type=int, default=32, help="validation scans, evenly spaced")
     parser.add_argument(
-        "--cache", type=Path, default=default_cache(), help="cache folder (default %(default)s)"
-    )
-    parser.add_argument("--device", default="cpu", help="cpu or cuda")
-    parser.add_argument("--threads", type=int, help="torch threads per process")
-    parser.add_argument("--resume", type=Path, help="continue the run of this checkpoint exactly")
-    parser.add_argument(
-        "--export",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="write rangenet/ and semantic.pt at the end",
+        "--val-scans",
+        type=int,
+        default=default["val_scans"],
+        help="validation scans, evenly spaced",
     )
     return parser
 
@@ -127,34 +108,17 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         config = SemanticTrainingConfig(
-            train=tuple(args.train),
-            out=args.out,
-            val=tuple(args.val),
+            **run_options(args),
             backbone=args.backbone,
             channels=args.channels,
             geometry=_geometry(args),
             dropout=args.dropout,
-            epochs=args.epochs,
-            max_steps=args.max_steps,
-            batch_size=args.batch_size,
-            lr=args.lr,
             optimizer=args.optimizer,
             momentum=args.momentum,
             weight_decay=args.weight_decay,
-            gamma=args.gamma,
             epsilon_w=args.epsilon_w,
-            flip=args.flip,
-            roll=args.roll,
             crop_width=args.crop_width,
-            seed=args.seed,
-            checkpoint_every=args.checkpoint_every,
-            val_every=args.val_every,
             val_scans=args.val_scans,
-            cache=args.cache,
-            device=args.device,
-            threads=args.threads,
-            resume=args.resume,
-            export=args.export,
         )
         result = train_semantic(config)
         speaking = not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0

@@ -1,6 +1,6 @@
-"""The run's CSV log (one row per step, validation columns filled where it validated) and the
-picture of its curves: training loss and validation Chamfer distance against samples seen,
-the baselines as horizontal lines. CsvLog, series and save_figure serve train_semantic too."""
+"""A run's CSV log (one row per step, validation columns filled where it validated) and the
+pictures of its curves against samples seen: train's training loss and validation Chamfer
+distance (the baselines as horizontal lines), train_semantic's loss and validation mean IoU."""
 
 from __future__ import annotations
 
@@ -15,28 +15,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from matplotlib.figure import Figure
 
-from pcpnet_ros.training.validation import METRICS, Scores
+from pcpnet_ros.training.validation import Scores
 
-__all__ = ["TRAIN_COLUMNS", "CsvLog", "TrainingLog", "plot_curves", "save_figure", "series"]
-
-TRAIN_COLUMNS = (
-    "step",
-    "epoch",
-    "samples",
-    "loss",
-    "range_loss",
-    "mask_loss",
-    "chamfer_loss",
-    "semantic_loss",
-    "lr",
-    "seconds",
-)
-
-
-def _validation_columns(future_steps: int) -> list[str]:
-    means = [f"val_{name}" for name in METRICS]
-    steps = [f"val_{name}_{step}" for name in METRICS for step in range(1, future_steps + 1)]
-    return means + steps
+__all__ = ["CsvLog", "plot_curves", "plot_semantic_curves", "save_figure", "series"]
 
 
 def _cell(value: float | int | None) -> str:
@@ -69,23 +50,6 @@ class CsvLog:
             os.fsync(stream.fileno())
 
 
-class TrainingLog(CsvLog):
-    """training.csv of a PCPNet run: the step's losses and the validation's scores."""
-
-    def __init__(self, path: Path, future_steps: int, keep_until: int | None) -> None:
-        super().__init__(path, [*TRAIN_COLUMNS, *_validation_columns(future_steps)], keep_until)
-
-    def write(self, values: dict[str, float | int | None], scores: Scores | None) -> None:
-        """Append one step's row, with its validation scores if it validated."""
-        row = {name: values.get(name) for name in TRAIN_COLUMNS}
-        if scores is not None:
-            for name in METRICS:
-                row[f"val_{name}"] = scores.mean(name)
-                for step, value in enumerate(scores.steps[name], start=1):
-                    row[f"val_{name}_{step}"] = value
-        self.append(row)
-
-
 def series(rows: list[dict[str, str]], name: str) -> tuple[list[float], list[float]]:
     """(samples, values) of the rows where column `name` is filled."""
     pairs = [(float(row["samples"]), float(row[name])) for row in rows if row.get(name)]
@@ -107,6 +71,20 @@ def plot_curves(log: Path, out: Path, baselines: dict[str, Scores]) -> None:
         if value is not None:
             right.axhline(value, linestyle=style, color="grey", label=f"{name} {value:.3g}")
     right.set(xlabel="samples seen", ylabel="Chamfer distance (m^2)", title="validation")
+    right.legend()
+    save_figure(figure, out)
+
+
+def plot_semantic_curves(log: Path, out: Path) -> None:
+    """Training loss and validation mean IoU of the CSV `log` against samples seen, as PNG."""
+    with log.open(newline="") as stream:
+        rows = list(csv.DictReader(stream))
+    figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    left.plot(*series(rows, "loss"), label="weighted cross-entropy")
+    left.set(xlabel="samples seen", ylabel="training loss", title="training loss")
+    left.legend()
+    right.plot(*series(rows, "val_miou"), marker="o", label="RangeNet++")
+    right.set(xlabel="samples seen", ylabel="mean IoU", title="validation")
     right.legend()
     save_figure(figure, out)
 

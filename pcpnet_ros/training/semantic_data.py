@@ -24,8 +24,8 @@ import torch
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from pcpnet_ros.labels import TABLE_SIZE, learning_map_table
-from pcpnet_ros.range_image import EMPTY, SensorGeometry, project
+from pcpnet_ros.pipeline import label_image, observed_remission, scan_channels
+from pcpnet_ros.range_image import SensorGeometry, project
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.training.errors import TrainingError
@@ -72,7 +72,8 @@ class LabelledSource:
 def _project(
     scan: Scan, geometry: SensorGeometry, count: int, spec: str, number: int
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]]:
-    """One scan's channels [count, H, W] and training classes [H, W]."""
+    """One scan's channels [count, H, W] and training classes [H, W], as the pipeline makes
+    them for a labelling network (scan_channels, label_image)."""
     if scan.labels is None:
         raise TrainingError(
             f"{spec}: scan {number} has no labels (train_semantic needs labelled scans: "
@@ -83,17 +84,11 @@ def _project(
             f"{spec}: scan {number} has no remission; train a range-only network (--channels range)"
         )
     projection = project(scan.points, geometry)
-    kept = projection.index >= 0
-    winners = projection.index[kept]
-    raw = (scan.labels[winners] & 0xFFFF).astype(np.int64)
-    raw[raw >= TABLE_SIZE] = 0
-    classes = np.zeros(geometry.shape, dtype=np.uint8)
-    classes[kept] = learning_map_table()[raw]
-    channels = np.full((count, *geometry.shape), EMPTY, dtype=np.float32)
-    channels[0] = projection.range
-    if count > 1:
-        channels[1:4, kept] = projection.xyz[kept].T
-        channels[4, kept] = scan.points[winners, 3]
+    classes = label_image(projection.index, scan.labels)
+    if count == 1:
+        return projection.range[None], classes
+    remission = observed_remission(projection.index, scan.points[:, 3])
+    channels = scan_channels(projection, remission)
     return channels, classes
 
 

@@ -1,18 +1,20 @@
-"""Training checkpoints in the authors' Lightning layout, resumable exactly.
+"""Training checkpoints, resumable exactly: what the loop (loop.py) writes and reads.
 
-A checkpoint holds what model/checkpoint.py reads (state_dict with PCPNet's names, and
-hyper_parameters with MODEL and DATA_CONFIG as in config/parameters.yaml), Lightning's
-optimizer_states and lr_schedulers, and under "pcpnet_ros_training" the rest of the run: its
-config, the data position, the GradScaler and every process's random states (python, numpy,
-torch). Everything is tensors and plain containers, so torch.load(weights_only=True) reads it.
-Files are written to a temporary name, synced and renamed over the old one.
+A checkpoint holds Lightning's epoch, global_step, optimizer_states and lr_schedulers, the
+task's weights (train: what model/checkpoint.py reads, state_dict with PCPNet's names and
+hyper_parameters with MODEL and DATA_CONFIG as in config/parameters.yaml, the authors'
+Lightning layout; train_semantic: lidar-bonnetal's three state dicts), and under the task's
+key ("pcpnet_ros_training" for train) the rest of the run: its config, the data position, every
+process's random states (python, numpy, torch) and the task's states (train's GradScaler).
+Everything is tensors and plain containers, so torch.load(weights_only=True) reads it. Files
+are written to a temporary name, synced and renamed over the old one.
 """
 
 from __future__ import annotations
 
 import os
 import random
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +33,6 @@ __all__ = [
     "read_training_checkpoint",
     "restore_random_state",
     "save_atomically",
-    "write_checkpoint",
 ]
 
 LIGHTNING_VERSION = "1.5.10"
@@ -130,38 +131,6 @@ def restore_random_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     if "cuda" in state:
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def write_checkpoint(
-    path: Path,
-    config: dict[str, Any],
-    model: torch.nn.Module,
-    optimizer: torch.optim.Optimizer,
-    scheduler: torch.optim.lr_scheduler.LRScheduler,
-    scaler: torch.amp.GradScaler,
-    position: Position,
-    epoch: int,
-    random_states: list[dict[str, Any]],
-) -> None:
-    """Write one checkpoint atomically (temporary file, fsync, rename over `path`)."""
-    model_config = PCPNetConfig.from_dict(config["model"])
-    content = {
-        "epoch": epoch,
-        "global_step": position.step,
-        "pytorch-lightning_version": LIGHTNING_VERSION,
-        "state_dict": {key: value.detach().cpu() for key, value in model.state_dict().items()},
-        "optimizer_states": [optimizer.state_dict()],
-        "lr_schedulers": [scheduler.state_dict()],
-        "hparams_name": "cfg",
-        "hyper_parameters": hyper_parameters(model_config, config),
-        TRAINING_KEY: {
-            "config": config,
-            "position": asdict(position),
-            "scaler": scaler.state_dict(),
-            "random_states": random_states,
-        },
-    }
-    save_atomically(content, path)
 
 
 def save_atomically(content: dict[str, Any], path: Path) -> None:

@@ -9,7 +9,6 @@ cache folder (baselines.json), so a later run or a resumed one does not score th
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -22,12 +21,12 @@ from pcpnet_ros.evaluation.methods import build_methods
 from pcpnet_ros.metrics import chamfer_distance, mask_loss, range_loss
 from pcpnet_ros.model.config import PCPNetConfig
 from pcpnet_ros.model.runtime import ModelMetadata
-from pcpnet_ros.pipeline import evaluation_windows
-from pcpnet_ros.range_image import EMPTY, SensorGeometry, reproject
+from pcpnet_ros.pipeline import Predictor, evaluation_windows
+from pcpnet_ros.range_image import SensorGeometry, reproject
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.training.data import CachedSource
 
-__all__ = ["BASELINES", "METRICS", "Scores", "Validation"]
+__all__ = ["BASELINES", "METRICS", "Scores", "Validation", "score_cells", "score_columns"]
 
 METRICS = ("chamfer", "range_loss", "mask_loss")
 """Per-step validation metrics, as evaluate names them."""
@@ -135,22 +134,60 @@ class Validation:
         self.baselines = {name: _average(values) for name, values in per_baseline.items()}
 
     def __call__(self, model: nn.Module, device: torch.device, dtype: torch.dtype) -> Scores:
-        """The model's scores (eval mode, autocast to `dtype` unless fp32; left in train mode)."""
+        """The model's scores (eval mode, autocast to `dtype` unless fp32; left in train mode):
+        its output masked and re-projected by the pipeline's Predictor."""
         past, geometry = self.config.past_steps, self.config.geometry
-        threshold = math.log(self.config.mask_threshold / (1.0 - self.config.mask_threshold))
+        forward = _Forward(model, device, dtype)
+        predictor = Predictor(forward, geometry, self.config.mask_threshold)
         model.eval()
         values = []
         for first in range(0, len(self.windows), self.batch):
             chosen = self.windows[first : first + self.batch]
             images = np.stack([source.window(number) for source, number in chosen])
-            inputs = torch.from_numpy(images[:, None, :past]).to(device)
-            autocast = torch.autocast(device.type, dtype, enabled=dtype != torch.float32)
-            with torch.inference_mode(), autocast:
-                ranges, logits = model(inputs)
-            ranges_np, logits_np = ranges.float().cpu().numpy(), logits.float().cpu().numpy()
-            for window, predicted, mask_logits in zip(images, ranges_np, logits_np, strict=True):
-                masked = np.where(mask_logits >= threshold, predicted, np.float32(EMPTY))
-                clouds = [reproject(step, geometry) for step in masked]
+            ranges, logits = forward.batch(images[:, :past])
+            for window, predicted, mask_logits in zip(images, ranges, logits, strict=True):
+                clouds = predictor.from_output(predicted, mask_logits).points
                 values.append(_values(clouds, predicted, mask_logits, window[past:], geometry))
         model.train()
         return _average(values)
+
+
+class _Forward:
+    """A PCPNet module as a RangeModel: batches of windows in, float32 arrays out."""
+
+    def __init__(self, model: nn.Module, device: torch.device, dtype: torch.dtype) -> None:
+        self.model, self.device, self.dtype = model, device, dtype
+
+    def batch(
+        self, past: npt.NDArray[np.float32]
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """[B, P, H, W] ranges -> (range, mask_logits), each [B, F, H, W]."""
+        inputs = torch.from_numpy(past[:, None]).to(self.device)
+        autocast = torch.autocast(self.device.type, self.dtype, enabled=self.dtype != torch.float32)
+        with torch.inference_mode(), autocast:
+            ranges, logits = self.model(inputs)
+        return ranges.float().cpu().numpy(), logits.float().cpu().numpy()
+
+    def predict(
+        self, past_range: npt.NDArray[np.float32]
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """[P, H, W] -> (range, mask_logits), each [F, H, W]."""
+        ranges, logits = self.batch(past_range[None])
+        return ranges[0], logits[0]
+
+
+def score_columns(future_steps: int) -> list[str]:
+    """training.csv's validation columns: each metric's mean, then its value per step."""
+    means = [f"val_{name}" for name in METRICS]
+    steps = [f"val_{name}_{step}" for name in METRICS for step in range(1, future_steps + 1)]
+    return means + steps
+
+
+def score_cells(scores: Scores) -> dict[str, float | None]:
+    """The score_columns of one validation."""
+    cells = {}
+    for name in METRICS:
+        cells[f"val_{name}"] = scores.mean(name)
+        for step, value in enumerate(scores.steps[name], start=1):
+            cells[f"val_{name}_{step}"] = value
+    return cells

@@ -111,8 +111,8 @@ def ros2_environment(colcon_install: Path) -> Iterator[dict[str, str]]:
 
 @pytest.fixture(scope="session")
 def fast_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Like visible_model at the full KITTI geometry with the fewest channels: faster than 10 Hz
-    here (about 45 ms a window), for streams in real time."""
+    """Like visible_model at the full KITTI geometry with the fewest channels: the cheapest model
+    for streams in real time (a busy node drops windows, which the tests allow for)."""
     from pcpnet_ros.benchmarks.node import dense_model
     from pcpnet_ros.model.config import REALTIME
 

@@ -1,25 +1,69 @@
-"""`demo`, the README's main job: simulate, bag, node, replay, score against the baselines."""
+"""`demo`, the README's main job: simulate, bag, node, replay, score against the baselines.
+
+The node shares the CPU with the replay and the scoring, so it may drop windows while busy: the
+tests assert what holds however busy the machine is (the demo's numbers add up, every window the
+node published is scored beside the baselines on the same windows, none twice, none unmatched).
+"""
 
 from __future__ import annotations
 
 import json
 import re
 from pathlib import Path
+from typing import Any
 
 import pytest
 from PIL import Image
 
 from pcpnet_ros.cli import demo
+from pcpnet_ros.sources import open_source
+
+PAST, FUTURE = 5, 5
+
+
+def _stamps(spec: Path) -> list[int]:
+    """The scan stamps of the source the demo played."""
+    with open_source(str(spec)) as source:
+        return [scan.stamp_ns for scan in source]
+
+
+def _assert_consistent(record: dict[str, Any], scans: int, stamps: list[int]) -> None:
+    """The node's windows add up to the source's, came back once each and whole, and exactly the
+    published windows with true future scans were scored (`stamps`: the source's scan stamps)."""
+    assert record["scans"] == scans and record["windows"] == scans - PAST + 1
+    formed = record["windows_predicted"] + record["windows_dropped"] + record["windows_failed"]
+    assert formed + record["windows_not_formed"] == record["windows"]
+    assert record["scans_received"] <= scans
+    if record["scans_received"] == scans:  # every scan arrived: every window was formed
+        assert record["windows_not_formed"] == 0 and record["scans_lost"] == 0
+    assert record["windows_failed"] == 0
+    assert record["repeated"] == [] and record["unmatched"] == []
+    assert len(record["complete"]) + len(record["incomplete"]) == record["windows_predicted"]
+    window_lasts = stamps[PAST - 1 :]
+    assert set(record["complete"]) <= set(window_lasts)
+    scorable = stamps[PAST - 1 : scans - FUTURE]
+    assert record["scored"] == [s for s in scorable if s in record["complete"]]
+    assert record["missed"] == [s for s in scorable if s not in record["complete"]]
+    assert stamps[PAST - 1] in record["scored"]  # the first window reaches an idle node
 
 
 def test_demo_scores_the_node_on_a_simulated_drive(
     fast_model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ):
-    assert demo.main(["--out", str(tmp_path), "--scans", "12", "--model", str(fast_model)]) == 0
+    # 11 scans: two windows with true future scans, the second predicted only if the node was
+    # done with the first in time
+    assert demo.main(["--out", str(tmp_path), "--scans", "11", "--model", str(fast_model)]) == 0
     output = capsys.readouterr().out
-    assert "live: the node published 8 windows (0 dropped by the node" in output
-    assert "scored the 3 of them with true future scans" in output
-    assert len(list((tmp_path / "drive" / "sequences" / "00" / "velodyne").glob("*.bin"))) == 12
+    record = json.loads((tmp_path / "live.json").read_text())
+    _assert_consistent(record, 11, _stamps(tmp_path / "drive_bag"))
+    scored = len(record["scored"])
+    assert "the source's 11 scans hold 7 windows of consecutive scans" in output
+    assert (
+        f"the node predicted {record['windows_predicted']} windows and dropped "
+        f"{record['windows_dropped']} while busy" in output
+    )
+    assert f"scored the node on the {scored} of its windows with true future scans" in output
+    assert len(list((tmp_path / "drive" / "sequences" / "00" / "velodyne").glob("*.bin"))) == 11
     assert (tmp_path / "drive_bag" / "metadata.yaml").is_file()
     header = next(line for line in output.splitlines() if line.startswith("| Metric"))
     assert "Node (live)" in header and "Repeat last" in header and "Constant velocity" in header
@@ -27,7 +71,7 @@ def test_demo_scores_the_node_on_a_simulated_drive(
     assert len(re.findall(r"\d+\.\d{4}", chamfer)) == 3  # the node's predictions are not empty
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["methods"] == ["node", "repeat_last", "constant_velocity"]
-    assert len(metrics["windows"]) == 3
+    assert len(metrics["windows"]) == scored
     for picture in tmp_path.glob("*.png"):
         assert Image.open(picture).width > 100
     assert {p.name for p in tmp_path.glob("*.png")} >= {"chamfer_per_step.png"}
@@ -40,7 +84,9 @@ def test_demo_takes_a_kitti_folder_and_says_when_the_model_is_a_placeholder(
     arguments = [str(sample), "--out", str(tmp_path), "--model", str(placeholder_model)]
     assert demo.main(arguments) == 0
     output = capsys.readouterr().out
-    assert "scored the 1 of them" in output
+    record = json.loads((tmp_path / "live.json").read_text())
+    _assert_consistent(record, 10, _stamps(sample))
+    assert "scored the node on the 1 of its windows" in output
     assert "UNTRAINED placeholder" in output
     assert (tmp_path / "metrics.md").is_file()
 

@@ -1,9 +1,11 @@
 """`evaluate --live`: the source played into a predictor running in another process; what it
-publishes is scored beside the offline model on the same windows, with equal Chamfer distances."""
+publishes is scored beside the offline model on the same windows, with equal Chamfer distances.
+The node may drop windows while busy on a loaded machine: the assertions hold either way."""
 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -30,14 +32,25 @@ def test_live_evaluation_equals_the_offline_model_on_the_sample(
     node = _predictor(fast_model)
     try:
         arguments = [str(sequence), "--out", str(tmp_path), "--live", "--model", str(fast_model),
-                     "--methods", "model,repeat_last"]  # fmt: skip
+                     "--methods", "model"]  # fmt: skip
         assert evaluate.main(arguments) == 0
     finally:
         node.terminate()
         node.wait(10)
     output = capsys.readouterr().out
-    assert "live: the node published 6 windows (0 dropped by the node, 0 incomplete" in output
-    assert "scored the 1 of them" in output and "0 such windows had no prediction" in output
+    assert "live: the source's 10 scans hold 6 windows of consecutive scans" in output
+    node_line = re.search(
+        r"the node predicted (\d+) windows and dropped (\d+) while busy .* (\d+) failed, (\d+) "
+        r"never formed", output
+    )  # fmt: skip
+    assert node_line is not None, output
+    predicted, dropped, failed, not_formed = (int(n) for n in node_line.groups())
+    assert predicted + dropped + failed + not_formed == 6 and failed == 0
+    assert f"{predicted} of its windows came back complete, 0 incomplete\n" in output
+    assert "outputs matched no scan" not in output and "twice" not in output
+    # the first window reaches an idle node: it is scored whatever the node dropped later
+    assert "scored the node on the 1 of its windows" in output
+    assert "0 such windows had no prediction" in output
     assert "Node (live)" in output
     (window,) = json.loads((tmp_path / "metrics.json").read_text())["windows"]
     live, offline = window["methods"]["node"], window["methods"]["model"]

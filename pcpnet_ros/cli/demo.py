@@ -3,12 +3,14 @@
 Simulates a short drive (or takes a KITTI sequence folder or a bag), writes it as a rosbag2 bag,
 starts the predictor node in a process of its own, replays the bag into it with `replay`, scores
 what the node publishes against repeat-last and constant velocity on the same windows, prints the
-table and writes the tables and pictures.
+table and writes the tables, pictures and live.json (what the source offered, what the node did
+with it: windows predicted, dropped while busy, incomplete; what was scored).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import subprocess
 import sys
@@ -105,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"replaying {bag} into the predictor node ({model.name})")
             result = evaluate_live(source, config, play=lambda: _replay(bag), picture=args.window)
         written = write_report(result.evaluation, args.out)
+        record = args.out / "live.json"
+        record.write_text(json.dumps(result.record(), indent=2))
     except PcpnetError as error:
         print(f"demo: error: {error}", file=sys.stderr)
         return 2
@@ -115,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
             "note: the model is an UNTRAINED placeholder, so the node's predictions are empty "
             "(its column shows -); export a trained checkpoint with export_model and pass --model"
         )
-    print(f"wrote {', '.join(p.name for p in written)} and predictor.log to {args.out}")
+    names = ", ".join(p.name for p in [*written, record])
+    print(f"wrote {names} and predictor.log to {args.out}")
     return 0
 
 

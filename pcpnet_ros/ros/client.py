@@ -71,6 +71,7 @@ class _Received:
     semantics: dict[int, list[Output]] = field(default_factory=dict)
     labels: dict[int, list[Output]] = field(default_factory=dict)
     diagnostics: dict[str, str] = field(default_factory=dict)
+    statuses: set[tuple[int, str]] = field(default_factory=set)
 
     def kind(self, name: str) -> dict[int, list[Output]]:
         """The outputs of one kind: clouds, ranges, semantics or labels."""
@@ -144,10 +145,12 @@ class PredictorClient:
                 values["message"] = status.message
                 with self._lock:
                     self._received.diagnostics = values
+                    self._received.statuses.add((int(values["level"]), status.message))
 
     def wait_connected(self, timeout: float) -> None:
         """Wait until the predictor publishes every subscribed output and, when this client
-        publishes, subscribes to its scans; ClientTimeoutError otherwise."""
+        publishes, subscribes to its scans, and its /diagnostics reach this client (the
+        predictor's side of the discovery has seen this node); ClientTimeoutError otherwise."""
 
         def connected() -> bool:
             outputs = all(self.node.count_publishers(topic) for topic in self.topics)
@@ -157,6 +160,8 @@ class PredictorClient:
         if not wait_for(connected, timeout, 0.01):
             raise ClientTimeoutError(f"no predictor matched {self.topics} within {timeout:.0f} s")
         time.sleep(0.5)  # discovery is not symmetric: let the predictor's side match us too
+        if not wait_for(lambda: bool(self.diagnostics()), timeout, 0.01):  # it has, for one
+            raise ClientTimeoutError(f"no /diagnostics from the predictor within {timeout:.0f} s")
 
     def publish(self, points: npt.NDArray[np.float32], stamp_ns: int, frame_id: str) -> None:
         """Publish one scan (x, y, z [N, 3]) on the predictor's input topic."""
@@ -179,6 +184,12 @@ class PredictorClient:
         """The predictor's last /diagnostics values (empty before the first)."""
         with self._lock:
             return dict(self._received.diagnostics)
+
+    def statuses(self) -> set[tuple[int, str]]:
+        """Every (level, message) the predictor's /diagnostics reported so far: a status that
+        held for a while, even if the last one says otherwise."""
+        with self._lock:
+            return set(self._received.statuses)
 
     def by_window(self, period_ns: int, kind: str = "clouds") -> dict[int, dict[int, Output]]:
         """Outputs of `kind` (clouds, ranges, semantics, labels) keyed by their window's last scan

@@ -11,14 +11,18 @@ import csv
 import io
 import json
 import math
+import re
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 import torch
+from projection_edges import edge_points
 
 from pcpnet_ros.cli.evaluate import main
+from pcpnet_ros.evaluation.errors import EvaluationError
 from pcpnet_ros.evaluation.semantics import (
     LABELS_FROM_MODEL,
     LABELS_FROM_SOURCE,
@@ -28,7 +32,10 @@ from pcpnet_ros.evaluation.semantics import (
 )
 from pcpnet_ros.labels import CAR, LEARNING_MAP, ROAD
 from pcpnet_ros.pipeline import evaluation_windows, label_image
-from pcpnet_ros.range_image import KITTI_HDL64
+from pcpnet_ros.range_image import KITTI_HDL64, OUSTER_OS1_64
+from pcpnet_ros.semantics.errors import SemanticModelError
+from pcpnet_ros.semantics.labelling import open_labeller
+from pcpnet_ros.semantics.runtime import require_semantic_kitti_classes
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.sources.kitti import KittiSequence
 
@@ -98,7 +105,13 @@ def test_future_channels_are_the_reference_projection(shared_dir: Path, sample: 
     (window,) = evaluation_windows(KittiSequence(sample), 5, 5, KITTI_HDL64, channels=True)
     assert window.future_labels is None
     assert window.future_channels is not None
-    np.testing.assert_array_equal(window.future_channels[0], reference["channels"])
+    ours, theirs = window.future_channels[0], reference["channels"]
+    # equal but where a point lies within float32 rounding of a pixel edge (test_range_image)
+    edges, unsettled = edge_points(KittiSequence(sample).scan(5).points, KITTI_HDL64)
+    differs = (ours != theirs).any(axis=0)
+    assert not (differs & ~unsettled).any()
+    assert differs.sum() <= 2 * edges
+    np.testing.assert_array_equal(ours[:, ~unsettled], theirs[:, ~unsettled])
 
 
 def test_the_label_model_labels_as_the_reference_network(
@@ -112,7 +125,27 @@ def test_the_label_model_labels_as_the_reference_network(
     expected = reference["softmax"].astype(np.float32).argmax(axis=0)
     labels = truth.targets[0].numpy()
     assert (labels[valid] == expected[valid]).mean() > 0.999  # float16 reference: rare ties
-    assert not labels[~valid].any()
+    assert not labels[window.future_range[0] <= 0].any()  # 0 where our projection is empty
+
+
+def test_one_way_to_open_a_segmentation_network(range_semantic_model: Path, tmp_path: Path):
+    """open_labeller: the network's own geometry or the one asked for, errors naming the file;
+    evaluation's classes check on top, errors naming the option too."""
+    assert open_labeller(range_semantic_model).geometry == KITTI_HDL64
+    labeller = open_labeller(range_semantic_model, KITTI_HDL64, semantic_kitti_classes=True)
+    assert labeller.geometry == KITTI_HDL64 and not labeller.five_channel
+    path = re.escape(str(range_semantic_model))
+    with pytest.raises(SemanticModelError, match=f"^{path}: its range images .* not the predic"):
+        open_labeller(range_semantic_model, OUSTER_OS1_64)
+    with pytest.raises(EvaluationError, match=f"^--semantic-model {path}: its range images"):
+        Semantics(range_semantic_model, None, OUSTER_OS1_64)
+    missing = tmp_path / "none.pt"
+    with pytest.raises(EvaluationError, match=f"^--label-model {re.escape(str(missing))}"):
+        Semantics(range_semantic_model, missing, KITTI_HDL64)
+    require_semantic_kitti_classes(labeller.metadata)
+    swapped = {**labeller.metadata.learning_map_inv, 1: 11, 2: 10}
+    with pytest.raises(SemanticModelError, match="not SemanticKITTI's 20 training classes"):
+        require_semantic_kitti_classes(replace(labeller.metadata, learning_map_inv=swapped))
 
 
 @pytest.fixture(scope="module")

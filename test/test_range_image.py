@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from numpy._core import _multiarray_umath as numpy_core
 from projection_edges import edge_points, exact_coordinates
 
 from pcpnet_ros.range_image import (
@@ -132,6 +136,49 @@ def test_points_on_pixel_edges_get_the_pixel_of_their_exact_coordinates(geometry
     ) * np.float32(geometry.height)
     moved = (np.floor(column32) != np.floor(column)) | (np.floor(row32) != np.floor(row))
     assert moved[~ambiguous].sum() > 0
+
+
+_PROJECT_SAMPLE = """
+import sys
+import numpy as np
+import torch
+from pcpnet_ros.range_image import project, project_batch
+from pcpnet_ros.sources.kitti import KittiSequence
+scans = [scan.points for scan in KittiSequence(sys.argv[1], "91")]
+images = {f"index_{i}": project(points).index for i, points in enumerate(scans)}
+images.update(
+    {f"batch_{i}": project_batch(torch.from_numpy(p)[None])[0].numpy() for i, p in enumerate(scans)}
+)
+np.savez(sys.argv[2], **images)
+"""
+
+
+def test_projection_is_the_same_under_every_simd_dispatch(shared_dir, tmp_path):
+    """numpy picks its atan2 / asin code by CPU (SVML on AVX-512, libm below), torch its own:
+    the same pixels with their dispatch capped at each level this CPU has, as on CPUs without
+    them (issue 16: two pixels of scan 9 swapped on an AVX2-only EPYC)."""
+    found = numpy_core.__cpu_features__
+    levels = [level for level in numpy_core.__cpu_dispatch__ if found.get(level)]
+    # numpy capped below each level it found (AVX2 on an AVX-512 CPU, ...), then numpy's and
+    # torch's baselines
+    runs = [{"NPY_DISABLE_CPU_FEATURES": " ".join(levels[k:])} for k in range(1, len(levels))]
+    runs.append({"NPY_DISABLE_CPU_FEATURES": " ".join(levels), "ATEN_CPU_CAPABILITY": "default"})
+    results = []
+    for number, settings in enumerate(runs):
+        out = tmp_path / f"run_{number}.npz"
+        subprocess.run(
+            [sys.executable, "-c", _PROJECT_SAMPLE, str(shared_dir / "data" / "kitti_sample"), out],
+            env={**os.environ, **settings},
+            check=True,
+        )
+        results.append(np.load(out))
+    for number in range(10):
+        points = KittiSequence(shared_dir / "data" / "kitti_sample", "91").scan(number).points
+        index = project(points).index
+        batch = project_batch(torch.from_numpy(points)[None])[0].numpy()
+        for settings, result in zip(runs, results, strict=True):
+            assert np.array_equal(result[f"index_{number}"], index), settings
+            assert np.array_equal(result[f"batch_{number}"], batch), settings
 
 
 def test_reprojection_factors_match_reference(official):

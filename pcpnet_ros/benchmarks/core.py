@@ -7,6 +7,8 @@ Each figure is the median of repeated runs in this process, next to a reference-
 from __future__ import annotations
 
 import math
+import os
+import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -20,7 +22,20 @@ from pcpnet_ros.metrics import chamfer_distance, chamfer_timings
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry, project
 from pcpnet_ros.sources import open_source
 
-__all__ = ["Timing", "core_timings", "read_points", "reference_projection"]
+__all__ = ["Timing", "core_timings", "cpu_description", "read_points", "reference_projection"]
+
+
+def cpu_description() -> str:
+    """The CPU's model name and the cores this process may use: timings are only comparable on
+    the same machine."""
+    name = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")  # Linux: the model name, which platform does not give
+    if cpuinfo.is_file():
+        models = [
+            line for line in cpuinfo.read_text().splitlines() if line.startswith("model name")
+        ]
+        name = models[0].split(":", 1)[1].strip() if models else name
+    return f"CPU {name}, {len(os.sched_getaffinity(0))} cores"
 
 
 def read_points(spec: str | Path | None, count: int) -> tuple[str, list[npt.NDArray[np.float32]]]:

@@ -5,7 +5,8 @@ module), plays a KITTI-layout drive into it from a second process at a fixed rat
 (`pcpnet_ros.ros.scan_player`), and collects the predicted clouds and the node's diagnostics in
 this process. Which Fast DDS profile each process loads comes from the environment it is given.
 `stream_timings` compares Fast DDS's defaults with the shipped profile (`benchmark node
---processes`).
+--processes`): how many windows were predicted at 10 Hz, dropped, and how late they arrived depend
+on the machine, so they are measured there rather than asserted by the tests.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from pcpnet_ros.ros.client import Output
 
-__all__ = ["StreamRun", "predictor_process", "run_stream", "stream_timings"]
+__all__ = ["StreamRun", "predictor_process", "run_stream", "stream_row", "stream_timings"]
 
 FUTURE_STEPS = 5
 
@@ -35,12 +36,14 @@ FUTURE_STEPS = 5
 @dataclass
 class StreamRun:
     """What crossed the processes: the scans sent (stamp -> wall ns), the predicted clouds received
-    per subscribed step, the node's last diagnostics and its log."""
+    per subscribed step, the node's last diagnostics, every (level, message) its diagnostics
+    reported, and its log."""
 
     sent: dict[int, int]
     period_ns: int
     clouds: dict[int, list[Output]] = field(default_factory=dict)
     diagnostics: dict[str, str] = field(default_factory=dict)
+    statuses: set[tuple[int, str]] = field(default_factory=set)
     log: str = ""
 
     def value(self, key: str) -> int:
@@ -115,30 +118,52 @@ def run_stream(
         )  # fmt: skip
         sent = json.loads(record.read_text())
         with contextlib.suppress(ClientTimeoutError):  # what arrived is the result
-            client.wait_settled(20.0)
+            client.wait_settled(timeout)
     run = StreamRun(
         sent={int(k): v for k, v in sent["sent"].items()},
         period_ns=int(sent["period_ns"]),
         clouds={k: client.clouds(k) for k in client.steps},
         diagnostics=client.diagnostics(),
+        statuses=client.statuses(),
         log=node_log.read_text(),
     )
     shutil.rmtree(workdir, ignore_errors=True)
     return run
 
 
-def _latencies_ms(run: StreamRun) -> list[float]:
-    """Scan sent -> its window's last step received, across the three processes (wall clock)."""
-    last = FUTURE_STEPS * run.period_ns
+def _latencies_ms(run: StreamRun, step: int) -> list[float]:
+    """Scan sent -> step `step` of its window received, across the three processes (wall clock)."""
+    ahead = step * run.period_ns
     return [
-        (o.received_ns - run.sent[o.stamp_ns - last]) / 1e6
-        for o in run.clouds.get(FUTURE_STEPS, [])
-        if o.stamp_ns - last in run.sent
+        (o.received_ns - run.sent[o.stamp_ns - ahead]) / 1e6
+        for o in run.clouds.get(step, [])
+        if o.stamp_ns - ahead in run.sent
     ]
 
 
+def _median(values: list[float]) -> str:
+    return f"{statistics.median(values):4.0f} ms" if values else " n/a"
+
+
+def stream_row(label: str, run: StreamRun, past: int = 5) -> str:
+    """One printable row: scans delivered and lost, the stream's windows predicted and dropped by
+    the node, and median latencies from a scan leaving the publisher to its window's first and
+    last predicted clouds arriving here."""
+    windows = max(0, len(run.sent) - past + 1)
+    return (
+        f"  {label:<18} scans received {run.value('scans_received'):3d}/{len(run.sent)} lost "
+        f"{run.value('scans_lost'):3d}  windows predicted {run.value('windows_predicted'):3d}/"
+        f"{windows} dropped {run.value('windows_dropped'):3d} (model "
+        f"{run.diagnostics.get('inference_ms', '?')} ms)  scan sent -> t+1 received "
+        f"{_median(_latencies_ms(run, 1))}, t+{FUTURE_STEPS} "
+        f"{_median(_latencies_ms(run, FUTURE_STEPS))} (medians)"
+    )
+
+
 def stream_timings(sequence: Path, model: Path, scans: int = 100) -> list[str]:
-    """Printable rows: delivery, windows and latency at 10 Hz, Fast DDS defaults vs the profile."""
+    """Printable rows: delivery, windows and latency at 10 Hz, Fast DDS defaults vs the profile,
+    on this machine's CPU."""
+    from pcpnet_ros.benchmarks.core import cpu_description
     from pcpnet_ros.ros.transport import (
         large_data_profile,
         profile_environment,
@@ -149,7 +174,10 @@ def stream_timings(sequence: Path, model: Path, scans: int = 100) -> list[str]:
         sys.executable, "-m", "pcpnet_ros.ros.predictor_node", "--ros-args",
         "-p", f"model_path:={model}", "-p", "diagnostics_period:=0.5",
     ]  # fmt: skip
-    rows = [f"node across processes: {scans} scans of {sequence} at 10 Hz from another process"]
+    rows = [
+        f"node across processes: {scans} scans of {sequence} at 10 Hz from another process, "
+        f"model {model.name}; {cpu_description()}"
+    ]
     with tempfile.TemporaryDirectory() as folder:
         profiles = {
             "Fast DDS defaults": write_defaults_profile(Path(folder) / "defaults.xml"),
@@ -157,12 +185,5 @@ def stream_timings(sequence: Path, model: Path, scans: int = 100) -> list[str]:
         }
         for label, profile in profiles.items():
             run = run_stream(predictor, profile_environment(profile), sequence, scans)
-            latencies = _latencies_ms(run)
-            median = f"{statistics.median(latencies):6.0f} ms" if latencies else "     n/a"
-            rows.append(
-                f"  {label:<18} scans received {run.value('scans_received'):3d}/{len(run.sent)}"
-                f"  lost {run.value('scans_lost'):3d}  windows predicted"
-                f" {run.value('windows_predicted'):3d} dropped {run.value('windows_dropped'):2d}"
-                f"  scan sent -> t+5 received {median} (median)"
-            )
+            rows.append(stream_row(label, run))
     return rows

@@ -5,7 +5,9 @@ benchmark core [--source SOURCE]  projection, PointCloud2 decoding/encoding, Cha
 benchmark node [--source SOURCE] [--semantic-model FILE]
                                   the predictor's scan-to-last-output latency minus model time
                                   (and with semantics, minus both networks; labelling latency)
-benchmark node --processes [--source SEQUENCE_DIR]  delivery and latency across processes
+benchmark node --processes [--source SEQUENCE_DIR] [--scans 100]
+                                  across processes at 10 Hz: scans lost, windows predicted and
+                                  dropped, latency medians, on the CPU named
 benchmark evaluate [--source SOURCE] [--model FILE]  evaluate's time per window per method
 benchmark train [--config C]... [--batch N]... [--precision fp32|bf16]... [--input NPZ]
                                   training steps: eager vs FastTrainingPCPNet (not in `all`)

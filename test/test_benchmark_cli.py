@@ -3,12 +3,16 @@ the numbers belong in notes, not in pass/fail)."""
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
 import pytest
+import torch
 
+from pcpnet_ros import precision
 from pcpnet_ros.cli import benchmark, export_model
+from pcpnet_ros.precision import cpu_bf16_supported
 
 NUMBER = r"(\d+\.\d+) ms"
 
@@ -72,17 +76,57 @@ def test_node_section_across_processes_compares_fast_dds_defaults_with_the_profi
     assert sent == 30 and received >= 29, output
 
 
-def test_model_section_prints_eager_exported_and_reduced_precision(
-    capsys: pytest.CaptureFixture[str],
-):
-    arguments = ["model", "--config", "small", "--repeats", "1", "--eager-repeats", "1"]
-    assert benchmark.main(arguments) == 0
+MODEL = ["model", "--repeats", "1", "--eager-repeats", "1"]
+
+
+def _timed(output: str, label: str) -> bool:
+    return re.search(re.escape(label) + r"\s+\d+\.\d+ s", output) is not None
+
+
+@pytest.mark.skipif(not cpu_bf16_supported(), reason="this CPU has no bf16 (refusal tested below)")
+def test_model_section_times_bf16_where_the_cpu_runs_it(capsys: pytest.CaptureFixture[str]):
+    assert benchmark.main([*MODEL, "--config", "small"]) == 0
     output = capsys.readouterr().out
     for label in ("eager (reference-style) fp32", "exported fp32", "exported bf16"):
-        assert re.search(re.escape(label) + r"\s+\d+\.\d+ s", output), output
+        assert _timed(output, label), output
     assert re.search(r"speed-up exported fp32 vs eager: \d+\.\d+x", output)
+    assert re.search(r"speed-up bf16 vs eager: \d+\.\d+x, vs exported fp32: \d+\.\d+x", output)
     assert re.search(r"exported fp32 vs eager, max abs: range \S+ m", output)
-    assert "mask agreement" in output
+    assert re.search(r"median \|range diff\| \d+\.\d+ m .*mask agreement \d+\.\d+ %", output)
+    assert "not run" not in output
+
+
+def test_model_section_prints_the_bf16_refusal_where_the_cpu_lacks_it(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+):
+    """An AVX2-only CPU (simulated through the capability check the runtime asks): the fp32
+    timings, and the refusal instead of bf16's."""
+    monkeypatch.setattr(precision, "cpu_bf16_supported", lambda: False)
+    assert benchmark.main([*MODEL, "--config", "realtime"]) == 0
+    output = capsys.readouterr().out
+    assert _timed(output, "eager (reference-style) fp32") and _timed(output, "exported fp32")
+    assert re.search(r"speed-up exported fp32 vs eager: \d+\.\d+x", output)
+    assert "reduced precision not run: precision 'bf16' needs a CPU with AVX-512" in output
+    assert not _timed(output, "exported bf16") and "mask agreement" not in output
+
+
+def test_model_section_prints_the_fp16_refusal_on_cpu(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    report = tmp_path / "model.json"
+    arguments = [*MODEL, "--config", "realtime", "--precision", "fp16", "--json", str(report)]
+    assert benchmark.main(arguments) == 0
+    refusal = "precision 'fp16' needs a CUDA device; use 'bf16' on CPU"
+    assert f"reduced precision not run: {refusal}" in capsys.readouterr().out
+    written = json.loads(report.read_text())["model"]
+    assert written["reduced_refusal"] == refusal and written["reduced_mask_agreement"] is None
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device (refusal tested above)")
+def test_model_section_times_fp16_on_cuda(capsys: pytest.CaptureFixture[str]):
+    assert benchmark.main([*MODEL, "--config", "small", "--device", "cuda"]) == 0
+    output = capsys.readouterr().out
+    assert _timed(output, "exported fp16") and "mask agreement" in output, output
 
 
 def test_evaluate_section_prints_time_per_window_per_method(

@@ -73,7 +73,7 @@ class _RecentCounts:
 
 class Diagnostics:
     """What the node counts (scans, rejections by reason, resets by reason, windows, outputs,
-    transport loss, memory trims) and its latency medians; `statistics` is /diagnostics' table."""
+    memory trims) and its latency medians; `statistics` is /diagnostics' table."""
 
     def __init__(self, semantics: bool) -> None:
         self.semantics = semantics
@@ -85,7 +85,7 @@ class Diagnostics:
         self._resets: collections.Counter[str] = collections.Counter()
 
     def count(self, name: str, number: int = 1) -> None:
-        """Add `number` to counter `name` (received, failed, transport_lost, memory_trims)."""
+        """Add `number` to counter `name` (received, failed, memory_trims)."""
         with self._lock:
             self._counters[name] += number
 
@@ -135,7 +135,6 @@ class Diagnostics:
                 "scans_lost": counters["lost"],
                 "scans_lost_per_s": round(lost_per_s, 2),
                 "scans_lost_fraction": round(lost_fraction, 4),
-                "scans_lost_in_transport": counters["transport_lost"],
                 "scan_period_s": period_ns / 1e9 if period_ns else 0.0,
                 "windows_predicted": counters["predicted"],
                 "windows_dropped": windows_dropped,

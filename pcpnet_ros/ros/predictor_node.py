@@ -22,7 +22,6 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -120,11 +119,7 @@ class PredictorNode(Node):
             self.class_names = list(self.labeller.metadata.class_names)
             declare_class_names(self, self.class_names)
         self.subscription = self.create_subscription(
-            PointCloud2,
-            topic,
-            self._on_cloud,
-            qos_profile_sensor_data,
-            event_callbacks=SubscriptionEventCallbacks(message_lost=self._on_message_lost),
+            PointCloud2, topic, self._on_cloud, qos_profile_sensor_data
         )
         self.add_on_set_parameters_callback(self._on_set_parameters)
         # A steady clock: with use_sim_time and no /clock yet, diagnostics must still flow.
@@ -183,23 +178,23 @@ class PredictorNode(Node):
 
     def _reject(self, message: PointCloud2, reason: str, detail: str, cause: str) -> None:
         """Count and log (throttled per cause) a refused cloud; a cloud that is the stream's
-        next scan (same frame, later stamp) is skipped in the window, so the gap it leaves is
-        not taken for lost scans."""
-        self.diagnostics.reject(reason)
+        next scan (same frame, later stamp) is first skipped in the window, so the gap it leaves
+        is not taken for lost scans."""
+        stamp_ns = messages.nanoseconds(message.header.stamp)
+        frame_id = message.header.frame_id
+        skipped = None
+        with self._lock:
+            last = self._last_scan
+            if last is not None and last[0] == frame_id and stamp_ns > last[1]:
+                skipped = self.window.skip(stamp_ns, frame_id)
+                self._last_scan = (frame_id, stamp_ns)
+        if skipped is not None:
+            self.diagnostics.arrival(skipped, kept=False)
+        self.diagnostics.reject(reason)  # counted once the window shows it
         self._throttle(
             f"rejected_{reason}:{cause}", self._warn, f"rejected a cloud ({reason}): {detail}"
         )
-        stamp_ns = messages.nanoseconds(message.header.stamp)
-        frame_id = message.header.frame_id
-        with self._lock:
-            if self._last_scan is None or self._last_scan[0] != frame_id:
-                return
-            if stamp_ns <= self._last_scan[1]:
-                return
-            skipped = self.window.skip(stamp_ns, frame_id)
-            self._last_scan = (frame_id, stamp_ns)
-        self.diagnostics.arrival(skipped, kept=False)
-        if skipped.reset is not None:
+        if skipped is not None and skipped.reset is not None:
             self._log_reset(skipped)
 
     def _on_cloud(self, message: PointCloud2) -> None:
@@ -249,19 +244,6 @@ class PredictorNode(Node):
         if window is not None:
             self._worker.put((window, arrival))
         self.diagnostics.timings.add("projection_ms", (time.perf_counter() - arrival) * 1e3)
-
-    def _on_message_lost(self, status: Any) -> None:
-        """DDS gave up on samples of the input (a cloud too large for the transport, most
-        likely): say so, and give back the memory its reassembly took at the next tick."""
-        lost = int(status.total_count_change)
-        self.diagnostics.count("transport_lost", lost)
-        self._release_memory = True
-        self._throttle(
-            "transport_lost",
-            self._warn,
-            f"{lost} scan(s) lost in transport before reaching the node (likely too large "
-            f"for the transport: {TRANSPORT_HINT})",
-        )
 
     def _log_reset(self, pushed: Arrival) -> None:
         """Log a window reset, at most once per reason per warning period."""

@@ -190,9 +190,9 @@ def declare_settings(node: Node) -> PredictorSettings:
 
 
 def resolve_input_topic(node: Node, topic: str) -> str:
-    """`topic` fully expanded and remapped as the subscription will name it; SettingsError with
-    rcl's reason when the expanded name is invalid (e.g. `/a//b`, which passes the check of the
-    name as given)."""
+    """`topic` fully expanded and remapped as a subscription on `node` names it; SettingsError
+    with rcl's reason when the expanded name is invalid (e.g. `/a//b`, which passes the check of
+    the name as given)."""
     try:
         return node.resolve_topic_name(topic)
     except Exception as error:  # rclpy raises its RCLError, which it does not export

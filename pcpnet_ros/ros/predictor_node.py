@@ -74,7 +74,7 @@ class PredictorNode(Node):
         super().__init__("pcpnet_predictor", **node_options)
         self.settings = declare_settings(self)
         # before any model loads: a name only the expansion shows invalid (/a//b) is one line
-        topic = resolve_input_topic(self, self.settings.input_topic)
+        resolve_input_topic(self, self.settings.input_topic)
 
         path = self.settings.model_path or str(default_model_path())
         self.runtime = ModelRuntime(path, self.settings.device, self.settings.precision)
@@ -119,7 +119,7 @@ class PredictorNode(Node):
             self.class_names = list(self.labeller.metadata.class_names)
             declare_class_names(self, self.class_names)
         self.subscription = self.create_subscription(
-            PointCloud2, topic, self._on_cloud, qos_profile_sensor_data
+            PointCloud2, self.settings.input_topic, self._on_cloud, qos_profile_sensor_data
         )
         self.add_on_set_parameters_callback(self._on_set_parameters)
         # A steady clock: with use_sim_time and no /clock yet, diagnostics must still flow.

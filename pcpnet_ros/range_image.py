@@ -251,20 +251,29 @@ def _near_edge(
     return near
 
 
-def _exact_coordinates(
+def _exact_column(
+    x: npt.NDArray[np.float32], y: npt.NDArray[np.float32], geometry: SensorGeometry
+) -> npt.NDArray[np.float64]:
+    """Column coordinates in float64, the same bits on every CPU (yaw from `atan2`)."""
+    yaw = -atan2(y, x)
+    column: npt.NDArray[np.float64] = 0.5 * (yaw / math.pi + 1.0) * geometry.width
+    return column
+
+
+def _exact_row(
     x: npt.NDArray[np.float32],
     y: npt.NDArray[np.float32],
     z: npt.NDArray[np.float32],
     geometry: SensorGeometry,
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Column and row coordinates of points in float64, the same bits on every CPU: yaw from
-    `atan2`, pitch = asin(z / r) as atan2(z, sqrt(x^2 + y^2))."""
-    x64, y64, z64 = (np.asarray(v, dtype=np.float64) for v in (x, y, z))
-    yaw = -atan2(y64, x64)
-    pitch = atan2(z64, np.sqrt(x64 * x64 + y64 * y64))
-    column = 0.5 * (yaw / math.pi + 1.0) * geometry.width
-    row = (1.0 - (pitch + abs(geometry.fov_down)) / geometry.fov) * geometry.height
-    return column, row
+) -> npt.NDArray[np.float64]:
+    """Row coordinates in float64, the same bits on every CPU: pitch = asin(z / r) as
+    atan2(z, sqrt(x^2 + y^2))."""
+    x64, y64 = x.astype(np.float64), y.astype(np.float64)
+    pitch = atan2(z, np.sqrt(x64 * x64 + y64 * y64))
+    row: npt.NDArray[np.float64] = (
+        1.0 - (pitch + abs(geometry.fov_down)) / geometry.fov
+    ) * geometry.height
+    return row
 
 
 def project(points: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64) -> Projection:
@@ -312,13 +321,14 @@ def project(points: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64) -> Pr
     pixel, column_index = scratch.pixel[:count], scratch.column[:count]
     np.clip(row, 0, height - 1, out=pixel, casting="unsafe")
     np.clip(column, 0, width - 1, out=column_index, casting="unsafe")
-    near = _near_edge(column, width, distance)
-    near |= _near_edge(row, height, distance)
-    (edge,) = np.nonzero(near)
+    (edge,) = np.nonzero(_near_edge(column, width, distance))
     if len(edge):
-        exact_column, exact_row = _exact_coordinates(x[edge], y[edge], z[edge], geometry)
-        column_index[edge] = np.clip(np.floor(exact_column), 0, width - 1)
-        pixel[edge] = np.clip(np.floor(exact_row), 0, height - 1)
+        exact = _exact_column(x[edge], y[edge], geometry)
+        column_index[edge] = np.clip(np.floor(exact), 0, width - 1)
+    (edge,) = np.nonzero(_near_edge(row, height, distance))
+    if len(edge):
+        exact = _exact_row(x[edge], y[edge], z[edge], geometry)
+        pixel[edge] = np.clip(np.floor(exact), 0, height - 1)
     pixel *= width
     pixel += column_index
 
@@ -352,7 +362,7 @@ def _near_edge_torch(coordinate: torch.Tensor, size: int) -> torch.Tensor:
 def _exact_coordinates_torch(
     xyz: torch.Tensor, geometry: SensorGeometry
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """`_exact_coordinates` of points [M, 3] on their device, with the same bits."""
+    """`_exact_column` and `_exact_row` of points [M, 3] on their device, with the same bits."""
     x, y, z = xyz.to(torch.float64).unbind(-1)
     yaw = -atan2_torch(y, x)
     pitch = atan2_torch(z, torch.sqrt(x * x + y * y))

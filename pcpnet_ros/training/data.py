@@ -39,7 +39,7 @@ __all__ = [
     "load_batch",
 ]
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 """Bumped whenever the cache layout or the projection changes."""
 
 

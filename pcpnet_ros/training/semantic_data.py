@@ -40,7 +40,7 @@ __all__ = [
     "load_scans",
 ]
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 """Bumped whenever the cache layout or the projection changes."""
 
 

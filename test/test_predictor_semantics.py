@@ -218,11 +218,11 @@ def test_the_packaged_network_labels_by_default_and_clouds_alone_do_not_label(
         assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t5") == 1, 30.0)
         cloud = graph.messages("/pcpnet/future_cloud_t1")[0]
         assert [f.name for f in cloud.fields] == ["x", "y", "z"] and cloud.width > 1000
-        assert node.counters["labelled"] == 0  # nobody receives a labelled output
+        assert node.statistics()["windows_labelled"] == 0  # nobody receives a labelled output
         _subscribe(graph, {"future_semantics": Image})
         graph.publish_and_wait(np.ascontiguousarray(sample[5][:, :3]), STAMP0 + 0.5)
         assert wait_for(lambda: graph.count("/pcpnet/future_semantics_t5") == 1, 60.0)
-        assert node.counters["labelled"] == 1
+        assert node.statistics()["windows_labelled"] == 1
         image = graph.messages("/pcpnet/future_semantics_t1")[0]
     assert image.encoding == "32FC20" and (image.height, image.width) == (H, W)
     probabilities = np.frombuffer(image.data, np.float32).reshape(H, W, 20)

@@ -180,9 +180,9 @@ def _cloud(fields: list[PointField], data: bytes, width: int, point_step: int) -
 
 
 def test_every_rejection_reason_and_every_reset_is_logged(visible_model, ros2_environment, sample):
-    """One warning per reason per period (here 1 s), repeats counted into a later line: a
-    malformed cloud does not hide the empty one that follows, a second frame change inside the
-    period is reported by the timer."""
+    """One warning per cause per period (here 1 s), repeats counted into a later line: a
+    malformed cloud hides neither the empty one that follows nor a malformed one of another
+    kind, a second frame change inside the period is reported by the timer."""
     xyz = [PointField(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("xyz")]
     unknown = [PointField(name=n, offset=4 * i, datatype=42, count=1) for i, n in enumerate("xyz")]
     nan = np.full((100, 3), np.nan, np.float32).tobytes()
@@ -212,9 +212,12 @@ def test_every_rejection_reason_and_every_reset_is_logged(visible_model, ros2_en
         assert node.wait_for_line("dropped a duplicate scan", 10), node.output()
         # the folded repeats, reported by the diagnostics timer once the period passed
         assert node.wait_for_line("frame_id changed [1 like this in the last", 10)
+        # two malformed kinds are two causes: each logged at once, neither folded into the other
         assert wait_for(lambda: len(_lines(node, "(malformed)")) == 2, 10), node.output()
-        first, summary = _lines(node, "(malformed)")
-        assert "like this" not in first and "[1 like this in the last" in summary
+        malformed = _lines(node, "(malformed)")
+        assert any("unknown datatype" in line for line in malformed), malformed
+        assert any("data holds 600 bytes" in line for line in malformed), malformed
+        assert not any("like this" in line for line in malformed), malformed
 
 
 def test_a_second_predictor_in_a_namespace_does_not_collide(visible_model, ros2_environment):

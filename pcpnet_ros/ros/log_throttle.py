@@ -1,8 +1,10 @@
-"""Warnings throttled per reason: every reason is heard, none floods the log.
+"""Warnings throttled per cause: every cause is heard, none floods the log.
 
-rclpy's own throttle is per call site, so one rejection reason hides every other one that follows
-within the period. Here each reason has its own period; repeats inside it are folded into a count
-that the next line of that reason (or `flush`, called from a timer) reports.
+rclpy's own throttle is per call site, so one rejection hides every other one that follows within
+the period. Here each key has its own period; the node keys on the cause (a rejection's reason
+plus the fault's kind, e.g. `rejected_malformed:no_z`), so one malformed kind never hides
+another. Repeats inside the period are folded into a count that the next line of that key (or
+`flush`, called from a timer) reports.
 """
 
 from __future__ import annotations

@@ -9,11 +9,12 @@ built in a temporary folder and renamed into place, so an interrupted build leav
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import shutil
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +36,7 @@ __all__ = [
     "StepOrder",
     "WindowSet",
     "augment",
+    "building",
     "cached_source",
     "load_batch",
 ]
@@ -61,6 +63,25 @@ def cache_key(spec: str, scans: int, geometry: SensorGeometry, past: int, future
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
 
 
+@contextlib.contextmanager
+def building(folder: Path) -> Iterator[Path]:
+    """A temporary folder beside the cache entry `folder` to build it in: renamed into place when
+    the block ends without error (kept as is where another process built it meanwhile), removed
+    in any case. The entry is complete once its source.json exists."""
+    temporary = folder.with_name(f"{folder.name}.tmp-{os.getpid()}")
+    shutil.rmtree(temporary, ignore_errors=True)
+    temporary.mkdir(parents=True)
+    try:
+        yield temporary
+        try:
+            temporary.replace(folder)
+        except OSError:  # another process built it meanwhile
+            if not (folder / "source.json").is_file():
+                raise
+    finally:
+        shutil.rmtree(temporary, ignore_errors=True)
+
+
 @dataclass(frozen=True, eq=False)
 class CachedSource:
     """One source's cached range images (read-only memory map) and windows; equal only to
@@ -81,10 +102,7 @@ def _build(
     source: ScanSource, spec: str, geometry: SensorGeometry, past: int, future: int, folder: Path
 ) -> None:
     """Project every window of `source` into a new cache folder, renamed into place at the end."""
-    temporary = folder.with_name(f"{folder.name}.tmp-{os.getpid()}")
-    shutil.rmtree(temporary, ignore_errors=True)
-    temporary.mkdir(parents=True)
-    try:
+    with building(folder) as temporary:
         ranges = np.lib.format.open_memmap(
             temporary / "ranges.npy",
             mode="w+",
@@ -110,13 +128,6 @@ def _build(
         np.save(temporary / "windows.npy", np.asarray(windows, dtype=np.int64))
         meta = {"spec": spec, "name": str(source), "windows": len(windows), "scans": len(source)}
         (temporary / "source.json").write_text(json.dumps(meta, indent=2))
-        try:
-            temporary.replace(folder)
-        except OSError:  # another process built it meanwhile
-            if not (folder / "source.json").is_file():
-                raise
-    finally:
-        shutil.rmtree(temporary, ignore_errors=True)
 
 
 def cached_source(

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +26,7 @@ from pcpnet_ros.pipeline import label_image, observed_remission, scan_channels
 from pcpnet_ros.range_image import SensorGeometry, project
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.sources import open_source
+from pcpnet_ros.training.data import building
 from pcpnet_ros.training.errors import TrainingError
 
 __all__ = [
@@ -98,10 +97,7 @@ def _build(spec: str, geometry: SensorGeometry, count: int, cache: Path) -> Path
         folder = cache / cache_key(spec, len(source), geometry, count)
         if (folder / "source.json").is_file():
             return folder
-        temporary = folder.with_name(f"{folder.name}.tmp-{os.getpid()}")
-        shutil.rmtree(temporary, ignore_errors=True)
-        temporary.mkdir(parents=True)
-        try:
+        with building(folder) as temporary:
             shape = (len(source), *geometry.shape)
             channels = np.lib.format.open_memmap(
                 temporary / "channels.npy", "w+", np.float32, (shape[0], count, *shape[1:])
@@ -118,13 +114,6 @@ def _build(spec: str, geometry: SensorGeometry, count: int, cache: Path) -> Path
             del channels, labels
             meta = {"spec": spec, "name": str(source), "scans": len(source)}
             (temporary / "source.json").write_text(json.dumps(meta, indent=2))
-            try:
-                temporary.replace(folder)
-            except OSError:  # another process built it meanwhile
-                if not (folder / "source.json").is_file():
-                    raise
-        finally:
-            shutil.rmtree(temporary, ignore_errors=True)
     return folder
 
 

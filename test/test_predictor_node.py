@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter
 from pcpnet_ros.model.runtime import ModelRuntime
 from pcpnet_ros.pipeline import Predictor, ScanWindow
 from pcpnet_ros.pointcloud2 import read_xyz
-from pcpnet_ros.range_image import project
+from pcpnet_ros.range_image import EMPTY, project
 from pcpnet_ros.ros import messages
 from pcpnet_ros.sources.kitti import KittiSequence
 
@@ -74,7 +74,10 @@ def test_predicts_f_clouds_per_window_equal_to_the_offline_core(visible_model, s
         assert len(ranges) == windows
         assert (ranges[0].encoding, ranges[0].height, ranges[0].width) == ("32FC1", 64, 2048)
         image = np.frombuffer(ranges[0].data, np.float32).reshape(64, 2048)
-        assert np.count_nonzero(image) == len(expected[0][0])
+        assert np.count_nonzero(image) == len(expected[0][0])  # 0 on the wire where empty
+        decoded = messages.range_values(ranges[0])  # and the core's EMPTY once read back
+        assert np.count_nonzero(decoded == EMPTY) == image.size - len(expected[0][0])
+        np.testing.assert_array_equal(decoded[image > 0], image[image > 0])
 
 
 def test_input_stamp_mode_stamps_every_step_with_the_last_scan(visible_model, sample):

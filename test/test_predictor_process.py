@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, PointCloud2, PointField
 
@@ -234,3 +235,77 @@ def test_a_second_predictor_in_a_namespace_does_not_collide(visible_model, ros2_
         assert f"/pcpnet/future_cloud_t{k}" in topics
         assert f"/left/pcpnet/future_cloud_t{k}" in topics
         assert f"/left/pcpnet/future_range_t{k}" in topics
+
+
+def test_lost_halves_bursts_and_a_rejected_scan_leave_the_period_where_it_belongs(
+    visible_model, ros2_environment, sample
+):
+    """The estimated period across processes: 10 Hz, then every other scan lost (the period is
+    kept and the doubted spacing warned about), a burst 5 ms apart, 10 Hz again (predicting
+    again, no scan counted lost but those the transport lost), and a rejected cloud (a reset of
+    its own, not loss)."""
+    points = sample[0][::10]
+    arguments = ["-p", f"model_path:={visible_model}", "-p", "semantics:=false",
+                 "-p", "diagnostics_period:=0.2", "-p", "warning_period:=0.5"]  # fmt: skip
+    diagnostics: list[dict[str, str]] = []
+    stamps: list[int] = []
+    period, stamp = 100_000_000, 1_000_000_000_000
+
+    def keep(message: DiagnosticArray) -> None:
+        diagnostics.append({kv.key: kv.value for kv in message.status[0].values})
+
+    def keep_stamp(message: PointCloud2) -> None:
+        stamps.append(messages.nanoseconds(message.header.stamp))
+
+    with _run_predictor(ros2_environment, *arguments) as node, spun_node("pcpnet_period") as client:
+        client.create_subscription(DiagnosticArray, "/diagnostics", keep, 10)
+        client.create_subscription(PointCloud2, "/pcpnet/future_cloud_t1", keep_stamp, OUTPUT_QOS)
+        publisher = client.create_publisher(
+            PointCloud2, "/kitti/velo/pointcloud", qos_profile_sensor_data
+        )
+        assert wait_for(lambda: publisher.get_subscription_count() > 0, 10.0)
+        sent = 0
+
+        def send(spacing: int, count: int, cloud: np.ndarray = points) -> None:
+            nonlocal stamp, sent
+            for _ in range(count):
+                stamp += spacing
+                publisher.publish(messages.cloud(messages.header_ns("velodyne", stamp), cloud))
+                sent += 1
+                time.sleep(0.03)
+
+        def settled() -> dict[str, str]:
+            """The diagnostics once the node has had every scan it will get, two ticks later."""
+            wait_for(
+                lambda: bool(diagnostics) and int(diagnostics[-1]["scans_received"]) >= sent, 20
+            )
+            ticks = len(diagnostics)
+            assert wait_for(lambda: len(diagnostics) >= ticks + 2, 10.0)
+            return diagnostics[-1]
+
+        send(period, 20)
+        steady = settled()
+        assert steady["scan_period_s"] == "0.1"
+        send(2 * period, 20)  # every other scan lost
+        halved = settled()
+        assert halved["scan_period_s"] == "0.1"  # kept, not flipped to 0.2
+        assert halved["scan_spacing_doubted_s"] == "0.2"
+        assert node.wait_for_line("every recent scan spacing is 200 ms, 2.0 x", 10), node.output()
+        before = halved
+        send(5_000_000, 30)  # a burst
+        send(period, 20)  # and 10 Hz again
+        after = settled()
+        assert after["scan_period_s"] == "0.1" and after["scan_spacing_doubted_s"] == "0.0"
+        transport = (sent - int(after["scans_received"])) - (
+            sent - 50 - int(before["scans_received"])
+        )
+        assert int(after["scans_lost"]) - int(before["scans_lost"]) <= max(0, transport)
+        assert any(s > stamp - 10 * period for s in stamps)  # predicting again at 10 Hz
+        send(period, 1, np.zeros((0, 3), np.float32))  # rejected: empty
+        send(period, 10)
+        rejected = settled()
+        assert rejected["reset_scan_rejected"] == "1"
+        assert node.wait_for_line("window reset: a scan of the stream was rejected", 10)
+        assert int(rejected["scans_lost"]) <= int(after["scans_lost"]) + (
+            sent - int(rejected["scans_received"])
+        )

@@ -121,9 +121,14 @@ class Diagnostics:
         return lost / LOSS_WINDOW_S, lost / (lost + kept) if lost + kept else 0.0
 
     def statistics(
-        self, period_ns: int | None, windows_dropped: int, model_trained: bool
+        self,
+        period_ns: int | None,
+        windows_dropped: int,
+        model_trained: bool,
+        doubted_period_ns: int | None = None,
     ) -> dict[str, Any]:
-        """Counters and latency medians, as reported on /diagnostics."""
+        """Counters and latency medians, as reported on /diagnostics; `doubted_period_ns` is
+        ScanWindow.doubted_period_ns (0 s in the values when there is none)."""
         lost_per_s, lost_fraction = self.recent_loss()
         with self._lock:
             counters = self._counters
@@ -136,6 +141,7 @@ class Diagnostics:
                 "scans_lost_per_s": round(lost_per_s, 2),
                 "scans_lost_fraction": round(lost_fraction, 4),
                 "scan_period_s": period_ns / 1e9 if period_ns else 0.0,
+                "scan_spacing_doubted_s": doubted_period_ns / 1e9 if doubted_period_ns else 0.0,
                 "windows_predicted": counters["predicted"],
                 "windows_dropped": windows_dropped,
                 "windows_failed": counters["failed"],
@@ -155,21 +161,32 @@ class Diagnostics:
         return values
 
 
-def status(values: dict[str, Any], placeholder: bool, hardware_id: str) -> tuple[Any, str | None]:
-    """The DiagnosticStatus of `values` (level WARN for an untrained model or high loss) and the
-    loss warning to log, if any."""
-    level, problems, loss = DiagnosticStatus.OK, [], None
+def status(
+    values: dict[str, Any], placeholder: bool, hardware_id: str
+) -> tuple[Any, dict[str, str]]:
+    """The DiagnosticStatus of `values` (level WARN for an untrained model, high loss or a doubted
+    scan period) and the warnings to log, by throttle reason."""
+    level, problems, warnings = DiagnosticStatus.OK, [], {}
     if placeholder:
         level = DiagnosticStatus.WARN
         problems.append("untrained placeholder model")
     lost_fraction = values["scans_lost_fraction"]
     if lost_fraction > HIGH_LOSS_FRACTION:
         level = DiagnosticStatus.WARN
-        loss = (
+        warnings["high_loss"] = (
             f"losing {lost_fraction:.0%} of scans ({values['scans_lost_per_s']}/s): "
             f"{TRANSPORT_HINT}"
         )
-        problems.append(loss)
+        problems.append(warnings["high_loss"])
+    spacing, period = values["scan_spacing_doubted_s"], values["scan_period_s"]
+    if spacing and period:
+        level = DiagnosticStatus.WARN
+        warnings["doubted_period"] = (
+            f"every recent scan spacing is {spacing * 1e3:.0f} ms, {spacing / period:.1f} x the "
+            f"scan period {period * 1e3:.0f} ms: scans are lost, or the sensor slowed; keeping "
+            f"{period * 1e3:.0f} ms (set scan_period to the sensor's period to be sure)"
+        )
+        problems.append(warnings["doubted_period"])
     summary = "; ".join(problems) or (
         "waiting for scans" if values["scans_received"] == 0 else "predicting"
     )
@@ -180,4 +197,4 @@ def status(values: dict[str, Any], placeholder: bool, hardware_id: str) -> tuple
         hardware_id=hardware_id,
         values=[KeyValue(key=k, value=str(v)) for k, v in values.items()],
     )
-    return message, loss
+    return message, warnings

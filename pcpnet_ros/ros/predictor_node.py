@@ -330,8 +330,9 @@ class PredictorNode(Node):
         """Counters and latency medians, as reported on /diagnostics."""
         with self._lock:
             period_ns = self.window.scan_period_ns
+            doubted_ns = self.window.doubted_period_ns
         trained = not self.runtime.metadata.is_placeholder
-        return self.diagnostics.statistics(period_ns, self._worker.replaced, trained)
+        return self.diagnostics.statistics(period_ns, self._worker.replaced, trained, doubted_ns)
 
     def _publish_diagnostics(self) -> None:
         self._throttle.flush()
@@ -347,11 +348,11 @@ class PredictorNode(Node):
         }
         if self.labeller is not None:
             values["semantic_model"] = str(self.labeller.model.path)
-        status, loss = diagnostics.status(
+        status, warnings = diagnostics.status(
             values, self.runtime.metadata.is_placeholder, self.runtime.device
         )
-        if loss is not None:
-            self._throttle("high_loss", self._warn, loss)
+        for reason, warning in warnings.items():
+            self._throttle(reason, self._warn, warning)
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self.outputs.diagnostics.publish(array)

@@ -231,7 +231,7 @@ REALTIME = PCPNetConfig(
     transformer_w_layers=1,
     feedforward=32,
 )
-"""The fewest channels at the full KITTI geometry: a forward pass in about 45 ms on 2 CPU cores,
-for exercising the node at 10 Hz (not for predicting anything)."""
+"""The fewest channels at the full KITTI geometry: the cheapest forward pass, for exercising the
+node at 10 Hz (not for predicting anything; `benchmark model --preset realtime` times it)."""
 
 PRESETS: dict[str, PCPNetConfig] = {"default": DEFAULT, "small": SMALL, "realtime": REALTIME}

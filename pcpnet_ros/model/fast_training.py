@@ -10,7 +10,7 @@ at batch 1, and its oneDNN bf16 backward crashes on the small-channel full-resol
   as output channels and then shifted along T and summed; 1x1x1 convolutions are matmuls, the
   (1, sH, sW) transposed convolutions conv_transpose2d over the frames;
 - batch norms see [B * T, C, 1, H, W]: the statistics of [B, C, T, H, W], PyTorch's contiguous
-  kernel (its channels-last one is 3x slower at few channels, up to 50x on some shapes);
+  kernel (its channels-last one is slower at few channels, far slower on some shapes);
 - ECA's 1-D channel convolution is k shifted multiply-adds of the channel means;
 - the batch norms, dropout and transformer encoders are PCPNet's own modules, so running
   statistics update as in PCPNet and dropout draws the same masks from the same seed.

@@ -6,8 +6,8 @@ InferencePCPNet computes what PCPNet computes, from its weights, rewritten for s
   channels-last [B, C, T, H, W] views, the layout oneDNN is fastest in, and the 1x1x1 and
   transposed convolutions become plain matmuls on them;
 - on CPU, convolutions call oneDNN directly (`torch.mkldnn_convolution`): for a batch of one,
-  PyTorch's conv3d picks its slow reference kernel (its 2-D heuristic reads N*C*T*H as N*C*H*W),
-  about 10x slower; on other devices they are ordinary conv3d;
+  PyTorch's conv3d picks its slow reference kernel (its 2-D heuristic reads N*C*T*H as N*C*H*W);
+  on other devices they are ordinary conv3d;
 - memory passes merged: each ECA gate is applied by its consumer while that builds its input
   (gating, skip concatenation and circular padding in one write), the (1, sH, sW) transposed
   convolutions (kernel = stride, no overlap) as one matmul with the bias folded in, whose pixel
@@ -81,7 +81,7 @@ def _conv(
 def _channel_mean(x: torch.Tensor, batch: int, steps: int, channels: int) -> torch.Tensor:
     """Mean over all positions per (batch, step, channel) of a tensor laid out [B, T, ..., C]
     -> [B, T, C]. Reduced over a contiguous middle axis (over the strided H, W axes of a
-    channels-last tensor it is ~10x slower); in reduced precision as a matmul, which is faster
+    channels-last tensor it is far slower); in reduced precision as a matmul, which is faster
     still there but, summing 10^5 terms in one fp32 chain, not accurate enough for fp32."""
     flat = x.reshape(batch * steps, -1, channels)
     if flat.dtype == torch.float32:

@@ -8,12 +8,12 @@ converting it to NCHW cost as much as the softmax itself, and its users want eac
 together (a 32FC<C> image is [H, W, C]; the arg-max reduces over them).
 Rewrites for speed, none changing the function: batch norm folded into the preceding
 convolution; the network restructured by inference.py (no concatenations, transposed
-convolutions as convolutions, the full-resolution skip folded into the head: 1.4x at batch 5);
-weights and activations channels-last, the layout oneDNN's convolutions and pools are fastest in
-(2x over NCHW here); the module scripted and frozen (weights become constants, dropouts vanish),
-so that the loader's oneDNN graph fuser (runtime.py) can fuse convolution + ReLU + add chains
-(another 1.6x). `semantics.json` in the archive describes the file: sensor geometry, input
-channels and their scaling, class names, learning_map_inv, colours, backbone, provenance.
+convolutions as convolutions, the full-resolution skip folded into the head); weights and
+activations channels-last, the layout oneDNN's convolutions and pools are fastest in; the module
+scripted and frozen (weights become constants, dropouts vanish), so that the loader's oneDNN graph
+fuser (runtime.py) can fuse convolution + ReLU + add chains. `semantics.json` in the archive
+describes the file: sensor geometry, input channels and their scaling, class names,
+learning_map_inv, colours, backbone, provenance.
 """
 
 import copy

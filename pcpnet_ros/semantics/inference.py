@@ -19,10 +19,10 @@ fuser leaves out. The rewrites:
   linear, so head(y + conv1b(x)) = head(y) + a 3x3 convolution of [x, 1] by the composed
   kernels.
 
-Together 1.4x at batch 5 (measured against the plain export, same process, loaded machine).
+`benchmark semantics` measures them against the plain export in the same process.
 The structure is fixed when built (no branches on Parts at run time): an unprofiled branch makes
 the oneDNN fuser fail ("bad optional access"). A 7x7 stride-1 max pool as a (1, 7) then a (7, 1)
-pool was measured too: 1.2x slower in oneDNN (the pools are memory-bound).
+pool was measured too: slower in oneDNN (the pools are memory-bound).
 """
 
 from __future__ import annotations

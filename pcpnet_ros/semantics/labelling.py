@@ -73,7 +73,7 @@ def most_likely(
     """Per pixel of [S, C, H, W] the highest probability and its class [S, H, W]: torch.max over
     the classes (the first one on ties, as argmax). Fastest on the exported model's channels-last
     memory, where each pixel's classes are contiguous (numpy's reductions over that short last
-    axis are as slow, and planar passes over its strided planes 2x slower)."""
+    axis are as slow, and planar passes over its strided planes slower)."""
     best, index = torch.max(torch.from_numpy(probabilities), dim=1)
     return best.numpy(), index.to(torch.uint16).numpy()
 
@@ -204,7 +204,7 @@ class Labeller:
         network_seconds = time.perf_counter() - network_start
         confidence, classes = most_likely(probabilities)
         kept = selected > 0
-        np.multiply(confidence, kept, out=confidence)  # arithmetic: a masked copy is 50x slower
+        np.multiply(confidence, kept, out=confidence)  # arithmetic: a masked copy is far slower
         np.multiply(classes, kept, out=classes)
         return Labelling(
             steps=chosen,

@@ -205,7 +205,7 @@ def load_semantic_model(path: str | Path, onednn_fusion: bool = True) -> Semanti
     """Load an exported semantic model, validate its metadata and check it runs (warm-up).
 
     `onednn_fusion` runs the network with TorchScript's oneDNN graph fuser (fused convolution +
-    ReLU + add, 1.6x faster on CPU) where this torch build has oneDNN; only during its own calls.
+    ReLU + add) where this torch build has oneDNN; only during its own calls.
     """
     path = Path(path)
     fused = onednn_fusion and bool(torch.backends.mkldnn.is_available())  # type: ignore[no-untyped-call]

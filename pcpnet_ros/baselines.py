@@ -1,6 +1,7 @@
-"""The two predictors a user tries before PCPNet: repeat the last scan, or move it at constant
-velocity. Each returns range images [F, H, W] (-1 empty), the form of `pipeline.Prediction.range`,
-so re-projection and metrics are shared with the model path."""
+"""The hand-made predictors PCPNet must beat: repeat the last scan, move it at constant velocity,
+and the rigid world (the newest scans moved at constant velocity, holes filled from the newest
+range image). Each returns range images [F, H, W] (-1 empty), the form of
+`pipeline.Prediction.range`, so re-projection and metrics are shared with the model path."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ __all__ = [
     "last_motion",
     "predict_constant_velocity",
     "repeat_last",
+    "rigid_world",
 ]
 
 
@@ -90,3 +92,51 @@ def predict_constant_velocity(
 
         poses = kiss_icp_poses(past_points)
     return constant_velocity(past_points[-1], last_motion(poses), future_steps, geometry)
+
+
+def _in_newest_frame(
+    points: npt.ArrayLike, pose: npt.NDArray[np.float64], newest: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    xyz = np.asarray(points)[:, :3].astype(np.float64)
+    relative = np.linalg.solve(newest, pose)  # this scan's frame -> the newest scan's
+    transformed: npt.NDArray[np.float64] = xyz @ relative[:3, :3].T + relative[:3, 3]
+    return transformed
+
+
+def rigid_world(
+    past_points: Sequence[npt.ArrayLike],
+    poses: npt.ArrayLike,
+    future_steps: int,
+    geometry: SensorGeometry = KITTI_HDL64,
+    scans: int = 2,
+    newest_range: npt.ArrayLike | None = None,
+) -> npt.NDArray[np.float32]:
+    """Range images [F, H, W] of a static world: the newest `scans` of past_points [N_i, >=3]
+    (oldest first) brought into the newest scan's frame by their poses [P, 4, 4], then seen
+    from the sensor after the last step's motion repeats k = 1..F times (nearest point wins).
+    Pixels still empty take the newest range image [H, W] (`newest_range`, -1 empty): what moves
+    with the car (its own rings, the road right around it) stays where it was."""
+    _check_steps(future_steps)
+    matrices = np.asarray(poses, dtype=np.float64)
+    if len(past_points) < 2 or len(matrices) < len(past_points):
+        raise BaselineError(
+            f"rigid_world needs >= 2 past scans with a pose each, got {len(past_points)} scans "
+            f"and {len(matrices)} poses"
+        )
+    if not 1 <= scans <= len(past_points):
+        raise BaselineError(f"scans must be 1..{len(past_points)}, got {scans}")
+    matrices = matrices[: len(past_points)]
+    newest = matrices[-1]
+    older = zip(past_points[-scans:-1], matrices[-scans:-1], strict=True)
+    newest_points = np.asarray(past_points[-1])[:, :3].astype(np.float64)
+    cloud = np.concatenate(
+        [*(_in_newest_frame(points, pose, newest) for points, pose in older), newest_points]
+    )
+    images = constant_velocity(cloud, last_motion(matrices), future_steps, geometry)
+    if newest_range is not None:
+        last = np.asarray(newest_range, dtype=np.float32)
+        if last.shape != geometry.shape:
+            raise BaselineError(f"newest_range must be {geometry.shape}, got {last.shape}")
+        holes = (images < 0) & (last > 0)
+        images[holes] = np.broadcast_to(last, images.shape)[holes]
+    return images

@@ -13,6 +13,7 @@ from pcpnet_ros.baselines import (
     last_motion,
     predict_constant_velocity,
     repeat_last,
+    rigid_world,
 )
 from pcpnet_ros.metrics import chamfer_distance
 from pcpnet_ros.odometry import OdometryError, kiss_icp_poses
@@ -101,3 +102,39 @@ def test_baselines_reject_bad_inputs():
         predict_constant_velocity([np.ones((5, 3))], 1)
     with pytest.raises(OdometryError, match="scan 0 has fewer than 100"):
         kiss_icp_poses([np.ones((5, 3))])
+
+
+def test_rigid_world_is_constant_velocity_for_one_scan_and_fills_only_holes(scans, poses):
+    past, motion_poses = scans[:PAST], poses[:PAST]
+    constant = predict_constant_velocity(past, FUTURE, poses=motion_poses)
+    one = rigid_world(past, motion_poses, FUTURE, scans=1)
+    np.testing.assert_array_equal(one, constant)
+    newest = project(past[-1]).range
+    filled = rigid_world(past, motion_poses, FUTURE, scans=1, newest_range=newest)
+    holes = (constant < 0) & (newest > 0)
+    assert holes.any()
+    np.testing.assert_array_equal(filled[~holes], constant[~holes])
+    np.testing.assert_array_equal(filled[holes], np.broadcast_to(newest, filled.shape)[holes])
+
+
+def test_rigid_world_of_two_scans_beats_constant_velocity_on_the_real_window(scans, poses):
+    """The newest two scans moved together, holes filled: below constant velocity on the mean
+    over the sample's window (KISS-ICP poses)."""
+    past, truth = scans[:PAST], [reproject(project(scan).range) for scan in scans[PAST:]]
+    constant = predict_constant_velocity(past, FUTURE, poses=poses[:PAST])
+    rigid = rigid_world(past, poses[:PAST], FUTURE, newest_range=project(past[-1]).range)
+
+    def scores(images: np.ndarray) -> np.ndarray:
+        pairs = zip(images, truth, strict=True)
+        return np.array([chamfer_distance(reproject(image), t) for image, t in pairs])
+
+    assert scores(rigid).mean() < scores(constant).mean()
+
+
+def test_rigid_world_rejects_bad_inputs(scans, poses):
+    with pytest.raises(BaselineError, match="pose each"):
+        rigid_world(scans[:3], poses[:2], FUTURE)
+    with pytest.raises(BaselineError, match="scans must be"):
+        rigid_world(scans[:3], poses[:3], FUTURE, scans=4)
+    with pytest.raises(BaselineError, match="newest_range"):
+        rigid_world(scans[:3], poses[:3], FUTURE, newest_range=np.zeros((2, 2)))

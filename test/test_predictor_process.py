@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, PointCloud2, PointField
 
@@ -180,6 +182,27 @@ def _cloud(fields: list[PointField], data: bytes, width: int, point_step: int) -
     )  # fmt: skip
 
 
+def _until_the_node_receives(
+    client: Node, publisher: Any, points: np.ndarray, frame_id: str
+) -> None:
+    """Publish clouds of `frame_id` (stamps 1, 2, ... ns) until the node's diagnostics count one
+    received: the node's side has matched this publisher too, so no later sample is lost to
+    discovery (matching is not symmetric in time, and best effort drops what comes before)."""
+    received: list[int] = []
+
+    def keep(message: DiagnosticArray) -> None:
+        values = {kv.key: kv.value for kv in message.status[0].values}
+        received.append(int(values.get("scans_received", "0")))
+
+    subscription = client.create_subscription(DiagnosticArray, "/diagnostics", keep, 10)
+    for stamp_ns in range(1, 300):
+        publisher.publish(messages.cloud(messages.header_ns(frame_id, stamp_ns), points))
+        if wait_for(lambda: bool(received) and received[-1] > 0, 0.5):
+            break
+    client.destroy_subscription(subscription)
+    assert received and received[-1] > 0, "the node never received a cloud"
+
+
 def test_every_rejection_reason_and_every_reset_is_logged(visible_model, ros2_environment, sample):
     """One warning per cause per period (here 1 s), repeats counted into a later line: a
     malformed cloud hides neither the empty one that follows nor a malformed one of another
@@ -194,6 +217,7 @@ def test_every_rejection_reason_and_every_reset_is_logged(visible_model, ros2_en
             PointCloud2, "/kitti/velo/pointcloud", qos_profile_sensor_data
         )
         assert wait_for(lambda: publisher.get_subscription_count() > 0, 10.0)
+        _until_the_node_receives(client, publisher, sample[0], "a")
         bad = [
             _cloud(xyz, b"", 0, 12),
             _cloud(xyz, nan, 100, 12),
@@ -203,7 +227,7 @@ def test_every_rejection_reason_and_every_reset_is_logged(visible_model, ros2_en
         for message in bad:
             publisher.publish(message)
             time.sleep(0.1)
-        stamps_and_frames = [(0.0, "a"), (0.1, "b"), (0.2, "c"), (0.3, "c"), (0.3, "c")]
+        stamps_and_frames = [(0.05, "a"), (0.1, "b"), (0.2, "c"), (0.3, "c"), (0.3, "c")]
         for stamp, frame in stamps_and_frames:
             publisher.publish(messages.cloud(messages.header(frame, stamp), sample[0]))
             time.sleep(0.1)

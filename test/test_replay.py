@@ -229,7 +229,7 @@ def test_loop_plays_again_with_the_recorded_qos_until_ctrl_c(synthetic_bag: Path
                 for topic in [*subscriptions, "/tf"]
             }
             process.send_signal(signal.SIGINT)
-            out, err = _finish(process, 10.0)
+            out, err = _finish(process)  # a stop happens; how soon depends on the machine's load
         chatter = listener.received("/chatter")
     policies = {
         topic: [(p.reliability, p.durability) for p in profiles]

@@ -1,7 +1,9 @@
-"""LiDAR odometry for scans without poses: KISS-ICP (Vizzo et al., RA-L 2023), its Python API."""
+"""LiDAR odometry for scans without poses: KISS-ICP (Vizzo et al., RA-L 2023), its Python API,
+run once over a stream (`StreamOdometry`, what the node and evaluation use) or over a list."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -9,7 +11,13 @@ import numpy.typing as npt
 
 from pcpnet_ros.errors import PcpnetError
 
-__all__ = ["OdometryError", "kiss_icp_poses"]
+__all__ = [
+    "MAX_STEP_ROTATION",
+    "MAX_STEP_TRANSLATION",
+    "OdometryError",
+    "StreamOdometry",
+    "kiss_icp_poses",
+]
 
 MAX_RANGE = 100.0
 """Metres: farther returns are dropped (an HDL-64E's are sparse and noisy beyond)."""
@@ -21,8 +29,84 @@ VOXEL_SIZE = 1.0
 """Metres: KISS-ICP's map voxel, its own choice of max_range / 100 for a 64-beam car LiDAR."""
 
 
+MAX_STEP_TRANSLATION = 5.0
+"""Metres: a registration that moves the sensor farther between two scans (50 m/s at 10 Hz) is
+a failure or a jump in the stream (a bag that loops), not motion."""
+
+MAX_STEP_ROTATION = math.radians(30.0)
+"""Radians: the same for the rotation between two scans."""
+
+
 class OdometryError(PcpnetError, ValueError):
-    """Scans odometry cannot run on (wrong shapes, too few points)."""
+    """Scans odometry cannot run on (wrong shapes, too few points) or a step it cannot trust."""
+
+
+def _step_size(step: npt.NDArray[np.float64]) -> tuple[float, float]:
+    """(translation in metres, rotation angle in radians) of a 4x4 rigid step."""
+    cosine = (np.trace(step[:3, :3]) - 1.0) / 2.0
+    return float(np.linalg.norm(step[:3, 3])), float(np.arccos(np.clip(cosine, -1.0, 1.0)))
+
+
+class StreamOdometry:
+    """One KISS-ICP odometry over a stream of scans, each registered once, in order: `register`
+    returns the newest scan's pose [4, 4] in the first scan's frame; `reset` starts over (a new
+    map, the next scan the identity). A scan with too few points or a step larger than
+    MAX_STEP_TRANSLATION / MAX_STEP_ROTATION raises OdometryError and resets."""
+
+    def __init__(
+        self,
+        max_range: float = MAX_RANGE,
+        min_range: float = MIN_RANGE,
+        voxel_size: float = VOXEL_SIZE,
+    ) -> None:
+        from kiss_icp.config import KISSConfig
+        from kiss_icp.config.config import DataConfig, MappingConfig, RegistrationConfig
+
+        # One registration thread: TBB's parallel reductions are not order-stable, so more
+        # threads give poses that differ in the last bits from run to run (and evaluate
+        # promises identical results for any number of workers).
+        self._config = KISSConfig(
+            data=DataConfig(max_range=max_range, min_range=min_range, deskew=False),
+            mapping=MappingConfig(voxel_size=voxel_size),
+            registration=RegistrationConfig(max_num_threads=1),
+        )
+        self.min_range, self.max_range = min_range, max_range
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the map: the next scan registered is the identity."""
+        from kiss_icp.kiss_icp import KissICP
+
+        self._odometry = KissICP(self._config)
+        self.scans = 0
+
+    def register(self, points: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """The pose [4, 4] of the scan `points` [N, >=3] (x, y, z first) after the ones before."""
+        array = np.asarray(points)
+        if array.ndim != 2 or array.shape[1] < 3:
+            self.reset()
+            raise OdometryError(f"a scan must be an (N, >=3) array, got shape {array.shape}")
+        xyz = array[:, :3].astype(np.float64)
+        distance = np.linalg.norm(xyz, axis=1)
+        kept = np.count_nonzero((distance > self.min_range) & (distance < self.max_range))
+        if kept < 100:
+            self.reset()
+            raise OdometryError(
+                f"a scan has {kept} points between {self.min_range:g} and {self.max_range:g} m "
+                "(odometry needs 100)"
+            )
+        previous = self._odometry.last_pose.copy()
+        self._odometry.register_frame(xyz, np.zeros(0))
+        pose: npt.NDArray[np.float64] = np.array(self._odometry.last_pose, dtype=np.float64)
+        translation, rotation = _step_size(np.linalg.solve(previous, pose))
+        if translation > MAX_STEP_TRANSLATION or rotation > MAX_STEP_ROTATION:
+            self.reset()
+            raise OdometryError(
+                f"odometry jumped {translation:.1f} m and {math.degrees(rotation):.0f} deg "
+                "between two scans (a degenerate scan or a jump in the stream)"
+            )
+        self.scans += 1
+        return pose
 
 
 def kiss_icp_poses(
@@ -32,31 +116,13 @@ def kiss_icp_poses(
     voxel_size: float = VOXEL_SIZE,
 ) -> npt.NDArray[np.float64]:
     """LiDAR poses [N, 4, 4] of scans [N_i, >=3] (x, y, z first) in the first scan's frame, the
-    first being the identity; no deskewing (KITTI's scans are motion-compensated already)."""
-    from kiss_icp.config import KISSConfig
-    from kiss_icp.config.config import DataConfig, MappingConfig, RegistrationConfig
-    from kiss_icp.kiss_icp import KissICP
-
-    # One registration thread: TBB's parallel reductions are not order-stable, so more threads
-    # give poses that differ in the last bits from run to run (and evaluate promises identical
-    # results for any number of workers).
-    config = KISSConfig(
-        data=DataConfig(max_range=max_range, min_range=min_range, deskew=False),
-        mapping=MappingConfig(voxel_size=voxel_size),
-        registration=RegistrationConfig(max_num_threads=1),
-    )
-    odometry = KissICP(config)
+    first being the identity; no deskewing (KITTI's scans are motion-compensated already).
+    OdometryError names the scan that failed."""
+    odometry = StreamOdometry(max_range, min_range, voxel_size)
     poses = np.empty((len(scans), 4, 4))
     for number, scan in enumerate(scans):
-        points = np.asarray(scan)
-        if points.ndim != 2 or points.shape[1] < 3:
-            raise OdometryError(f"scan {number} must be an (N, >=3) array, got {points.shape}")
-        xyz = points[:, :3].astype(np.float64)
-        kept = np.linalg.norm(xyz, axis=1)
-        if np.count_nonzero((kept > min_range) & (kept < max_range)) < 100:
-            raise OdometryError(
-                f"scan {number} has fewer than 100 points between {min_range} and {max_range} m"
-            )
-        odometry.register_frame(xyz, np.zeros(0))
-        poses[number] = odometry.last_pose
+        try:
+            poses[number] = odometry.register(scan)
+        except OdometryError as error:
+            raise OdometryError(f"scan {number}: {error}") from None
     return poses

@@ -104,7 +104,10 @@ class Window:
     `number` counts full windows so a consumer can tell a new window from one already handled.
     Stamps and the scan period are integer nanoseconds: step k of the future is exactly
     `stamp_ns + k * scan_period_ns`. `remission` [H, W] is the newest scan's remission image
-    (0 where it had no point) when its source gave one: a five-channel labeller's input."""
+    (0 where it had no point) when its source gave one: a five-channel labeller's input.
+    `poses` [P, 4, 4] are the past scans' LiDAR poses in one fixed frame (ego-motion: a
+    source's poses or odometry) when every scan has one, else None; `xyz` holds each past
+    scan's pixel points [H, W, 3] (its Projection.xyz) when pushed with them, else None."""
 
     ranges: npt.NDArray[np.float32]
     stamp_ns: int
@@ -112,6 +115,8 @@ class Window:
     scan_period_ns: int
     number: int
     remission: npt.NDArray[np.float32] | None = None
+    poses: npt.NDArray[np.float64] | None = None
+    xyz: tuple[npt.NDArray[np.float32], ...] | None = None
 
     def future_stamp_ns(self, step: int) -> int:
         """Stamp of future step `step` (1..F)."""
@@ -134,6 +139,8 @@ class ScanWindow:
     max_gap_factor: float = 1.5
     _images: deque[npt.NDArray[np.float32] | None] = field(default_factory=deque, init=False)
     _stamps: deque[int] = field(default_factory=deque, init=False)
+    _poses: deque[npt.NDArray[np.float64] | None] = field(default_factory=deque, init=False)
+    _xyz: deque[npt.NDArray[np.float32] | None] = field(default_factory=deque, init=False)
     _tracker: PeriodTracker = field(default_factory=PeriodTracker, init=False)
     _frame_id: str | None = field(default=None, init=False)
     _windows: int = field(default=0, init=False)
@@ -146,6 +153,8 @@ class ScanWindow:
             raise ValueError(f"scan_period must be >= 0 (0: estimate), got {self.scan_period}")
         self._images = deque(maxlen=self.past_steps)
         self._stamps = deque(maxlen=self.past_steps)
+        self._poses = deque(maxlen=self.past_steps)
+        self._xyz = deque(maxlen=self.past_steps)
 
     @property
     def scan_period_ns(self) -> int | None:
@@ -178,12 +187,16 @@ class ScanWindow:
         """Forget all buffered scans (the period estimate is kept: the sensor is the same)."""
         self._images.clear()
         self._stamps.clear()
+        self._poses.clear()
+        self._xyz.clear()
         self._frame_id = None
 
     def _drop_before(self, index: int) -> None:
         for _ in range(index):
             self._images.popleft()
             self._stamps.popleft()
+            self._poses.popleft()
+            self._xyz.popleft()
 
     def _trim_gaps(self) -> Arrival:
         """Drop every buffered scan before the newest gap; a gap found only now (the estimate
@@ -234,11 +247,15 @@ class ScanWindow:
         frame_id: str,
         image: npt.NDArray[np.float32] | None,
         reset: Arrival | None,
+        pose: npt.NDArray[np.float64] | None = None,
+        xyz: npt.NDArray[np.float32] | None = None,
     ) -> Arrival:
         if reset is not None:
             self.reset()
         self._images.append(image)
         self._stamps.append(stamp_ns)
+        self._poses.append(pose)
+        self._xyz.append(xyz)
         self._frame_id = frame_id
         arrival = reset if reset is not None else self._trim_gaps()
         if self.full:
@@ -251,21 +268,32 @@ class ScanWindow:
         frame_id: str,
         range_image: npt.NDArray[np.float32],
         remission: npt.NDArray[np.float32] | None = None,
+        *,
+        pose: npt.NDArray[np.float64] | None = None,
+        xyz: npt.NDArray[np.float32] | None = None,
     ) -> Arrival:
         """Append one scan's range image (stamp in integer ns; optionally its remission image,
-        kept for the newest scan only) unless it is a duplicate; resets first when the stream
-        broke. Returns what happened."""
+        kept for the newest scan only, its pose [4, 4] and pixel points [H, W, 3]) unless it is
+        a duplicate; resets first when the stream broke. Returns what happened."""
         verdict = self._follow(stamp_ns, frame_id)
         if verdict is not None and verdict.duplicate:
             return verdict
         self._remission = remission
-        return self._append(stamp_ns, frame_id, range_image, verdict)
+        return self._append(stamp_ns, frame_id, range_image, verdict, pose, xyz)
 
-    def push_scan(self, projected: ProjectedScan) -> Arrival:
-        """Push a projected scan (see push): its range image, remission image, stamp and frame."""
+    def push_scan(
+        self, projected: ProjectedScan, pose: npt.NDArray[np.float64] | None = None
+    ) -> Arrival:
+        """Push a projected scan (see push): its range image, remission image, pixel points,
+        stamp, frame and pose (`pose`, else the scan's own, else none)."""
         scan = projected.scan
         return self.push(
-            scan.stamp_ns, scan.frame_id, projected.projection.range, projected.remission
+            scan.stamp_ns,
+            scan.frame_id,
+            projected.projection.range,
+            projected.remission,
+            pose=scan.pose if pose is None else pose,
+            xyz=projected.projection.xyz,
         )
 
     def skip(self, stamp_ns: int, frame_id: str) -> Arrival:
@@ -285,6 +313,9 @@ class ScanWindow:
         """The current full window (a stacked copy), or None while filling."""
         if not self.full or self._frame_id is None:
             return None
+        poses = [pose for pose in self._poses if pose is not None]
+        xyz = tuple(points for points in self._xyz if points is not None)
+        complete = self.past_steps
         return Window(
             ranges=np.stack([image for image in self._images if image is not None]),
             stamp_ns=self._stamps[-1],
@@ -292,6 +323,8 @@ class ScanWindow:
             scan_period_ns=self.scan_period_ns or 0,
             number=self._windows,
             remission=self._remission,
+            poses=np.stack(poses) if len(poses) == complete else None,
+            xyz=xyz if len(xyz) == complete else None,
         )
 
 

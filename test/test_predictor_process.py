@@ -324,7 +324,9 @@ def test_lost_halves_bursts_and_a_rejected_scan_leave_the_period_where_it_belong
             sent - 50 - int(before["scans_received"])
         )
         assert int(after["scans_lost"]) - int(before["scans_lost"]) <= max(0, transport)
-        assert any(s > stamp - 10 * period for s in stamps)  # predicting again at 10 Hz
+        # predicting again at 10 Hz: the newest windows' clouds arrive once the worker is through
+        recent = stamp - 10 * period
+        assert wait_for(lambda: any(s > recent for s in stamps), 30), (stamps[-5:], after)
         send(period, 1, np.zeros((0, 3), np.float32))  # rejected: empty
         send(period, 10)
         rejected = settled()

@@ -67,6 +67,17 @@ class ModelMetadata:
     export: dict[str, Any] = field(default_factory=dict)
 
     @property
+    def prior(self) -> str:
+        """The prior a conditioned model predicts around ("" for the paper's model, which sees
+        only the range images): such a model needs the window's ego-motion (its poses)."""
+        return str(self.config.get("prior", ""))
+
+    @property
+    def ego_motion(self) -> bool:
+        """True when the model needs the poses of the window's scans (a conditioned model)."""
+        return bool(self.prior)
+
+    @property
     def is_placeholder(self) -> bool:
         """True for untrained weights (the packaged placeholder): predictions are meaningless."""
         return self.weights.get("trained") is False

@@ -100,7 +100,7 @@ def test_baselines_reject_bad_inputs():
         constant_velocity(np.zeros((3, 3)), np.eye(3), 1)
     with pytest.raises(BaselineError, match=">= 2 past scans"):
         predict_constant_velocity([np.ones((5, 3))], 1)
-    with pytest.raises(OdometryError, match="scan 0: a scan has .* points between"):
+    with pytest.raises(OdometryError, match=r"scan 0: a scan has .* points between"):
         kiss_icp_poses([np.ones((5, 3))])
 
 

@@ -26,6 +26,7 @@ from pcpnet_ros.scan import Scan
 from pcpnet_ros.scan_period import PAUSE_PERIODS, TOO_SOON_FRACTION, PeriodTracker
 
 if TYPE_CHECKING:
+    from pcpnet_ros.odometry import StreamOdometry
     from pcpnet_ros.semantics.labelling import Labeller, Labelling
 
 __all__ = [
@@ -56,6 +57,9 @@ class ResetReason(enum.Enum):
     SCAN_REJECTED = "a scan of the stream was rejected (see the rejection warning)"
     TOO_SOON = "a scan came far sooner than the scan period (a burst, or the sensor's rate changed)"
     PERIOD_CHANGED = "the stream's scan period changed"
+    ODOMETRY_FAILED = (
+        "no ego-motion for a scan (odometry failed or jumped, or none matched its stamp)"
+    )
 
 
 @dataclass(frozen=True)
@@ -332,9 +336,10 @@ class RangeModel(Protocol):
     """What the predictor needs of a model runtime (pcpnet_ros.model.runtime.ModelRuntime)."""
 
     def predict(
-        self, past_range: npt.NDArray[np.float32]
+        self, past_range: npt.NDArray[np.float32], prior: npt.NDArray[np.float32] | None = None
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """[P, H, W] raw ranges -> (range [F, H, W], mask_logits [F, H, W])."""
+        """[P, H, W] raw ranges (and a model with a prior: its images [F, H, W]) -> (range
+        [F, H, W], mask_logits [F, H, W])."""
         ...
 
 
@@ -342,13 +347,15 @@ class RangeModel(Protocol):
 class Prediction:
     """F future steps: range images with rejected pixels set to -1 and the mask; points are
     re-projected on demand, so steps nobody uses cost nothing. `model_seconds` is the forward pass
-    alone; `semantics` the labelled steps when the Predictor has a labeller."""
+    alone, `prior_seconds` the rendering of a conditioned model's prior; `semantics` the labelled
+    steps when the Predictor has a labeller."""
 
     range: npt.NDArray[np.float32]
     mask: npt.NDArray[np.bool_]
     geometry: SensorGeometry
     model_seconds: float = 0.0
     semantics: Labelling | None = None
+    prior_seconds: float = 0.0
 
     @property
     def future_steps(self) -> int:
@@ -367,7 +374,8 @@ class Prediction:
 
 class Predictor:
     """A model plus the geometry and mask threshold that turn its output into clouds, and
-    optionally a semantic labeller of the predicted range images."""
+    optionally a semantic labeller of the predicted range images. `prior_steps` is F for a model
+    conditioned on ego-motion (each window's rigid-world prior is rendered for it), else 0."""
 
     def __init__(
         self,
@@ -375,6 +383,7 @@ class Predictor:
         geometry: SensorGeometry,
         mask_threshold: float,
         labeller: Labeller | None = None,
+        prior_steps: int = 0,
     ) -> None:
         if not 0.0 < mask_threshold < 1.0:
             raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
@@ -382,6 +391,7 @@ class Predictor:
         self.geometry = geometry
         self.mask_threshold = mask_threshold
         self.labeller = labeller
+        self.prior_steps = prior_steps
         # sigmoid(logit) >= threshold  <=>  logit >= log(threshold / (1 - threshold))
         self._logit_threshold = math.log(mask_threshold / (1.0 - mask_threshold))
 
@@ -390,16 +400,38 @@ class Predictor:
         past_range: npt.NDArray[np.float32],
         remission: npt.NDArray[np.float32] | None = None,
         label_steps: Sequence[int] | None = None,
+        prior: npt.NDArray[np.float32] | None = None,
     ) -> Prediction:
-        """Run the model on a window [P, H, W] and mask its output; with a labeller, label
-        `label_steps` (0-based; default all, empty: none) given the newest scan's remission."""
+        """Run the model on a window [P, H, W] (with a prior's images [F, H, W] for a model that
+        has one) and mask its output; with a labeller, label `label_steps` (0-based; default
+        all, empty: none) given the newest scan's remission."""
         start = time.perf_counter()
-        ranges, logits = self.model.predict(past_range)
+        ranges, logits = self.model.predict(past_range, prior)
         prediction = self.from_output(ranges, logits, time.perf_counter() - start)
         if self.labeller is None or (label_steps is not None and not label_steps):
             return prediction
         semantics = self.labeller.label(prediction.range, label_steps, remission)
         return replace(prediction, semantics=semantics)
+
+    def prior(self, window: Window) -> npt.NDArray[np.float32] | None:
+        """The window's rigid-world prior [F, H, W] when the model has one, else None;
+        prior.PriorError when the window has no ego-motion."""
+        if not self.prior_steps:
+            return None
+        from pcpnet_ros.prior import rigid_prior
+
+        return rigid_prior(window, self.prior_steps, self.geometry)
+
+    def predict_window(
+        self, window: Window, label_steps: Sequence[int] | None = None
+    ) -> Prediction:
+        """`predict` on a full window: its ranges, remission and, for a model with a prior, the
+        prior rendered from its poses and pixel points (timed as prior_seconds)."""
+        start = time.perf_counter()
+        prior = self.prior(window)
+        rendered = time.perf_counter() - start
+        prediction = self.predict(window.ranges, window.remission, label_steps, prior)
+        return replace(prediction, prior_seconds=rendered)
 
     def from_output(
         self,
@@ -449,7 +481,9 @@ class EvaluationWindow:
     a predictor sees and `past_points` its scans' points [N_i, >=3] (for constant velocity);
     `future_range` holds the true future range images [F, H, W] and `future_points` their
     re-projected pixels [M_k, 3], the truth treated as a prediction is; `poses` [P + F, 4, 4]
-    are the scans' poses when every one of them has a pose, else None. `future_labels` [F, H, W]
+    are the scans' poses in one frame when every one of them has one (the source's, or with
+    `odometry` true the stream odometry's), else None; `past.poses` those of the P past scans.
+    `future_labels` [F, H, W]
     (label_image of each future scan) when every future scan has labels; `future_channels`
     [F, 5, H, W] (scan_channels, for a labelling network) when asked for and some future scan
     has no labels.
@@ -463,17 +497,19 @@ class EvaluationWindow:
     poses: npt.NDArray[np.float64] | None
     future_labels: npt.NDArray[np.uint8] | None = None
     future_channels: npt.NDArray[np.float32] | None = None
+    odometry: bool = False
 
     @property
     def past_poses(self) -> npt.NDArray[np.float64] | None:
-        """Poses [P, 4, 4] of the past scans, or None."""
-        return None if self.poses is None else self.poses[: len(self.past.ranges)]
+        """Poses [P, 4, 4] of the past scans in one frame (what a predictor sees), or None."""
+        return self.past.poses
 
 
 @dataclass(frozen=True)
 class _Entry:
     """One accepted scan of the current run, with the window that ended at it (None if not full),
-    its label image when it has labels and its channels when asked for and it has none."""
+    its label image when it has labels and its channels when asked for and it has none; `frame`
+    numbers the odometry run its pose comes from (-1: the source's pose, or none)."""
 
     index: int
     points: npt.NDArray[np.float32]
@@ -483,12 +519,20 @@ class _Entry:
     window: Window | None
     labels: npt.NDArray[np.uint8] | None
     channels: npt.NDArray[np.float32] | None
+    frame: int = -1
 
 
 def _stacked(images: list[npt.NDArray[Any] | None]) -> npt.NDArray[Any] | None:
     """The images stacked, or None unless every one is there."""
     present = [image for image in images if image is not None]
     return np.stack(present) if present and len(present) == len(images) else None
+
+
+def _poses(entries: list[_Entry]) -> npt.NDArray[np.float64] | None:
+    """The entries' poses stacked when each has one and all are in one frame, else None."""
+    poses = [entry.pose for entry in entries if entry.pose is not None]
+    frames = {entry.frame for entry in entries}
+    return np.stack(poses) if len(poses) == len(entries) and len(frames) == 1 else None
 
 
 def evaluation_windows(
@@ -499,13 +543,19 @@ def evaluation_windows(
     scan_period: float = 0.0,
     max_gap_factor: float = 1.5,
     channels: bool = False,
+    odometry: StreamOdometry | None = None,
 ) -> Iterator[EvaluationWindow]:
     """Every window of `scans` (in order, each projected once) whose next `future_steps` scans
     arrive without resetting the ScanWindow(past_steps, scan_period, max_gap_factor), in order;
     duplicates are dropped as the ScanWindow drops them, so a window never spans a reset. With
-    `channels`, windows whose future scans lack labels carry `future_channels`."""
+    `channels`, windows whose future scans lack labels carry `future_channels`. With `odometry`,
+    each accepted scan without a pose of its own is registered once, in order, and reset with the
+    window; windows wholly inside one odometry run get its poses (a scan it fails on has none)."""
+    from pcpnet_ros.odometry import OdometryError
+
     scan_window = ScanWindow(past_steps, scan_period, max_gap_factor)
     run: deque[_Entry] = deque(maxlen=past_steps + future_steps)
+    frame = 0  # the odometry run: a new one after every reset
     for index, scan in enumerate(scans):
         projected = project_scan(scan, geometry)
         projection, remission = projected.projection, projected.remission
@@ -520,19 +570,31 @@ def evaluation_windows(
         labels = None if scan.labels is None else label_image(projection.index, scan.labels)
         inputs = scan_channels(projection, remission) if channels and labels is None else None
         window = scan_window.window()
-        run.append(_Entry(index, scan.points, scan.pose, image, truth, window, labels, inputs))
+        pose, pose_frame = scan.pose, -1
+        if odometry is not None and pose is None:
+            if arrival.reset is not None and odometry.scans:
+                odometry.reset()
+                frame += 1
+            try:
+                pose, pose_frame = odometry.register(scan.points), frame
+            except OdometryError:  # it reset itself: the next scan starts a new run
+                frame += 1
+        entry = _Entry(index, scan.points, pose, image, truth, window, labels, inputs, pose_frame)
+        run.append(entry)
         if len(run) == run.maxlen:
             past, future = list(run)[:past_steps], list(run)[past_steps:]
             last = past[-1].window
             assert last is not None  # the run's first P scans filled the window
-            poses = [entry.pose for entry in run if entry.pose is not None]
+            past_poses = _poses(past)
+            from_odometry = past_poses is not None and past[0].frame >= 0
             yield EvaluationWindow(
                 indices=tuple(entry.index for entry in run),
-                past=last,
+                past=replace(last, poses=past_poses) if from_odometry else last,
                 past_points=tuple(entry.points for entry in past),
                 future_range=np.stack([entry.range for entry in future]),
                 future_points=tuple(entry.truth for entry in future),
-                poses=np.stack(poses) if len(poses) == len(run) else None,
+                poses=_poses(list(run)),
                 future_labels=_stacked([entry.labels for entry in future]),
                 future_channels=_stacked([entry.channels for entry in future]),
+                odometry=from_odometry,
             )

@@ -1,7 +1,7 @@
 """export_model: a PCPNet checkpoint (or seeded random weights) in, a TorchScript model file out.
 
 export_model CHECKPOINT --out FILE [--check-input NPZ]
-export_model --random small --seed 0 --out FILE
+export_model --random small --seed 0 [--prior rigid_world] --out FILE
 export_model --rangenet DIR --out FILE [--check-input NPZ]   (a lidar-bonnetal RangeNet++)
 """
 
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +21,7 @@ from pcpnet_ros.model.config import PRESETS
 from pcpnet_ros.model.errors import ModelError
 from pcpnet_ros.model.export import PARITY_TOLERANCE, export_model
 from pcpnet_ros.model.pcpnet import PCPNet
+from pcpnet_ros.prior import PRIORS
 from pcpnet_ros.semantics.bonnetal import load_bonnetal
 from pcpnet_ros.semantics.errors import SemanticsError
 from pcpnet_ros.semantics.export import PARITY_TOLERANCE as SEMANTIC_PARITY_TOLERANCE
@@ -45,26 +47,34 @@ def _parser() -> argparse.ArgumentParser:
         help="export the semantic network of a lidar-bonnetal RangeNet++ model directory instead",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed for --random (default 0)")
+    parser.add_argument(
+        "--prior",
+        choices=PRIORS,
+        help="with --random: a network conditioned on ego-motion, predicting around this prior",
+    )
     parser.add_argument("--out", type=Path, required=True, help="TorchScript file to write")
     parser.add_argument(
         "--check-input",
         type=Path,
-        help="npz whose past_range [P, H, W] (with --rangenet: range [H, W] or channels "
-        "[5, H, W]) the parity self-check runs on (default: synthetic)",
+        help="npz whose past_range [P, H, W] (and prior [F, H, W] for a network with a prior; "
+        "with --rangenet: range [H, W] or channels [5, H, W]) the parity self-check runs on "
+        "(default: synthetic)",
     )
     return parser
 
 
-def _check_input(path: Path | None) -> torch.Tensor | None:
+def _check_input(path: Path | None, prior: bool) -> torch.Tensor | None:
     if path is None:
         return None
+    names = ("past_range", "prior") if prior else ("past_range",)
     try:
         with np.load(path) as archive:
-            past = np.asarray(archive["past_range"], dtype=np.float32)
+            images = [np.asarray(archive[name], dtype=np.float32) for name in names]
     except (OSError, KeyError, ValueError) as error:
-        raise ModelError(f"{path}: cannot read past_range from it: {error}") from None
-    tensor = torch.from_numpy(past)
-    return tensor[None, None] if tensor.dim() == 3 else tensor
+        raise ModelError(f"{path}: cannot read {' and '.join(names)} from it: {error}") from None
+    if images[0].ndim != 3:  # already the network's input [B, C, P, H, W]
+        return torch.from_numpy(images[0])
+    return torch.from_numpy(np.stack(images))[None]
 
 
 def _rangenet_check_input(path: Path | None) -> torch.Tensor | None:
@@ -116,13 +126,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.random:
             print(f"[model] {args.random} PCPNet with random weights, seed {args.seed} (UNTRAINED)")
             torch.manual_seed(args.seed)
-            model = PCPNet(PRESETS[args.random]).eval()
+            model = PCPNet(replace(PRESETS[args.random], prior=args.prior or "")).eval()
             weights = {
                 "source": "random",
                 "preset": args.random,
                 "seed": args.seed,
                 "trained": False,
             }
+        elif args.prior:
+            raise ModelError("--prior goes with --random (a checkpoint keeps its network)")
         else:
             print(f"[model] reading checkpoint {args.checkpoint} (weights only, safe unpickling)")
             model, checkpoint = load_model(args.checkpoint)
@@ -135,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{config.past_steps}, {config.geometry.height} x {config.geometry.width}, "
             f"{parameters:,} parameters"
         )
-        result = export_model(model, weights, args.out, check_input=_check_input(args.check_input))
+        check = _check_input(args.check_input, bool(config.prior))
+        result = export_model(model, weights, args.out, check_input=check)
     except PcpnetError as error:
         print(f"export_model: error: {error}", file=sys.stderr)
         return 2

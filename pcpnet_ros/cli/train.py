@@ -23,6 +23,7 @@ import torch
 
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.model.config import PRESETS, PCPNetConfig
+from pcpnet_ros.prior import PRIORS
 from pcpnet_ros.training import TrainingConfig, TrainingError, train
 from pcpnet_ros.training.config import PRECISIONS
 from pcpnet_ros.training.options import RunHelp, add_run_options, config_defaults, run_options
@@ -64,6 +65,12 @@ def _parser() -> argparse.ArgumentParser:
         help="predict the change to the newest scan (starts at repeat-last; with --preset)",
     )
     parser.add_argument(
+        "--prior",
+        choices=PRIORS,
+        help="condition the network on ego-motion: predict around this prior, rendered from "
+        "the sources' poses (starts at the prior; with --preset)",
+    )
+    parser.add_argument(
         "--accumulate", type=int, default=default["accumulate"], help="passes per optimiser step"
     )
     parser.add_argument(
@@ -102,12 +109,15 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _model_config(args: argparse.Namespace) -> PCPNetConfig:
-    if args.init is not None and args.residual:
-        raise TrainingError("--residual goes with --preset (--init keeps its checkpoint's network)")
+    chosen = [name for name in ("residual", "prior") if getattr(args, name)]
+    if args.init is not None and chosen:
+        raise TrainingError(
+            f"--{chosen[0]} goes with --preset (--init keeps its checkpoint's network)"
+        )
     if args.model_config is None:
-        return replace(PRESETS[args.preset], residual=args.residual)
-    if args.residual:
-        raise TrainingError("--residual goes with --preset; set residual in --model-config")
+        return replace(PRESETS[args.preset], residual=args.residual, prior=args.prior or "")
+    if chosen:
+        raise TrainingError(f"--{chosen[0]} goes with --preset; set {chosen[0]} in --model-config")
     try:
         return PCPNetConfig.from_dict(json.loads(args.model_config.read_text()))
     except (OSError, json.JSONDecodeError) as error:

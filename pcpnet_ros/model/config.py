@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from pcpnet_ros.model.errors import ConfigError
+from pcpnet_ros.prior import PRIORS
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
 
 __all__ = [
@@ -51,6 +52,11 @@ class PCPNetConfig:
     `residual` (not in the authors' network, off by default): the range output is a change to
     the newest past range image and the mask logits get a prior from its hit pixels, so that the
     network learns the motion rather than the scene.
+
+    `prior` (not in the authors' network, "" by default): a network conditioned on ego-motion.
+    It takes a second input channel, the F images of that prior (pcpnet_ros.prior: "rigid_world",
+    the newest scans moved by the window's poses), and predicts a change to the prior and mask
+    logits around its hit pixels; it starts out as the prior (a small output layer).
     """
 
     channels: tuple[int, ...] = (16, 32, 64)
@@ -65,6 +71,7 @@ class PCPNetConfig:
     mask_threshold: float = 0.5
     circular_padding: bool = True
     residual: bool = False
+    prior: str = ""
     geometry: SensorGeometry = KITTI_HDL64
     mean: tuple[float, ...] = field(default=KITTI_MEAN)
     std: tuple[float, ...] = field(default=KITTI_STD)
@@ -93,6 +100,12 @@ class PCPNetConfig:
                 "PCPNet keeps the time axis, so past_steps must equal future_steps (>= 1); got "
                 f"{self.past_steps} and {self.future_steps}"
             )
+        if self.prior and self.prior not in PRIORS:
+            raise ConfigError(
+                f"prior must be one of {', '.join(PRIORS)} or empty, got {self.prior!r}"
+            )
+        if self.prior and self.residual:
+            raise ConfigError("a network with a prior predicts around it: residual must be off")
         if not 0.0 < self.mask_threshold < 1.0:
             raise ConfigError(f"mask_threshold must be in (0, 1), got {self.mask_threshold}")
         if not self.mean or len(self.mean) != len(self.std) or min(self.std) <= 0:
@@ -106,6 +119,11 @@ class PCPNetConfig:
                 f"{downs} encoder DownBlock(s) of stride {ENCODER_STRIDE[0]} x {ENCODER_STRIDE[1]} "
                 f"need H a multiple of {stride_h} and W a multiple of {stride_w}"
             )
+
+    @property
+    def input_channels(self) -> int:
+        """Input channels: the past ranges, and the prior's images when there is a prior."""
+        return 2 if self.prior else 1
 
     @property
     def downsamplings(self) -> int:
@@ -203,6 +221,7 @@ class PCPNetConfig:
                 feedforward=int(model.get("FEEDFORWARD", DEFAULT_FEEDFORWARD)),
                 dropout=float(model.get("DROPOUT", DEFAULT_DROPOUT)),
                 residual=bool(model.get("RESIDUAL", False)),
+                prior=str(model.get("PRIOR", "")),
                 **sensor,
             )
         except KeyError as error:

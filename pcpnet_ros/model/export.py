@@ -71,9 +71,9 @@ def build_inference_module(model: PCPNet) -> torch.jit.ScriptModule:
 
 
 def sample_input(config: PCPNetConfig, seed: int = 0) -> torch.Tensor:
-    """A deterministic stand-in input [1, 1, P, H, W]: ranges of 2-60 m, a tenth of them empty."""
+    """A deterministic stand-in input [1, C, P, H, W]: ranges of 2-60 m, a tenth of them empty."""
     generator = torch.Generator().manual_seed(seed)
-    shape = (1, 1, config.past_steps, *config.geometry.shape)
+    shape = (1, config.input_channels, config.past_steps, *config.geometry.shape)
     ranges = 2.0 + 58.0 * torch.rand(shape, generator=generator)
     empty = torch.rand(shape, generator=generator) < 0.1
     return torch.where(empty, torch.full_like(ranges, EMPTY), ranges)

@@ -26,7 +26,7 @@ from torch import nn
 
 from pcpnet_ros.model.axial_transformer import AxialTransformer
 from pcpnet_ros.model.layers import ECA, NEGATIVE_SLOPE, DownBlock, Norm3d, PaddedConv3d, UpBlock
-from pcpnet_ros.model.pcpnet import PCPNet
+from pcpnet_ros.model.pcpnet import PCPNet, check_input
 
 __all__ = ["FastTrainingPCPNet", "fast_training_module"]
 
@@ -234,9 +234,8 @@ class FastTrainingPCPNet(PCPNet):
         self.train(model.training)
 
     def forward(self, past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(range in metres, mask logits), each [B, F, H, W], from raw ranges [B, 1, P, H, W]."""
-        if past_range.dim() != 5 or past_range.shape[1] != 1:
-            raise ValueError(f"PCPNet wants [B, 1, P, H, W] ranges, got {tuple(past_range.shape)}")
+        """(range in metres, mask logits), each [B, F, H, W], from raw ranges [B, C, P, H, W]."""
+        check_input(past_range, self.config.input_channels)
         x = _conv(self.normalize(past_range).transpose(1, 2), self.input_layer)
         skips = []
         for layer, keep in zip(self.DownLayers, self.skip_flags, strict=True):

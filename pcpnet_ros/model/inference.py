@@ -28,7 +28,7 @@ from torch import nn
 
 from pcpnet_ros.model.axial_transformer import AxialTransformer
 from pcpnet_ros.model.layers import ECA, NEGATIVE_SLOPE, DownBlock, Norm3d, PaddedConv3d, UpBlock
-from pcpnet_ros.model.pcpnet import PCPNet, residual_outputs
+from pcpnet_ros.model.pcpnet import PCPNet, prior_outputs, residual_outputs
 from pcpnet_ros.range_image import EMPTY
 
 __all__ = [
@@ -424,8 +424,9 @@ class InferenceBody(nn.Module):
 
 
 class InferencePCPNet(nn.Module):
-    """The exported network: forward(past_range [B, 1, P, H, W] metres, -1 empty, oldest first)
-    -> (range [B, F, H, W] metres, mask_logits [B, F, H, W]), fp32 in and out."""
+    """The exported network: forward(past_range [B, C, P, H, W] metres, -1 empty, oldest first;
+    C = 2 with a prior: the prior's F images second) -> (range [B, F, H, W] metres, mask_logits
+    [B, F, H, W]), fp32 in and out."""
 
     range_mean: torch.Tensor
     range_std: torch.Tensor
@@ -445,11 +446,14 @@ class InferencePCPNet(nn.Module):
         self.range_span = config.max_range - config.min_range
         self.pad = 1 if config.circular_padding else 0
         self.residual = config.residual
+        self.conditioned = bool(config.prior)
+        self.input_channels = config.input_channels
         self.register_buffer("range_mean", model.mean[0].detach().clone())
         self.register_buffer("range_std", model.std[0].detach().clone())
         conv = model.input_layer.conv
         assert conv.bias is not None
-        self.register_buffer("input_weight", conv.weight.detach().reshape(-1).clone())
+        # [C_in, C_out]: the 1x1x1 input conv's weight of each input channel
+        self.register_buffer("input_weight", conv.weight.detach().flatten(1).t().clone())
         self.register_buffer("input_bias", conv.bias.detach().clone())
         self.body = InferenceBody(model)
         conv = model.output_layer.conv
@@ -458,9 +462,10 @@ class InferencePCPNet(nn.Module):
         self.register_buffer("output_bias", conv.bias.detach().clone())
 
     def forward(self, past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if past_range.dim() != 5 or past_range.size(1) != 1:
+        if past_range.dim() != 5 or past_range.size(1) != self.input_channels:
             raise ValueError(
-                f"PCPNet wants past ranges [B, 1, P, H, W], got {list(past_range.shape)}"
+                f"PCPNet wants [B, {self.input_channels}, P, H, W] inputs, got "
+                f"{list(past_range.shape)}"
             )
         b, t, h, w = past_range.size(0), past_range.size(2), past_range.size(3), past_range.size(4)
         if [t, h, w] != [self.past_steps, self.height, self.width]:
@@ -468,18 +473,21 @@ class InferencePCPNet(nn.Module):
                 f"this PCPNet model wants P, H, W = {[self.past_steps, self.height, self.width]}, "
                 f"got {[t, h, w]}"
             )
-        x = past_range[:, 0].to(torch.float32)
+        x = past_range.to(torch.float32)
         x = (x - self.range_mean) / self.range_std * (x != self.empty)
         pad = self.pad
         if pad > 0:
             x = torch.cat((x[..., -pad:], x, x[..., :pad]), dim=-1)
-        # the 1x1x1 input conv as a broadcast, in fp32, written padded in the body's dtype
+        # the 1x1x1 input conv as a broadcast per input channel, in fp32, written padded in the
+        # body's dtype
         padded = torch.empty(
-            [b, t, h, w + 2 * pad, self.input_weight.size(0)],
+            [b, t, h, w + 2 * pad, self.input_weight.size(1)],
             dtype=self.body.dtype_marker.dtype,
             device=x.device,
         )
-        torch.addcmul(self.input_bias, x[..., None], self.input_weight, out=padded)
+        torch.addcmul(self.input_bias, x[:, 0, ..., None], self.input_weight[0], out=padded)
+        for channel in range(1, self.input_channels):
+            padded.addcmul_(x[:, channel, ..., None], self.input_weight[channel])
         y, gate = self.body(padded)
         c = y.size(4)
         y = y.to(torch.float32).reshape(b * t, h * w, c)
@@ -488,6 +496,15 @@ class InferencePCPNet(nn.Module):
         else:  # the last ECA gate folded into the output layer's weights, per (batch, step)
             weight = self.output_weight[None] * gate.to(torch.float32).reshape(b * t, c, 1)
         out = torch.baddbmm(self.output_bias, y, weight).view(b, t, h, w, 2)
+        if self.conditioned:
+            return prior_outputs(
+                out[..., 0],
+                out[..., 1],
+                past_range[:, 1].to(torch.float32),
+                self.range_mean,
+                self.range_std,
+                self.min_range,
+            )
         if self.residual:
             return residual_outputs(
                 out[..., 0],

@@ -17,10 +17,40 @@ from pcpnet_ros.model.config import ENCODER_STRIDE, PCPNetConfig
 from pcpnet_ros.model.layers import ECA, DownBlock, PaddedConv3d, UpBlock
 from pcpnet_ros.range_image import EMPTY
 
-__all__ = ["MASK_PRIOR", "PCPNet", "residual_outputs"]
+__all__ = [
+    "MASK_PRIOR",
+    "PRIOR_OUTPUT_SCALE",
+    "PCPNet",
+    "check_input",
+    "prior_outputs",
+    "residual_outputs",
+]
 
 MASK_PRIOR = 3.0
 """Mask logit a residual network adds where the newest past pixel is hit (minus where empty)."""
+
+PRIOR_OUTPUT_SCALE = 0.01
+"""The output layer of a network with a prior starts at this fraction of its usual initial
+weights: the untrained network predicts the prior within centimetres, and, unlike a zero layer
+(which stalled the residual network's learning), every layer below gets gradients at once."""
+
+
+def prior_outputs(
+    change: torch.Tensor,
+    logits: torch.Tensor,
+    base: torch.Tensor,
+    range_mean: torch.Tensor,
+    range_std: torch.Tensor,
+    min_range: float,
+    empty: float = EMPTY,
+    prior: float = MASK_PRIOR,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(range, mask logits) [B, F, H, W] around base images [B, F or 1, H, W] (-1 empty): the
+    base (the mean where empty) plus change * std, at least min_range (no upper bound: the scans
+    hold points beyond max_range), and logits plus the prior where the base is hit."""
+    hit = base != empty
+    predicted = torch.clamp(torch.where(hit, base, range_mean) + change * range_std, min=min_range)
+    return predicted, logits + torch.where(hit, prior, -prior)
 
 
 def residual_outputs(
@@ -37,15 +67,21 @@ def residual_outputs(
     past range (the mean where empty) plus change * std, at least min_range (no upper bound:
     the scans hold points beyond max_range), and logits plus the hit prior."""
     newest = past_range[:, 0, -1:].to(torch.float32)
-    hit = newest != empty
-    base = torch.where(hit, newest, range_mean)
-    predicted = torch.clamp(base + change * range_std, min=min_range)
-    return predicted, logits + torch.where(hit, prior, -prior)
+    return prior_outputs(change, logits, newest, range_mean, range_std, min_range, empty, prior)
+
+
+def check_input(past_range: torch.Tensor, channels: int) -> None:
+    """ValueError unless past_range is [B, channels, P, H, W]."""
+    if past_range.dim() != 5 or past_range.shape[1] != channels:
+        what = "ranges" if channels == 1 else "ranges and prior images"
+        raise ValueError(
+            f"PCPNet wants [B, {channels}, P, H, W] {what}, got {tuple(past_range.shape)}"
+        )
 
 
 class PCPNet(nn.Module):
-    """Range-image sequence predictor: [B, 1, P, H, W] metres -> (range, mask_logits), each
-    [B, F, H, W]."""
+    """Range-image sequence predictor: [B, C, P, H, W] metres -> (range, mask_logits), each
+    [B, F, H, W]; C is 1 (the past ranges) or, with a prior, 2 (then the prior's F images)."""
 
     def __init__(self, config: PCPNetConfig) -> None:
         super().__init__()
@@ -56,7 +92,9 @@ class PCPNet(nn.Module):
         self.mean: torch.Tensor
         self.std: torch.Tensor
         channels, circular = config.channels, config.circular_padding
-        self.input_layer = PaddedConv3d(1, channels[0], 1, bias=True, circular=circular)
+        self.input_layer = PaddedConv3d(
+            config.input_channels, channels[0], 1, bias=True, circular=circular
+        )
         self.DownLayers = nn.ModuleList(
             DownBlock(cin, cout, ENCODER_STRIDE, circular)
             for cin, cout in itertools.pairwise(channels)
@@ -79,6 +117,11 @@ class PCPNet(nn.Module):
             for i in reversed(range(config.downsamplings))
         )
         self.output_layer = PaddedConv3d(channels[0], 2, 1, bias=True, circular=circular)
+        if config.prior:
+            with torch.no_grad():
+                self.output_layer.conv.weight.mul_(PRIOR_OUTPUT_SCALE)
+                assert self.output_layer.conv.bias is not None
+                self.output_layer.conv.bias.zero_()
 
     def normalize(self, past_range: torch.Tensor) -> torch.Tensor:
         """Standardised ranges, 0 where the pixel is empty (EMPTY)."""
@@ -86,9 +129,8 @@ class PCPNet(nn.Module):
         return (past_range - self.mean[0]) / self.std[0] * valid
 
     def forward(self, past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(range in metres, mask logits), each [B, F, H, W], from raw ranges [B, 1, P, H, W]."""
-        if past_range.dim() != 5 or past_range.shape[1] != 1:
-            raise ValueError(f"PCPNet wants [B, 1, P, H, W] ranges, got {tuple(past_range.shape)}")
+        """(range in metres, mask logits), each [B, F, H, W], from raw ranges [B, C, P, H, W]."""
+        check_input(past_range, self.config.input_channels)
         x = self.input_layer(self.normalize(past_range))
         skips = []
         for layer, keep in zip(self.DownLayers, self.skip_flags, strict=True):
@@ -107,6 +149,9 @@ class PCPNet(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(range in metres, mask logits) from the output layer's two channels [B, F, H, W]."""
         config = self.config
+        if config.prior:
+            base = past_range[:, 1].to(torch.float32)
+            return prior_outputs(first, second, base, self.mean[0], self.std[0], config.min_range)
         if config.residual:
             return residual_outputs(
                 first,

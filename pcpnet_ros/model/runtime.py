@@ -73,6 +73,11 @@ class ModelMetadata:
         return str(self.config.get("prior", ""))
 
     @property
+    def input_channels(self) -> int:
+        """Channels of the network's input: the past ranges, then the prior's F images."""
+        return 2 if self.prior else 1
+
+    @property
     def ego_motion(self) -> bool:
         """True when the model needs the poses of the window's scans (a conditioned model)."""
         return bool(self.prior)
@@ -96,11 +101,18 @@ class ModelMetadata:
                 "max_range": self.geometry.max_range,
                 "mask_threshold": self.mask_threshold,
                 "input": {
-                    "shape": ["B", 1, self.past_steps, self.geometry.height, self.geometry.width],
+                    "shape": [
+                        "B",
+                        self.input_channels,
+                        self.past_steps,
+                        self.geometry.height,
+                        self.geometry.width,
+                    ],
                     "dtype": "float32",
                     "unit": "m",
                     "empty": -1.0,
                     "order": "oldest first",
+                    "channels": ["past range", *([f"{self.prior} prior"] if self.prior else [])],
                 },
                 "outputs": {"range": output, "mask_logits": output},
                 "config": self.config,
@@ -219,7 +231,8 @@ class ModelRuntime:
     def _warm_up(self) -> None:
         """Run twice (TorchScript profiles the first run and optimises on the second), so that
         the first real prediction is not a slow one; checks the output shapes."""
-        past = torch.full((1, 1, *self.input_shape), 10.0, device=self.device)
+        channels = self.metadata.input_channels
+        past = torch.full((1, channels, *self.input_shape), 10.0, device=self.device)
         try:
             self.forward(past)
             predicted, mask_logits = self.forward(past)
@@ -233,16 +246,19 @@ class ModelRuntime:
             )
 
     def forward(self, past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Batched prediction on self.device: [B, 1, P, H, W] -> (range, mask_logits) [B, F, H, W]
-        float32."""
+        """Batched prediction on self.device: [B, C, P, H, W] -> (range, mask_logits) [B, F, H, W]
+        float32 (C: metadata.input_channels)."""
         with torch.inference_mode():
             predicted, mask_logits = self.module(past_range.to(self.device, torch.float32))
         return predicted.float(), mask_logits.float()
 
     def predict(
-        self, past_range: npt.ArrayLike
+        self,
+        past_range: npt.NDArray[np.float32],
+        prior: npt.NDArray[np.float32] | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """One window [P, H, W] (metres, -1 empty, oldest first) -> (range [F, H, W] metres,
+        """One window [P, H, W] (metres, -1 empty, oldest first), with the prior's images
+        [F, H, W] for a model that has a prior (metadata.prior) -> (range [F, H, W] metres,
         mask_logits [F, H, W]), float32 numpy arrays on the CPU."""
         window = np.asarray(past_range, dtype=np.float32)
         if window.shape != self.input_shape:
@@ -250,6 +266,23 @@ class ModelRuntime:
                 f"predict wants past ranges of shape {self.input_shape} (P, H, W), got "
                 f"{window.shape}"
             )
-        tensor = torch.from_numpy(np.ascontiguousarray(window))[None, None]
+        if (prior is None) != (not self.metadata.prior):
+            raise ModelError(
+                f"{self.path}: "
+                + (
+                    f"this model predicts around a {self.metadata.prior} prior and needs its "
+                    "images (ego-motion: the poses of the window's scans)"
+                    if prior is None
+                    else "this model has no prior (it sees the past ranges only)"
+                )
+            )
+        if prior is not None:
+            images = np.asarray(prior, dtype=np.float32)
+            if images.shape != window.shape:
+                raise ModelError(f"prior images must be {window.shape}, got {images.shape}")
+            window = np.stack([window, images])
+        else:
+            window = window[None]
+        tensor = torch.from_numpy(np.ascontiguousarray(window))[None]
         predicted, mask_logits = self.forward(tensor)
         return predicted[0].cpu().numpy(), mask_logits[0].cpu().numpy()

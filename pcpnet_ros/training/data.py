@@ -3,8 +3,10 @@ a memory-mapped cache, concatenated, sampled and augmented (flip and azimuth rol
 
 A source's cache folder, named by a hash of its spec, the geometry and P, F, holds ranges.npy
 [scans, H, W] float32 (rows of scans in no window stay zero) and windows.npy [windows, P + F],
-the source indices of each window of pipeline.evaluation_windows (so its resets hold). It is
-built in a temporary folder and renamed into place, so an interrupted build leaves nothing.
+the source indices of each window of pipeline.evaluation_windows (so its resets hold); for a
+network with a prior also priors.npy [windows, F, H, W], each window's prior images (rendered
+from the source's poses). It is built in a temporary folder and renamed into place, so an
+interrupted build leaves nothing.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
 from pcpnet_ros.pipeline import evaluation_windows
+from pcpnet_ros.prior import PriorError, rigid_prior
 from pcpnet_ros.range_image import SensorGeometry
 from pcpnet_ros.sources import ScanSource, open_source
 from pcpnet_ros.training.errors import TrainingError
@@ -39,6 +42,7 @@ __all__ = [
     "building",
     "cached_source",
     "load_batch",
+    "network_input",
 ]
 
 CACHE_VERSION = 2
@@ -50,9 +54,11 @@ def _canonical(spec: str) -> str:
     return spec if spec.partition(":")[0] == "sim" else str(Path(spec).resolve())
 
 
-def cache_key(spec: str, scans: int, geometry: SensorGeometry, past: int, future: int) -> str:
+def cache_key(
+    spec: str, scans: int, geometry: SensorGeometry, past: int, future: int, prior: str = ""
+) -> str:
     """Folder name of a source's cache entry."""
-    identity = {
+    identity: dict[str, object] = {
         "version": CACHE_VERSION,
         "spec": _canonical(spec),
         "scans": scans,
@@ -60,6 +66,8 @@ def cache_key(spec: str, scans: int, geometry: SensorGeometry, past: int, future
         "past_steps": past,
         "future_steps": future,
     }
+    if prior:  # entries without a prior keep their names
+        identity["prior"] = prior
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
 
 
@@ -84,25 +92,38 @@ def building(folder: Path) -> Iterator[Path]:
 
 @dataclass(frozen=True, eq=False)
 class CachedSource:
-    """One source's cached range images (read-only memory map) and windows; equal only to
-    itself."""
+    """One source's cached range images (read-only memory map), windows and, for a network with
+    a prior, each window's prior images; equal only to itself."""
 
     spec: str
     name: str
     folder: Path
     ranges: npt.NDArray[np.float32]
     windows: npt.NDArray[np.int64]
+    priors: npt.NDArray[np.float32] | None = None
 
     def window(self, number: int) -> npt.NDArray[np.float32]:
-        """Range images [P + F, H, W] of window `number`, oldest first."""
-        return np.asarray(self.ranges[self.windows[number]])
+        """Range images [P + F, H, W] of window `number`, oldest first, then its F prior images
+        when the cache has priors ([P + 2F, H, W])."""
+        images = np.asarray(self.ranges[self.windows[number]])
+        if self.priors is None:
+            return images
+        return np.concatenate([images, self.priors[number]])
 
 
 def _build(
-    source: ScanSource, spec: str, geometry: SensorGeometry, past: int, future: int, folder: Path
+    source: ScanSource,
+    spec: str,
+    geometry: SensorGeometry,
+    past: int,
+    future: int,
+    folder: Path,
+    prior: str = "",
 ) -> None:
-    """Project every window of `source` into a new cache folder, renamed into place at the end."""
+    """Project every window of `source` (and render its prior) into a new cache folder, renamed
+    into place at the end."""
     with building(folder) as temporary:
+        priors = []
         ranges = np.lib.format.open_memmap(
             temporary / "ranges.npy",
             mode="w+",
@@ -118,6 +139,11 @@ def _build(
                 if not written[index]:
                     ranges[index], written[index] = image, True
             windows.append(window.indices)
+            if prior:
+                try:
+                    priors.append(rigid_prior(window.past, future, geometry))
+                except PriorError as error:
+                    raise TrainingError(f"{spec}: {error}") from None
         if not windows:
             raise TrainingError(
                 f"{spec}: no {past} consecutive scans followed by {future} more ({len(source)} "
@@ -126,22 +152,26 @@ def _build(
         ranges.flush()
         del ranges
         np.save(temporary / "windows.npy", np.asarray(windows, dtype=np.int64))
+        if prior:
+            np.save(temporary / "priors.npy", np.stack(priors))
         meta = {"spec": spec, "name": str(source), "windows": len(windows), "scans": len(source)}
         (temporary / "source.json").write_text(json.dumps(meta, indent=2))
 
 
 def cached_source(
-    spec: str, geometry: SensorGeometry, past: int, future: int, cache: Path
+    spec: str, geometry: SensorGeometry, past: int, future: int, cache: Path, prior: str = ""
 ) -> CachedSource:
-    """The cache entry of `spec` (built first when missing); SourceError on a bad spec."""
+    """The cache entry of `spec` (built first when missing), with each window's `prior` images
+    when named; SourceError on a bad spec, TrainingError when a prior needs poses it lacks."""
     with open_source(spec) as source:
-        folder = cache / cache_key(spec, len(source), geometry, past, future)
+        folder = cache / cache_key(spec, len(source), geometry, past, future, prior)
         if not (folder / "source.json").is_file():
-            _build(source, spec, geometry, past, future, folder)
+            _build(source, spec, geometry, past, future, folder, prior)
     meta = json.loads((folder / "source.json").read_text())
     ranges = np.load(folder / "ranges.npy", mmap_mode="r")
     windows = np.load(folder / "windows.npy")
-    return CachedSource(spec, meta["name"], folder, ranges, windows)
+    priors = np.load(folder / "priors.npy", mmap_mode="r") if prior else None
+    return CachedSource(spec, meta["name"], folder, ranges, windows, priors)
 
 
 class WindowSet(Dataset[npt.NDArray[np.float32]]):
@@ -167,8 +197,9 @@ class WindowSet(Dataset[npt.NDArray[np.float32]]):
 def augment(
     images: npt.NDArray[np.float32], rng: np.random.Generator, flip: bool, roll: bool
 ) -> npt.NDArray[np.float32]:
-    """One window [P + F, H, W] mirrored (columns reversed: y -> -y) with probability 1/2 and
-    rolled by a random whole number of columns (a rotation about z), the same for every scan."""
+    """One window [P + F (+ F prior), H, W] mirrored (columns reversed: y -> -y) with
+    probability 1/2 and rolled by a random whole number of columns (a rotation about z), the
+    same for every image."""
     mirror, shift = rng.random() < 0.5, int(rng.integers(images.shape[-1]))
     if flip and mirror:
         images = images[..., ::-1]
@@ -180,14 +211,23 @@ def augment(
 def load_batch(
     windows: WindowSet, indices: Sequence[int], seed: int, epoch: int, flip: bool, roll: bool
 ) -> tuple[torch.Tensor, list[int]]:
-    """Windows `indices` augmented as [B, P + F, H, W], and a seed for each one's sampled Chamfer
-    loss: both depend only on (seed, epoch, window index), never on the process or batch."""
+    """Windows `indices` augmented as [B, P + F (+ F prior), H, W], and a seed for each one's
+    sampled Chamfer loss: both depend only on (seed, epoch, window index), never on the process
+    or batch."""
     images, seeds = [], []
     for index in indices:
         rng = np.random.default_rng((seed, epoch, index))
         images.append(augment(windows[index], rng, flip, roll))
         seeds.append(int(rng.integers(2**62)))
     return torch.from_numpy(np.stack(images)), seeds
+
+
+def network_input(images: torch.Tensor, past: int, future: int) -> torch.Tensor:
+    """The network's input [B, C, P, H, W] of windows [B, P + F (+ F prior), H, W]: the past
+    ranges, and the prior's images when the windows have them."""
+    if images.shape[1] == past + future:
+        return images[:, None, :past]
+    return torch.stack([images[:, :past], images[:, past + future :]], dim=1)
 
 
 class StepOrder:

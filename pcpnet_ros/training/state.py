@@ -70,6 +70,7 @@ def hyper_parameters(config: PCPNetConfig, training: dict[str, Any]) -> dict[str
         "FEEDFORWARD": config.feedforward,
         "DROPOUT": config.dropout,
         "RESIDUAL": config.residual,
+        "PRIOR": config.prior,
     }
     data = {
         "HEIGHT": geometry.height,

@@ -26,7 +26,7 @@ from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.precision import DTYPES
 from pcpnet_ros.training.config import EXACT_FIELDS, TrainingConfig
-from pcpnet_ros.training.data import WindowSet, cached_source, load_batch
+from pcpnet_ros.training.data import WindowSet, cached_source, load_batch, network_input
 from pcpnet_ros.training.distributed import Processes, data_parallel
 from pcpnet_ros.training.errors import TrainingError
 from pcpnet_ros.training.log import plot_curves
@@ -88,10 +88,10 @@ class PCPNetTask:
             self.stored_config["semantic_model_sha256"] = self.semantic.sha256
         shape = model.geometry, model.past_steps, model.future_steps
         self.windows = WindowSet(
-            [cached_source(spec, *shape, config.cache) for spec in config.train]
+            [cached_source(spec, *shape, config.cache, model.prior) for spec in config.train]
         )
         if config.val and processes.main:
-            val = [cached_source(spec, *shape, config.cache) for spec in config.val]
+            val = [cached_source(spec, *shape, config.cache, model.prior) for spec in config.val]
             self.validation = Validation(val, config.val_windows, model, config.batch_size)
         return self.windows
 
@@ -116,7 +116,7 @@ class PCPNetTask:
         """One optimiser step over accumulated micro-batches; (L, L_R, L_M, L_C, L_S) averaged
         over them (L_C, L_S NaN when not computed)."""
         config, micro = self.config, self.config.batch_size
-        past = config.model.past_steps
+        past, future = config.model.past_steps, config.model.future_steps
         batches = [
             load_batch(
                 self.windows,
@@ -137,11 +137,11 @@ class PCPNetTask:
                 with torch.autocast(
                     self.device.type, self.dtype, enabled=self.dtype != torch.float32
                 ):
-                    ranges, logits = net(images[:, None, :past])
+                    ranges, logits = net(network_input(images, past, future))
                 terms = training_loss(
                     ranges,
                     logits,
-                    images[:, past:],
+                    images[:, past : past + future],
                     config.chamfer_weight,
                     config.model.geometry,
                     config.model.mask_threshold,

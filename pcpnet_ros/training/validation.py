@@ -136,7 +136,11 @@ class Validation:
     def __call__(self, model: nn.Module, device: torch.device, dtype: torch.dtype) -> Scores:
         """The model's scores (eval mode, autocast to `dtype` unless fp32; left in train mode):
         its output masked and re-projected by the pipeline's Predictor."""
-        past, geometry = self.config.past_steps, self.config.geometry
+        past, future, geometry = (
+            self.config.past_steps,
+            self.config.future_steps,
+            self.config.geometry,
+        )
         forward = _Forward(model, device, dtype)
         predictor = Predictor(forward, geometry, self.config.mask_threshold)
         model.eval()
@@ -144,10 +148,12 @@ class Validation:
         for first in range(0, len(self.windows), self.batch):
             chosen = self.windows[first : first + self.batch]
             images = np.stack([source.window(number) for source, number in chosen])
-            ranges, logits = forward.batch(images[:, :past])
+            priors = images[:, past + future :] if images.shape[1] > past + future else None
+            ranges, logits = forward.batch(images[:, :past], priors)
             for window, predicted, mask_logits in zip(images, ranges, logits, strict=True):
                 clouds = predictor.from_output(predicted, mask_logits).points
-                values.append(_values(clouds, predicted, mask_logits, window[past:], geometry))
+                truth = window[past : past + future]
+                values.append(_values(clouds, predicted, mask_logits, truth, geometry))
         model.train()
         return _average(values)
 
@@ -159,20 +165,22 @@ class _Forward:
         self.model, self.device, self.dtype = model, device, dtype
 
     def batch(
-        self, past: npt.NDArray[np.float32]
+        self, past: npt.NDArray[np.float32], prior: npt.NDArray[np.float32] | None = None
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """[B, P, H, W] ranges -> (range, mask_logits), each [B, F, H, W]."""
-        inputs = torch.from_numpy(past[:, None]).to(self.device)
+        """[B, P, H, W] ranges (and [B, F, H, W] prior images) -> (range, mask_logits), each
+        [B, F, H, W]."""
+        images = past[:, None] if prior is None else np.stack([past, prior], axis=1)
+        inputs = torch.from_numpy(np.ascontiguousarray(images)).to(self.device)
         autocast = torch.autocast(self.device.type, self.dtype, enabled=self.dtype != torch.float32)
         with torch.inference_mode(), autocast:
             ranges, logits = self.model(inputs)
         return ranges.float().cpu().numpy(), logits.float().cpu().numpy()
 
     def predict(
-        self, past_range: npt.NDArray[np.float32]
+        self, past_range: npt.NDArray[np.float32], prior: npt.NDArray[np.float32] | None = None
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """[P, H, W] -> (range, mask_logits), each [F, H, W]."""
-        ranges, logits = self.batch(past_range[None])
+        """[P, H, W] (and prior [F, H, W]) -> (range, mask_logits), each [F, H, W]."""
+        ranges, logits = self.batch(past_range[None], None if prior is None else prior[None])
         return ranges[0], logits[0]
 
 

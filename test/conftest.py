@@ -52,6 +52,19 @@ def placeholder_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def conditioned_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained small PCPNet conditioned on ego-motion (`export_model --random small --prior
+    rigid_world`): it predicts its rigid-world prior within centimetres, so its clouds are the
+    prior's and it needs the poses of each window's scans."""
+    from pcpnet_ros.cli import export_model
+
+    out = tmp_path_factory.mktemp("models") / "conditioned.pt"
+    arguments = ["--random", "small", "--prior", "rigid_world", "--seed", "0", "--out", str(out)]
+    assert export_model.main(arguments) == 0
+    return out
+
+
 def _export_rangenet(shared_dir: Path, directory: str, out: Path) -> Path:
     """`export_model --rangenet ../shared/DIRECTORY --out OUT`, its output swallowed."""
     import contextlib

@@ -1,0 +1,121 @@
+"""A PCPNet conditioned on ego-motion: its rigid-world prior, an untrained network that is the
+prior, the refusals when ego-motion is missing, export parity and the training cache."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pcpnet_ros.baselines import rigid_world
+from pcpnet_ros.model.config import SMALL
+from pcpnet_ros.model.errors import ConfigError, ModelError
+from pcpnet_ros.model.pcpnet import PCPNet
+from pcpnet_ros.model.runtime import ModelRuntime, read_metadata
+from pcpnet_ros.odometry import kiss_icp_poses
+from pcpnet_ros.pipeline import EvaluationWindow, Predictor, Window, evaluation_windows
+from pcpnet_ros.prior import PriorError, rigid_prior
+from pcpnet_ros.range_image import KITTI_HDL64
+from pcpnet_ros.sources.kitti import KittiSequence
+from pcpnet_ros.training.data import cached_source, network_input
+
+PAST = FUTURE = 5
+
+
+@pytest.fixture(scope="module")
+def real_window(shared_dir: Path) -> EvaluationWindow:
+    """The real sample's first window, its past poses from KISS-ICP."""
+    with KittiSequence(shared_dir / "data/kitti_sample/sequences/91") as source:
+        window = next(iter(evaluation_windows(source, PAST, FUTURE, KITTI_HDL64)))
+    poses = kiss_icp_poses(window.past_points)
+    return dataclasses.replace(window, past=dataclasses.replace(window.past, poses=poses))
+
+
+def test_the_prior_is_the_rigid_world_of_the_window_pixels(real_window: EvaluationWindow) -> None:
+    past = real_window.past
+    assert past.poses is not None and past.xyz is not None
+    prior = rigid_prior(past, FUTURE, KITTI_HDL64)
+    points = [xyz[image > 0] for xyz, image in zip(past.xyz[-2:], past.ranges[-2:], strict=True)]
+    baseline = rigid_world(points, past.poses[-2:], FUTURE, scans=2, newest_range=past.ranges[-1])
+    assert prior.shape == (FUTURE, *KITTI_HDL64.shape)
+    # the same pixels but those whose angle rounds across a pixel edge in float32
+    assert np.mean(np.isclose(prior, baseline, atol=1e-3)) > 0.999
+    assert not np.allclose(prior[0], past.ranges[-1], atol=0.05)  # the car moved
+    with pytest.raises(PriorError, match="needs the poses"):
+        rigid_prior(dataclasses.replace(past, poses=None), FUTURE, KITTI_HDL64)
+
+
+def test_an_untrained_conditioned_network_predicts_its_prior(
+    conditioned_model: Path, placeholder_model: Path, real_window: EvaluationWindow
+) -> None:
+    runtime = ModelRuntime(conditioned_model)
+    metadata = runtime.metadata
+    assert metadata.ego_motion and metadata.prior == "rigid_world"
+    assert metadata.input_channels == 2
+    assert not read_metadata(placeholder_model).ego_motion
+    predictor = Predictor(runtime, metadata.geometry, metadata.mask_threshold, prior_steps=FUTURE)
+    prediction = predictor.predict_window(real_window.past)
+    prior = predictor.prior(real_window.past)
+    assert prior is not None
+    assert np.array_equal(prediction.mask, prior > 0)
+    kept = prediction.mask
+    assert np.median(np.abs(prediction.range[kept] - prior[kept])) < 0.05
+    assert prediction.prior_seconds > 0
+
+
+def test_ego_motion_missing_or_unexpected_is_refused(
+    conditioned_model: Path, placeholder_model: Path, real_window: EvaluationWindow
+) -> None:
+    conditioned, paper = ModelRuntime(conditioned_model), ModelRuntime(placeholder_model)
+    past = real_window.past.ranges
+    with pytest.raises(ModelError, match="needs its images"):
+        conditioned.predict(past)
+    with pytest.raises(ModelError, match="has no prior"):
+        paper.predict(past, past)
+    with pytest.raises(ModelError, match="prior images must be"):
+        conditioned.predict(past, past[:2])
+    without: Window = dataclasses.replace(real_window.past, poses=None)
+    predictor = Predictor(conditioned, KITTI_HDL64, 0.5, prior_steps=FUTURE)
+    with pytest.raises(PriorError, match="ego-motion"):
+        predictor.predict_window(without)
+    with pytest.raises(ConfigError, match="residual must be off"):
+        dataclasses.replace(SMALL, prior="rigid_world", residual=True)
+    with pytest.raises(ConfigError, match="prior must be one of"):
+        dataclasses.replace(SMALL, prior="wishful")
+
+
+def test_the_network_takes_the_prior_as_a_second_channel() -> None:
+    torch.manual_seed(0)
+    model = PCPNet(dataclasses.replace(SMALL, prior="rigid_world")).eval()
+    assert model.input_layer.conv.weight.shape[1] == 2
+    windows = torch.full((1, PAST + 2 * FUTURE, *KITTI_HDL64.shape), 20.0)
+    windows[:, PAST + FUTURE :] = 30.0  # the prior
+    inputs = network_input(windows, PAST, FUTURE)
+    assert inputs.shape == (1, 2, PAST, *KITTI_HDL64.shape)
+    with torch.no_grad():
+        ranges, logits = model(inputs)
+    assert torch.allclose(ranges, torch.full_like(ranges, 30.0), atol=0.5)
+    assert bool((logits > 0).all())
+    with pytest.raises(ValueError, match=r"\[B, 2, P, H, W\]"):
+        model(windows[:, None, :PAST])
+
+
+def test_the_training_cache_holds_each_window_s_prior(tmp_path: Path) -> None:
+    spec = "sim:seed=7,scans=11"
+    cached = cached_source(spec, KITTI_HDL64, PAST, FUTURE, tmp_path, "rigid_world")
+    assert cached.priors is not None and len(cached.priors) == len(cached.windows) == 2
+    from pcpnet_ros.sources import open_source
+
+    with open_source(spec) as source:
+        windows = list(evaluation_windows(source, PAST, FUTURE, KITTI_HDL64))
+    for number, window in enumerate(windows):
+        images = cached.window(number)
+        assert images.shape == (PAST + 2 * FUTURE, *KITTI_HDL64.shape)
+        assert np.array_equal(
+            images[PAST + FUTURE :], rigid_prior(window.past, FUTURE, KITTI_HDL64)
+        )
+    plain = cached_source(spec, KITTI_HDL64, PAST, FUTURE, tmp_path)
+    assert plain.priors is None and plain.folder != cached.folder

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -31,9 +32,11 @@ from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.model.benchmark import benchmark_model, calibrate_batch_norm
 from pcpnet_ros.model.checkpoint import load_model
 from pcpnet_ros.model.config import PRESETS
+from pcpnet_ros.model.errors import ModelError
 from pcpnet_ros.model.export import sample_input
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.precision import CPU_PRECISIONS, REDUCED_PRECISIONS
+from pcpnet_ros.prior import PRIORS
 
 
 def _add_model_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -50,13 +53,21 @@ def _add_model_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
     source.add_argument("--checkpoint", type=Path, help="benchmark this checkpoint's network")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random weights")
     parser.add_argument(
+        "--prior",
+        choices=PRIORS,
+        help="with --config: a network conditioned on ego-motion around this prior",
+    )
+    parser.add_argument(
         "--calibrate",
         action="store_true",
         help="set batch-norm statistics from the input, so that random-weight outputs vary as a "
         "trained network's do (a harder test of reduced precision)",
     )
     parser.add_argument(
-        "--input", type=Path, help="npz with past_range [P, H, W] (default: synthetic ranges)"
+        "--input",
+        type=Path,
+        help="npz with past_range [P, H, W] (and prior [F, H, W] for a network with a prior; "
+        "default: synthetic ranges)",
     )
     parser.add_argument("--batch", type=int, default=1, help="batch size (default 1)")
     parser.add_argument("--repeats", type=int, default=7, help="timed runs of the exports")
@@ -76,8 +87,13 @@ def _past_range(args: argparse.Namespace, model: PCPNet) -> torch.Tensor:
     if args.input is None:
         past = sample_input(model.config)
     else:
+        names = ("past_range", "prior") if model.config.prior else ("past_range",)
         with np.load(args.input) as archive:
-            past = torch.from_numpy(np.asarray(archive["past_range"], dtype=np.float32))[None, None]
+            missing = [name for name in names if name not in archive]
+            if missing:
+                raise ModelError(f"--input {args.input}: no {missing[0]!r} array in it")
+            images = [np.asarray(archive[name], dtype=np.float32) for name in names]
+        past = torch.from_numpy(np.stack(images))[None]
     return past.expand(args.batch, -1, -1, -1, -1).contiguous()
 
 
@@ -87,7 +103,7 @@ def _run_model(args: argparse.Namespace) -> int:
         weights = checkpoint.provenance()
     else:
         torch.manual_seed(args.seed)
-        model = PCPNet(PRESETS[args.config]).eval()
+        model = PCPNet(replace(PRESETS[args.config], prior=args.prior or "")).eval()
         weights = {"source": "random", "preset": args.config, "seed": args.seed, "trained": False}
     past = _past_range(args, model)
     if args.calibrate:

@@ -3,7 +3,8 @@
 # Fixed once the node runs (nobody on the network can swap the model; setting one to its current
 # value succeeds, so `ros2 param load` of a `ros2 param dump` works): model_path,
 # semantics, semantic_model_path, device, precision, input_topic, output_qos_depth,
-# diagnostics_period.
+# diagnostics_period, ego_motion, kiss_icp_voxel_size, odometry_topic, odometry_extrinsic,
+# odometry_frame.
 # Standard node parameters (use_sim_time, ...) are accepted as for any ROS 2 node.
 pcpnet_predictor:
   ros__parameters:
@@ -55,3 +56,29 @@ pcpnet_predictor:
     # Seconds between two log lines of the same cause (each rejection reason and fault kind,
     # resets, loss); repeats in between are counted into the next line (0.1 .. 600).
     warning_period: 5.0
+    # Where each scan's pose (ego-motion) comes from; the node publishes the pose it used on
+    # pcpnet/odometry (nav_msgs/Odometry, stamped with the scan, child frame the cloud's frame).
+    #   kiss_icp: KISS-ICP odometry run on the scans themselves, each registered once on arrival.
+    #     It starts over (the next pose the identity) on another frame_id, an earlier stamp (a bag
+    #     that loops) or a pause of more than 10 scan periods. A scan it cannot register (too few
+    #     points between 3 and 100 m, or a step of more than 5 m or 30 deg) is skipped
+    #     (rejected_odometry_failed) and the window restarts (reset_odometry_failed).
+    #   odometry_topic: nav_msgs/Odometry messages on odometry_topic (the robot's own, or
+    #     KISS-ICP's ROS node), matched to each scan by stamp. A scan waits for its message; one
+    #     still unmatched when odometry past its stamp came, or 3 newer scans wait behind it, is
+    #     skipped (rejected_odometry_missing) and the window restarts (reset_odometry_failed).
+    #   none: no ego-motion (the paper's model); a model that needs ego-motion refuses to start.
+    ego_motion: kiss_icp
+    # Metres: KISS-ICP's map voxel (0.1 .. 5; its own choice for a 64-beam car LiDAR is 1.0,
+    # the one evaluate and train use; 1.5 registers about twice as fast, see README).
+    kiss_icp_voxel_size: 1.0
+    # frame_id of pcpnet/odometry with kiss_icp: the frame of the odometry's first scan. With
+    # odometry_topic the messages keep the odometry's own frame_id.
+    odometry_frame: pcpnet_odom
+    # odometry_topic only: the topic, and the cloud's frame in the odometry's child frame
+    # (x, y, z in metres, then the quaternion qx, qy, qz, qw): a scan's pose is the odometry
+    # pose times this extrinsic.
+    odometry_topic: /odom
+    odometry_extrinsic: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    # Seconds an odometry stamp may differ from its scan's (0 .. 0.05; the nearest one wins).
+    odometry_stamp_tolerance: 0.005

@@ -162,7 +162,7 @@ def test_invalid_parameter_values_are_rejected_by_name(visible_model):
         assert node.window.max_gap_factor == 5.0
 
 
-@pytest.mark.parametrize("name", ["model_path", "semantic_model_path", "device"])
+@pytest.mark.parametrize("name", ["model_path", "semantic_model_path", "device", "ego_motion"])
 def test_model_and_device_are_fixed_but_accept_their_own_value(visible_model, name):
     with ros_graph(visible_model) as graph:
         result = graph.predictor.set_parameters([Parameter(name, value="/tmp/other.pt")])[0]
@@ -173,7 +173,8 @@ def test_model_and_device_are_fixed_but_accept_their_own_value(visible_model, na
 
 
 def test_a_slow_model_skips_to_the_newest_window_and_never_repeats_one(visible_model, sample):
-    with ros_graph(visible_model, {"stamp_mode": "input"}) as graph:
+    # the sample played 3 times over: no ego-motion, which would see the drive jump back
+    with ros_graph(visible_model, {"stamp_mode": "input", "ego_motion": "none"}) as graph:
         graph.subscribe_outputs()
         scans = 30
         for number in range(scans):  # 20 ms apart: the model usually cannot keep up
@@ -223,8 +224,9 @@ def test_a_duplicated_scan_is_dropped_not_a_reset(visible_model, sample):
 
 def test_a_rejected_cloud_is_not_counted_as_lost(visible_model, sample):
     """A cloud refused in the middle of the stream leaves a gap that is no transport loss: the
-    window restarts after it without a 'scans lost' reset or a loss count."""
-    with ros_graph(visible_model) as graph:
+    window restarts after it without a 'scans lost' reset or a loss count. No ego-motion: the
+    stream ends on the sample's first scan again."""
+    with ros_graph(visible_model, {"ego_motion": "none"}) as graph:
         graph.subscribe_outputs()
         for number in range(5):
             graph.publish_and_wait(sample[number], STAMP0 + 0.1 * number)
@@ -257,7 +259,9 @@ def test_memory_returns_after_a_5_million_point_cloud(visible_model, sample):
     """Scratch buffers shrink back and freed heap pages go back to the system: RSS ends within
     50 MB of the steady state (before: about 130 MB more for the rest of the process's life)."""
     process = psutil.Process()
-    with ros_graph(visible_model, {"max_points": 6_000_000, "diagnostics_period": 0.2}) as graph:
+    # no ego-motion: KISS-ICP would map the random cloud's 5 million points
+    parameters = {"max_points": 6_000_000, "diagnostics_period": 0.2, "ego_motion": "none"}
+    with ros_graph(visible_model, parameters) as graph:
         graph.subscribe_outputs()
         stamp = STAMP0
 

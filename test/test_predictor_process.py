@@ -55,6 +55,8 @@ def sample(shared_dir: Path) -> list[np.ndarray]:
         (["-p", "input_topic:=bad topic!"], "input_topic 'bad topic!' is not a valid topic name"),
         # valid as given, invalid once expanded: refused before the models load
         (["-p", "input_topic:=/a//b"], "input_topic '/a//b' is not a valid topic name"),
+        (["-p", "ego_motion:=gps"], "ego_motion must be one of"),
+        (["-p", "odometry_extrinsic:=[1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 0.0]"], "odometry_extrinsic"),
     ],
 )
 def test_bad_parameters_stop_the_node_with_one_line_naming_them(

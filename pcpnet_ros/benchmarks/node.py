@@ -7,6 +7,12 @@ model keeps every pixel (the worst case for the clouds: 131,072 points per step)
 model, a third run labels all F steps and subscribes to every output (clouds with labels, range,
 probability and label images): its figure subtracts both networks' forward passes.
 
+The node registers every scan with KISS-ICP (its default ego-motion) before pushing it: the
+end-to-end figure includes that, and the odometry time is printed beside it; the sample is
+played forward again and again, each time after a pause, so the odometry starts over instead of
+seeing the drive jump back. `odometry_timings` registers the same full scans in this process at
+several voxel sizes.
+
 The node runs in a process of its own, as deployed (`ros2 run pcpnet_ros predictor`), with the
 shipped Fast DDS profile unless one is set; the scans are published and the outputs received in
 this process, one window at a time, and the figures come from the node's /diagnostics. A
@@ -31,6 +37,10 @@ if TYPE_CHECKING:
     from pcpnet_ros.model.config import PCPNetConfig
 
 DIAGNOSTICS_PERIOD = 0.2
+REPLAY_PAUSE = 20
+"""Scan periods between two plays of the sample: a pause, after which the node's odometry
+starts over."""
+VOXEL_SIZES = (1.0, 1.5)
 START_TIMEOUT = 120.0
 """Seconds the node process may take to come up (loading torch and both models on a busy CPU)."""
 
@@ -90,11 +100,16 @@ def _run(
             past, period = metadata.past_steps, 100_000_000
             kinds: tuple[str, ...] = ("clouds", "ranges") if range_images else ("clouds",)
             kinds += ("semantics", "labels") if semantics else ()
-            for number in range(past - 1 + windows):
-                client.publish(scans[number % len(scans)], number * period, "velodyne")
-                if number >= past - 1:
+            awaited, number = 0, 0
+            while awaited < windows:
+                play, index = divmod(number, len(scans))
+                stamp_ns = (number + play * REPLAY_PAUSE) * period
+                client.publish(scans[index], stamp_ns, "velodyne")
+                number += 1
+                if index >= past - 1:
                     for kind in kinds:
-                        client.wait_window(number * period, period, 30.0, kind)
+                        client.wait_window(stamp_ns, period, 30.0, kind)
+                    awaited += 1
 
             def counted() -> bool:
                 return client.diagnostics().get("windows_predicted") == str(windows)
@@ -119,8 +134,9 @@ def node_timings(
     windows: int = 20,
     semantic_model: Path | None = None,
 ) -> list[str]:
-    """Printable rows: callback-to-F-th-output latency minus model time, two output sets, and
-    with `semantic_model` a third with every output, minus both networks."""
+    """Printable rows: callback-to-F-th-output latency minus model time (KISS-ICP included), two
+    output sets, and with `semantic_model` a third with every output, minus both networks; then
+    KISS-ICP's registration time per voxel size."""
     from pcpnet_ros.ros.transport import use_large_data_profile
 
     profile = use_large_data_profile()  # this process and the node's, before any participant
@@ -135,17 +151,45 @@ def node_timings(
             rows.append(
                 f"  {label:<24} end-to-end minus model {result['overhead_ms']:7.1f} ms   "
                 f"(model {result['inference_ms']:.1f} ms, projection {result['projection_ms']:.1f}"
-                f" ms, dropped {result['windows_dropped']:.0f}, median of last 50)"
+                f" ms, odometry {result['odometry_ms']:.1f} ms, dropped "
+                f"{result['windows_dropped']:.0f}, median of last 50)"
             )
         if semantic_model is None:
             rows.append("  semantic outputs: not measured (pass --semantic-model FILE)")
-            return rows
+            return rows + odometry_timings(scans)
         result = _run(model, scans, windows, True, semantic_model)
         rows.append(
             f"  {'every output + semantics':<24} end-to-end minus both networks "
             f"{result['overhead_ms']:7.1f} ms   (model {result['inference_ms']:.1f} ms, "
             f"semantic network {result['semantic_inference_ms']:.1f} ms, labelling "
             f"{result['labelling_ms']:.1f} ms in all, projection {result['projection_ms']:.1f} ms,"
-            f" dropped {result['windows_dropped']:.0f}, median of last 50)"
+            f" odometry {result['odometry_ms']:.1f} ms, dropped {result['windows_dropped']:.0f},"
+            " median of last 50)"
+        )
+    return rows + odometry_timings(scans)
+
+
+def odometry_timings(
+    scans: Sequence[npt.NDArray[np.float32]],
+    voxel_sizes: Sequence[float] = VOXEL_SIZES,
+    plays: int = 2,
+) -> list[str]:
+    """Printable rows: KISS-ICP's time to register one scan as the node does (one StreamOdometry
+    over the stream, starting over at each of `plays` plays of `scans`), per voxel size."""
+    from pcpnet_ros.odometry import StreamOdometry
+
+    rows = [f"KISS-ICP registration, {len(scans[0])}-point scans, {plays} x {len(scans)} scans"]
+    for voxel_size in voxel_sizes:
+        odometry = StreamOdometry(voxel_size=voxel_size)
+        times = []
+        for _ in range(plays):
+            odometry.reset()
+            for points in scans:
+                start = time.perf_counter()
+                odometry.register(points)
+                times.append((time.perf_counter() - start) * 1e3)
+        rows.append(
+            f"  voxel {voxel_size:.1f} m: median {np.median(times):6.1f} ms, "
+            f"90th percentile {np.percentile(times, 90):6.1f} ms"
         )
     return rows

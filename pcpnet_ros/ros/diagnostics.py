@@ -18,6 +18,8 @@ from pcpnet_ros.pipeline import Arrival
 __all__ = [
     "HIGH_LOSS_FRACTION",
     "LOSS_WINDOW_S",
+    "ODOMETRY_FAILED",
+    "ODOMETRY_MISSING",
     "TRANSPORT_HINT",
     "Diagnostics",
     "Timings",
@@ -28,6 +30,9 @@ LOSS_WINDOW_S = 10.0
 HIGH_LOSS_FRACTION = 0.05
 TRANSPORT_HINT = "see README, section 'Large clouds across processes'"
 STATUS_NAME = "pcpnet_ros: predictor"
+ODOMETRY_FAILED, ODOMETRY_MISSING = "odometry_failed", "odometry_missing"
+"""Rejection reasons of scans without ego-motion: registration failed or jumped, or no odometry
+message matched the scan's stamp; `odometry_failures` counts both."""
 
 
 class Timings:
@@ -73,7 +78,7 @@ class _RecentCounts:
 
 class Diagnostics:
     """What the node counts (scans, rejections by reason, resets by reason, windows, outputs,
-    memory trims) and its latency medians; `statistics` is /diagnostics' table."""
+    odometry, memory trims) and its latency medians; `statistics` is /diagnostics' table."""
 
     def __init__(self, semantics: bool) -> None:
         self.semantics = semantics
@@ -85,7 +90,8 @@ class Diagnostics:
         self._resets: collections.Counter[str] = collections.Counter()
 
     def count(self, name: str, number: int = 1) -> None:
-        """Add `number` to counter `name` (received, failed, memory_trims)."""
+        """Add `number` to counter `name` (received, failed, memory_trims, odometry_received,
+        odometry_published)."""
         with self._lock:
             self._counters[name] += number
 
@@ -148,6 +154,11 @@ class Diagnostics:
                 "model_trained": model_trained,
                 "buffer_resets": sum(self._resets.values()),
                 "memory_trims": counters["memory_trims"],
+                "odometry_received": counters["odometry_received"],
+                "odometry_published": counters["odometry_published"],
+                "odometry_failures": sum(
+                    self._rejections[reason] for reason in (ODOMETRY_FAILED, ODOMETRY_MISSING)
+                ),
                 "clouds_published": counters["clouds_published"],
                 "range_images_published": counters["range_images_published"],
             }

@@ -19,7 +19,9 @@ from rclpy.parameter import Parameter
 from rclpy.validate_topic_name import validate_topic_name
 
 from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.odometry import VOXEL_SIZE
 from pcpnet_ros.precision import PRECISIONS
+from pcpnet_ros.ros.ego_motion import EGO_MOTION_SOURCES, IDENTITY_EXTRINSIC, extrinsic_matrix
 from pcpnet_ros.ros.topics import DEFAULT_TOPIC
 
 __all__ = [
@@ -46,12 +48,14 @@ class SettingsError(PcpnetError, ValueError):
     """A parameter value the node cannot run with; the message names the parameter."""
 
 
-def _check_topic(name: str) -> None:
+def _check_topic(name: str, parameter: str = "input_topic") -> None:
+    if not name:
+        raise SettingsError(f"{parameter} must not be empty")
     try:
         validate_topic_name(name)
     except NameValidationException as error:
         reason = str(error).splitlines()[0]
-        raise SettingsError(f"input_topic {name!r} is not a valid topic name: {reason}") from None
+        raise SettingsError(f"{parameter} {name!r} is not a valid topic name: {reason}") from None
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,12 @@ class PredictorSettings:
     semantic_steps: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5])
     diagnostics_period: float = 1.0
     warning_period: float = 5.0
+    ego_motion: str = "kiss_icp"
+    kiss_icp_voxel_size: float = VOXEL_SIZE
+    odometry_topic: str = "/odom"
+    odometry_extrinsic: list[float] = field(default_factory=lambda: list(IDENTITY_EXTRINSIC))
+    odometry_stamp_tolerance: float = 0.005
+    odometry_frame: str = "pcpnet_odom"
 
     def check(self, future_steps: int | None = None) -> PredictorSettings:
         """Raise SettingsError naming the first parameter with an invalid value (semantic_steps
@@ -85,9 +95,19 @@ class PredictorSettings:
             raise SettingsError(f"stamp_mode must be one of {STAMP_MODES}, got {self.stamp_mode!r}")
         if self.precision not in PRECISIONS:
             raise SettingsError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if not self.input_topic:
-            raise SettingsError("input_topic must not be empty")
         _check_topic(self.input_topic)
+        if self.ego_motion not in EGO_MOTION_SOURCES:
+            raise SettingsError(
+                f"ego_motion must be one of {EGO_MOTION_SOURCES}, got {self.ego_motion!r}"
+            )
+        if self.ego_motion == "odometry_topic":
+            _check_topic(self.odometry_topic, "odometry_topic")
+        try:
+            extrinsic_matrix(self.odometry_extrinsic)
+        except ValueError as error:
+            raise SettingsError(f"odometry_extrinsic {self.odometry_extrinsic}: {error}") from None
+        if not self.odometry_frame:
+            raise SettingsError("odometry_frame must not be empty")
         if 0.0 < self.scan_period < 0.01:
             raise SettingsError(
                 f"scan_period must be 0 (estimate) or 0.01-1.0 s, got {self.scan_period}"
@@ -148,6 +168,26 @@ _PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
     "semantic_steps": ("predicted steps (1..F) the semantic model labels", False, None),
     "diagnostics_period": ("seconds between /diagnostics messages", True, (0.1, 10.0)),
     "warning_period": ("seconds between two warnings of the same cause", False, (0.1, 600.0)),
+    "ego_motion": (
+        "where each scan's pose comes from: kiss_icp (odometry run on the scans), "
+        "odometry_topic (nav_msgs/Odometry on odometry_topic) or none",
+        True,
+        None,
+    ),
+    "kiss_icp_voxel_size": ("metres: KISS-ICP's map voxel (kiss_icp)", True, (0.1, 5.0)),
+    "odometry_topic": ("nav_msgs/Odometry topic (odometry_topic)", True, None),
+    "odometry_extrinsic": (
+        "x, y, z, qx, qy, qz, qw of the cloud's frame in the odometry's child frame "
+        "(odometry_topic)",
+        True,
+        None,
+    ),
+    "odometry_stamp_tolerance": (
+        "seconds an odometry stamp may differ from its scan's (odometry_topic)",
+        False,
+        (0.0, 0.05),
+    ),
+    "odometry_frame": ("frame_id of pcpnet/odometry with kiss_icp", True, None),
 }
 FIXED = frozenset(name for name, (_, fixed, _) in _PARAMETERS.items() if fixed)
 """Parameters fixed once the node runs: nobody on the network can make it load another file.
@@ -176,6 +216,7 @@ def _read(node: Node, overrides: dict[str, Any] | None = None) -> PredictorSetti
     values = {name: node.get_parameter(name).value for name in _PARAMETERS}
     values.update({k: v for k, v in (overrides or {}).items() if k in _PARAMETERS})
     values["semantic_steps"] = [int(step) for step in values["semantic_steps"]]
+    values["odometry_extrinsic"] = [float(value) for value in values["odometry_extrinsic"]]
     return PredictorSettings(**values)
 
 
@@ -214,6 +255,13 @@ def declare_class_names(node: Node, names: list[str]) -> None:
     )
 
 
+def _same(value: Any, current: Any) -> bool:
+    """Whether a parameter value equals the setting (an array parameter arrives as an array)."""
+    if isinstance(current, list):
+        return list(value or []) == current
+    return bool(value == current)
+
+
 def review(
     node: Node,
     settings: PredictorSettings,
@@ -226,7 +274,7 @@ def review(
     changed = [
         p.name
         for p in parameters
-        if (p.name in FIXED and p.value != getattr(settings, p.name))
+        if (p.name in FIXED and not _same(p.value, getattr(settings, p.name)))
         or (p.name == CLASSES_PARAMETER and list(p.value or []) != class_names)
     ]
     if changed:

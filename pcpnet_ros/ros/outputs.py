@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -23,6 +24,7 @@ __all__ = [
     "CLASSES_QOS",
     "CLOUD",
     "LABELS",
+    "ODOMETRY_QOS",
     "OUTPUT_NAMESPACE",
     "RANGE",
     "SEMANTICS",
@@ -38,6 +40,8 @@ CLASSES_QOS = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )
 """Latched: a subscriber that comes late still gets the class list."""
+ODOMETRY_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+"""pcpnet/odometry: small messages, every one kept (as a robot's odometry is published)."""
 
 CLOUD, RANGE, SEMANTICS, LABELS = "clouds", "range_images", "semantic_images", "label_images"
 """Output kinds; `<kind>_published` counts each in the diagnostics."""
@@ -64,10 +68,16 @@ class Toggles:
 
 class Outputs:
     """The F steps' publishers (clouds, range images and, with a labeller, probability and label
-    images), the latched class list, /diagnostics, and the messages they publish."""
+    images), the latched class list, /diagnostics, pcpnet/odometry when the node has ego-motion
+    (`odometry`), and the messages they publish."""
 
     def __init__(
-        self, node: Node, future_steps: int, depth: int, labeller: Labeller | None
+        self,
+        node: Node,
+        future_steps: int,
+        depth: int,
+        labeller: Labeller | None,
+        odometry: bool = False,
     ) -> None:
         qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
         steps = range(1, future_steps + 1)
@@ -92,6 +102,11 @@ class Outputs:
             )
             classes.publish(String(data=classes_json(labeller.metadata)))
         self.diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.odometry = (
+            node.create_publisher(Odometry, f"{OUTPUT_NAMESPACE}/odometry", ODOMETRY_QOS)
+            if odometry
+            else None
+        )
 
     def label_steps(self, toggles: Toggles, semantic_steps: list[int]) -> list[int]:
         """The semantic steps (0-based) someone receives a labelled output of: their semantics

@@ -1,9 +1,11 @@
 """`predictor`: the rclpy node that turns a live LiDAR stream into F predicted future clouds.
 
 A thin shell around the core, composed of rooms of their own: node_settings (parameters),
-outputs (publishers and messages), diagnostics (counters and the status) and the core's
-LatestWorker. The subscription callback turns each message into a Scan once (to_scan), projects
-it once and pushes it into the ScanWindow; the worker runs the model on the newest full window
+outputs (publishers and messages), diagnostics (counters and the status), ego_motion (odometry
+matching and messages) and the core's LatestWorker. The subscription callback turns each message
+into a Scan once (to_scan), projects it once, gives it its pose (ego-motion: KISS-ICP registers
+it, or it waits for its odometry message) and pushes it into the ScanWindow, publishing the pose
+on pcpnet/odometry; the worker runs the model on the newest full window
 (a slow model skips windows instead of queueing them), labels the chosen steps with the semantic
 model if there is one, and publishes; a timer publishes diagnostics. Bad input is counted and
 warned about, never raised into the executor.
@@ -16,27 +18,46 @@ import concurrent.futures
 import sys
 import threading
 import time
+from dataclasses import dataclass, replace
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2
 
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.memory import release_freed_memory
 from pcpnet_ros.model.runtime import ModelRuntime, default_model_path
-from pcpnet_ros.pipeline import Arrival, Predictor, ResetReason, ScanWindow, Window, project_scan
+from pcpnet_ros.odometry import OdometryError, StreamOdometry
+from pcpnet_ros.pipeline import (
+    Arrival,
+    Predictor,
+    ProjectedScan,
+    ResetReason,
+    ScanWindow,
+    Window,
+    project_scan,
+)
 from pcpnet_ros.pointcloud2 import PointCloudError, to_scan
 from pcpnet_ros.range_image import SCRATCH_POINTS, RangeImageError
 from pcpnet_ros.ros import diagnostics, messages
-from pcpnet_ros.ros.diagnostics import TRANSPORT_HINT, Diagnostics
+from pcpnet_ros.ros.diagnostics import (
+    ODOMETRY_FAILED,
+    ODOMETRY_MISSING,
+    TRANSPORT_HINT,
+    Diagnostics,
+)
+from pcpnet_ros.ros.ego_motion import OdometryMatcher, Released, extrinsic_matrix, odometry_message
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.node_settings import (
     DEFAULT_TOPIC,
@@ -49,6 +70,7 @@ from pcpnet_ros.ros.node_settings import (
 )
 from pcpnet_ros.ros.outputs import CLASSES_QOS, OUTPUT_NAMESPACE, Output, Outputs, Toggles
 from pcpnet_ros.ros.transport import use_large_data_profile
+from pcpnet_ros.scan_period import PAUSE_PERIODS
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.labelling import Labeller, open_labeller
 from pcpnet_ros.semantics.runtime import default_semantic_model_path
@@ -65,6 +87,20 @@ __all__ = [
 
 OUTLIER_POINTS = 4 * SCRATCH_POINTS
 """After a cloud this large the freed heap is handed back to the system (next diagnostics tick)."""
+ODOMETRY_SUBSCRIPTION_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+"""Reliable, as odometry is published (nav_msgs convention, KISS-ICP's node): a best-effort
+subscription loses samples of a burst under Fast DDS's data sharing. A deep history keeps a
+100 Hz odometry while the callback thread handles a cloud."""
+
+
+@dataclass(frozen=True)
+class _Waiting:
+    """A scan in the odometry matcher's queue: projected (with its arrival time), or a cloud
+    rejected while scans waited, skipped in the window in its turn."""
+
+    frame_id: str
+    projected: ProjectedScan | None = None
+    arrival: float = 0.0
 
 
 class PredictorNode(Node):
@@ -79,12 +115,22 @@ class PredictorNode(Node):
         path = self.settings.model_path or str(default_model_path())
         self.runtime = ModelRuntime(path, self.settings.device, self.settings.precision)
         metadata = self.runtime.metadata
+        self.ego_motion = self.settings.ego_motion
+        if metadata.ego_motion and self.ego_motion == "none":
+            raise SettingsError(
+                f"model {path} needs ego-motion (it predicts around the {metadata.prior!r} "
+                "prior), but ego_motion is 'none': set ego_motion to kiss_icp or odometry_topic"
+            )
         self.geometry = metadata.geometry
         self.future_steps = metadata.future_steps
         self.settings.check(self.future_steps)
         self.labeller = self._load_labeller()
         self.predictor = Predictor(
-            self.runtime, self.geometry, metadata.mask_threshold, self.labeller
+            self.runtime,
+            self.geometry,
+            metadata.mask_threshold,
+            self.labeller,
+            prior_steps=self.future_steps if metadata.ego_motion else 0,
         )
         self.window = ScanWindow(
             metadata.past_steps, self.settings.scan_period, self.settings.max_gap_factor
@@ -102,13 +148,27 @@ class PredictorNode(Node):
 
         self._lock = threading.Lock()  # the window, and the last scan it saw
         self._last_scan: tuple[str, int] | None = None
+        self.odometry: StreamOdometry | None = None
+        self.matcher: OdometryMatcher[_Waiting] | None = None
+        self._matcher_lock = threading.Lock()  # the matcher; scans leave it in order
+        if self.ego_motion == "kiss_icp":
+            self.odometry = StreamOdometry(voxel_size=self.settings.kiss_icp_voxel_size)
+        elif self.ego_motion == "odometry_topic":
+            self.matcher = OdometryMatcher(
+                extrinsic_matrix(self.settings.odometry_extrinsic),
+                round(self.settings.odometry_stamp_tolerance * 1e9),
+            )
         self.diagnostics = Diagnostics(semantics=self.labeller is not None)
         self._throttle = ReasonThrottle(self.settings.warning_period)
         self._last_window_number = 0
         self._release_memory = False
 
         self.outputs = Outputs(
-            self, self.future_steps, self.settings.output_qos_depth, self.labeller
+            self,
+            self.future_steps,
+            self.settings.output_qos_depth,
+            self.labeller,
+            odometry=self.ego_motion != "none",
         )
         self.cloud_publishers = self.outputs.clouds
         self.range_publishers = self.outputs.ranges
@@ -121,6 +181,10 @@ class PredictorNode(Node):
         self.subscription = self.create_subscription(
             PointCloud2, self.settings.input_topic, self._on_cloud, qos_profile_sensor_data
         )
+        if self.matcher is not None:
+            self.odometry_subscription = self.create_subscription(
+                Odometry, self.settings.odometry_topic, self._on_odometry, ODOMETRY_SUBSCRIPTION_QOS
+            )
         self.add_on_set_parameters_callback(self._on_set_parameters)
         # A steady clock: with use_sim_time and no /clock yet, diagnostics must still flow.
         self.create_timer(
@@ -134,7 +198,20 @@ class PredictorNode(Node):
             self._predict_and_publish, self._on_failure, "pcpnet-inference"
         )
         self._worker.start()
+        self.get_logger().info(f"ego-motion: {self._ego_motion_text()}")
         self.get_logger().info(f"listening on {self.subscription.topic_name}")
+
+    def _ego_motion_text(self) -> str:
+        settings = self.settings
+        if self.ego_motion == "kiss_icp":
+            return f"KISS-ICP on the scans (voxel {settings.kiss_icp_voxel_size:g} m)"
+        if self.ego_motion == "odometry_topic":
+            return (
+                f"nav_msgs/Odometry on {self.odometry_subscription.topic_name}, extrinsic "
+                f"{settings.odometry_extrinsic}, stamps within "
+                f"{settings.odometry_stamp_tolerance * 1e3:g} ms"
+            )
+        return "none"
 
     def _load_labeller(self) -> Labeller | None:
         """The semantic model of semantic_model_path (empty: the packaged one) on this node's
@@ -164,6 +241,9 @@ class PredictorNode(Node):
                 self.window.scan_period = settings.scan_period
                 self.window.max_gap_factor = settings.max_gap_factor
             self._throttle.period_s = settings.warning_period
+            if self.matcher is not None:
+                with self._matcher_lock:
+                    self.matcher.tolerance_ns = round(settings.odometry_stamp_tolerance * 1e9)
         return result
 
     # One call site per severity: rclpy refuses two severities from one line of code.
@@ -179,9 +259,28 @@ class PredictorNode(Node):
     def _reject(self, message: PointCloud2, reason: str, detail: str, cause: str) -> None:
         """Count and log (throttled per cause) a refused cloud; a cloud that is the stream's
         next scan (same frame, later stamp) is first skipped in the window, so the gap it leaves
-        is not taken for lost scans."""
+        is not taken for lost scans. While scans wait for their odometry it queues behind them."""
         stamp_ns = messages.nanoseconds(message.header.stamp)
         frame_id = message.header.frame_id
+        skipped = None
+        queued = False
+        if self.matcher is not None:
+            with self._matcher_lock:
+                if self.matcher.waiting:
+                    queued = True
+                    self._handle_released(self.matcher.add_scan(stamp_ns, _Waiting(frame_id)))
+        if not queued:
+            skipped = self._skip_rejected(stamp_ns, frame_id)
+        self.diagnostics.reject(reason)  # counted once the window shows it
+        self._throttle(
+            f"rejected_{reason}:{cause}", self._warn, f"rejected a cloud ({reason}): {detail}"
+        )
+        if skipped is not None and skipped.reset is not None:
+            self._log_reset(skipped)
+
+    def _skip_rejected(self, stamp_ns: int, frame_id: str) -> Arrival | None:
+        """Skip a rejected cloud in the window when it is the stream's next scan (what that
+        did), else None."""
         skipped = None
         with self._lock:
             last = self._last_scan
@@ -190,11 +289,25 @@ class PredictorNode(Node):
                 self._last_scan = (frame_id, stamp_ns)
         if skipped is not None:
             self.diagnostics.arrival(skipped, kept=False)
-        self.diagnostics.reject(reason)  # counted once the window shows it
-        self._throttle(
-            f"rejected_{reason}:{cause}", self._warn, f"rejected a cloud ({reason}): {detail}"
-        )
-        if skipped is not None and skipped.reset is not None:
+        return skipped
+
+    def _skip_without_odometry(
+        self, stamp_ns: int, frame_id: str, reason: str, detail: str
+    ) -> None:
+        """A scan without ego-motion: skipped in the window (a reset for ODOMETRY_FAILED when it
+        dropped scans), counted as rejected for `reason`, warned about (throttled)."""
+        with self._lock:
+            skipped = self.window.skip(stamp_ns, frame_id)
+            if not skipped.duplicate:
+                self._last_scan = (frame_id, stamp_ns)
+        if skipped.reset is ResetReason.SCAN_REJECTED:
+            skipped = replace(skipped, reset=ResetReason.ODOMETRY_FAILED)
+        self.diagnostics.arrival(skipped, kept=False)
+        if skipped.duplicate:
+            return
+        self.diagnostics.reject(reason)
+        self._throttle(f"rejected_{reason}", self._warn, f"skipped a scan ({reason}): {detail}")
+        if skipped.reset is not None:
             self._log_reset(skipped)
 
     def _on_cloud(self, message: PointCloud2) -> None:
@@ -226,8 +339,87 @@ class PredictorNode(Node):
             detail = "no finite point with a range above 0"
             self._reject(message, "no_valid_points", detail, "no_valid_points")
             return
+        self.diagnostics.timings.add("projection_ms", (time.perf_counter() - arrival) * 1e3)
+        if self.matcher is not None:
+            waiting = _Waiting(scan.frame_id, projected, arrival)
+            with self._matcher_lock:
+                self._handle_released(self.matcher.add_scan(scan.stamp_ns, waiting))
+            return
+        pose = None
+        if self.odometry is not None:
+            try:
+                pose = self._register(projected)
+            except OdometryError as error:
+                self._skip_without_odometry(
+                    scan.stamp_ns, scan.frame_id, ODOMETRY_FAILED, str(error)
+                )
+                return
+        self._accept(projected, pose, arrival, self.settings.odometry_frame)
+
+    def _register(self, projected: ProjectedScan) -> npt.NDArray[np.float64] | None:
+        """KISS-ICP's pose of a scan (None for a duplicate, which the window drops unregistered).
+        The odometry starts over first where the window will restart for a break the map cannot
+        span: another frame, an earlier stamp (a bag that loops), a pause of more than
+        PAUSE_PERIODS scan periods. Other restarts of the window keep the map: the sensor's track
+        goes on and the poses stay in one frame."""
+        assert self.odometry is not None
+        scan = projected.scan
         with self._lock:
-            pushed = self.window.push_scan(projected)
+            last = self._last_scan
+            period_ns = self.window.scan_period_ns
+        if last is not None:
+            frame_id, stamp_ns = last
+            if frame_id == scan.frame_id and scan.stamp_ns == stamp_ns:
+                return None
+            paused = period_ns is not None and scan.stamp_ns - stamp_ns > PAUSE_PERIODS * period_ns
+            if frame_id != scan.frame_id or scan.stamp_ns < stamp_ns or paused:
+                self.odometry.reset()
+        start = time.perf_counter()
+        pose = self.odometry.register(scan.points)
+        self.diagnostics.timings.add("odometry_ms", (time.perf_counter() - start) * 1e3)
+        return pose
+
+    def _on_odometry(self, message: Odometry) -> None:
+        """Keep one odometry message; push the waiting scans it releases."""
+        self.diagnostics.count("odometry_received")
+        with self._matcher_lock:
+            assert self.matcher is not None
+            self._handle_released(self.matcher.add_odometry(message))
+
+    def _handle_released(self, released: list[Released[_Waiting]]) -> None:
+        """Scans leaving the odometry matcher, in order (the matcher lock held): pushed with
+        their pose, skipped without one, or skipped as rejected."""
+        assert self.matcher is not None
+        for item in released:
+            waiting = item.scan
+            if waiting.projected is None:
+                skipped = self._skip_rejected(item.stamp_ns, waiting.frame_id)
+                if skipped is not None and skipped.reset is not None:
+                    self._log_reset(skipped)
+            elif item.pose is None:
+                detail = (
+                    f"no odometry on {self.odometry_subscription.topic_name} within "
+                    f"{self.matcher.tolerance_ns / 1e6:g} ms of its stamp {item.stamp_ns} ns"
+                )
+                self._skip_without_odometry(
+                    item.stamp_ns, waiting.frame_id, ODOMETRY_MISSING, detail
+                )
+            else:
+                self._accept(waiting.projected, item.pose, waiting.arrival, item.frame_id)
+
+    def _accept(
+        self,
+        projected: ProjectedScan,
+        pose: npt.NDArray[np.float64] | None,
+        arrival: float,
+        odometry_frame: str,
+    ) -> None:
+        """Push a scan with its pose (publishing the pose on pcpnet/odometry, in
+        `odometry_frame`, unless the window dropped the scan as a duplicate); hand a full window
+        to the worker."""
+        scan = projected.scan
+        with self._lock:
+            pushed = self.window.push_scan(projected, pose=pose)
             window = self.window.window()
             if not pushed.duplicate:
                 self._last_scan = (scan.frame_id, scan.stamp_ns)
@@ -243,14 +435,21 @@ class PredictorNode(Node):
             self._log_reset(pushed)
         if window is not None:
             self._worker.put((window, arrival))
-        self.diagnostics.timings.add("projection_ms", (time.perf_counter() - arrival) * 1e3)
+        if pose is not None and self.outputs.odometry is not None:
+            stamp = messages.stamp_ns(scan.stamp_ns)
+            self.outputs.odometry.publish(
+                odometry_message(stamp, odometry_frame, scan.frame_id, pose)
+            )
+            self.diagnostics.count("odometry_published")
 
     def _log_reset(self, pushed: Arrival) -> None:
         """Log a window reset, at most once per reason per warning period."""
         assert pushed.reset is not None
         message = f"window reset: {pushed.reset.value}"
         log = self._info
-        if pushed.reset is ResetReason.SCANS_LOST:
+        if pushed.reset is ResetReason.ODOMETRY_FAILED:
+            log = self._warn
+        elif pushed.reset is ResetReason.SCANS_LOST:
             message += f"; {pushed.lost} scan(s) lost before this one ({TRANSPORT_HINT})"
             log = self._warn
         self._throttle(f"reset_{pushed.reset.name}", log, message)
@@ -286,7 +485,7 @@ class PredictorNode(Node):
         self._last_window_number = window.number
         settings, toggles = self.settings, self._toggles()
         label_steps = self.outputs.label_steps(toggles, settings.semantic_steps)
-        prediction = self.predictor.predict(window.ranges, window.remission, label_steps)
+        prediction = self.predictor.predict_window(window, label_steps)
         semantics = prediction.semantics
         future = settings.stamp_mode == "future"
 
@@ -320,6 +519,8 @@ class PredictorNode(Node):
         model_ms = prediction.model_seconds * 1e3
         networks_ms = model_ms + (semantics.network_seconds * 1e3 if semantics else 0.0)
         timings.add("inference_ms", model_ms)
+        if self.predictor.prior_steps:
+            timings.add("prior_ms", prediction.prior_seconds * 1e3)
         if semantics is not None:
             timings.add("labelling_ms", semantics.seconds * 1e3)
             timings.add("semantic_inference_ms", semantics.network_seconds * 1e3)
@@ -344,6 +545,7 @@ class PredictorNode(Node):
             "model": str(self.runtime.path),
             "device": self.runtime.device,
             "precision": self.runtime.precision,
+            "odometry_source": self.ego_motion,
             **self.statistics(),
         }
         if self.labeller is not None:

@@ -81,7 +81,8 @@ def test_ros2_run_predictor_with_the_installed_parameter_file(
 ROSDEP_KEYS = {"python3-numpy", "python3-scipy", "python3-yaml", "python3-pil", "python3-tqdm",
                "python3-matplotlib", "python3-psutil", "python3-pytest"}  # fmt: skip
 JAZZY_PACKAGES = {"rclpy", "std_msgs", "sensor_msgs", "diagnostic_msgs", "nav_msgs",
-                  "geometry_msgs", "builtin_interfaces", "rcl_interfaces", "ament_index_python", "launch", "launch_ros"}  # fmt: skip
+                  "geometry_msgs", "builtin_interfaces", "rcl_interfaces", "ament_index_python",
+                  "launch", "launch_ros"}  # fmt: skip
 
 
 def test_package_xml_depends_only_on_what_rosdep_resolves():

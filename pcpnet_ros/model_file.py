@@ -23,6 +23,7 @@ __all__ = [
     "parse_metadata",
     "read_entry",
     "save_checked",
+    "save_module",
     "write_atomically",
 ]
 
@@ -122,6 +123,14 @@ def _same(first: Any, second: Any, tolerance: float) -> bool:
     return len(first) == len(second) and all(
         _same(a, b, tolerance) for a, b in zip(first, second, strict=True)
     )
+
+
+def save_module(scripted: torch.jit.ScriptModule, extra_files: dict[str, str], out: Path) -> None:
+    """Serialise `scripted` with its metadata and write `out` atomically (for a module that
+    save_checked has already checked)."""
+    buffer = io.BytesIO()
+    torch.jit.save(scripted, buffer, _extra_files=extra_files)
+    write_atomically(out, buffer.getvalue())
 
 
 def save_checked(

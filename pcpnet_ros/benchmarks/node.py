@@ -59,7 +59,8 @@ def dense_model(folder: Path, config: PCPNetConfig | None = None, name: str = "d
     with torch.no_grad():
         model.output_layer.conv.bias[1] += 3.0
     path = folder / f"{name}.pt"
-    export_model(model, {"source": "random", "seed": 0, "trained": False}, path, log=lambda _: None)
+    weights = {"source": "random", "seed": 0, "trained": False}
+    export_model(model, weights, path, log=lambda _: None, verdicts=False)
     return path
 
 

@@ -23,7 +23,7 @@ from pcpnet_ros.model.runtime import (
     ModelMetadata,
     ModelRuntime,
 )
-from pcpnet_ros.model_file import save_checked
+from pcpnet_ros.model_file import save_checked, save_module
 from pcpnet_ros.precision import REDUCED_PRECISIONS, unavailable_reason
 from pcpnet_ros.range_image import EMPTY
 
@@ -104,10 +104,13 @@ def _unmeasurable(precision: str, device: str) -> str | None:
     return unavailable_reason(precision, torch.device(device))
 
 
-def _verdict(path: Path, inputs: torch.Tensor, precision: str, device: str) -> dict[str, Any]:
+def _verdict(
+    path: Path, inputs: torch.Tensor, precision: str, device: str, exported: Any
+) -> dict[str, Any]:
     """`precision` against fp32 on `device` on the check input: median |range difference|,
-    mask agreement, and whether both are within the limits."""
-    reference = ModelRuntime(path, device=device).forward(inputs)
+    mask agreement, and whether both are within the limits. On the CPU the fp32 reference is
+    `exported`, the exported module's own output on that input."""
+    reference = exported if device == "cpu" else ModelRuntime(path, device=device).forward(inputs)
     reduced = ModelRuntime(path, device=device, precision=precision).forward(inputs)
     median = float((reduced[0] - reference[0]).abs().median())
     agreement = float(((reduced[1] >= 0) == (reference[1] >= 0)).float().mean())
@@ -123,14 +126,21 @@ def _verdict(path: Path, inputs: torch.Tensor, precision: str, device: str) -> d
     }
 
 
-def _reduced_precision_verdicts(path: Path, inputs: torch.Tensor) -> dict[str, dict[str, Any]]:
-    """Per reduced precision, its verdict, or where this machine cannot run it, why not."""
+NOT_ASKED = "not measured: exported without precision verdicts (a test fixture)"
+"""The reason an export made with `verdicts=False` records."""
+
+
+def _reduced_precision_verdicts(
+    path: Path, inputs: torch.Tensor, exported: Any, measure: bool
+) -> dict[str, dict[str, Any]]:
+    """Per reduced precision, its verdict, or where this machine cannot run it (or `measure`
+    is off), why not."""
     verdicts = {}
     for precision in REDUCED_PRECISIONS:
         device = VERDICT_DEVICES[precision]
-        reason = _unmeasurable(precision, device)
+        reason = _unmeasurable(precision, device) if measure else NOT_ASKED
         if reason is None:
-            verdicts[precision] = _verdict(path, inputs, precision, device)
+            verdicts[precision] = _verdict(path, inputs, precision, device, exported)
         else:
             verdicts[precision] = {"measured": False, "reason": reason}
     return verdicts
@@ -154,11 +164,13 @@ def export_model(
     out: str | Path,
     check_input: torch.Tensor | None = None,
     log: Callable[[str], None] = print,
+    verdicts: bool = True,
 ) -> ExportResult:
     """Export `model` to a TorchScript file with its metadata, after checking the rewrite.
 
     `weights` says where the weights came from (stored as metadata "weights"); `check_input`
-    ([B, 1, P, H, W], default sample_input) is what the parity self-check runs on. Raises
+    ([B, C, P, H, W], default sample_input) is what the parity self-check and the reduced
+    precision verdicts run on (`verdicts=False` records them as not measured). Raises
     ModelError, leaving no file, when the export differs from the eager model by more than
     PARITY_TOLERANCE and, against a float64 evaluation, by more than ROUNDING_MARGIN times the
     eager model's own error; or when it does not survive a save/load round trip.
@@ -217,9 +229,9 @@ def export_model(
     log("[3/4] serialising with its metadata and checking the saved module reproduces it")
     log(f"[4/4] writing {out} (atomically)")
     save_checked(scripted, inputs, exported, {METADATA_NAME: metadata.to_json()}, out, ModelError)
-    verdicts = _reduced_precision_verdicts(out, inputs)
-    for name, verdict in verdicts.items():
+    measured = _reduced_precision_verdicts(out, inputs, exported, verdicts)
+    for name, verdict in measured.items():
         log(_verdict_line(name, verdict))
-    metadata = replace(metadata, export={**metadata.export, "reduced_precision": verdicts})
-    save_checked(scripted, inputs, exported, {METADATA_NAME: metadata.to_json()}, out, ModelError)
+    metadata = replace(metadata, export={**metadata.export, "reduced_precision": measured})
+    save_module(scripted, {METADATA_NAME: metadata.to_json()}, out)  # the module checked above
     return ExportResult(out, metadata, range_error, mask_error)

@@ -14,8 +14,12 @@ from pcpnet_ros.ros.transport import use_large_data_profile
 from ros2_cli import unavailable
 
 # DDS traffic of the tests stays on this machine and in a domain of its own, so parallel test
-# runs (and other ROS 2 users of the machine) do not see each other's topics.
-os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+# runs (and other ROS 2 users of the machine) do not see each other's topics; each pytest-xdist
+# worker (gw0, gw1, ..., which inherit the controller's environment) takes the next domain.
+_domain = int(os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100)))
+_worker = os.environ.get("PYTEST_XDIST_WORKER")
+if _worker is not None:
+    os.environ["ROS_DOMAIN_ID"] = str(1 + (_domain + int(_worker.removeprefix("gw"))) % 100)
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 # Clouds the tests publish to a node in another process travel as a driver's should: through the
 # shipped Fast DDS profile (the publishing side decides whether 2 MB samples arrive).

@@ -1,7 +1,8 @@
 """The hand-made predictors PCPNet must beat: repeat the last scan, move it at constant velocity,
-and the rigid world (the newest scans moved at constant velocity, holes filled from the newest
-range image). Each returns range images [F, H, W] (-1 empty), the form of
-`pipeline.Prediction.range`, so re-projection and metrics are shared with the model path."""
+and the rigid world, the strongest (the newest two scans moved at constant velocity, holes
+filled from their neighbours and the newest range image). Each returns range images [F, H, W]
+(-1 empty), the form of `pipeline.Prediction.range`, so re-projection and metrics are shared
+with the model path."""
 
 from __future__ import annotations
 
@@ -14,13 +15,20 @@ from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry, project
 
 __all__ = [
+    "NEIGHBOURS",
     "BaselineError",
     "constant_velocity",
     "last_motion",
+    "nearest_neighbour",
     "predict_constant_velocity",
     "repeat_last",
     "rigid_world",
 ]
+
+
+NEIGHBOURS = (1, 3)
+"""Rows and columns around a hole of the rigid world whose nearest range fills it: chosen by
+measurement on the real sample and three simulated drives (README, Evaluation)."""
 
 
 class BaselineError(PcpnetError, ValueError):
@@ -103,6 +111,25 @@ def _in_newest_frame(
     return transformed
 
 
+def nearest_neighbour(
+    images: npt.NDArray[np.float32], rows: int, columns: int
+) -> npt.NDArray[np.float32]:
+    """For each pixel of range images [F, H, W] (-1 empty) the smallest range among the other
+    non-empty pixels at most `rows` rows and `columns` columns away (columns wrap: a full turn),
+    -1 where there is none: the surface nearest the sensor around it, as a z-buffer sees it."""
+    far = np.float32(np.inf)
+    valid = np.where(images > 0, images, far)
+    padded = np.pad(valid, ((0, 0), (rows, rows), (0, 0)), constant_values=far)
+    height = images.shape[1]
+    nearest = np.full_like(valid, far)
+    for row in range(-rows, rows + 1):
+        shifted = padded[:, rows + row : rows + row + height]
+        for column in range(-columns, columns + 1):
+            if row or column:
+                np.minimum(nearest, np.roll(shifted, -column, axis=2), out=nearest)
+    return np.where(np.isfinite(nearest), nearest, np.float32(-1.0)).astype(np.float32)
+
+
 def rigid_world(
     past_points: Sequence[npt.ArrayLike],
     poses: npt.ArrayLike,
@@ -110,12 +137,17 @@ def rigid_world(
     geometry: SensorGeometry = KITTI_HDL64,
     scans: int = 2,
     newest_range: npt.ArrayLike | None = None,
+    neighbours: tuple[int, int] = NEIGHBOURS,
 ) -> npt.NDArray[np.float32]:
     """Range images [F, H, W] of a static world: the newest `scans` of past_points [N_i, >=3]
     (oldest first) brought into the newest scan's frame by their poses [P, 4, 4], then seen
     from the sensor after the last step's motion repeats k = 1..F times (nearest point wins).
-    Pixels still empty take the newest range image [H, W] (`newest_range`, -1 empty): what moves
-    with the car (its own rings, the road right around it) stays where it was."""
+    With the newest range image [H, W] (`newest_range`, -1 empty), a pixel left empty where it
+    has a point is a hole, not a sky: it takes the nearest range among its neighbours up to
+    `neighbours` (rows, columns) away (the moved points spread apart as the car nears them;
+    (0, 0): none),
+    else the newest image's (what moves with the car, its own rings and the road right around
+    it, stays where it was). Pixels the newest scan saw empty stay empty."""
     _check_steps(future_steps)
     matrices = np.asarray(poses, dtype=np.float64)
     if len(past_points) < 2 or len(matrices) < len(past_points):
@@ -125,6 +157,8 @@ def rigid_world(
         )
     if not 1 <= scans <= len(past_points):
         raise BaselineError(f"scans must be 1..{len(past_points)}, got {scans}")
+    if min(neighbours) < 0:
+        raise BaselineError(f"neighbours must be >= 0 rows and columns, got {neighbours}")
     matrices = matrices[: len(past_points)]
     newest = matrices[-1]
     older = zip(past_points[-scans:-1], matrices[-scans:-1], strict=True)
@@ -138,5 +172,9 @@ def rigid_world(
         if last.shape != geometry.shape:
             raise BaselineError(f"newest_range must be {geometry.shape}, got {last.shape}")
         holes = (images < 0) & (last > 0)
-        images[holes] = np.broadcast_to(last, images.shape)[holes]
+        fill = np.broadcast_to(last, images.shape)
+        if any(neighbours):
+            nearest = nearest_neighbour(images, *neighbours)
+            fill = np.where(nearest > 0, nearest, fill)
+        images[holes] = fill[holes]
     return images

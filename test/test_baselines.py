@@ -1,7 +1,9 @@
-"""Baselines and KISS-ICP odometry on the ten real KITTI scans, and on exactly known motion."""
+"""Baselines and KISS-ICP odometry on the ten real KITTI scans, and on exactly known motion; one
+odometry over a stream gives every evaluation window its poses."""
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -11,13 +13,15 @@ from pcpnet_ros.baselines import (
     BaselineError,
     constant_velocity,
     last_motion,
+    nearest_neighbour,
     predict_constant_velocity,
     repeat_last,
     rigid_world,
 )
 from pcpnet_ros.metrics import chamfer_distance
-from pcpnet_ros.odometry import OdometryError, kiss_icp_poses
-from pcpnet_ros.range_image import project, reproject
+from pcpnet_ros.odometry import OdometryError, StreamOdometry, kiss_icp_poses
+from pcpnet_ros.pipeline import evaluation_windows
+from pcpnet_ros.range_image import KITTI_HDL64, project, reproject
 from pcpnet_ros.sources.kitti import KittiSequence
 
 PAST = FUTURE = 5
@@ -110,11 +114,63 @@ def test_rigid_world_is_constant_velocity_for_one_scan_and_fills_only_holes(scan
     one = rigid_world(past, motion_poses, FUTURE, scans=1)
     np.testing.assert_array_equal(one, constant)
     newest = project(past[-1]).range
-    filled = rigid_world(past, motion_poses, FUTURE, scans=1, newest_range=newest)
+    filled = rigid_world(
+        past, motion_poses, FUTURE, scans=1, newest_range=newest, neighbours=(0, 0)
+    )
     holes = (constant < 0) & (newest > 0)
     assert holes.any()
     np.testing.assert_array_equal(filled[~holes], constant[~holes])
     np.testing.assert_array_equal(filled[holes], np.broadcast_to(newest, filled.shape)[holes])
+    # with neighbours (the default), a hole takes the nearest range of the 3 x 7 pixels around it
+    # where the moved scan has one, else the newest scan's; the newest scan's empty pixels stay
+    near = rigid_world(past, motion_poses, FUTURE, scans=1, newest_range=newest)
+    nearest = nearest_neighbour(constant, 1, 3)
+    np.testing.assert_array_equal(near[~holes], constant[~holes])
+    expected = np.where(nearest > 0, nearest, np.broadcast_to(newest, near.shape))
+    np.testing.assert_array_equal(near[holes], expected[holes])
+    assert ((nearest > 0) & holes).any() and ((nearest < 0) & holes).any()
+
+
+def test_nearest_neighbour_wraps_columns_not_rows():
+    image = np.full((1, 3, 6), -1.0, dtype=np.float32)
+    image[0, 0, 0], image[0, 2, 5], image[0, 1, 3] = 5.0, 7.0, 9.0
+    expected = [  # a pixel's own range does not count
+        [-1.0, 5.0, 9.0, 9.0, 9.0, 5.0],  # column 0's 5 reaches column 5 (a full turn)
+        [5.0, 5.0, 9.0, -1.0, 7.0, 5.0],
+        [7.0, -1.0, 9.0, 9.0, 7.0, -1.0],  # rows do not wrap: row 0 is out of row 2's reach
+    ]
+    np.testing.assert_array_equal(nearest_neighbour(image, 1, 1)[0], expected)
+    assert np.all(nearest_neighbour(image, 0, 0) == -1.0)
+
+
+def test_one_odometry_over_the_stream_gives_every_window_its_poses(
+    shared_dir: Path, tmp_path: Path, poses: np.ndarray
+):
+    """The sample twice, 5 s apart, in windows of 2 + 2: each scan is registered once, windows
+    that overlap share their scans' poses, and the odometry restarts with the window after the
+    pause, so the second run's poses are the first's."""
+    sample = shared_dir / "data" / "kitti_sample" / "sequences" / "91"
+    copy = tmp_path / "paused"
+    (copy / "velodyne").mkdir(parents=True)
+    for number, scan in enumerate([*sorted((sample / "velodyne").glob("*.bin"))] * 2):
+        (copy / "velodyne" / f"{number:06d}.bin").symlink_to(scan)
+    times = [0.1 * k for k in range(10)] + [5.0 + 0.1 * k for k in range(10)]
+    (copy / "times.txt").write_text("".join(f"{t:.6f}\n" for t in times))
+    odometry = StreamOdometry()
+    windows = list(evaluation_windows(KittiSequence(copy), 2, 2, KITTI_HDL64, odometry=odometry))
+    assert [w.indices[0] for w in windows] == [*range(7), *range(10, 17)]
+    assert odometry.scans == 10  # the ten scans since the pause, each registered once
+    first, second = windows[:7], windows[7:]
+    for run in (first, second):
+        for window, following in itertools.pairwise(run):
+            np.testing.assert_array_equal(following.poses[:-1], window.poses[1:])
+        np.testing.assert_array_equal(np.stack([w.poses[0] for w in run]), poses[:7])
+    for window in windows:
+        assert window.odometry
+        np.testing.assert_array_equal(window.past_poses, window.poses[:2])
+        np.testing.assert_array_equal(window.past.poses, window.poses[:2])
+    without = next(evaluation_windows(KittiSequence(copy), 2, 2, KITTI_HDL64))
+    assert without.poses is None and without.past_poses is None and not without.odometry
 
 
 def test_rigid_world_of_two_scans_beats_constant_velocity_on_the_real_window(scans, poses):
@@ -138,3 +194,5 @@ def test_rigid_world_rejects_bad_inputs(scans, poses):
         rigid_world(scans[:3], poses[:3], FUTURE, scans=4)
     with pytest.raises(BaselineError, match="newest_range"):
         rigid_world(scans[:3], poses[:3], FUTURE, newest_range=np.zeros((2, 2)))
+    with pytest.raises(BaselineError, match="neighbours"):
+        rigid_world(scans[:3], poses[:3], FUTURE, neighbours=(-1, 0))

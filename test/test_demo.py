@@ -66,11 +66,12 @@ def test_demo_scores_the_node_on_a_simulated_drive(
     assert len(list((tmp_path / "drive" / "sequences" / "00" / "velodyne").glob("*.bin"))) == 11
     assert (tmp_path / "drive_bag" / "metadata.yaml").is_file()
     header = next(line for line in output.splitlines() if line.startswith("| Metric"))
-    assert "Node (live)" in header and "Repeat last" in header and "Constant velocity" in header
+    assert header.endswith("| Node (live) | Repeat last | Constant velocity | Rigid world |")
     chamfer = next(line for line in output.splitlines() if line.startswith("| Chamfer"))
-    assert len(re.findall(r"\d+\.\d{4}", chamfer)) == 3  # the node's predictions are not empty
+    assert len(re.findall(r"\d+\.\d{4}", chamfer)) == 4  # the node's predictions are not empty
+    assert "Rigid world, the strongest hand-made predictor" in output
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    assert metrics["methods"] == ["node", "repeat_last", "constant_velocity"]
+    assert metrics["methods"] == ["node", "repeat_last", "constant_velocity", "rigid_world"]
     assert len(metrics["windows"]) == scored
     for picture in tmp_path.glob("*.png"):
         assert Image.open(picture).width > 100

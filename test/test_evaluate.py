@@ -1,6 +1,6 @@
-"""evaluate on the real KITTI sample (one window, no poses: constant velocity runs KISS-ICP), on
-the same scans as a bag and across a pause, with the visible model or the untrained placeholder
-beside the baselines.
+"""evaluate on the real KITTI sample (one window, no poses: one KISS-ICP over the stream gives
+constant velocity and the rigid world their ego-motion), on the same scans as a bag and across a
+pause, with the visible model or the untrained placeholder beside the baselines.
 
 The visible model predicts a near-constant shell of about 34.4 m; the exact Chamfer distance from
 real scans to such a shell is metrics.py's slow case (seconds per step), so only one evaluation
@@ -22,9 +22,11 @@ import pytest
 from PIL import Image
 
 from pcpnet_ros.bags.kitti import kitti_to_bag
+from pcpnet_ros.baselines import rigid_world
 from pcpnet_ros.cli.evaluate import main
 from pcpnet_ros.evaluation import METHODS, METRICS
 from pcpnet_ros.metrics import PAPER_SAMPLED_POINTS, chamfer_distance
+from pcpnet_ros.odometry import kiss_icp_poses
 from pcpnet_ros.range_image import project, reproject
 from pcpnet_ros.sources.kitti import KittiSequence
 
@@ -77,7 +79,31 @@ def test_constant_velocity_beats_repeat_last(evaluated):
         moved, frozen = summary["constant_velocity"][metric], summary["repeat_last"][metric]
         assert moved["mean"] < frozen["mean"]
         assert moved["mean"] == np.mean(moved["steps"])
-    assert metrics(evaluated[0])["windows"][0]["posed"] is False  # so KISS-ICP gave the motion
+    window = metrics(evaluated[0])["windows"][0]
+    assert window["posed"] is False and window["odometry"] is True  # the stream's KISS-ICP
+
+
+def test_the_rigid_world_column_is_rigid_world_on_the_window(sample: Path, evaluated):
+    """The strongest hand-made predictor: its scores are those of baselines.rigid_world on the
+    window's scans with KISS-ICP's poses, and it beats constant velocity on the sample."""
+    scans = [scan.points for scan in KittiSequence(sample)]
+    images = rigid_world(
+        scans[:5], kiss_icp_poses(scans[:5]), FUTURE, newest_range=project(scans[4]).range
+    )
+    truth = [reproject(project(scan).range) for scan in scans[5:]]
+    document = metrics(evaluated[0])
+    scores = document["windows"][0]["methods"]["rigid_world"]
+    assert scores["chamfer"] == [
+        chamfer_distance(reproject(image), t) for image, t in zip(images, truth, strict=True)
+    ]
+    assert scores["points"] == [int(np.count_nonzero(image > 0)) for image in images]
+    summary = document["summary"]
+    assert (
+        summary["rigid_world"]["chamfer"]["mean"] < summary["constant_velocity"]["chamfer"]["mean"]
+    )
+    table = (evaluated[0] / "metrics.md").read_text()
+    assert "Rigid world, the strongest hand-made predictor" in table
+    assert "one KISS-ICP over the stream (each scan registered once) in 1," in table
 
 
 def test_the_visible_model_predicts_points(evaluated):
@@ -95,7 +121,7 @@ def test_tables_and_pictures(evaluated):
     assert f"to {out}" in stdout
     assert "time per window" in stdout
     rows = [line for line in table.splitlines() if line.startswith("| ")]
-    assert rows[0] == "| Metric | Step | PCPNet | Repeat last | Constant velocity |"
+    assert rows[0] == ("| Metric | Step | PCPNet | Repeat last | Constant velocity | Rigid world |")
     assert len(rows) == 1 + len(METRICS) * (FUTURE + 1)
     assert sum(row.split("|")[2].strip() == "mean" for row in rows) == len(METRICS)
     with (out / "metrics.csv").open() as file:

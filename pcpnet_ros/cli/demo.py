@@ -2,9 +2,10 @@
 
 Simulates a short drive (or takes a KITTI sequence folder or a bag), writes it as a rosbag2 bag,
 starts the predictor node in a process of its own, replays the bag into it with `replay`, scores
-what the node publishes against repeat-last and constant velocity on the same windows, prints the
-table and writes the tables, pictures and live.json (what the source offered, what the node did
-with it: windows predicted, dropped while busy, incomplete; what was scored).
+what the node publishes against the hand-made predictors (repeat-last, constant velocity and the
+strongest, the rigid world) on the same windows, prints the table and writes the tables, pictures
+and live.json (what the source offered, what the node did with it: windows predicted, dropped
+while busy, incomplete; what was scored).
 """
 
 from __future__ import annotations
@@ -23,13 +24,12 @@ from tqdm import tqdm
 from pcpnet_ros.bags.kitti import CLOUD_TOPIC, kitti_to_bag
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.evaluation import EvaluationConfig, markdown, write_report
+from pcpnet_ros.evaluation.methods import BASELINES
 from pcpnet_ros.model.runtime import default_model_path, read_metadata
 from pcpnet_ros.ros.transport import large_data_profile, profile_environment
 from pcpnet_ros.sources import open_source
 
 __all__ = ["main"]
-
-BASELINES = ("repeat_last", "constant_velocity")
 
 
 class DemoError(PcpnetError):

@@ -1,6 +1,6 @@
 """`evaluate`: score the model and the baselines on every complete window of a source.
 
-evaluate SOURCE --out DIR [--model FILE] [--methods model,repeat_last,constant_velocity]
+evaluate SOURCE --out DIR [--model FILE] [--methods model,repeat_last,constant_velocity,rigid_world]
          [--workers N] [--window N] [--max-windows N] [--topic TOPIC]
          [--semantic-model FILE [--label-model FILE]]
 evaluate SOURCE --out DIR --live [--rate R] [--input-topic T]   (a predictor node is running)
@@ -25,21 +25,21 @@ from pcpnet_ros.evaluation import (
     timing,
     write_report,
 )
+from pcpnet_ros.evaluation.methods import BASELINES
 from pcpnet_ros.model.runtime import default_model_path
 from pcpnet_ros.ros.topics import DEFAULT_TOPIC
 from pcpnet_ros.sources import ScanSource, open_source
 
 __all__ = ["main"]
 
-BASELINES = ("repeat_last", "constant_velocity")
-
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="evaluate",
-        description="Score PCPNet, repeat-last and constant velocity on every window of P scans "
-        "followed by F more (Chamfer distance per step, full and 65,536 points, L_R, L_M; with "
-        "--semantic-model also L_S and semantic similarity).",
+        description="Score PCPNet, repeat-last, constant velocity and the rigid world (the "
+        "strongest hand-made predictor) on every window of P scans followed by F more (Chamfer "
+        "distance per step, full and 65,536 points, L_R, L_M; with --semantic-model also L_S and "
+        "semantic similarity).",
     )
     parser.add_argument("source", metavar="SOURCE", help="bag, KITTI sequence folder or sim:...")
     parser.add_argument("--out", type=Path, required=True, help="folder for tables and pictures")

@@ -1,5 +1,6 @@
 """The predictors an evaluation compares, each turning an EvaluationWindow into F range images:
-the model (through `pipeline.Predictor`) and the two baselines of `pcpnet_ros.baselines`."""
+the model (through `pipeline.Predictor`) and the three baselines of `pcpnet_ros.baselines`, of
+which `rigid_world` is the strongest hand-made one (STRONGEST_BASELINE)."""
 
 from __future__ import annotations
 
@@ -10,25 +11,39 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from pcpnet_ros.baselines import predict_constant_velocity, repeat_last
+from pcpnet_ros.baselines import constant_velocity, last_motion, repeat_last, rigid_world
 from pcpnet_ros.evaluation.errors import EvaluationError
 from pcpnet_ros.model.runtime import ModelMetadata, ModelRuntime
 from pcpnet_ros.pipeline import EvaluationWindow, Prediction, Predictor
 from pcpnet_ros.range_image import SensorGeometry
 
 __all__ = [
+    "BASELINES",
     "BASELINE_MASK_LOGIT",
     "METHODS",
     "NODE",
+    "POSED",
+    "STRONGEST_BASELINE",
     "Method",
     "MethodOutput",
     "build_methods",
     "check_methods",
+    "needs_poses",
+    "past_poses",
     "recorded",
 ]
 
-METHODS = ("model", "repeat_last", "constant_velocity")
+BASELINES = ("repeat_last", "constant_velocity", "rigid_world")
+"""The hand-made predictors, in the order tables list them."""
+
+METHODS = ("model", *BASELINES)
 """Names of the methods `build_methods` makes, in the order tables list them."""
+
+STRONGEST_BASELINE = "rigid_world"
+"""The strongest hand-made predictor (README, Evaluation): what a learned model must beat."""
+
+POSED = frozenset({"constant_velocity", "rigid_world"})
+"""The baselines that need each window's ego-motion (its past scans' poses)."""
 
 NODE = "node"
 """The predictions a running predictor node published (`evaluate --live`, the demo)."""
@@ -57,11 +72,12 @@ Method = Callable[[EvaluationWindow], MethodOutput]
 
 def _model(runtime: ModelRuntime) -> Method:
     metadata = runtime.metadata
-    predictor = Predictor(runtime, metadata.geometry, metadata.mask_threshold)
+    prior_steps = metadata.future_steps if metadata.ego_motion else 0
+    predictor = Predictor(runtime, metadata.geometry, metadata.mask_threshold, None, prior_steps)
 
     def predict(window: EvaluationWindow) -> MethodOutput:
-        start = time.perf_counter()
-        ranges, logits = runtime.predict(window.past.ranges)
+        start = time.perf_counter()  # a conditioned model's prior is part of its prediction
+        ranges, logits = runtime.predict(window.past.ranges, predictor.prior(window.past))
         seconds = time.perf_counter() - start
         return MethodOutput(predictor.from_output(ranges, logits, seconds), ranges, logits, seconds)
 
@@ -97,6 +113,22 @@ def recorded(geometry: SensorGeometry, ranges: Mapping[int, npt.NDArray[np.float
     return predict
 
 
+def needs_poses(names: Sequence[str], metadata: ModelMetadata) -> bool:
+    """Whether any of the methods `names` needs each window's poses: a posed baseline, or the
+    model when it is conditioned on ego-motion."""
+    return bool(POSED & set(names)) or ("model" in names and metadata.ego_motion)
+
+
+def past_poses(window: EvaluationWindow) -> npt.NDArray[np.float64]:
+    """The window's past poses [P, 4, 4]: the source's or the stream odometry's, else (the
+    stream odometry failed on one of its scans) KISS-ICP over its past scans alone."""
+    if window.past_poses is not None:
+        return window.past_poses
+    from pcpnet_ros.odometry import kiss_icp_poses
+
+    return kiss_icp_poses(window.past_points)
+
+
 def check_methods(names: Sequence[str]) -> None:
     """EvaluationError unless `names` are one or more of METHODS."""
     if not names or not set(names) <= set(METHODS):
@@ -107,9 +139,8 @@ def build_methods(
     names: Sequence[str], model_path: str, metadata: ModelMetadata
 ) -> dict[str, Method]:
     """The methods `names` (of METHODS), in METHODS order, for windows of the model file's
-    geometry and F; the model is loaded only when asked for. Constant velocity takes each
-    window's motion from its poses when the source has them, else from KISS-ICP over its past
-    scans."""
+    geometry and F; the model is loaded only when asked for. Constant velocity and the rigid
+    world take each window's ego-motion from `past_poses`."""
     steps, geometry = metadata.future_steps, metadata.geometry
     methods: dict[str, Method] = {}
     if "model" in names:
@@ -121,8 +152,19 @@ def build_methods(
     if "constant_velocity" in names:
         methods["constant_velocity"] = _baseline(
             geometry,
-            lambda window: predict_constant_velocity(
-                window.past_points, steps, window.past_poses, geometry
+            lambda window: constant_velocity(
+                window.past_points[-1], last_motion(past_poses(window)), steps, geometry
+            ),
+        )
+    if "rigid_world" in names:
+        methods["rigid_world"] = _baseline(
+            geometry,
+            lambda window: rigid_world(
+                window.past_points,
+                past_poses(window),
+                steps,
+                geometry,
+                newest_range=window.past.ranges[-1],
             ),
         )
     return methods

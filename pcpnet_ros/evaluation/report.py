@@ -13,8 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from pcpnet_ros.baselines import NEIGHBOURS
 from pcpnet_ros.evaluation import plots
-from pcpnet_ros.evaluation.methods import BASELINE_MASK_LOGIT
+from pcpnet_ros.evaluation.methods import BASELINE_MASK_LOGIT, POSED, STRONGEST_BASELINE
 from pcpnet_ros.evaluation.runner import Evaluation
 from pcpnet_ros.evaluation.scoring import METRICS, WindowScores
 from pcpnet_ros.evaluation.semantics import (
@@ -44,6 +45,7 @@ LABELS = {
     "node": "Node (live)",
     "repeat_last": "Repeat last",
     "constant_velocity": "Constant velocity",
+    "rigid_world": "Rigid world",
     GROUND_TRUTH: "Ground truth",
 }
 """Column titles of the methods and of the ground truth."""
@@ -92,6 +94,15 @@ NO_LABELS_NOTE = (
 SEMANTIC_PAPER = (
     "Paper (KITTI): L_S 0.0423 (PCPNet, validation); semantic similarity PCPNet 2.876, "
     "PCPNet-Semantic 2.913, ground truth 3.877."
+)
+
+RIGID_WORLD_NOTE = (
+    "Rigid world, the strongest hand-made predictor (a learned model is worth shipping only where "
+    "it beats it): the newest two past scans moved into the newest scan's frame by their poses, "
+    "seen from the sensor after the last step's motion repeats k times (nearest point wins); a "
+    "pixel left empty where the newest scan had a point takes the nearest range of the "
+    f"{2 * NEIGHBOURS[0] + 1} x {2 * NEIGHBOURS[1] + 1} pixels around it, else the newest scan's "
+    "range there (what moves with the car stays where it was)."
 )
 
 Summary = dict[str, dict[str, dict[str, Any]]]
@@ -167,6 +178,7 @@ def to_json(evaluation: Evaluation) -> dict[str, Any]:
                 "scans": list(window.indices),
                 "stamp_ns": window.stamp_ns,
                 "posed": window.posed,
+                "odometry": window.odometry,
                 "labels": window.labels,
                 "methods": {
                     name: {**{m: list(s.values[m]) for m in metrics}, "points": list(s.points)}
@@ -252,6 +264,19 @@ def _semantics(evaluation: Evaluation, table: Summary) -> list[str]:
     ]
 
 
+def _ego_motion(evaluation: Evaluation) -> str:
+    """Where the posed baselines' ego-motion came from, counted over the windows."""
+    windows = evaluation.windows
+    posed = sum(window.posed for window in windows)
+    stream = sum(window.odometry for window in windows)
+    return (
+        "Constant velocity: the newest scan moved by the last past step's motion, repeated. "
+        f"Ego-motion: the source's poses in {posed} windows, one KISS-ICP over the stream (each "
+        f"scan registered once) in {stream}, KISS-ICP over the window's past scans in "
+        f"{len(windows) - posed - stream}."
+    )
+
+
 def markdown(evaluation: Evaluation) -> str:
     """metrics.md's content: the summary table (the best value of a row in bold) and notes, then
     the semantic table when there is one."""
@@ -269,7 +294,6 @@ def markdown(evaluation: Evaluation) -> str:
         "",
         *_table(table, METRICS, evaluation, methods),
     ]
-    posed = sum(window.posed for window in evaluation.windows)
     lines += [
         "",
         "Ground truth: the re-projected pixels of each true scan's range image, as for a "
@@ -280,8 +304,8 @@ def markdown(evaluation: Evaluation) -> str:
         f"L_M: binary cross-entropy of the mask; a baseline's mask is its non-empty pixels, "
         f"with logit ±{BASELINE_MASK_LOGIT:g}, so its L_M is {BASELINE_MASK_LOGIT:g} x the "
         "fraction of pixels whose validity it gets wrong.",
-        f"Constant velocity: the last past step's motion repeated, from the source's poses in "
-        f"{posed} windows and from KISS-ICP over the past scans in {windows - posed}.",
+        *([_ego_motion(evaluation)] if POSED & set(methods) else []),
+        *([RIGID_WORLD_NOTE] if STRONGEST_BASELINE in methods else []),
         *([NODE_NOTE] if "node" in methods else []),
         PAPER,
     ]

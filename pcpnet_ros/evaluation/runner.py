@@ -1,6 +1,7 @@
 """Scoring every complete window of a source, in this process or in `workers` spawned ones.
 
-Windows are read and projected here, in source order, and scored where there is a free worker;
+Windows are read and projected here, in source order (with one KISS-ICP over the stream when a
+method needs ego-motion the source does not give), and scored where there is a free worker;
 results come back in window order and each computation is deterministic, so any number of
 workers gives the same scores (workers keep torch's default thread count, which the last bits
 of torch's loss reductions depend on). At most two windows per worker are in flight (a window
@@ -21,10 +22,11 @@ from dataclasses import dataclass
 from tqdm import tqdm
 
 from pcpnet_ros.evaluation.errors import EvaluationError
-from pcpnet_ros.evaluation.methods import Method
+from pcpnet_ros.evaluation.methods import Method, needs_poses
 from pcpnet_ros.evaluation.scoring import EvaluationConfig, Scorer, WindowImages, WindowScores
 from pcpnet_ros.evaluation.semantics import Semantics
 from pcpnet_ros.model.runtime import ModelMetadata
+from pcpnet_ros.odometry import StreamOdometry
 from pcpnet_ros.pipeline import EvaluationWindow, evaluation_windows
 from pcpnet_ros.sources import ScanSource
 
@@ -125,7 +127,10 @@ def evaluate(
     if workers > 1 and config.semantic_model_path is not None:  # its faults, here on one line
         Semantics(config.semantic_model_path, config.label_model_path, metadata.geometry)
     labelling = config.label_model_path is not None
-    scans = evaluation_windows(source, past, future, metadata.geometry, channels=labelling)
+    odometry = StreamOdometry() if needs_poses(config.methods, metadata) else None
+    scans = evaluation_windows(
+        source, past, future, metadata.geometry, channels=labelling, odometry=odometry
+    )
     windows = filter(only, scans)
     bound = max(0, len(source) - past - future + 1)
     start = time.perf_counter()

@@ -100,15 +100,17 @@ class WindowImages:
 @dataclass(frozen=True)
 class WindowScores:
     """Every method's scores on window `number` (0-based, in source order) of scans `indices`
-    (P past, then F future), ending at `stamp_ns`; `posed` when the source gave its poses;
-    `images` for the window chosen for pictures, else None. With a semantic model, `truth` holds
-    the true range images' semantic metrics and `labels` where the target labels came from
-    (semantics.LABELS_FROM_*; None: none, so no semantic similarity)."""
+    (P past, then F future), ending at `stamp_ns`; `posed` when the source gave its poses,
+    `odometry` when the stream odometry gave them (neither: KISS-ICP over its past scans alone,
+    where a method needed them); `images` for the window chosen for pictures, else None. With a
+    semantic model, `truth` holds the true range images' semantic metrics and `labels` where the
+    target labels came from (semantics.LABELS_FROM_*; None: none, so no semantic similarity)."""
 
     number: int
     indices: tuple[int, ...]
     stamp_ns: int
     posed: bool
+    odometry: bool
     methods: dict[str, MethodScores]
     images: WindowImages | None
     truth: Values | None
@@ -182,7 +184,8 @@ class Scorer:
             number,
             window.indices,
             window.past.stamp_ns,
-            window.poses is not None,
+            window.past_poses is not None and not window.odometry,
+            window.odometry,
             {name: self._score(window, output, truth) for name, output in outputs.items()},
             images,
             None if truth is None else truth.score(truth.probabilities),

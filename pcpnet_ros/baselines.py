@@ -18,6 +18,7 @@ __all__ = [
     "NEIGHBOURS",
     "BaselineError",
     "constant_velocity",
+    "fill_holes",
     "last_motion",
     "nearest_neighbour",
     "predict_constant_velocity",
@@ -171,10 +172,21 @@ def rigid_world(
         last = np.asarray(newest_range, dtype=np.float32)
         if last.shape != geometry.shape:
             raise BaselineError(f"newest_range must be {geometry.shape}, got {last.shape}")
-        holes = (images < 0) & (last > 0)
-        fill = np.broadcast_to(last, images.shape)
-        if any(neighbours):
-            nearest = nearest_neighbour(images, *neighbours)
-            fill = np.where(nearest > 0, nearest, fill)
-        images[holes] = fill[holes]
+        fill_holes(images, last, neighbours)
     return images
+
+
+def fill_holes(
+    images: npt.NDArray[np.float32],
+    newest_range: npt.NDArray[np.float32],
+    neighbours: tuple[int, int] = NEIGHBOURS,
+) -> None:
+    """Fill, in place, the holes of moved range images [F, H, W]: pixels left empty where the
+    newest range image [H, W] has a point take the nearest range among their neighbours up to
+    `neighbours` (rows, columns) away, else the newest image's; the rigid world's last step."""
+    holes = (images < 0) & (newest_range > 0)
+    fill = np.broadcast_to(newest_range, images.shape)
+    if any(neighbours):
+        nearest = nearest_neighbour(images, *neighbours)
+        fill = np.where(nearest > 0, nearest, fill)
+    images[holes] = fill[holes]

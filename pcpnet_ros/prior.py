@@ -1,7 +1,7 @@
 """The rigid-world prior a conditioned model predicts around: the window's newest scans brought
 into the newest sensor frame by their poses, seen from the sensor after the last step's motion
-repeats k = 1..F times (nearest point wins), pixels still empty taken from the newest range
-image (what moves with the car stays where it was).
+repeats k = 1..F times (nearest point wins), the holes the motion opened filled as the rigid
+world baseline fills them (`baselines.fill_holes`), so an untrained network is that baseline.
 
 It is `baselines.rigid_world` computed from the window's pixel points instead of the raw scans,
 rendered for all F steps at once (one scatter-min, float32 angles without the projection's
@@ -16,11 +16,15 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from pcpnet_ros.baselines import fill_holes
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.pipeline import Window
 from pcpnet_ros.range_image import EMPTY, SensorGeometry
 
-__all__ = ["PRIORS", "PRIOR_SCANS", "PriorError", "render_ranges", "rigid_prior"]
+__all__ = ["PRIORS", "PRIOR_SCANS", "PRIOR_VERSION", "PriorError", "render_ranges", "rigid_prior"]
+
+PRIOR_VERSION = 2
+"""Bumped whenever the prior's images change (training caches hold them)."""
 
 PRIORS = ("rigid_world",)
 """The priors a conditioned model can name in its config."""
@@ -108,7 +112,5 @@ def rigid_prior(
         clouds.append(xyz @ relative[:3, :3].T + relative[:3, 3])
     cloud = np.concatenate(clouds).astype(np.float32)
     images = render_ranges(cloud, _motions(window.poses, future_steps), geometry)
-    last = window.ranges[-1]
-    holes = (images < 0) & (last > 0)
-    images[holes] = np.broadcast_to(last, images.shape)[holes]
+    fill_holes(images, window.ranges[-1])
     return images

@@ -28,7 +28,7 @@ from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
 from pcpnet_ros.pipeline import evaluation_windows
-from pcpnet_ros.prior import PriorError, rigid_prior
+from pcpnet_ros.prior import PRIOR_VERSION, PriorError, rigid_prior
 from pcpnet_ros.range_image import SensorGeometry
 from pcpnet_ros.sources import ScanSource, open_source
 from pcpnet_ros.training.errors import TrainingError
@@ -67,7 +67,7 @@ def cache_key(
         "future_steps": future,
     }
     if prior:  # entries without a prior keep their names
-        identity["prior"] = prior
+        identity["prior"] = f"{prior}-{PRIOR_VERSION}"
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
 
 

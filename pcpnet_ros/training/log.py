@@ -66,7 +66,7 @@ def plot_curves(log: Path, out: Path, baselines: dict[str, Scores]) -> None:
     left.legend()
     samples, chamfer = series(rows, "val_chamfer")
     right.plot(samples, chamfer, marker="o", label="PCPNet")
-    for (name, scores), style in zip(baselines.items(), ("--", ":"), strict=False):
+    for (name, scores), style in zip(baselines.items(), ("--", ":", "-."), strict=False):
         value = scores.mean("chamfer")
         if value is not None:
             right.axhline(value, linestyle=style, color="grey", label=f"{name} {value:.3g}")

@@ -31,7 +31,8 @@ __all__ = ["BASELINES", "METRICS", "Scores", "Validation", "score_cells", "score
 METRICS = ("chamfer", "range_loss", "mask_loss")
 """Per-step validation metrics, as evaluate names them."""
 
-BASELINES = ("repeat_last", "constant_velocity")
+BASELINES = ("repeat_last", "constant_velocity", "rigid_world")
+"""The lines of the validation curves: evaluate's baselines, the strongest last."""
 
 WindowValues = dict[str, list[float | None]]
 """One window's metric -> value per step (None: undefined, an empty cloud)."""
@@ -93,7 +94,11 @@ def _baseline_values(
     missing ones scored (and added to the file) first."""
     path = source.folder / "baselines.json"
     stored = json.loads(path.read_text()) if path.is_file() else {}
-    missing = {number for number in numbers if str(number) not in stored}
+    missing = {
+        number
+        for number in numbers
+        if not set(BASELINES) <= set(stored.get(str(number), {}))  # also files of fewer baselines
+    }
     if missing:
         geometry, past, future = config.geometry, config.past_steps, config.future_steps
         metadata = ModelMetadata(geometry, past, future, config.mask_threshold, {}, {})

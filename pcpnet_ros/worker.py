@@ -1,16 +1,19 @@
 """A latest-only worker: one thread handles the newest item put, older waiting ones are skipped.
 
-A producer that must never wait (a subscription callback) puts items into a single-slot mailbox;
-an item still waiting when the next arrives is replaced and counted, so a slow handler always
-gets the newest. `stop` sets a cancel flag the handler can check between its steps and joins the
-thread without a time limit: a handler inside a long native call (a network's forward pass) is
-waited for, never left running into the interpreter's exit, where a C++ thread still running
-aborts the process ("terminate called without an active exception"). No ROS here.
+A producer that must never wait (a subscription callback) puts items into a mailbox of
+`capacity` slots (1: latest-only); the oldest item still waiting when a full mailbox takes the
+next is dropped and counted, so a slow handler gets the newest (or, with more slots, every item
+in order, as long as it catches up within `capacity`). `stop` sets a cancel flag the handler can
+check between its steps and joins the thread without a time limit: a handler inside a long
+native call (a network's forward pass) is waited for, never left running into the
+interpreter's exit, where a C++ thread still running aborts the process ("terminate called
+without an active exception"). No ROS here.
 """
 
 from __future__ import annotations
 
 import threading
+from collections import deque
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
@@ -20,20 +23,23 @@ T = TypeVar("T")
 
 
 class LatestWorker(Generic[T]):
-    """Runs `handle` on the newest item put, in a thread of its own, until stopped; an exception
-    from `handle` goes to `on_error` and the worker goes on with the next item."""
+    """Runs `handle` on the items put, oldest first, in a thread of its own, until stopped,
+    keeping at most `capacity` waiting; an exception from `handle` goes to `on_error` and the
+    worker goes on with the next item."""
 
     def __init__(
         self,
         handle: Callable[[T], None],
         on_error: Callable[[Exception], None],
         name: str = "latest-worker",
+        capacity: int = 1,
     ) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
         self._handle = handle
         self._on_error = on_error
         self._condition = threading.Condition()
-        self._item: T | None = None
-        self._waiting = False
+        self._items: deque[T] = deque(maxlen=capacity)
         self._replaced = 0
         self._cancelled = threading.Event()
         # not a daemon: whatever happens, the interpreter's exit waits for the handler
@@ -41,7 +47,7 @@ class LatestWorker(Generic[T]):
 
     @property
     def replaced(self) -> int:
-        """Items replaced by a newer one before the handler took them."""
+        """Items dropped for a newer one before the handler took them."""
         with self._condition:
             return self._replaced
 
@@ -55,21 +61,21 @@ class LatestWorker(Generic[T]):
         self._thread.start()
 
     def put(self, item: T) -> None:
-        """Hand `item` to the worker, replacing (and counting) one it has not taken yet."""
+        """Hand `item` to the worker, dropping (and counting) the oldest waiting one when
+        `capacity` items wait already."""
         with self._condition:
-            if self._waiting:
+            if len(self._items) == self._items.maxlen:
                 self._replaced += 1
-            self._item, self._waiting = item, True
+            self._items.append(item)
             self._condition.notify()
 
     def _take(self) -> T | None:
         with self._condition:
-            while not self._waiting and not self._cancelled.is_set():
+            while not self._items and not self._cancelled.is_set():
                 self._condition.wait()
             if self._cancelled.is_set():
                 return None
-            item, self._item, self._waiting = self._item, None, False
-            return item
+            return self._items.popleft()
 
     def _run(self) -> None:
         while True:

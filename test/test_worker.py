@@ -1,5 +1,5 @@
-"""The core's latest-only worker: newest item wins, replaced ones are counted, stop waits for a
-handler in progress and an exception does not end the worker."""
+"""The core's worker: newest item wins (or, with more slots, every item in order), dropped ones
+are counted, stop waits for a handler in progress and an exception does not end the worker."""
 
 from __future__ import annotations
 
@@ -68,3 +68,28 @@ def test_stop_waits_for_the_handler_and_errors_go_to_on_error():
     assert not stopper.is_alive()
     assert finished == [True]
     assert [str(error) for error in errors] == ["bad item"]
+
+
+def test_with_more_slots_a_busy_handler_gets_every_item_in_order_up_to_the_capacity():
+    release, busy, done = threading.Event(), threading.Event(), threading.Event()
+    handled: list[int] = []
+
+    def handle(item: int) -> None:
+        handled.append(item)
+        if item == 0:
+            busy.set()
+            release.wait()
+        if item == 5:
+            done.set()
+
+    worker: LatestWorker[int] = LatestWorker(handle, print, capacity=3)
+    worker.start()
+    worker.put(0)
+    assert busy.wait(30)
+    for item in range(1, 6):  # 1 and 2 are dropped for 4 and 5: three wait at most
+        worker.put(item)
+    assert worker.replaced == 2
+    release.set()
+    assert done.wait(30)
+    worker.stop()
+    assert handled == [0, 3, 4, 5]

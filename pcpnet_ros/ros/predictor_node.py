@@ -87,6 +87,10 @@ __all__ = [
 
 OUTLIER_POINTS = 4 * SCRATCH_POINTS
 """After a cloud this large the freed heap is handed back to the system (next diagnostics tick)."""
+ODOMETRY_BACKLOG = 10
+"""Scans waiting for KISS-ICP at most (a second at 10 Hz): the odometry thread registers every
+scan in order and catches up after a burst; beyond this the oldest waiting is dropped (counted
+as odometry_dropped) rather than the transport losing clouds behind a busy callback."""
 ODOMETRY_SUBSCRIPTION_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 """Reliable, as odometry is published (nav_msgs convention, KISS-ICP's node): a best-effort
 subscription loses samples of a burst under Fast DDS's data sharing. A deep history keeps a
@@ -95,12 +99,14 @@ subscription loses samples of a burst under Fast DDS's data sharing. A deep hist
 
 @dataclass(frozen=True)
 class _Waiting:
-    """A scan in the odometry matcher's queue: projected (with its arrival time), or a cloud
-    rejected while scans waited, skipped in the window in its turn."""
+    """A scan waiting for its ego-motion (in the odometry matcher's or KISS-ICP's queue):
+    projected (with its arrival time), or a cloud rejected while scans waited, skipped in the
+    window in its turn."""
 
     frame_id: str
     projected: ProjectedScan | None = None
     arrival: float = 0.0
+    stamp_ns: int = 0
 
 
 class PredictorNode(Node):
@@ -198,6 +204,14 @@ class PredictorNode(Node):
             self._predict_and_publish, self._on_failure, "pcpnet-inference"
         )
         self._worker.start()
+        # KISS-ICP registers every scan in order in a thread of its own, so a slow registration
+        # delays the window instead of stalling the subscription (where DDS would drop clouds)
+        self._odometry_worker: LatestWorker[_Waiting] | None = None
+        if self.odometry is not None:
+            self._odometry_worker = LatestWorker(
+                self._register_and_accept, self._on_failure, "pcpnet-odometry", ODOMETRY_BACKLOG
+            )
+            self._odometry_worker.start()
         self.get_logger().info(f"ego-motion: {self._ego_motion_text()}")
         self.get_logger().info(f"listening on {self.subscription.topic_name}")
 
@@ -264,7 +278,10 @@ class PredictorNode(Node):
         frame_id = message.header.frame_id
         skipped = None
         queued = False
-        if self.matcher is not None:
+        if self._odometry_worker is not None:  # behind the scans waiting for KISS-ICP
+            queued = True
+            self._odometry_worker.put(_Waiting(frame_id, stamp_ns=stamp_ns))
+        elif self.matcher is not None:
             with self._matcher_lock:
                 if self.matcher.waiting:
                     queued = True
@@ -345,16 +362,27 @@ class PredictorNode(Node):
             with self._matcher_lock:
                 self._handle_released(self.matcher.add_scan(scan.stamp_ns, waiting))
             return
-        pose = None
-        if self.odometry is not None:
-            try:
-                pose = self._register(projected)
-            except OdometryError as error:
-                self._skip_without_odometry(
-                    scan.stamp_ns, scan.frame_id, ODOMETRY_FAILED, str(error)
-                )
-                return
-        self._accept(projected, pose, arrival, self.settings.odometry_frame)
+        if self._odometry_worker is not None:
+            self._odometry_worker.put(_Waiting(scan.frame_id, projected, arrival, scan.stamp_ns))
+            return
+        self._accept(projected, None, arrival, self.settings.odometry_frame)
+
+    def _register_and_accept(self, waiting: _Waiting) -> None:
+        """The odometry thread's step: register one scan with KISS-ICP and push it with its
+        pose (skipped without one); a cloud rejected behind it is skipped in its turn."""
+        if waiting.projected is None:
+            skipped = self._skip_rejected(waiting.stamp_ns, waiting.frame_id)
+            if skipped is not None and skipped.reset is not None:
+                self._log_reset(skipped)
+            return
+        try:
+            pose = self._register(waiting.projected)
+        except OdometryError as error:
+            self._skip_without_odometry(
+                waiting.stamp_ns, waiting.frame_id, ODOMETRY_FAILED, str(error)
+            )
+            return
+        self._accept(waiting.projected, pose, waiting.arrival, self.settings.odometry_frame)
 
     def _register(self, projected: ProjectedScan) -> npt.NDArray[np.float64] | None:
         """KISS-ICP's pose of a scan (None for a duplicate, which the window drops unregistered).
@@ -533,7 +561,10 @@ class PredictorNode(Node):
             period_ns = self.window.scan_period_ns
             doubted_ns = self.window.doubted_period_ns
         trained = not self.runtime.metadata.is_placeholder
-        return self.diagnostics.statistics(period_ns, self._worker.replaced, trained, doubted_ns)
+        values = self.diagnostics.statistics(period_ns, self._worker.replaced, trained, doubted_ns)
+        if self._odometry_worker is not None:
+            values["odometry_dropped"] = self._odometry_worker.replaced
+        return values
 
     def _publish_diagnostics(self) -> None:
         self._throttle.flush()
@@ -560,8 +591,10 @@ class PredictorNode(Node):
         self.outputs.diagnostics.publish(array)
 
     def close(self) -> None:
-        """Stop the worker, waiting for a window in progress (it stops between steps), then the
-        message builder and the node."""
+        """Stop the odometry and inference workers, waiting for a scan or window in progress
+        (the latter stops between steps), then the message builder and the node."""
+        if self._odometry_worker is not None:
+            self._odometry_worker.stop()
         self._worker.stop()
         self._builder.shutdown(wait=True, cancel_futures=True)
         self.destroy_node()

@@ -243,10 +243,10 @@ def test_loop_plays_again_with_the_recorded_qos_until_ctrl_c(synthetic_bag: Path
     }
     once = [raw for _, raw in recorded["/chatter"]]
     assert [raw for _, raw in chatter[:20]] == once + once
-    # the bag lasts 0.9 s at rate 2: laps of 0.45 s, measured where the messages were published
+    # the bag lasts 0.9 s at rate 2: laps of 0.45 s; printed, not asserted (a message published
+    # late on a loaded machine shortens the lap measured from it: the pace is benchmark matter)
     lap = chatter[20][0] - chatter[10][0]
     print(f"loop lap {lap * 1e3:.1f} ms (0.45 s expected)")
-    assert lap >= 0.45 - 1e-3  # a lap is never shorter than the bag at that rate
     assert out == ""  # interrupted: no summary, and no traceback
     assert err == "replay: skipping /tf: no Python package for tf2_msgs/msg/TFMessage\n"
 

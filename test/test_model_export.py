@@ -32,8 +32,11 @@ from pcpnet_ros.model.runtime import (
     read_metadata,
     verdict_refusal,
 )
+from pcpnet_ros.odometry import kiss_icp_poses
+from pcpnet_ros.pipeline import Predictor, evaluation_windows
 from pcpnet_ros.precision import cpu_bf16_supported
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
+from pcpnet_ros.sources.kitti import KittiSequence
 
 from model_presets import TINY
 
@@ -336,8 +339,8 @@ def test_not_a_model_file(tmp_path: Path) -> None:
 
 
 def test_default_model_is_packaged_trained_and_predicts_real_scans(shared_dir: Path) -> None:
-    """The packaged default is trained, small enough to ship, and predicts clouds (not empty
-    masks) from the real sample's scans."""
+    """The packaged default is trained, conditioned on ego-motion, small enough to ship, and
+    predicts clouds (not empty masks) from the real sample's scans and their KISS-ICP poses."""
     path = default_model_path()
     assert path.name == "pcpnet_default.pt"
     assert path.stat().st_size < 25_000_000
@@ -345,26 +348,31 @@ def test_default_model_is_packaged_trained_and_predicts_real_scans(shared_dir: P
     assert not metadata.is_placeholder
     assert metadata.weights["trained"] is True
     assert metadata.geometry == KITTI_HDL64
-    with np.load(shared_dir / "fixtures" / "pcpnet_official_small_io.npz") as archive:
-        past = np.asarray(archive["past_range"], dtype=np.float32)
-    predicted, mask_logits = ModelRuntime(path).predict(past)
-    assert predicted.shape == mask_logits.shape == (5, 64, 2048)
-    kept = (mask_logits >= 0).mean(axis=(1, 2))
-    observed = (past[-1] > 0).mean()
+    assert metadata.ego_motion and metadata.prior == "rigid_world"
+    with KittiSequence(shared_dir / "data/kitti_sample/sequences/91") as source:
+        window = next(iter(evaluation_windows(source, 5, 5, KITTI_HDL64)))
+    past = dataclasses.replace(window.past, poses=kiss_icp_poses(window.past_points))
+    runtime = ModelRuntime(path)
+    prediction = Predictor(runtime, KITTI_HDL64, 0.5, prior_steps=5).predict_window(past)
+    assert prediction.range.shape == (5, 64, 2048)
+    kept = prediction.mask.mean(axis=(1, 2))
+    observed = (past.ranges[-1] > 0).mean()
     assert np.all(kept > 0.5 * observed)  # most of the scan survives every step
-    ranges = predicted[mask_logits >= 0]
+    ranges = prediction.range[prediction.mask]
     assert np.isfinite(ranges).all() and ranges.min() >= KITTI_HDL64.min_range
 
 
 @needs_cpu_bf16
-def test_default_model_bf16_is_refused_by_its_export_verdict() -> None:
-    """bf16 on these weights misses the limits (measured at export, on a bf16 CPU, on the real
-    sample; the verdict is in the older format, without "measured")."""
+def test_default_model_runs_bf16_as_its_export_verdict_says() -> None:
+    """The default's bf16 verdict was measured at export (on a bf16 CPU, on the real sample's
+    window and prior); the runtime runs bf16 where it was accepted and refuses it where not."""
     verdict = read_metadata(default_model_path()).export["reduced_precision"]["bf16"]
-    assert not verdict["accepted"] and verdict["median_abs_range"] > 0.02
-    refused = r"precision 'bf16' is refused for this model: .* 0\.036 m"
-    with pytest.raises(ModelError, match=refused):
-        ModelRuntime(default_model_path(), precision="bf16")
+    assert verdict["measured"] and verdict["device"] == "cpu"
+    if verdict["accepted"]:
+        assert ModelRuntime(default_model_path(), precision="bf16").precision == "bf16"
+    else:
+        with pytest.raises(ModelError, match="precision 'bf16' is refused for this model"):
+            ModelRuntime(default_model_path(), precision="bf16")
 
 
 @pytest.mark.usefixtures("without_cpu_bf16")

@@ -117,7 +117,9 @@ def test_launch_arguments_win_over_the_params_file_in_the_real_node(
         assert started.wait_for_line("listening on", 60), started.output()
         assert "listening on /points" in started.output()
         assert str(visible_model) in started.output()
-        assert str(share / "pcpnet_ros" / "config" / "fastdds_large_data.xml") in started.output()
+        # logged once the node is built, after "listening on"
+        profile = str(share / "pcpnet_ros" / "config" / "fastdds_large_data.xml")
+        assert started.wait_for_line(profile, 30), started.output()
 
 
 def test_parameter_file_names_the_node_and_only_declared_parameters():

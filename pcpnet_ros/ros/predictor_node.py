@@ -261,14 +261,19 @@ class PredictorNode(Node):
         return result
 
     # One call site per severity: rclpy refuses two severities from one line of code.
+    # Silent once Ctrl-C shut the context down: the odometry and inference threads may still
+    # finish a scan before close() joins them, and rosout cannot take their lines any more.
     def _info(self, message: str) -> None:
-        self.get_logger().info(message)
+        if self.context.ok():
+            self.get_logger().info(message)
 
     def _warn(self, message: str) -> None:
-        self.get_logger().warning(message)
+        if self.context.ok():
+            self.get_logger().warning(message)
 
     def _error(self, message: str) -> None:
-        self.get_logger().error(message)
+        if self.context.ok():
+            self.get_logger().error(message)
 
     def _reject(self, message: PointCloud2, reason: str, detail: str, cause: str) -> None:
         """Count and log (throttled per cause) a refused cloud; a cloud that is the stream's
@@ -370,6 +375,8 @@ class PredictorNode(Node):
     def _register_and_accept(self, waiting: _Waiting) -> None:
         """The odometry thread's step: register one scan with KISS-ICP and push it with its
         pose (skipped without one); a cloud rejected behind it is skipped in its turn."""
+        if not self.context.ok():  # Ctrl-C: the scans still waiting are not registered
+            return
         if waiting.projected is None:
             skipped = self._skip_rejected(waiting.stamp_ns, waiting.frame_id)
             if skipped is not None and skipped.reset is not None:

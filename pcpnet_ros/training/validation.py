@@ -17,7 +17,7 @@ import numpy.typing as npt
 import torch
 from torch import nn
 
-from pcpnet_ros.evaluation.methods import build_methods
+from pcpnet_ros.evaluation.methods import BASELINES, build_methods
 from pcpnet_ros.metrics import chamfer_distance, mask_loss, range_loss
 from pcpnet_ros.model.config import PCPNetConfig
 from pcpnet_ros.model.runtime import ModelMetadata
@@ -31,8 +31,6 @@ __all__ = ["BASELINES", "METRICS", "Scores", "Validation", "score_cells", "score
 METRICS = ("chamfer", "range_loss", "mask_loss")
 """Per-step validation metrics, as evaluate names them."""
 
-BASELINES = ("repeat_last", "constant_velocity", "rigid_world")
-"""The lines of the validation curves: evaluate's baselines, the strongest last."""
 
 WindowValues = dict[str, list[float | None]]
 """One window's metric -> value per step (None: undefined, an empty cloud)."""

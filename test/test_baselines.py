@@ -24,6 +24,8 @@ from pcpnet_ros.pipeline import evaluation_windows
 from pcpnet_ros.range_image import KITTI_HDL64, project, reproject
 from pcpnet_ros.sources.kitti import KittiSequence
 
+from paused_sample import paused_sample
+
 PAST = FUTURE = 5
 
 
@@ -150,12 +152,7 @@ def test_one_odometry_over_the_stream_gives_every_window_its_poses(
     that overlap share their scans' poses, and the odometry restarts with the window after the
     pause, so the second run's poses are the first's."""
     sample = shared_dir / "data" / "kitti_sample" / "sequences" / "91"
-    copy = tmp_path / "paused"
-    (copy / "velodyne").mkdir(parents=True)
-    for number, scan in enumerate([*sorted((sample / "velodyne").glob("*.bin"))] * 2):
-        (copy / "velodyne" / f"{number:06d}.bin").symlink_to(scan)
-    times = [0.1 * k for k in range(10)] + [5.0 + 0.1 * k for k in range(10)]
-    (copy / "times.txt").write_text("".join(f"{t:.6f}\n" for t in times))
+    copy = paused_sample(sample, tmp_path / "paused")
     odometry = StreamOdometry()
     windows = list(evaluation_windows(KittiSequence(copy), 2, 2, KITTI_HDL64, odometry=odometry))
     assert [w.indices[0] for w in windows] == [*range(7), *range(10, 17)]

@@ -30,6 +30,8 @@ from pcpnet_ros.odometry import kiss_icp_poses
 from pcpnet_ros.range_image import project, reproject
 from pcpnet_ros.sources.kitti import KittiSequence
 
+from paused_sample import paused_sample
+
 FUTURE = 5
 PICTURES = ("chamfer_per_step.png", "window_0_birds_eye.png", "window_0_range_images.png")
 
@@ -181,12 +183,7 @@ def test_a_bag_of_the_sample_scores_as_the_folder(
 
 def test_windows_across_a_pause_are_not_evaluated(sample: Path, tmp_path: Path, evaluated):
     """The sample twice, 4 s apart: the two runs are windows, none of the nine spanning both."""
-    copy = tmp_path / "paused"
-    (copy / "velodyne").mkdir(parents=True)
-    for number, scan in enumerate([*sorted((sample / "velodyne").glob("*.bin"))] * 2):
-        (copy / "velodyne" / f"{number:06d}.bin").symlink_to(scan)
-    times = [0.1 * k for k in range(10)] + [5.0 + 0.1 * k for k in range(10)]
-    (copy / "times.txt").write_text("".join(f"{t:.6f}\n" for t in times))
+    copy = paused_sample(sample, tmp_path / "paused")
     out = tmp_path / "out"
     run(str(copy), "--out", str(out), "--methods", "repeat_last", "--workers", "2")
     windows = metrics(out)["windows"]

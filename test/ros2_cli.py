@@ -72,6 +72,21 @@ def ros2(
     )  # fmt: skip
 
 
+PARAM_DISCOVERY_SECONDS = 20
+
+
+def ros2_param(
+    verb: str, arguments: Sequence[str], environment: dict[str, str]
+) -> subprocess.CompletedProcess[str]:
+    """`ros2 param VERB ARGUMENTS` given time to discover the node: each call is a new process
+    whose discovery starts afresh, and the CLI's own 1 s wait ends in 'Node not found' on a
+    loaded machine even after `ros2 node list` showed the node."""
+    timeout = ["--timeout", str(PARAM_DISCOVERY_SECONDS)]
+    return ros2(
+        ["param", verb, *arguments, *timeout], environment, timeout=60 + PARAM_DISCOVERY_SECONDS
+    )
+
+
 def wait_for_node(name: str, environment: dict[str, str], timeout: float = 30) -> bool:
     """Whether `ros2 node list` shows `name` within `timeout` s (discovery takes a moment, more
     on a loaded machine: a user would look before `ros2 param`)."""

@@ -20,7 +20,7 @@ from pcpnet_ros.ros.client import OUTPUT_QOS
 from pcpnet_ros.ros.local_graph import spun_node
 from pcpnet_ros.sources.kitti import KittiSequence
 
-from ros2_cli import Started, ros2, start, wait_for_node
+from ros2_cli import Started, ros2, ros2_param, start, wait_for_node
 from ros_harness import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
@@ -88,7 +88,7 @@ def test_params_file_applies_and_ctrl_c_while_the_network_labels_stops_cleanly(
     node = _run_predictor(ros2_environment, "--params-file", str(params_file))
     try:
         for name, value in [("stamp_mode", "input"), ("input_topic", "/fuzz/points")]:
-            result = ros2(["param", "get", NODE, name], ros2_environment)
+            result = ros2_param("get", [NODE, name], ros2_environment)
             assert result.stdout.strip() == f"String value is: {value}", result.stderr
         with spun_node("pcpnet_test_client") as client:
             labels: list[Image] = []
@@ -121,16 +121,16 @@ def test_params_file_applies_and_ctrl_c_while_the_network_labels_stops_cleanly(
 
 def test_ros2_param_set_dump_and_load_round_trip(visible_model, ros2_environment, tmp_path):
     with _run_predictor(ros2_environment, "-p", f"model_path:={visible_model}") as node:
-        result = ros2(["param", "set", NODE, "use_sim_time", "true"], ros2_environment)
+        result = ros2_param("set", [NODE, "use_sim_time", "true"], ros2_environment)
         assert result.returncode == 0 and "Set parameter successful" in result.stdout, (
             result.stdout + result.stderr
         )
-        result = ros2(["param", "set", NODE, "model_path", "/tmp/other.pt"], ros2_environment)
+        result = ros2_param("set", [NODE, "model_path", "/tmp/other.pt"], ros2_environment)
         assert "model_path: fixed once the node runs" in result.stdout + result.stderr
-        result = ros2(["param", "set", NODE, "max_gap_factor", "2.5"], ros2_environment)
+        result = ros2_param("set", [NODE, "max_gap_factor", "2.5"], ros2_environment)
         assert "Set parameter successful" in result.stdout, result.stdout + result.stderr
 
-        dump = ros2(["param", "dump", NODE], ros2_environment)
+        dump = ros2_param("dump", [NODE], ros2_environment)
         assert dump.returncode == 0, dump.stderr
         dumped = yaml.safe_load(dump.stdout)[NODE]["ros__parameters"]
         assert dumped["use_sim_time"] is True
@@ -139,8 +139,8 @@ def test_ros2_param_set_dump_and_load_round_trip(visible_model, ros2_environment
         dump_file = tmp_path / "dump.yaml"
         dump_file.write_text(dump.stdout)
 
-        ros2(["param", "set", NODE, "max_gap_factor", "4.0"], ros2_environment)
-        loaded = ros2(["param", "load", NODE, str(dump_file)], ros2_environment)
+        ros2_param("set", [NODE, "max_gap_factor", "4.0"], ros2_environment)
+        loaded = ros2_param("load", [NODE, str(dump_file)], ros2_environment)
         assert loaded.returncode == 0, loaded.stderr
         failed = [line for line in loaded.stderr.splitlines() if "failed" in line]
         assert all(any(name in line for name in RCLPY_READ_ONLY) for line in failed), (
@@ -148,12 +148,12 @@ def test_ros2_param_set_dump_and_load_round_trip(visible_model, ros2_environment
         )
         for name in ("model_path", "max_gap_factor", "use_sim_time", "input_topic"):
             assert f"Set parameter {name} successful" in loaded.stdout, loaded.stdout
-        result = ros2(["param", "get", NODE, "max_gap_factor"], ros2_environment)
+        result = ros2_param("get", [NODE, "max_gap_factor"], ros2_environment)
         assert result.stdout.strip() == "Double value is: 2.5"
     assert node.process.returncode == 0, node.output()
     # the dump is a parameter file the node starts with, too
     with _run_predictor(ros2_environment, "--params-file", str(dump_file)) as restarted:
-        result = ros2(["param", "get", NODE, "max_gap_factor"], ros2_environment)
+        result = ros2_param("get", [NODE, "max_gap_factor"], ros2_environment)
         assert result.stdout.strip() == "Double value is: 2.5"
     assert restarted.process.returncode == 0, restarted.output()
 

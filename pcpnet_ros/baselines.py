@@ -115,20 +115,24 @@ def _in_newest_frame(
 def nearest_neighbour(
     images: npt.NDArray[np.float32], rows: int, columns: int
 ) -> npt.NDArray[np.float32]:
-    """For each pixel of range images [F, H, W] (-1 empty) the smallest range among the other
-    non-empty pixels at most `rows` rows and `columns` columns away (columns wrap: a full turn),
-    -1 where there is none: the surface nearest the sensor around it, as a z-buffer sees it."""
+    """For each pixel of range images [F, H, W] (-1 empty) the smallest range among the
+    non-empty pixels at most `rows` rows and `columns` columns away, itself included (columns
+    wrap: a full turn), -1 where there is none: the surface nearest the sensor around it, as a
+    z-buffer sees it. A separable minimum whose column reach doubles with each shift."""
     far = np.float32(np.inf)
-    valid = np.where(images > 0, images, far)
-    padded = np.pad(valid, ((0, 0), (rows, rows), (0, 0)), constant_values=far)
-    height = images.shape[1]
-    nearest = np.full_like(valid, far)
-    for row in range(-rows, rows + 1):
-        shifted = padded[:, rows + row : rows + row + height]
-        for column in range(-columns, columns + 1):
-            if row or column:
-                np.minimum(nearest, np.roll(shifted, -column, axis=2), out=nearest)
-    return np.where(np.isfinite(nearest), nearest, np.float32(-1.0)).astype(np.float32)
+    along_row = np.where(images > 0, images, far)
+    reach = 0
+    while reach < columns:
+        step = min(reach + 1, columns - reach)  # [-reach, reach] grows to [-reach - step, ...]
+        shifted = np.minimum(np.roll(along_row, step, axis=2), np.roll(along_row, -step, axis=2))
+        along_row = np.minimum(along_row, shifted)
+        reach += step
+    nearest = along_row.copy()
+    for row in range(1, min(rows, images.shape[1] - 1) + 1):  # rows do not wrap
+        np.minimum(nearest[:, row:], along_row[:, :-row], out=nearest[:, row:])
+        np.minimum(nearest[:, :-row], along_row[:, row:], out=nearest[:, :-row])
+    nearest[np.isinf(nearest)] = -1.0
+    return nearest
 
 
 def rigid_world(

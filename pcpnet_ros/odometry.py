@@ -12,6 +12,7 @@ import numpy.typing as npt
 from pcpnet_ros.errors import PcpnetError
 
 __all__ = [
+    "CONVERGENCE",
     "MAX_STEP_ROTATION",
     "MAX_STEP_TRANSLATION",
     "OdometryError",
@@ -27,6 +28,11 @@ MIN_RANGE = 3.0
 
 VOXEL_SIZE = 1.0
 """Metres: KISS-ICP's map voxel, its own choice of max_range / 100 for a 64-beam car LiDAR."""
+
+CONVERGENCE = 1e-3
+"""ICP stops once an iteration moves the pose less than this (KISS-ICP's default: 1e-4). On
+the real sample the poses move by at most 5 mm (a tenth of a pixel at 30 m) and a
+registration takes about 70 % of the time (README, Ego-motion)."""
 
 
 MAX_STEP_TRANSLATION = 5.0
@@ -68,7 +74,7 @@ class StreamOdometry:
         self._config = KISSConfig(
             data=DataConfig(max_range=max_range, min_range=min_range, deskew=False),
             mapping=MappingConfig(voxel_size=voxel_size),
-            registration=RegistrationConfig(max_num_threads=1),
+            registration=RegistrationConfig(max_num_threads=1, convergence_criterion=CONVERGENCE),
         )
         self.min_range, self.max_range = min_range, max_range
         self.reset()

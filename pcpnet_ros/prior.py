@@ -12,9 +12,11 @@ pixel-edge recomputation: a prior, not a measurement), so the node, `evaluate` a
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
+import torch
 
 from pcpnet_ros.baselines import fill_holes
 from pcpnet_ros.errors import PcpnetError
@@ -23,7 +25,7 @@ from pcpnet_ros.range_image import EMPTY, SensorGeometry
 
 __all__ = ["PRIORS", "PRIOR_SCANS", "PRIOR_VERSION", "PriorError", "render_ranges", "rigid_prior"]
 
-PRIOR_VERSION = 2
+PRIOR_VERSION = 3
 """Bumped whenever the prior's images change (training caches hold them)."""
 
 PRIORS = ("rigid_world",)
@@ -39,44 +41,38 @@ class PriorError(PcpnetError, ValueError):
 
 
 def render_ranges(
-    points: npt.NDArray[np.float32], transforms: npt.NDArray[np.float64], geometry: SensorGeometry
+    clouds: Sequence[npt.NDArray[np.float32]],
+    transforms: npt.NDArray[np.float64],
+    geometry: SensorGeometry,
 ) -> npt.NDArray[np.float32]:
-    """Range images [F, H, W] (EMPTY where no point) of points [N, 3] seen through each of the
-    transforms [F, 4, 4] (points_k = T_k @ points), the nearest point winning each pixel."""
+    """Range images [F, H, W] (EMPTY where no point) of the clouds [N_s, 3] seen through
+    transforms [S, F, 4, 4] (cloud s at step k: T[s, k] @ points), the nearest point winning
+    each pixel. Torch, not numpy: its vectorised atan2 and scatter-min are what make the prior
+    affordable at the sensor's rate."""
     height, width = geometry.shape
-    steps = len(transforms)
-    rotation = transforms[:, :3, :3].astype(np.float32)
-    translation = transforms[:, :3, 3].astype(np.float32)
-    px, py, pz = (np.ascontiguousarray(points[:, axis]) for axis in range(3))
-    x, y, z = (
-        rotation[:, axis, 0, None] * px
-        + rotation[:, axis, 1, None] * py
-        + rotation[:, axis, 2, None] * pz
-        + translation[:, axis, None]
-        for axis in range(3)
-    )
-    depth = np.sqrt(x * x + y * y + z * z)
-    column = np.arctan2(y, x)
-    column *= np.float32(-0.5 / math.pi)
-    column += np.float32(0.5)
-    column *= np.float32(width)
-    row = np.divide(z, depth, out=np.zeros_like(z), where=depth > 0)
-    np.arcsin(np.clip(row, -1.0, 1.0, out=row), out=row)
-    row += np.float32(abs(geometry.fov_down))
-    row *= np.float32(-height / geometry.fov)
-    row += np.float32(height)
+    steps = transforms.shape[1]
+    matrices = torch.from_numpy(transforms.astype(np.float32))
+    moved = torch.cat(
+        [
+            torch.matmul(matrix[:, :3, :3], torch.from_numpy(points).T) + matrix[:, :3, 3:]
+            for points, matrix in zip(clouds, matrices, strict=True)
+        ],
+        dim=2,
+    )  # [F, 3, N]
+    x, y, z = moved.unbind(1)
+    depth = (x * x + y * y + z * z).sqrt_()
+    column = torch.atan2(y, x).mul_(-0.5 / math.pi).add_(0.5).mul_(width)
+    row = torch.where(depth > 0, z / depth, 0.0).clamp_(-1.0, 1.0).asin_()
+    row.add_(abs(geometry.fov_down)).mul_(-height / geometry.fov).add_(height)
     # clamp(floor(v), 0, size - 1): truncation equals floor once negatives are clamped to 0
-    pixel = np.empty(row.shape, dtype=np.int32)
-    np.clip(row, 0, height - 1, out=pixel, casting="unsafe")
-    pixel *= width
-    column_index = np.empty(column.shape, dtype=np.int32)
-    np.clip(column, 0, width - 1, out=column_index, casting="unsafe")
-    pixel += column_index
-    pixel += (np.arange(steps, dtype=np.int32) * (height * width))[:, None]
-    nearest = np.full(steps * height * width, np.inf, dtype=np.float32)
-    np.minimum.at(nearest, pixel.reshape(-1), depth.reshape(-1))
-    nearest[np.isinf(nearest)] = EMPTY
-    return nearest.reshape(steps, height, width)
+    pixel = row.clamp_(0, height - 1).to(torch.int64).mul_(width)
+    pixel += column.clamp_(0, width - 1).to(torch.int64)
+    pixel += (torch.arange(steps) * (height * width))[:, None]
+    nearest = torch.full((steps * height * width,), math.inf)
+    nearest.scatter_reduce_(0, pixel.reshape(-1), depth.reshape(-1), reduce="amin")
+    nearest.masked_fill_(torch.isinf(nearest), EMPTY)
+    images: npt.NDArray[np.float32] = nearest.reshape(steps, height, width).numpy()
+    return images
 
 
 def _motions(poses: npt.NDArray[np.float64], steps: int) -> npt.NDArray[np.float64]:
@@ -103,14 +99,13 @@ def rigid_prior(
     if len(window.poses) < 2 or not 1 <= scans <= len(window.poses):
         raise PriorError(f"need >= 2 poses and 1 <= scans <= {len(window.poses)}, got {scans}")
     newest = window.poses[-1]
-    clouds = []
+    motions = _motions(window.poses, future_steps)
+    clouds, transforms = [], []
     for image, points, pose in zip(
         window.ranges[-scans:], window.xyz[-scans:], window.poses[-scans:], strict=True
     ):
-        xyz = points[image > 0].astype(np.float64)
-        relative = np.linalg.solve(newest, pose)  # this scan's frame -> the newest scan's
-        clouds.append(xyz @ relative[:3, :3].T + relative[:3, 3])
-    cloud = np.concatenate(clouds).astype(np.float32)
-    images = render_ranges(cloud, _motions(window.poses, future_steps), geometry)
+        clouds.append(np.ascontiguousarray(points[image > 0], dtype=np.float32))
+        transforms.append(motions @ np.linalg.solve(newest, pose))  # via the newest scan's frame
+    images = render_ranges(clouds, np.stack(transforms), geometry)
     fill_holes(images, window.ranges[-1])
     return images

@@ -136,13 +136,14 @@ def test_rigid_world_is_constant_velocity_for_one_scan_and_fills_only_holes(scan
 def test_nearest_neighbour_wraps_columns_not_rows():
     image = np.full((1, 3, 6), -1.0, dtype=np.float32)
     image[0, 0, 0], image[0, 2, 5], image[0, 1, 3] = 5.0, 7.0, 9.0
-    expected = [  # a pixel's own range does not count
-        [-1.0, 5.0, 9.0, 9.0, 9.0, 5.0],  # column 0's 5 reaches column 5 (a full turn)
-        [5.0, 5.0, 9.0, -1.0, 7.0, 5.0],
-        [7.0, -1.0, 9.0, 9.0, 7.0, -1.0],  # rows do not wrap: row 0 is out of row 2's reach
+    expected = [  # a pixel's own range counts
+        [5.0, 5.0, 9.0, 9.0, 9.0, 5.0],  # column 0's 5 reaches column 5 (a full turn)
+        [5.0, 5.0, 9.0, 9.0, 7.0, 5.0],
+        [7.0, -1.0, 9.0, 9.0, 7.0, 7.0],  # rows do not wrap: row 0 is out of row 2's reach
     ]
     np.testing.assert_array_equal(nearest_neighbour(image, 1, 1)[0], expected)
-    assert np.all(nearest_neighbour(image, 0, 0) == -1.0)
+    np.testing.assert_array_equal(nearest_neighbour(image, 0, 0), image)
+    np.testing.assert_array_equal(nearest_neighbour(image, 0, 2)[0, 1], [-1.0] + [9.0] * 5)
 
 
 def test_one_odometry_over_the_stream_gives_every_window_its_poses(

@@ -46,6 +46,9 @@ def test_node_section_prints_latency_minus_model(
     assert _figure(output, "clouds                   end-to-end minus model") > 0
     assert _figure(output, "clouds + range images    end-to-end minus model") > 0
     assert "node in its own process" in output
+    assert _figure(output, "voxel 1.0 m: median") > 0
+    assert _figure(output, "rigid-world prior (F = 5, 12 windows") > 0  # 2 plays x 6 windows
+    assert _figure(output, "odometry + prior, voxel 1.5 m:") > 0
 
 
 def test_node_section_with_a_semantic_model_times_every_output(

@@ -10,8 +10,8 @@ probability and label images): its figure subtracts both networks' forward passe
 The node registers every scan with KISS-ICP (its default ego-motion) before pushing it: the
 end-to-end figure includes that, and the odometry time is printed beside it; the sample is
 played forward again and again, each time after a pause, so the odometry starts over instead of
-seeing the drive jump back. `odometry_timings` registers the same full scans in this process at
-several voxel sizes.
+seeing the drive jump back. `ego_motion_timings` registers the same full scans in this process at
+several voxel sizes and renders the rigid-world prior from the poses.
 
 The node runs in a process of its own, as deployed (`ros2 run pcpnet_ros predictor`), with the
 shipped Fast DDS profile unless one is set; the scans are published and the outputs received in
@@ -157,7 +157,7 @@ def node_timings(
             )
         if semantic_model is None:
             rows.append("  semantic outputs: not measured (pass --semantic-model FILE)")
-            return rows + odometry_timings(scans)
+            return rows + ego_motion_timings(scans)
         result = _run(model, scans, windows, True, semantic_model)
         rows.append(
             f"  {'every output + semantics':<24} end-to-end minus both networks "
@@ -167,30 +167,61 @@ def node_timings(
             f" odometry {result['odometry_ms']:.1f} ms, dropped {result['windows_dropped']:.0f},"
             " median of last 50)"
         )
-    return rows + odometry_timings(scans)
+    return rows + ego_motion_timings(scans)
 
 
-def odometry_timings(
+def ego_motion_timings(
     scans: Sequence[npt.NDArray[np.float32]],
     voxel_sizes: Sequence[float] = VOXEL_SIZES,
     plays: int = 2,
 ) -> list[str]:
     """Printable rows: KISS-ICP's time to register one scan as the node does (one StreamOdometry
-    over the stream, starting over at each of `plays` plays of `scans`), per voxel size."""
+    over the stream, starting over at each of `plays` plays of `scans`), per voxel size, and the
+    rigid-world prior's time on the windows those poses give (the rest of the ego-motion budget:
+    odometry plus prior per scan)."""
     from pcpnet_ros.odometry import StreamOdometry
+    from pcpnet_ros.pipeline import ScanWindow, project_scan
+    from pcpnet_ros.prior import rigid_prior
+    from pcpnet_ros.range_image import KITTI_HDL64
+    from pcpnet_ros.scan import Scan
 
     rows = [f"KISS-ICP registration, {len(scans[0])}-point scans, {plays} x {len(scans)} scans"]
+    prior_times: list[float] = []
+    medians = []
     for voxel_size in voxel_sizes:
         odometry = StreamOdometry(voxel_size=voxel_size)
+        window = ScanWindow(past_steps=5)
         times = []
         for _ in range(plays):
             odometry.reset()
-            for points in scans:
+            window.reset()
+            for number, points in enumerate(scans):
                 start = time.perf_counter()
-                odometry.register(points)
+                pose = odometry.register(points)
                 times.append((time.perf_counter() - start) * 1e3)
+                if voxel_size != voxel_sizes[0]:
+                    continue
+                scan = Scan(int(number * 1e8), "velodyne", points)
+                window.push_scan(project_scan(scan, KITTI_HDL64), pose)
+                past = window.window()
+                if past is not None:
+                    start = time.perf_counter()
+                    rigid_prior(past, 5, KITTI_HDL64)
+                    prior_times.append((time.perf_counter() - start) * 1e3)
+        medians.append(float(np.median(times)))
         rows.append(
-            f"  voxel {voxel_size:.1f} m: median {np.median(times):6.1f} ms, "
+            f"  voxel {voxel_size:.1f} m: median {medians[-1]:6.1f} ms, "
             f"90th percentile {np.percentile(times, 90):6.1f} ms"
         )
+    prior_median = float(np.median(prior_times))
+    rows.append(
+        f"rigid-world prior (F = 5, {len(prior_times)} windows of voxel {voxel_sizes[0]:.1f} m "
+        f"poses): median {prior_median:6.1f} ms, 90th percentile "
+        f"{np.percentile(prior_times, 90):6.1f} ms"
+    )
+    rows += [
+        f"  odometry + prior, voxel {voxel_size:.1f} m: {median + prior_median:6.1f} ms median "
+        "per scan (budget 30 ms)"
+        for voxel_size, median in zip(voxel_sizes, medians, strict=True)
+    ]
     return rows

@@ -15,6 +15,7 @@ __all__ = [
     "CONVERGENCE",
     "MAX_STEP_ROTATION",
     "MAX_STEP_TRANSLATION",
+    "ODOMETRY_VERSION",
     "OdometryError",
     "StreamOdometry",
     "kiss_icp_poses",
@@ -28,6 +29,9 @@ MIN_RANGE = 3.0
 
 VOXEL_SIZE = 1.0
 """Metres: KISS-ICP's map voxel, its own choice of max_range / 100 for a 64-beam car LiDAR."""
+
+ODOMETRY_VERSION = 1
+"""Bumped whenever StreamOdometry's poses change (training caches hold priors made from them)."""
 
 CONVERGENCE = 1e-3
 """ICP stops once an iteration moves the pose less than this (KISS-ICP's default: 1e-4). On

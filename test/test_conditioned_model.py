@@ -15,7 +15,7 @@ from pcpnet_ros.model.config import SMALL
 from pcpnet_ros.model.errors import ConfigError, ModelError
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime, read_metadata
-from pcpnet_ros.odometry import kiss_icp_poses
+from pcpnet_ros.odometry import StreamOdometry, kiss_icp_poses
 from pcpnet_ros.pipeline import EvaluationWindow, Predictor, Window, evaluation_windows
 from pcpnet_ros.prior import PriorError, rigid_prior
 from pcpnet_ros.range_image import KITTI_HDL64
@@ -119,3 +119,26 @@ def test_the_training_cache_holds_each_window_s_prior(tmp_path: Path) -> None:
         )
     plain = cached_source(spec, KITTI_HDL64, PAST, FUTURE, tmp_path)
     assert plain.priors is None and plain.folder != cached.folder
+
+
+def test_the_training_cache_renders_priors_from_kiss_icp_as_the_node_would(tmp_path: Path):
+    """prior_poses kiss_icp: the poses of one KISS-ICP over the drive, not the simulator's
+    truth; the images are those of the windows such an odometry gives, near the truth's."""
+    spec = "sim:seed=7,scans=11"
+    truth = cached_source(spec, KITTI_HDL64, PAST, FUTURE, tmp_path, "rigid_world")
+    odometry = cached_source(spec, KITTI_HDL64, PAST, FUTURE, tmp_path, "rigid_world", "kiss_icp")
+    assert odometry.folder != truth.folder
+    assert odometry.priors is not None and truth.priors is not None
+    from pcpnet_ros.sources import open_source
+
+    with open_source(spec) as source:
+        scans = [dataclasses.replace(scan, pose=None) for scan in source]
+    windows = list(evaluation_windows(scans, PAST, FUTURE, KITTI_HDL64, odometry=StreamOdometry()))
+    assert [tuple(row) for row in odometry.windows] == [w.indices for w in windows]
+    for number, window in enumerate(windows):
+        assert window.odometry
+        expected = rigid_prior(window.past, FUTURE, KITTI_HDL64)
+        assert np.array_equal(odometry.priors[number], expected)
+        assert not np.array_equal(odometry.priors[number], truth.priors[number])
+        both = (expected > 0) & (truth.priors[number] > 0)
+        assert np.median(np.abs(expected - truth.priors[number])[both]) < 0.2  # metres

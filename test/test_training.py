@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from torch.nn.utils import get_total_norm
 
 from pcpnet_ros.cli import export_model, train_semantic
 from pcpnet_ros.cli import train as train_cli
@@ -27,10 +28,13 @@ from pcpnet_ros.range_image import project
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.training import TrainingConfig, train
 from pcpnet_ros.training.data import augment, cached_source
+from pcpnet_ros.training.distributed import start
 from pcpnet_ros.training.loss import training_loss
 from pcpnet_ros.training.options import run_options
 from pcpnet_ros.training.run_control import RunControl
 from pcpnet_ros.training.semantic_config import SemanticTrainingConfig
+from pcpnet_ros.training.state import TRAINING_KEY
+from pcpnet_ros.training.trainer import PCPNetTask
 from pcpnet_ros.training.validation import BASELINES
 
 from model_presets import TINY
@@ -85,6 +89,8 @@ def trained(cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
         str(cache),
         "--threads",
         "1",
+        "--max-grad-norm",
+        "0.5",
     )
     assert status == 0, stderr
     assert "[done] step 3" in stdout
@@ -122,6 +128,39 @@ def test_checkpoint_is_read_by_the_model_package_and_export_model(trained: Path)
         status = export_model.main([str(trained / "last.ckpt"), "--out", str(trained / "e.pt")])
     assert status == 0
     assert ModelRuntime(trained / "e.pt").metadata.weights["trained"] is True
+
+
+def test_best_checkpoint_is_the_step_with_the_lowest_validation(trained: Path) -> None:
+    validated = [row for row in rows(trained)[1:] if row["val_chamfer"]]
+    best = min(validated, key=lambda row: float(row["val_chamfer"]))
+    checkpoint = torch.load(trained / "best.ckpt", weights_only=True)
+    assert checkpoint["global_step"] == int(best["step"])
+    assert checkpoint[TRAINING_KEY]["best"] == pytest.approx(float(best["val_chamfer"]))
+    last = torch.load(trained / "last.ckpt", weights_only=True)
+    assert last[TRAINING_KEY]["best"] == checkpoint[TRAINING_KEY]["best"]
+    same = all(
+        torch.equal(value, last["state_dict"][key])
+        for key, value in checkpoint["state_dict"].items()
+    )
+    assert same == (best["step"] == "3")
+
+
+@pytest.mark.parametrize("max_grad_norm", [0.0, 1e-3])
+def test_max_grad_norm_clips_the_gradient_of_a_step(cache: Path, tmp_path: Path, max_grad_norm):
+    config = TrainingConfig(
+        train=(TRAIN,), out=tmp_path, model=CONFIG, cache=cache, threads=1, export=False,
+        max_grad_norm=max_grad_norm,
+    )  # fmt: skip
+    processes = start("cpu")
+    task = PCPNetTask(config)
+    task.load(processes)
+    net, optimizer = task.build(processes)
+    task.step(net, optimizer, [0, 1], 0)
+    norm = float(get_total_norm([p.grad for p in task.model.parameters() if p.grad is not None]))
+    if max_grad_norm:
+        assert norm <= max_grad_norm * (1 + 1e-4)
+    else:  # unclipped, the same step's gradient is far larger
+        assert norm > 100 * 1e-3
 
 
 def test_resumed_run_equals_uninterrupted_bit_for_bit(cache: Path, tmp_path: Path) -> None:

@@ -8,7 +8,8 @@ train --train SOURCE [--train SOURCE ...] [--val SOURCE ...] --out DIR
 torchrun --nproc-per-node 2 -m pcpnet_ros.cli.train ...   (DDP: gloo on CPU, NCCL on CUDA)
 
 SOURCE is a rosbag2 bag, a KITTI sequence folder or sim:seed=S,scans=M. Writes last.ckpt (the
-authors' Lightning layout), training.csv, curves.png and model.pt (TorchScript) into DIR.
+authors' Lightning layout), best.ckpt (the same at the best validation), training.csv,
+curves.png and model.pt (TorchScript, of the last step) into DIR.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.model.config import PRESETS, PCPNetConfig
 from pcpnet_ros.prior import PRIORS
 from pcpnet_ros.training import TrainingConfig, TrainingError, train
-from pcpnet_ros.training.config import PRECISIONS
+from pcpnet_ros.training.config import PRECISIONS, PRIOR_POSES
 from pcpnet_ros.training.options import RunHelp, add_run_options, config_defaults, run_options
 
 __all__ = ["main"]
@@ -105,6 +106,19 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--semantic-weight", type=float, help="alpha_S (default 1 with --semantic-model)"
     )
+    parser.add_argument(
+        "--max-grad-norm",
+        type=float,
+        default=default["max_grad_norm"],
+        help="clip the gradient to this norm before each step (0: off)",
+    )
+    parser.add_argument(
+        "--prior-poses",
+        choices=PRIOR_POSES,
+        default=default["prior_poses"],
+        help="the prior's poses: the sources' own (KISS-ICP where a source has none) or "
+        "KISS-ICP over every source, as the node runs it, its errors included",
+    )
     return parser
 
 
@@ -139,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
             precision=args.precision,
             semantic_model=args.semantic_model,
             semantic_weight=args.semantic_weight,
+            max_grad_norm=args.max_grad_norm,
+            prior_poses=args.prior_poses,
         )
         result = train(config)
         speaking = not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0

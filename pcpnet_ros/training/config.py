@@ -11,7 +11,7 @@ from pcpnet_ros.precision import PRECISIONS
 from pcpnet_ros.training.errors import TrainingError
 from pcpnet_ros.training.run_control import RunControl
 
-__all__ = ["EXACT_FIELDS", "PRECISIONS", "TrainingConfig"]
+__all__ = ["EXACT_FIELDS", "PRECISIONS", "PRIOR_POSES", "TrainingConfig"]
 
 EXACT_FIELDS = (
     "train",
@@ -29,8 +29,14 @@ EXACT_FIELDS = (
     "val_windows",
     "precision",
     "semantic_weight",
+    "max_grad_norm",
+    "prior_poses",
 )
 """Fields a resumed run must share with its checkpoint to continue it exactly."""
+
+PRIOR_POSES = ("source", "kiss_icp")
+"""Where a prior's poses come from: the source's own (simulator truth, a bag's odometry;
+KISS-ICP where it has none), or KISS-ICP over every source, the odometry the node runs."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -51,6 +57,8 @@ class TrainingConfig(RunControl):
     precision: str = "fp32"
     semantic_model: Path | None = None
     semantic_weight: float | None = None
+    max_grad_norm: float = 0.0
+    prior_poses: str = "source"
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -66,6 +74,12 @@ class TrainingConfig(RunControl):
             if not weight >= 0:
                 raise TrainingError(f"--semantic-weight {weight}: need 0 or more")
             object.__setattr__(self, "semantic_weight", weight)
+        if not self.max_grad_norm >= 0:
+            raise TrainingError(f"--max-grad-norm {self.max_grad_norm}: need 0 (off) or more")
+        if self.prior_poses not in PRIOR_POSES:
+            raise TrainingError(f"--prior-poses {self.prior_poses}: choose from {PRIOR_POSES}")
+        if self.prior_poses != "source" and not self.model.prior and self.init is None:
+            raise TrainingError("--prior-poses: only a network with a prior uses poses")
         if self.precision not in PRECISIONS:
             raise TrainingError(f"--precision {self.precision}: choose from {PRECISIONS}")
         if self.precision != "fp32" and not self.device.startswith("cuda"):

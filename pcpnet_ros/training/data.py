@@ -4,8 +4,10 @@ a memory-mapped cache, concatenated, sampled and augmented (flip and azimuth rol
 A source's cache folder, named by a hash of its spec, the geometry and P, F, holds ranges.npy
 [scans, H, W] float32 (rows of scans in no window stay zero) and windows.npy [windows, P + F],
 the source indices of each window of pipeline.evaluation_windows (so its resets hold); for a
-network with a prior also priors.npy [windows, F, H, W], each window's prior images (rendered
-from the source's poses). It is built in a temporary folder and renamed into place, so an
+network with a prior also priors.npy [windows, F, H, W], each window's prior images, rendered
+from the source's poses (one KISS-ICP over a source without them, or over every source with
+prior_poses "kiss_icp": the odometry the node runs, its errors included; a window the odometry
+failed in is left out). It is built in a temporary folder and renamed into place, so an
 interrupted build leaves nothing.
 """
 
@@ -16,8 +18,8 @@ import hashlib
 import json
 import os
 import shutil
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,9 +29,11 @@ from torch.utils.data import Dataset
 from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
+from pcpnet_ros.odometry import ODOMETRY_VERSION, StreamOdometry
 from pcpnet_ros.pipeline import evaluation_windows
 from pcpnet_ros.prior import PRIOR_VERSION, PriorError, rigid_prior
 from pcpnet_ros.range_image import SensorGeometry
+from pcpnet_ros.scan import Scan
 from pcpnet_ros.sources import ScanSource, open_source
 from pcpnet_ros.training.errors import TrainingError
 
@@ -55,7 +59,13 @@ def _canonical(spec: str) -> str:
 
 
 def cache_key(
-    spec: str, scans: int, geometry: SensorGeometry, past: int, future: int, prior: str = ""
+    spec: str,
+    scans: int,
+    geometry: SensorGeometry,
+    past: int,
+    future: int,
+    prior: str = "",
+    prior_poses: str = "source",
 ) -> str:
     """Folder name of a source's cache entry."""
     identity: dict[str, object] = {
@@ -68,6 +78,7 @@ def cache_key(
     }
     if prior:  # entries without a prior keep their names
         identity["prior"] = f"{prior}-{PRIOR_VERSION}"
+        identity["prior_poses"] = f"{prior_poses}-{ODOMETRY_VERSION}"
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
 
 
@@ -119,11 +130,13 @@ def _build(
     future: int,
     folder: Path,
     prior: str = "",
+    prior_poses: str = "source",
 ) -> None:
     """Project every window of `source` (and render its prior) into a new cache folder, renamed
     into place at the end."""
     with building(folder) as temporary:
         priors = []
+        left_out = 0
         ranges = np.lib.format.open_memmap(
             temporary / "ranges.npy",
             mode="w+",
@@ -132,41 +145,61 @@ def _build(
         )
         written = np.zeros(len(source), dtype=bool)
         windows = []
-        scans = evaluation_windows(source, past, future, geometry)
+        stream: Iterable[Scan] = source
+        if prior_poses == "kiss_icp":  # the node's odometry, not the source's poses
+            stream = (replace(scan, pose=None) for scan in source)
+        odometry = StreamOdometry() if prior else None
+        scans = evaluation_windows(stream, past, future, geometry, odometry=odometry)
         for window in tqdm(scans, desc=f"cache {spec}", unit="window", disable=None):
+            if prior:
+                try:
+                    priors.append(rigid_prior(window.past, future, geometry))
+                except PriorError:  # the odometry failed inside this window
+                    left_out += 1
+                    continue
             images = np.concatenate([window.past.ranges, window.future_range])
             for index, image in zip(window.indices, images, strict=True):
                 if not written[index]:
                     ranges[index], written[index] = image, True
             windows.append(window.indices)
-            if prior:
-                try:
-                    priors.append(rigid_prior(window.past, future, geometry))
-                except PriorError as error:
-                    raise TrainingError(f"{spec}: {error}") from None
         if not windows:
             raise TrainingError(
                 f"{spec}: no {past} consecutive scans followed by {future} more ({len(source)} "
-                "scans; a window never spans a reset)"
+                "scans; a window never spans a reset"
+                + (f"; {left_out} left out where the odometry failed)" if left_out else ")")
             )
         ranges.flush()
         del ranges
         np.save(temporary / "windows.npy", np.asarray(windows, dtype=np.int64))
         if prior:
             np.save(temporary / "priors.npy", np.stack(priors))
-        meta = {"spec": spec, "name": str(source), "windows": len(windows), "scans": len(source)}
+        meta = {
+            "spec": spec,
+            "name": str(source),
+            "windows": len(windows),
+            "scans": len(source),
+            "left_out_odometry_failed": left_out,
+        }
         (temporary / "source.json").write_text(json.dumps(meta, indent=2))
 
 
 def cached_source(
-    spec: str, geometry: SensorGeometry, past: int, future: int, cache: Path, prior: str = ""
+    spec: str,
+    geometry: SensorGeometry,
+    past: int,
+    future: int,
+    cache: Path,
+    prior: str = "",
+    prior_poses: str = "source",
 ) -> CachedSource:
     """The cache entry of `spec` (built first when missing), with each window's `prior` images
-    when named; SourceError on a bad spec, TrainingError when a prior needs poses it lacks."""
+    (from `prior_poses`) when named; SourceError on a bad spec, TrainingError when no window
+    is left."""
     with open_source(spec) as source:
-        folder = cache / cache_key(spec, len(source), geometry, past, future, prior)
+        key = cache_key(spec, len(source), geometry, past, future, prior, prior_poses)
+        folder = cache / key
         if not (folder / "source.json").is_file():
-            _build(source, spec, geometry, past, future, folder, prior)
+            _build(source, spec, geometry, past, future, folder, prior, prior_poses)
     meta = json.loads((folder / "source.json").read_text())
     ranges = np.load(folder / "ranges.npy", mmap_mode="r")
     windows = np.load(folder / "windows.npy")

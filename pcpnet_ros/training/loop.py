@@ -12,6 +12,7 @@ a run resumed from it repeats the uninterrupted one bit for bit (same threads an
 from __future__ import annotations
 
 import contextlib
+import math
 import random
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -39,6 +40,7 @@ from pcpnet_ros.training.state import (
 )
 
 __all__ = [
+    "BEST_CHECKPOINT",
     "CHECKPOINT",
     "LOOP_COLUMNS",
     "Finished",
@@ -51,6 +53,10 @@ __all__ = [
 
 CHECKPOINT = "last.ckpt"
 """The checkpoint's name in the output folder."""
+
+BEST_CHECKPOINT = "best.ckpt"
+"""The checkpoint of the step whose validation headline was lowest, in the output folder: to
+export or fine-tune from (resume from last.ckpt)."""
 
 LOOP_COLUMNS = ("step", "epoch", "samples", "lr", "seconds")
 """The CSV columns the loop fills; a task adds its losses and validation scores."""
@@ -131,6 +137,11 @@ class Task(Protocol[ScoresT, ExportT_co]):
 
     def validate(self) -> ScoresT:
         """The network's validation scores (main process only)."""
+        ...
+
+    def headline(self, scores: ScoresT) -> float | None:
+        """The one figure of a validation that picks the best checkpoint: lower is better
+        (None: undefined, never best)."""
         ...
 
     def cells(self, losses: torch.Tensor | None, scores: ScoresT | None) -> dict[str, Any]:
@@ -244,9 +255,9 @@ def _run(
     torch.manual_seed(config.seed)
     net, optimizer = task.build(processes)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, config.gamma)
-    position = Position()
+    position, best = Position(), math.inf  # best: the lowest validation headline so far
     if config.resume is not None:
-        position = _resume(task, config.resume, processes, optimizer, scheduler)
+        position, best = _resume(task, config.resume, processes, optimizer, scheduler)
     else:
         seed_everything(config.seed, processes.rank)
     log(
@@ -299,11 +310,19 @@ def _run(
         }
         if csv_log is not None:
             csv_log.append(row)
-        if last or step % config.checkpoint_every == 0:
+        headline = None if scores is None else task.headline(scores)
+        improved = headline is not None and headline < best
+        if improved:
+            best = headline  # type: ignore[assignment]  # not None when improved
+        if last or step % config.checkpoint_every == 0 or improved:
             states = processes.gather(random_state())
             if processes.main:
                 epochs_done = step // steps_per_epoch
-                _checkpoint(task, optimizer, scheduler, position, epochs_done, states)
+                names = [CHECKPOINT] if last or step % config.checkpoint_every == 0 else []
+                for name in [*names, *([BEST_CHECKPOINT] if improved else [])]:
+                    _checkpoint(
+                        task, optimizer, scheduler, position, epochs_done, states, best, name
+                    )
         if processes.main and scores is not None:
             task.plot(log_file, curves)
         bar.set_postfix(loss=f"{float(losses[0]):.4f}", lr=f"{lr:.2e}")
@@ -326,9 +345,12 @@ def _checkpoint(
     position: Position,
     epoch: int,
     random_states: list[dict[str, Any]],
+    best: float,
+    name: str = CHECKPOINT,
 ) -> None:
-    """The run's checkpoint, atomically: Lightning's epoch, global_step, optimizer_states and
-    lr_schedulers, the task's entries, and under task.key what resuming needs."""
+    """The run's checkpoint `name`, atomically: Lightning's epoch, global_step,
+    optimizer_states and lr_schedulers, the task's entries, and under task.key what resuming
+    needs (the best headline so far among it)."""
     entries, run_entries = task.state()
     content = {
         "epoch": epoch,
@@ -339,11 +361,12 @@ def _checkpoint(
         task.key: {
             "config": task.stored_config,
             "position": asdict(position),
+            "best": best,
             **run_entries,
             "random_states": random_states,
         },
     }
-    save_atomically(content, task.config.out / CHECKPOINT)
+    save_atomically(content, task.config.out / name)
 
 
 def _resume(
@@ -352,8 +375,9 @@ def _resume(
     processes: Processes,
     optimizer: torch.optim.Optimizer,
     scheduler: torch.optim.lr_scheduler.LRScheduler,
-) -> Position:
-    """Load checkpoint `path` into the run; TrainingError if it cannot continue it exactly."""
+) -> tuple[Position, float]:
+    """Load checkpoint `path` into the run; its position and best validation headline;
+    TrainingError if it cannot continue it exactly."""
     content = read_training_checkpoint(path, task.key, task.tool)
     stored = content[task.key]
     mine = task.stored_config
@@ -373,4 +397,4 @@ def _resume(
     optimizer.load_state_dict(content["optimizer_states"][0])
     scheduler.load_state_dict(content["lr_schedulers"][0])
     restore_random_state(states[processes.rank])
-    return Position(**stored["position"])
+    return Position(**stored["position"]), float(stored.get("best", math.inf))

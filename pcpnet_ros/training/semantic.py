@@ -159,6 +159,10 @@ class SemanticTask:
         assert self.validation is not None
         return self.validation(self.model, self.device)
 
+    def headline(self, scores: SegmentationScores) -> float | None:
+        """1 - mean IoU over the validation pixels (lower is better)."""
+        return None if scores.miou is None else 1.0 - scores.miou
+
     def cells(
         self, losses: torch.Tensor | None, scores: SegmentationScores | None
     ) -> dict[str, Any]:

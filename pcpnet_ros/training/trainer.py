@@ -87,11 +87,12 @@ class PCPNetTask:
             )
             self.stored_config["semantic_model_sha256"] = self.semantic.sha256
         shape = model.geometry, model.past_steps, model.future_steps
+        prior = model.prior, config.prior_poses
         self.windows = WindowSet(
-            [cached_source(spec, *shape, config.cache, model.prior) for spec in config.train]
+            [cached_source(spec, *shape, config.cache, *prior) for spec in config.train]
         )
         if config.val and processes.main:
-            val = [cached_source(spec, *shape, config.cache, model.prior) for spec in config.val]
+            val = [cached_source(spec, *shape, config.cache, *prior) for spec in config.val]
             self.validation = Validation(val, config.val_windows, model, config.batch_size)
         return self.windows
 
@@ -155,6 +156,9 @@ class PCPNetTask:
             l_s = missing if terms.semantic is None else terms.semantic
             values = torch.stack([terms.total, terms.range, terms.mask, chamfer, l_s])
             totals += values.detach().cpu() / len(batches)
+        if config.max_grad_norm > 0:  # the spike that diverged the first conditioned run
+            self.scaler.unscale_(optimizer)
+            nn.utils.clip_grad_norm_(self.model.parameters(), config.max_grad_norm)
         self.scaler.step(optimizer)
         self.scaler.update()
         return totals
@@ -162,6 +166,10 @@ class PCPNetTask:
     def validate(self) -> Scores:
         assert self.validation is not None
         return self.validation(self.model, self.device, self.dtype)
+
+    def headline(self, scores: Scores) -> float | None:
+        """The mean validation Chamfer distance over the F steps (lower is better)."""
+        return scores.mean("chamfer")
 
     def cells(self, losses: torch.Tensor | None, scores: Scores | None) -> dict[str, Any]:
         values: dict[str, Any] = {}

@@ -22,6 +22,7 @@ from nav_msgs.msg import Odometry
 from rclpy.node import Node
 
 from pcpnet_ros.benchmarks.processes import predictor_process
+from pcpnet_ros.metrics import chamfer_distance
 from pcpnet_ros.odometry import kiss_icp_poses
 from pcpnet_ros.ros import messages
 from pcpnet_ros.ros.client import OUTPUT_QOS, ClientTimeoutError, PredictorClient
@@ -237,6 +238,52 @@ def test_a_model_that_needs_ego_motion_predicts_from_kiss_icp_poses(
     assert window[1].size > 1000  # the untrained network predicts its prior: the rigid world
     assert diagnostics["windows_failed"] == "0"
     assert diagnostics["odometry_published"] == "5"
+
+
+def _first_window(
+    node: _Collector, scans: list[np.ndarray], poses: np.ndarray | None
+) -> np.ndarray:
+    """The t+1 cloud of the node's first window of `scans`, each sent after its odometry
+    (`poses` on /test/odom, base_link = the cloud's frame) where given."""
+    publisher = node.node.create_publisher(Odometry, "/test/odom", 100)
+    if poses is not None:
+        warm_up = odometry_message(messages.stamp_ns(0), "odom", "velodyne", np.eye(4))
+
+        def matched() -> bool:
+            publisher.publish(warm_up)
+            return node.diagnostic("odometry_received") not in (None, "0")
+
+        node.wait(matched, "odometry reaching the node")
+    for number, points in enumerate(scans):
+        if poses is not None:
+            stamp = messages.stamp_ns(STAMP0_NS + number * PERIOD_NS)
+            publisher.publish(odometry_message(stamp, "odom", "velodyne", poses[number]))
+        node.send(points, number)
+        node.wait(lambda n=number: len(node.odometry()) == n + 1, f"scan {number}'s pose")
+    last_ns = STAMP0_NS + (len(scans) - 1) * PERIOD_NS
+    return node.client.wait_window(last_ns, PERIOD_NS, 120.0)[1].kept()
+
+
+def test_odometry_from_a_topic_and_from_kiss_icp_give_the_same_windows(
+    conditioned_model, sample, tmp_path
+):
+    """The node fed KISS-ICP's poses of the scans on a topic predicts what it predicts with
+    KISS-ICP inside: the same poses published, the same prior (the untrained conditioned
+    model predicts its prior), the same cloud."""
+    scans = sample[:5]
+    poses = kiss_icp_poses(scans)
+    clouds, published = [], []
+    for parameters in [(), ("ego_motion:=odometry_topic", "odometry_topic:=/test/odom")]:
+        with _predictor(conditioned_model, tmp_path, *parameters) as node:
+            node.client.keep = True
+            clouds.append(_first_window(node, scans, poses if parameters else None))
+            published.append(_poses(node.odometry()))
+    np.testing.assert_allclose(published[0], poses, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(published[1], poses, rtol=0, atol=1e-9)
+    inside, topic = clouds
+    assert len(inside) > 10_000
+    assert abs(len(inside) - len(topic)) <= len(inside) // 1000  # pixel-edge rounding at most
+    assert chamfer_distance(inside, topic) < 1e-4
 
 
 def test_a_model_that_needs_ego_motion_refuses_none_at_start(conditioned_model):

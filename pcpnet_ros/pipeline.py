@@ -408,10 +408,27 @@ class Predictor:
         start = time.perf_counter()
         ranges, logits = self.model.predict(past_range, prior)
         prediction = self.from_output(ranges, logits, time.perf_counter() - start)
-        if self.labeller is None or (label_steps is not None and not label_steps):
+        return self.label(prediction, remission, label_steps)
+
+    def label(
+        self,
+        prediction: Prediction,
+        remission: npt.NDArray[np.float32] | None = None,
+        steps: Sequence[int] | None = None,
+    ) -> Prediction:
+        """The prediction with `steps` (0-based; default all, empty: none) labelled by the
+        labeller, given the newest scan's remission; unchanged without a labeller. A stage of
+        its own: the node publishes the clouds first and labels the newest prediction later."""
+        if self.labeller is None or (steps is not None and not steps):
             return prediction
-        semantics = self.labeller.label(prediction.range, label_steps, remission)
+        semantics = self.labeller.label(prediction.range, steps, remission)
         return replace(prediction, semantics=semantics)
+
+    def label_window(
+        self, prediction: Prediction, window: Window, steps: Sequence[int] | None = None
+    ) -> Prediction:
+        """`label` of the prediction made from `window` (its newest scan's remission)."""
+        return self.label(prediction, window.remission, steps)
 
     def prior(self, window: Window) -> npt.NDArray[np.float32] | None:
         """The window's rigid-world prior [F, H, W] when the model has one, else None;

@@ -30,6 +30,7 @@ if TYPE_CHECKING:
     from pcpnet_ros.semantics.labelling import Labeller, Labelling
 
 __all__ = [
+    "LABELLINGS",
     "Arrival",
     "EvaluationWindow",
     "Prediction",
@@ -45,6 +46,12 @@ __all__ = [
     "project_scan",
     "scan_channels",
 ]
+
+
+LABELLINGS = ("predicted", "carried")
+"""How a Predictor labels a prediction: the segmentation network on each predicted range image
+(the paper's way), or once on the newest observed scan, its labels carried to the predicted
+pixels that come from it (semantics.carry)."""
 
 
 class ResetReason(enum.Enum):
@@ -374,8 +381,9 @@ class Prediction:
 
 class Predictor:
     """A model plus the geometry and mask threshold that turn its output into clouds, and
-    optionally a semantic labeller of the predicted range images. `prior_steps` is F for a model
-    conditioned on ego-motion (each window's rigid-world prior is rendered for it), else 0."""
+    optionally a semantic labeller of its predictions. `prior_steps` is F for a model
+    conditioned on ego-motion (each window's rigid-world prior is rendered for it), else 0;
+    `labelling` (of LABELLINGS) is how `label_window` labels."""
 
     def __init__(
         self,
@@ -384,14 +392,18 @@ class Predictor:
         mask_threshold: float,
         labeller: Labeller | None = None,
         prior_steps: int = 0,
+        labelling: str = "predicted",
     ) -> None:
         if not 0.0 < mask_threshold < 1.0:
             raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
+        if labelling not in LABELLINGS:
+            raise ValueError(f"labelling must be one of {', '.join(LABELLINGS)}, got {labelling!r}")
         self.model = model
         self.geometry = geometry
         self.mask_threshold = mask_threshold
         self.labeller = labeller
         self.prior_steps = prior_steps
+        self.labelling = labelling
         # sigmoid(logit) >= threshold  <=>  logit >= log(threshold / (1 - threshold))
         self._logit_threshold = math.log(mask_threshold / (1.0 - mask_threshold))
 
@@ -427,8 +439,25 @@ class Predictor:
     def label_window(
         self, prediction: Prediction, window: Window, steps: Sequence[int] | None = None
     ) -> Prediction:
-        """`label` of the prediction made from `window` (its newest scan's remission)."""
+        """The prediction made from `window` with `steps` labelled the Predictor's way:
+        `label` (its newest scan's remission) or `carry_labels`."""
+        if self.labelling == "carried":
+            return self.carry_labels(prediction, window, steps)
         return self.label(prediction, window.remission, steps)
+
+    def carry_labels(
+        self, prediction: Prediction, window: Window, steps: Sequence[int] | None = None
+    ) -> Prediction:
+        """The prediction made from `window` with `steps` (0-based; default all, empty: none)
+        labelled in one network call: the newest scan labelled with its own points and
+        remission, its labels carried along the window's last motion (identity without poses);
+        unchanged without a labeller."""
+        if self.labeller is None or (steps is not None and not steps):
+            return prediction
+        from pcpnet_ros.semantics.carry import carry_window
+
+        semantics = carry_window(self.labeller, window, prediction.range, steps)
+        return replace(prediction, semantics=semantics)
 
     def prior(self, window: Window) -> npt.NDArray[np.float32] | None:
         """The window's rigid-world prior [F, H, W] when the model has one, else None;

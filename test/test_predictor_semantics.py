@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -397,3 +398,69 @@ def test_five_channel_input_is_the_reprojected_prediction_and_the_newest_remissi
     assert (labelling.ids[0][~points] == 0).all() and (labelling.confidence[0][~points] == 0).all()
     with pytest.raises(SemanticModelError, match="not the prediction model's"):
         Labeller(labeller.model, OUSTER_OS1_64)
+
+
+class _HeldLabeller:
+    """The node's labeller, held inside each labelling until released: a labeller as slow as
+    the test wants, whatever the machine."""
+
+    def __init__(self, labeller: Labeller) -> None:
+        self.inner = labeller
+        self.release = threading.Event()
+        self.entered = threading.Event()
+        self.calls = 0
+
+    def label(self, *args: Any, **kwargs: Any) -> Any:
+        self.calls += 1
+        self.entered.set()
+        assert self.release.wait(120.0)
+        return self.inner.label(*args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+
+def test_a_slow_labeller_never_delays_a_cloud_and_labels_the_newest_prediction(
+    visible_model, range_semantic_model, sample
+):
+    """Label images subscribed, the labeller held inside its first labelling: the clouds of
+    the next three windows are published all the same; once released it labels the window it
+    held and then only the newest of the three (two skipped, counted), each label image stamped
+    as its window's cloud."""
+    parameters = {"semantic_model_path": str(range_semantic_model), "semantic_steps": [1]}
+    with ros_graph(visible_model, parameters) as graph:
+        node = graph.predictor
+        held = _HeldLabeller(node.predictor.labeller)
+        node.predictor.labeller = held  # type: ignore[assignment]
+        clouds, labels = "/pcpnet/future_cloud_t1", "/pcpnet/future_labels_t1"
+        graph.subscribe(PointCloud2, clouds)
+        graph.subscribe(Image, labels)
+        assert wait_for(
+            lambda: all(
+                p.get_subscription_count()
+                for p in (node.cloud_publishers[0], node.labels_publishers[0])
+            ),
+            10.0,
+        )
+        _one_window(graph, sample)
+        assert held.entered.wait(60.0)
+        for number in range(5, 8):  # three more windows while the labeller is held
+            graph.publish_and_wait(
+                np.ascontiguousarray(sample[number][:, :3]), STAMP0 + 0.1 * number
+            )
+            assert wait_for(lambda n=number: graph.count(clouds) == n - 3, 60.0)
+        assert graph.count(labels) == 0 and held.calls == 1
+        held.release.set()
+        assert wait_for(lambda: graph.count(labels) == 2, 60.0)
+        # counted just after the publication
+        assert wait_for(lambda: node.statistics()["windows_labelled"] == 2, 10.0)
+        statistics = node.statistics()
+    cloud_stamps = [messages.nanoseconds(m.header.stamp) for m in graph.messages(clouds)]
+    label_stamps = [messages.nanoseconds(m.header.stamp) for m in graph.messages(labels)]
+    assert len(set(cloud_stamps)) == 4
+    assert label_stamps == [cloud_stamps[0], cloud_stamps[-1]]
+    assert held.calls == 2
+    assert statistics["windows_predicted"] == 4
+    assert statistics["windows_labelled"] == 2
+    assert statistics["windows_labelling_skipped"] == 2
+    assert statistics["label_images_published"] == 2

@@ -116,9 +116,17 @@ class Diagnostics:
         """Count one predicted window and the outputs of each kind it published."""
         with self._lock:
             self._counters["predicted"] += 1
-            for kind, count in published.items():
-                self._counters[f"{kind}_published"] += count
-            self._counters["labelled"] += labelled
+            self._count_published(published, labelled)
+
+    def labels_done(self, published: collections.Counter[str]) -> None:
+        """Count one window labelled by the labelling stage and the images it published."""
+        with self._lock:
+            self._count_published(published, labelled=True)
+
+    def _count_published(self, published: collections.Counter[str], labelled: bool) -> None:
+        for kind, count in published.items():
+            self._counters[f"{kind}_published"] += count
+        self._counters["labelled"] += labelled
 
     def recent_loss(self) -> tuple[float, float]:
         """(scans lost per second, lost fraction of the scans sent) over the last LOSS_WINDOW_S."""
@@ -132,9 +140,11 @@ class Diagnostics:
         windows_dropped: int,
         model_trained: bool,
         doubted_period_ns: int | None = None,
+        labelling_skipped: int = 0,
     ) -> dict[str, Any]:
         """Counters and latency medians, as reported on /diagnostics; `doubted_period_ns` is
-        ScanWindow.doubted_period_ns (0 s in the values when there is none)."""
+        ScanWindow.doubted_period_ns (0 s in the values when there is none);
+        `labelling_skipped` the predictions the labelling stage skipped for a newer one."""
         lost_per_s, lost_fraction = self.recent_loss()
         with self._lock:
             counters = self._counters
@@ -164,6 +174,7 @@ class Diagnostics:
             }
             if self.semantics:
                 values["windows_labelled"] = counters["labelled"]
+                values["windows_labelling_skipped"] = labelling_skipped
                 values["semantic_images_published"] = counters["semantic_images_published"]
                 values["label_images_published"] = counters["label_images_published"]
             values.update({f"rejected_{k}": v for k, v in sorted(self._rejections.items())})

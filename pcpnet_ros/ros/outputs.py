@@ -108,24 +108,34 @@ class Outputs:
             else None
         )
 
-    def label_steps(self, toggles: Toggles, semantic_steps: list[int]) -> list[int]:
+    def label_steps(
+        self, toggles: Toggles, semantic_steps: list[int], clouds_only: bool = False
+    ) -> list[int]:
         """The semantic steps (0-based) someone receives a labelled output of: their semantics
-        or label image, or their cloud with cloud_labels."""
+        or label image, or their cloud with cloud_labels (`clouds_only`: that one alone)."""
         if not self._labelled:
             return []
         wanted = []
         for k in semantic_steps:
-            outputs = (
-                (toggles.clouds and toggles.cloud_labels, self.clouds[k - 1]),
-                (toggles.semantics, self.semantics[k - 1]),
-                (toggles.labels, self.labels[k - 1]),
-            )
+            outputs = [(toggles.clouds and toggles.cloud_labels, self.clouds[k - 1])]
+            if not clouds_only:
+                outputs += [
+                    (toggles.semantics, self.semantics[k - 1]),
+                    (toggles.labels, self.labels[k - 1]),
+                ]
             if any(on and publisher.get_subscription_count() for on, publisher in outputs):
                 wanted.append(k - 1)
         return wanted
 
-    def chosen(self, step: int, toggles: Toggles, semantics: Labelling | None) -> list[Output]:
-        """The outputs of step `step` (0-based) to build: enabled and received by someone."""
+    def chosen(
+        self,
+        step: int,
+        toggles: Toggles,
+        semantics: Labelling | None,
+        kinds: tuple[str, ...] = (CLOUD, RANGE, SEMANTICS, LABELS),
+    ) -> list[Output]:
+        """The outputs of step `step` (0-based) among `kinds` to build: enabled and received by
+        someone."""
         labelled = semantics is not None and step in semantics.steps
         chosen = [
             Output(kind, publishers[step])
@@ -135,7 +145,7 @@ class Outputs:
                 (SEMANTICS, toggles.semantics and labelled, self.semantics),
                 (LABELS, toggles.labels and labelled, self.labels),
             )
-            if on
+            if on and kind in kinds
         ]
         return [output for output in chosen if output.publisher.get_subscription_count()]
 

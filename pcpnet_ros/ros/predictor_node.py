@@ -6,8 +6,11 @@ matching and messages) and the core's LatestWorker. The subscription callback tu
 into a Scan once (to_scan), projects it once, gives it its pose (ego-motion: KISS-ICP registers
 it, or it waits for its odometry message) and pushes it into the ScanWindow, publishing the pose
 on pcpnet/odometry; the worker runs the model on the newest full window
-(a slow model skips windows instead of queueing them), labels the chosen steps with the semantic
-model if there is one, and publishes; a timer publishes diagnostics. Bad input is counted and
+(a slow model skips windows instead of queueing them) and publishes its clouds and range images;
+the labelling stage, a worker of its own, labels the newest prediction with the semantic model
+when it is free (skipping older ones) and publishes its probability and label images, so a
+slow labeller never delays a cloud (clouds with label fields wait for their labels); a timer
+publishes diagnostics. Bad input is counted and
 warned about, never raised into the executor.
 """
 
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import contextlib
 import sys
 import threading
 import time
@@ -41,6 +45,7 @@ from pcpnet_ros.model.runtime import ModelRuntime, default_model_path
 from pcpnet_ros.odometry import OdometryError, StreamOdometry
 from pcpnet_ros.pipeline import (
     Arrival,
+    Prediction,
     Predictor,
     ProjectedScan,
     ResetReason,
@@ -68,11 +73,21 @@ from pcpnet_ros.ros.node_settings import (
     resolve_input_topic,
     review,
 )
-from pcpnet_ros.ros.outputs import CLASSES_QOS, OUTPUT_NAMESPACE, Output, Outputs, Toggles
+from pcpnet_ros.ros.outputs import (
+    CLASSES_QOS,
+    CLOUD,
+    LABELS,
+    OUTPUT_NAMESPACE,
+    RANGE,
+    SEMANTICS,
+    Output,
+    Outputs,
+    Toggles,
+)
 from pcpnet_ros.ros.transport import use_large_data_profile
 from pcpnet_ros.scan_period import PAUSE_PERIODS
 from pcpnet_ros.semantics.errors import SemanticModelError
-from pcpnet_ros.semantics.labelling import Labeller, open_labeller
+from pcpnet_ros.semantics.labelling import Labeller, Labelling, open_labeller
 from pcpnet_ros.semantics.runtime import default_semantic_model_path
 from pcpnet_ros.worker import LatestWorker
 
@@ -107,6 +122,17 @@ class _Waiting:
     projected: ProjectedScan | None = None
     arrival: float = 0.0
     stamp_ns: int = 0
+
+
+@dataclass(frozen=True)
+class _ToLabel:
+    """A published prediction handed to the labelling stage: its window, the scan's arrival
+    time and the steps (0-based) someone receives labels of."""
+
+    window: Window
+    prediction: Prediction
+    arrival: float
+    steps: list[int]
 
 
 class PredictorNode(Node):
@@ -204,6 +230,14 @@ class PredictorNode(Node):
             self._predict_and_publish, self._on_failure, "pcpnet-inference"
         )
         self._worker.start()
+        self._labelling: LatestWorker[_ToLabel] | None = None
+        if self.labeller is not None:
+            self._labelling = LatestWorker(
+                self._label_and_publish, self._on_failure, "pcpnet-labelling"
+            )
+            self._labelling.start()
+        # one stage at a time writes and publishes semantic images (their messages are reused)
+        self._semantic_lock = threading.Lock()
         # KISS-ICP registers every scan in order in a thread of its own, so a slow registration
         # delays the window instead of stalling the subscription (where DDS would drop clouds)
         self._odometry_worker: LatestWorker[_Waiting] | None = None
@@ -512,21 +546,73 @@ class PredictorNode(Node):
         )
 
     def _predict_and_publish(self, item: tuple[Window, float]) -> None:
-        """Worker: predict one window (never one handled already) and publish its outputs; stop
-        between steps once the worker is cancelled."""
+        """Worker: predict one window (never one handled already), publish its clouds and range
+        images and hand it to the labelling stage; clouds with label fields (cloud_labels,
+        received by someone) wait for their labels instead, all outputs labelled here."""
         window, arrival = item
         if window.number <= self._last_window_number:
             return
         self._last_window_number = window.number
         settings, toggles = self.settings, self._toggles()
         label_steps = self.outputs.label_steps(toggles, settings.semantic_steps)
-        prediction = self.predictor.predict_window(window, label_steps)
+        coupled = bool(self.outputs.label_steps(toggles, settings.semantic_steps, True))
+        prediction = self.predictor.predict_window(window, [])
+        if coupled:
+            prediction = self.predictor.label_window(prediction, window, label_steps)
+        kinds = (CLOUD, RANGE, SEMANTICS, LABELS) if coupled else (CLOUD, RANGE)
+        published = self._publish(window, prediction, kinds, self._worker)
+        if published is None:
+            return
+        done = time.perf_counter()
+        semantics = prediction.semantics
+        self.diagnostics.window_done(published, labelled=semantics is not None)
+        timings = self.diagnostics.timings
+        model_ms = prediction.model_seconds * 1e3
+        networks_ms = model_ms + (semantics.network_seconds * 1e3 if semantics else 0.0)
+        timings.add("inference_ms", model_ms)
+        if self.predictor.prior_steps:
+            timings.add("prior_ms", prediction.prior_seconds * 1e3)
+        if semantics is not None:
+            self._time_labelling(semantics, done - arrival)
+        timings.add("end_to_end_ms", (done - arrival) * 1e3)
+        timings.add("overhead_ms", (done - arrival) * 1e3 - networks_ms)
+        if label_steps and not coupled and self._labelling is not None:
+            self._labelling.put(_ToLabel(window, prediction, arrival, label_steps))
+
+    def _label_and_publish(self, item: _ToLabel) -> None:
+        """Labelling stage: label the newest published prediction and publish its probability
+        and label images, stamped as its clouds were."""
+        assert self._labelling is not None
+        prediction = self.predictor.label_window(item.prediction, item.window, item.steps)
+        published = self._publish(item.window, prediction, (SEMANTICS, LABELS), self._labelling)
+        if published is None or prediction.semantics is None:
+            return
+        self.diagnostics.labels_done(published)
+        self._time_labelling(prediction.semantics, time.perf_counter() - item.arrival)
+
+    def _time_labelling(self, semantics: Labelling, latency: float) -> None:
+        timings = self.diagnostics.timings
+        timings.add("labelling_ms", semantics.seconds * 1e3)
+        timings.add("semantic_inference_ms", semantics.network_seconds * 1e3)
+        timings.add("label_latency_ms", latency * 1e3)
+
+    def _publish(
+        self,
+        window: Window,
+        prediction: Prediction,
+        kinds: tuple[str, ...],
+        worker: LatestWorker[Any],
+    ) -> collections.Counter[str] | None:
+        """Build and publish the outputs among `kinds` someone receives, step after step (step
+        k + 1 built while step k is published); the count per kind, None once `worker` was
+        cancelled (it stops between steps)."""
+        settings, toggles = self.settings, self._toggles()
         semantics = prediction.semantics
         future = settings.stamp_mode == "future"
 
         def build(step: int) -> concurrent.futures.Future[list[tuple[Output, Any]]]:
             stamp_ns = window.future_stamp_ns(step + 1) if future else window.stamp_ns
-            outputs = self.outputs.chosen(step, toggles, semantics)
+            outputs = self.outputs.chosen(step, toggles, semantics, kinds)
             return self._builder.submit(
                 self.outputs.build,
                 step,
@@ -538,29 +624,19 @@ class PredictorNode(Node):
             )
 
         published: collections.Counter[str] = collections.Counter()
-        pending = build(0)
-        for step in range(self.future_steps):
-            built = pending.result()
-            if step + 1 < self.future_steps:
-                pending = build(step + 1)  # built while this step is published
-            if self._worker.cancelled:
-                return
-            for output, message in built:
-                output.publisher.publish(message)
-                published[output.kind] += 1
-        done = time.perf_counter()
-        self.diagnostics.window_done(published, labelled=semantics is not None)
-        timings = self.diagnostics.timings
-        model_ms = prediction.model_seconds * 1e3
-        networks_ms = model_ms + (semantics.network_seconds * 1e3 if semantics else 0.0)
-        timings.add("inference_ms", model_ms)
-        if self.predictor.prior_steps:
-            timings.add("prior_ms", prediction.prior_seconds * 1e3)
-        if semantics is not None:
-            timings.add("labelling_ms", semantics.seconds * 1e3)
-            timings.add("semantic_inference_ms", semantics.network_seconds * 1e3)
-        timings.add("end_to_end_ms", (done - arrival) * 1e3)
-        timings.add("overhead_ms", (done - arrival) * 1e3 - networks_ms)
+        semantic = SEMANTICS in kinds or LABELS in kinds
+        with self._semantic_lock if semantic else contextlib.nullcontext():
+            pending = build(0)
+            for step in range(self.future_steps):
+                built = pending.result()
+                if step + 1 < self.future_steps:
+                    pending = build(step + 1)  # built while this step is published
+                if worker.cancelled:
+                    return None
+                for output, message in built:
+                    output.publisher.publish(message)
+                    published[output.kind] += 1
+        return published
 
     def statistics(self) -> dict[str, Any]:
         """Counters and latency medians, as reported on /diagnostics."""
@@ -568,7 +644,10 @@ class PredictorNode(Node):
             period_ns = self.window.scan_period_ns
             doubted_ns = self.window.doubted_period_ns
         trained = not self.runtime.metadata.is_placeholder
-        values = self.diagnostics.statistics(period_ns, self._worker.replaced, trained, doubted_ns)
+        skipped = 0 if self._labelling is None else self._labelling.replaced
+        values = self.diagnostics.statistics(
+            period_ns, self._worker.replaced, trained, doubted_ns, skipped
+        )
         if self._odometry_worker is not None:
             values["odometry_dropped"] = self._odometry_worker.replaced
         return values
@@ -598,11 +677,13 @@ class PredictorNode(Node):
         self.outputs.diagnostics.publish(array)
 
     def close(self) -> None:
-        """Stop the odometry and inference workers, waiting for a scan or window in progress
-        (the latter stops between steps), then the message builder and the node."""
+        """Stop the odometry, inference and labelling workers, waiting for a scan or window in
+        progress (the latter two stop between steps), then the message builder and the node."""
         if self._odometry_worker is not None:
             self._odometry_worker.stop()
         self._worker.stop()
+        if self._labelling is not None:
+            self._labelling.stop()
         self._builder.shutdown(wait=True, cancel_futures=True)
         self.destroy_node()
 

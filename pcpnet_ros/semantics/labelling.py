@@ -164,6 +164,12 @@ class Labeller:
         self._directions = np.ascontiguousarray(reprojection_factors(geometry).transpose(2, 0, 1))
         ids = [model.metadata.learning_map_inv[c] for c in range(model.metadata.n_classes)]
         self._ids = np.asarray(ids, dtype=np.uint16)
+        self._ids.setflags(write=False)
+
+    @property
+    def class_ids(self) -> npt.NDArray[np.uint16]:
+        """The raw SemanticKITTI id of each class index (read-only), as `Labelling.ids` maps."""
+        return self._ids
 
     def inputs(
         self,
@@ -183,6 +189,62 @@ class Labeller:
         np.copyto(channels[:, 1:], np.float32(EMPTY), where=~kept)
         return channels
 
+    def scan_inputs(
+        self,
+        range_image: npt.NDArray[np.float32],
+        xyz: npt.NDArray[np.float32] | None = None,
+        remission: npt.NDArray[np.float32] | None = None,
+    ) -> npt.NDArray[np.float32]:
+        """The network's raw input [1, 1 or 5, H, W] for one observed scan, as lidar-bonnetal
+        projects it (pipeline.scan_channels): its range image [H, W] (-1 empty), its pixels'
+        own points [H, W, 3] (None: range times the pixel's direction, as for a prediction)
+        and remission [H, W] (None: 0), -1 in every channel where it is empty."""
+        channels = self.inputs(np.asarray(range_image, dtype=np.float32)[None], remission)
+        if self.five_channel and xyz is not None:
+            kept = channels[0, 0] > 0
+            np.copyto(channels[0, 1:4], np.moveaxis(xyz, -1, 0), where=kept)
+        return channels
+
+    def label_scan(
+        self,
+        range_image: npt.NDArray[np.float32],
+        xyz: npt.NDArray[np.float32] | None = None,
+        remission: npt.NDArray[np.float32] | None = None,
+    ) -> Labelling:
+        """Label one observed scan (`scan_inputs`) in one network call: a Labelling of one step
+        (0), which `semantics.carry` carries to a prediction's pixels."""
+        start = time.perf_counter()
+        channels = torch.from_numpy(self.scan_inputs(range_image, xyz, remission))
+        network_start = time.perf_counter()
+        probabilities = self.model(channels).numpy()
+        return self._labelling((0,), probabilities, channels[:, 0].numpy(), start, network_start)
+
+    def _labelling(
+        self,
+        steps: tuple[int, ...],
+        probabilities: npt.NDArray[np.float32],
+        ranges: npt.NDArray[np.float32],
+        start: float,
+        network_start: float,
+    ) -> Labelling:
+        """The Labelling of the network's `probabilities` on range images [S, H, W]: the most
+        likely class where a range is > 0; timed from `start` (the network from
+        `network_start` until now)."""
+        network_seconds = time.perf_counter() - network_start
+        confidence, classes = most_likely(probabilities)
+        kept = ranges > 0
+        np.multiply(confidence, kept, out=confidence)  # arithmetic: a masked copy is far slower
+        np.multiply(classes, kept, out=classes)
+        return Labelling(
+            steps=steps,
+            probabilities=probabilities,
+            classes=classes,
+            ids=np.take(self._ids, classes),
+            confidence=confidence,
+            seconds=time.perf_counter() - start,
+            network_seconds=network_seconds,
+        )
+
     def label(
         self,
         ranges: npt.NDArray[np.float32],
@@ -201,17 +263,4 @@ class Labeller:
         network_start = time.perf_counter()
         images = [self.model(channels[i : i + 1]) for i in range(len(channels))]
         probabilities = torch.cat(images).numpy()  # channels-last in, channels-last out
-        network_seconds = time.perf_counter() - network_start
-        confidence, classes = most_likely(probabilities)
-        kept = selected > 0
-        np.multiply(confidence, kept, out=confidence)  # arithmetic: a masked copy is far slower
-        np.multiply(classes, kept, out=classes)
-        return Labelling(
-            steps=chosen,
-            probabilities=probabilities,
-            classes=classes,
-            ids=np.take(self._ids, classes),
-            confidence=confidence,
-            seconds=time.perf_counter() - start,
-            network_seconds=network_seconds,
-        )
+        return self._labelling(chosen, probabilities, selected, start, network_start)

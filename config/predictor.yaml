@@ -45,10 +45,15 @@ pcpnet_predictor:
     publish_semantics: true
     publish_labels: true
     # The clouds of labelled steps carry `label` (raw SemanticKITTI id) and `probability` fields.
-    # Off by default: a cloud subscriber then makes the node label every window, and on a CPU the
-    # segmentation network sets the prediction rate. The network runs only while someone
-    # receives a labelled output (semantics or label images, or clouds here).
+    # Off by default: the clouds then wait for their labels, and on a CPU the segmentation
+    # network sets the prediction rate. Otherwise the clouds go out as soon as predicted and a
+    # labelling stage labels the newest prediction when it is free (skipping older ones). The
+    # network runs only while someone receives a labelled output (semantics or label images, or
+    # clouds here).
     cloud_labels: false
+    # Probability images: 32FC (32FC<C>: float32 per class) or 8UC (8UC<C>: each probability
+    # times 255, rounded, one byte: a quarter of the bytes, to within 1/510).
+    semantic_encoding: 32FC
     # Predicted steps (1..F) the semantic model labels: each adds a network call.
     semantic_steps: [1, 2, 3, 4, 5]
     # Seconds between /diagnostics messages (0.1 .. 10).

@@ -56,6 +56,7 @@ def sample(shared_dir: Path) -> list[np.ndarray]:
         # valid as given, invalid once expanded: refused before the models load
         (["-p", "input_topic:=/a//b"], "input_topic '/a//b' is not a valid topic name"),
         (["-p", "ego_motion:=gps"], "ego_motion must be one of"),
+        (["-p", "semantic_encoding:=16UC"], "semantic_encoding must be one of"),
         (["-p", "odometry_extrinsic:=[1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 0.0]"], "odometry_extrinsic"),
     ],
 )

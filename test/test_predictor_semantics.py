@@ -464,3 +464,23 @@ def test_a_slow_labeller_never_delays_a_cloud_and_labels_the_newest_prediction(
     assert statistics["windows_labelled"] == 2
     assert statistics["windows_labelling_skipped"] == 2
     assert statistics["label_images_published"] == 2
+
+
+def test_compact_probabilities_are_the_network_s_in_one_byte(
+    visible_model, range_semantic_model, sample
+):
+    """semantic_encoding 8UC: each probability times 255, rounded, in an 8UC20 image a quarter
+    the size of 32FC20's, within half a step (1/510) of the network's."""
+    parameters = {"semantic_model_path": str(range_semantic_model), "semantic_encoding": "8UC"}
+    with ros_graph(visible_model, parameters) as graph:
+        _subscribe(graph, {"future_semantics": Image})
+        _one_window(graph, sample)
+        assert wait_for(lambda: graph.count("/pcpnet/future_semantics_t5") == 1, 60.0)
+        images = [graph.messages(f"/pcpnet/future_semantics_t{k}")[0] for k in range(1, 6)]
+    semantics = _offline(visible_model, range_semantic_model, sample).semantics
+    for k, image in enumerate(images):
+        assert (image.encoding, image.height, image.width, image.step) == ("8UC20", H, W, W * 20)
+        pixels = np.frombuffer(image.data, np.uint8).reshape(H, W, 20)
+        expected = semantics.probabilities[k].transpose(1, 2, 0)
+        assert np.abs(pixels / 255.0 - expected).max() <= 1 / 510 + 1e-6
+        assert len(np.unique(pixels.argmax(axis=2))) > 1

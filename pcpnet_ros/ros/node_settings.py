@@ -28,6 +28,7 @@ __all__ = [
     "CLASSES_PARAMETER",
     "DEFAULT_TOPIC",
     "FIXED",
+    "SEMANTIC_ENCODINGS",
     "STAMP_MODES",
     "PredictorSettings",
     "SettingsError",
@@ -38,6 +39,9 @@ __all__ = [
 ]
 
 STAMP_MODES = ("future", "input")
+SEMANTIC_ENCODINGS = ("32FC", "8UC")
+"""How probability images are encoded: float32 per class (32FC<C>) or each probability times
+255, rounded, in one byte (8UC<C>: a quarter of the bytes, steps of 1/255)."""
 CLASSES_PARAMETER = "semantic_classes"
 """Read-only parameter with the class names in channel order (a string array: a JSON string
 would not survive `ros2 param load`, which parses string values as YAML); the latched topic
@@ -78,6 +82,7 @@ class PredictorSettings:
     publish_semantics: bool = True
     publish_labels: bool = True
     cloud_labels: bool = False
+    semantic_encoding: str = "32FC"
     semantic_steps: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5])
     diagnostics_period: float = 1.0
     warning_period: float = 5.0
@@ -93,6 +98,11 @@ class PredictorSettings:
         against the model's F once it is known, when a semantic model is set)."""
         if self.stamp_mode not in STAMP_MODES:
             raise SettingsError(f"stamp_mode must be one of {STAMP_MODES}, got {self.stamp_mode!r}")
+        if self.semantic_encoding not in SEMANTIC_ENCODINGS:
+            raise SettingsError(
+                f"semantic_encoding must be one of {SEMANTIC_ENCODINGS}, got "
+                f"{self.semantic_encoding!r}"
+            )
         if self.precision not in PRECISIONS:
             raise SettingsError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         _check_topic(self.input_topic)
@@ -163,6 +173,11 @@ _PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
         "clouds of labelled steps carry label and probability fields (their subscribers then "
         "make the node label)",
         False,
+        None,
+    ),
+    "semantic_encoding": (
+        "probability images: 32FC (float32 per class) or 8UC (probability x 255, one byte)",
+        True,
         None,
     ),
     "semantic_steps": ("predicted steps (1..F) the semantic model labels", False, None),

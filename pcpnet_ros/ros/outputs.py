@@ -68,8 +68,9 @@ class Toggles:
 
 class Outputs:
     """The F steps' publishers (clouds, range images and, with a labeller, probability and label
-    images), the latched class list, /diagnostics, pcpnet/odometry when the node has ego-motion
-    (`odometry`), and the messages they publish."""
+    images: 32FC<C>, or 8UC<C> with `compact_probabilities`), the latched class list,
+    /diagnostics, pcpnet/odometry when the node has ego-motion (`odometry`), and the messages
+    they publish."""
 
     def __init__(
         self,
@@ -78,6 +79,7 @@ class Outputs:
         depth: int,
         labeller: Labeller | None,
         odometry: bool = False,
+        compact_probabilities: bool = False,
     ) -> None:
         qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
         steps = range(1, future_steps + 1)
@@ -91,6 +93,7 @@ class Outputs:
         self.semantics: list[Publisher] = []
         self.labels: list[Publisher] = []
         self._labelled = labeller is not None
+        self._compact = compact_probabilities
         # per topic, the last semantic image published: the next one is written into it
         self._images: dict[str, Image] = {}
         if labeller is not None:
@@ -185,11 +188,17 @@ class Outputs:
         if output.kind == SEMANTICS:
             probabilities = semantics.probabilities[position]  # [C, H, W], channels-last memory
             shape = (*probabilities.shape[1:], len(probabilities))
+            dtype = np.uint8 if self._compact else np.float32
             message, pixels = messages.image_buffer(
-                step_header, shape, np.float32, reuse=self._images.get(topic)
+                step_header, shape, dtype, reuse=self._images.get(topic)
             )
-            # the [H, W, C] view is contiguous: one memcpy straight into the message
-            np.copyto(pixels, probabilities.transpose(1, 2, 0))
+            # the [H, W, C] view is contiguous: one pass straight into the message
+            if self._compact:
+                quantised = np.multiply(probabilities.transpose(1, 2, 0), np.float32(255.0))
+                np.rint(quantised, out=quantised)
+                np.copyto(pixels, quantised, casting="unsafe")
+            else:
+                np.copyto(pixels, probabilities.transpose(1, 2, 0))
         else:
             classes = semantics.classes[position]
             message, pixels = messages.image_buffer(

@@ -201,6 +201,7 @@ class PredictorNode(Node):
             self.settings.output_qos_depth,
             self.labeller,
             odometry=self.ego_motion != "none",
+            compact_probabilities=self.settings.semantic_encoding == "8UC",
         )
         self.cloud_publishers = self.outputs.clouds
         self.range_publishers = self.outputs.ranges

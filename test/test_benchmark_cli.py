@@ -79,6 +79,12 @@ def test_node_section_across_processes_compares_fast_dds_defaults_with_the_profi
     assert sent == 30 and received <= sent, output  # how many arrive depends on the machine
     assert re.search(r"windows predicted\s+\d+/26 dropped\s+\d+", output), output
     assert "CPU " in output and "t+5" in output
+    # the packaged models (semantics on), every output subscribed: clouds and label images
+    packaged = re.search(r"packaged models\s+scans received\s+(\d+)/30", output)
+    assert packaged, output
+    labelled = re.search(r"label images t\+1\s+(\d+) .*skipped by the labeller\s+(\d+)", output)
+    assert labelled, output
+    assert int(labelled.group(1)) >= 1, output  # the labeller ran, however slowly
 
 
 MODEL = ["model", "--repeats", "1", "--eager-repeats", "1"]

@@ -28,20 +28,29 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from pcpnet_ros.ros.client import Output
 
-__all__ = ["StreamRun", "predictor_process", "run_stream", "stream_row", "stream_timings"]
+__all__ = [
+    "StreamRun",
+    "labelled_stream_row",
+    "predictor_process",
+    "run_stream",
+    "stream_row",
+    "stream_timings",
+]
 
 FUTURE_STEPS = 5
 
 
 @dataclass
 class StreamRun:
-    """What crossed the processes: the scans sent (stamp -> wall ns), the predicted clouds received
-    per subscribed step, the node's last diagnostics, every (level, message) its diagnostics
+    """What crossed the processes: the scans sent (stamp -> wall ns), the predicted clouds (and,
+    with every output subscribed, label images) received per subscribed step, the node's last
+    diagnostics, every (level, message) its diagnostics
     reported, and its log."""
 
     sent: dict[int, int]
     period_ns: int
     clouds: dict[int, list[Output]] = field(default_factory=dict)
+    labels: dict[int, list[Output]] = field(default_factory=dict)
     diagnostics: dict[str, str] = field(default_factory=dict)
     statuses: set[tuple[int, str]] = field(default_factory=set)
     log: str = ""
@@ -88,10 +97,12 @@ def run_stream(
     drop_every: int = 0,
     timeout: float = 60.0,
     steps: Sequence[int] | None = None,
+    every_output: bool = False,
 ) -> StreamRun:
     """Start `predictor`, play `scans` stamps of `sequence` into it from another process and
-    collect the clouds of `steps` (default all) it publishes; ClientTimeoutError (with the node's
-    log) if it does not come up."""
+    collect the clouds of `steps` (default all) it publishes (`every_output`: subscribed to its
+    range, probability and label images too); ClientTimeoutError (with the node's log) if it
+    does not come up."""
     from pcpnet_ros.ros.client import ClientTimeoutError, PredictorClient
     from pcpnet_ros.ros.local_graph import spun_node
 
@@ -101,7 +112,14 @@ def run_stream(
         predictor_process(predictor, environment, node_log),
         spun_node("pcpnet_stream_collector") as node,
     ):
-        client = PredictorClient(node, FUTURE_STEPS, steps=steps, input_topic=None)
+        client = PredictorClient(
+            node,
+            FUTURE_STEPS,
+            steps=steps,
+            ranges=every_output,
+            semantics=every_output,
+            input_topic=None,
+        )
         try:
             client.wait_connected(timeout)
         except ClientTimeoutError as error:
@@ -123,6 +141,7 @@ def run_stream(
         sent={int(k): v for k, v in sent["sent"].items()},
         period_ns=int(sent["period_ns"]),
         clouds={k: client.clouds(k) for k in client.steps},
+        labels={k: client.labels(k) for k in client.steps} if every_output else {},
         diagnostics=client.diagnostics(),
         statuses=client.statuses(),
         log=node_log.read_text(),
@@ -160,9 +179,25 @@ def stream_row(label: str, run: StreamRun, past: int = 5) -> str:
     )
 
 
+def labelled_stream_row(label: str, run: StreamRun, past: int = 5) -> str:
+    """One printable row of a run with every output subscribed: `stream_row`'s clouds, then the
+    label images of t+1 received, the windows the labelling stage skipped, and the node's median
+    latency from a scan's arrival to its window's label images."""
+    seconds = len(run.sent) * run.period_ns / 1e9
+    labelled = len(run.labels.get(1, []))
+    return (
+        f"{stream_row(label, run, past)}\n"
+        f"  {'':<18} label images t+1 {labelled:3d} ({labelled / seconds:.1f} per s), "
+        f"predictions skipped by the labeller {run.value('windows_labelling_skipped'):3d}, "
+        f"scan -> labels {run.diagnostics.get('label_latency_ms', '?')} ms, labelling "
+        f"{run.diagnostics.get('labelling_ms', '?')} ms (medians)"
+    )
+
+
 def stream_timings(sequence: Path, model: Path, scans: int = 100) -> list[str]:
-    """Printable rows: delivery, windows and latency at 10 Hz, Fast DDS defaults vs the profile,
-    on this machine's CPU."""
+    """Printable rows: delivery, windows and latency at 10 Hz, Fast DDS defaults vs the profile
+    (the dense `model`, clouds only), then the packaged models with every output subscribed, on
+    this machine's CPU."""
     from pcpnet_ros.benchmarks.core import cpu_description
     from pcpnet_ros.ros.transport import (
         large_data_profile,
@@ -186,4 +221,8 @@ def stream_timings(sequence: Path, model: Path, scans: int = 100) -> list[str]:
         for label, profile in profiles.items():
             run = run_stream(predictor, profile_environment(profile), sequence, scans)
             rows.append(stream_row(label, run))
+    packaged = [*predictor[:4], "-p", "diagnostics_period:=0.5"]  # no model_path: the defaults
+    environment = profile_environment(large_data_profile())
+    run = run_stream(packaged, environment, sequence, scans, every_output=True)
+    rows.append(labelled_stream_row("packaged models", run))
     return rows

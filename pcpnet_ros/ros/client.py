@@ -100,6 +100,7 @@ class PredictorClient:
         self.node = node
         self.steps = list(steps or range(1, future_steps + 1))
         self.keep = keep
+        self.semantics = semantics
         self._lock = threading.Lock()
         self._received = _Received()
         self.topics: list[str] = []
@@ -180,6 +181,11 @@ class PredictorClient:
         with self._lock:
             return list(self._received.ranges.get(step, []))
 
+    def labels(self, step: int) -> list[Output]:
+        """The label images of step `step` (1..F) received so far."""
+        with self._lock:
+            return list(self._received.labels.get(step, []))
+
     def diagnostics(self) -> dict[str, str]:
         """The predictor's last /diagnostics values (empty before the first)."""
         with self._lock:
@@ -217,7 +223,9 @@ class PredictorClient:
 
     def wait_settled(self, timeout: float, quiet: float = 1.0) -> dict[str, str]:
         """Wait until the predictor's counters stop moving for `quiet` s and every window it
-        predicted has arrived (needs its /diagnostics); returns its last diagnostics."""
+        predicted has arrived (needs its /diagnostics) and, subscribed to semantics, every
+        prediction was labelled (its label images arrived) or skipped by the labelling stage;
+        returns its last diagnostics."""
 
         def settled() -> bool:
             before = self.diagnostics().get("scans_received")
@@ -226,7 +234,16 @@ class PredictorClient:
             predicted = int(diagnostics.get("windows_predicted", "-1"))
             arrived = len(self.clouds(self.steps[-1]) or self.ranges(self.steps[-1]))
             steady = before is not None and diagnostics.get("scans_received") == before
-            return steady and predicted == arrived
+            if not self.semantics:
+                return steady and predicted == arrived
+            labelled = int(diagnostics.get("windows_labelled", "-1"))
+            skipped = int(diagnostics.get("windows_labelling_skipped", "0"))
+            labels = len(self.labels(self.steps[-1]))
+            return (
+                steady
+                and predicted == arrived
+                and labelled + skipped == predicted == labels + skipped
+            )
 
         if not wait_for(settled, timeout, 0.0):
             raise ClientTimeoutError(f"the predictor's outputs did not settle in {timeout:.0f} s")

@@ -159,3 +159,17 @@ def test_semantics_section_prints_eager_and_exported(
     output = capsys.readouterr().out
     for label in ("eager, batch 1", "eager, batch 2", "exported, batch 2"):
         assert re.search(re.escape(label) + r".*?\d+\.\d+ s", output), output
+
+
+def test_odometry_section_prints_kiss_icp_step_errors_against_true_poses(
+    shared_dir: Path, capsys: pytest.CaptureFixture[str]
+):
+    assert benchmark.main(["odometry", "sim:seed=7,scans=8"]) == 0
+    output = capsys.readouterr().out
+    match = re.search(r"sim:seed=7,scans=8: 8 scans, .* step error median (\d+\.\d) mm", output)
+    assert match, output
+    assert float(match.group(1)) < 500  # millimetres: it registers, however well
+    assert "CPU " in output
+    sample = str(shared_dir / "data" / "kitti_sample")  # no poses: nothing to compare with
+    assert benchmark.main(["odometry", sample]) == 2
+    assert "each with a pose of its own" in capsys.readouterr().err

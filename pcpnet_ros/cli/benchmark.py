@@ -9,6 +9,7 @@ benchmark node --processes [--source SEQUENCE_DIR] [--scans 100]
                                   across processes at 10 Hz: scans lost, windows predicted and
                                   dropped, latency medians, on the CPU named
 benchmark evaluate [--source SOURCE] [--model FILE]  evaluate's time per window per method
+benchmark odometry SOURCE...      KISS-ICP's step errors against sources with poses
 benchmark train [--config C]... [--batch N]... [--precision fp32|bf16]... [--input NPZ]
                                   training steps: eager vs FastTrainingPCPNet (not in `all`)
 benchmark semantics DIR [--batch 5] [--repeats 3]
@@ -185,6 +186,13 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_odometry(args: argparse.Namespace) -> int:
+    from pcpnet_ros.benchmarks.odometry import odometry_rows
+
+    print("\n".join(odometry_rows(args.sources)))
+    return 0
+
+
 def _add_train_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = subparsers.add_parser(
         "train", help="training steps: eager reference-style module vs FastTrainingPCPNet"
@@ -292,6 +300,11 @@ def _add_core_and_node_parsers(
     scoring.add_argument("--model", type=Path, help="model file (default: the packaged one)")
     scoring.add_argument("--windows", type=int, default=3, help="windows to score")
     scoring.set_defaults(run=_run_evaluate)
+    odometry = subparsers.add_parser(
+        "odometry", help="KISS-ICP's step errors against sources with poses (not in `all`)"
+    )
+    odometry.add_argument("sources", nargs="+", metavar="SOURCE", help=_SOURCE_HELP)
+    odometry.set_defaults(run=_run_odometry)
     every = subparsers.add_parser("all", help="core, node, model and evaluate with their defaults")
     every.set_defaults(run=_run_all)
 

@@ -10,6 +10,7 @@ import numpy as np
 import numpy.typing as npt
 
 from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.scan_period import PAUSE_PERIODS
 
 __all__ = [
     "CONVERGENCE",
@@ -19,6 +20,7 @@ __all__ = [
     "OdometryError",
     "StreamOdometry",
     "kiss_icp_poses",
+    "track_breaks",
 ]
 
 MAX_RANGE = 100.0
@@ -117,6 +119,21 @@ class StreamOdometry:
             )
         self.scans += 1
         return pose
+
+
+def track_breaks(
+    last: tuple[str, int] | None, frame_id: str, stamp_ns: int, period_ns: int | None
+) -> bool:
+    """Whether an odometry must start over before the scan (`frame_id`, `stamp_ns`) that follows
+    the last one registered (`last`: its frame and stamp; None: none yet): another frame, an
+    earlier stamp (a bag that loops) or a pause of more than PAUSE_PERIODS scan periods, breaks
+    no map spans. A lost or rejected scan does not: the sensor's track goes on. The node and
+    `evaluation_windows` share this rule."""
+    if last is None:
+        return False
+    last_frame, last_stamp_ns = last
+    paused = period_ns is not None and stamp_ns - last_stamp_ns > PAUSE_PERIODS * period_ns
+    return frame_id != last_frame or stamp_ns < last_stamp_ns or paused
 
 
 def kiss_icp_poses(

@@ -595,17 +595,20 @@ def evaluation_windows(
     arrive without resetting the ScanWindow(past_steps, scan_period, max_gap_factor), in order;
     duplicates are dropped as the ScanWindow drops them, so a window never spans a reset. With
     `channels`, windows whose future scans lack labels carry `future_channels`. With `odometry`,
-    each accepted scan without a pose of its own is registered once, in order, and reset with the
-    window; windows wholly inside one odometry run get its poses (a scan it fails on has none)."""
-    from pcpnet_ros.odometry import OdometryError
+    each accepted scan without a pose of its own is registered once, in order, the odometry
+    starting over where the node's does (`odometry.track_breaks`); windows wholly inside one
+    odometry run get its poses (a scan it fails on has none)."""
+    from pcpnet_ros.odometry import OdometryError, track_breaks
 
     scan_window = ScanWindow(past_steps, scan_period, max_gap_factor)
     run: deque[_Entry] = deque(maxlen=past_steps + future_steps)
-    frame = 0  # the odometry run: a new one after every reset
+    frame = 0  # the odometry run: a new one after every start-over
+    registered: tuple[str, int] | None = None  # the last scan registered
     for index, scan in enumerate(scans):
         projected = project_scan(scan, geometry)
         projection, remission = projected.projection, projected.remission
         image = projection.range
+        period_ns = scan_window.scan_period_ns
         arrival = scan_window.push_scan(projected)
         if arrival.duplicate:
             continue
@@ -618,9 +621,10 @@ def evaluation_windows(
         window = scan_window.window()
         pose, pose_frame = scan.pose, -1
         if odometry is not None and pose is None:
-            if arrival.reset is not None and odometry.scans:
+            if odometry.scans and track_breaks(registered, scan.frame_id, scan.stamp_ns, period_ns):
                 odometry.reset()
                 frame += 1
+            registered = (scan.frame_id, scan.stamp_ns)
             try:
                 pose, pose_frame = odometry.register(scan.points), frame
             except OdometryError:  # it reset itself: the next scan starts a new run

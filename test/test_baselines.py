@@ -171,6 +171,30 @@ def test_one_odometry_over_the_stream_gives_every_window_its_poses(
     assert without.poses is None and without.past_poses is None and not without.odometry
 
 
+def test_a_lost_scan_restarts_the_window_but_not_the_odometry(shared_dir: Path, tmp_path: Path):
+    """Scan 4 of the sample lost (its slot in the stamps empty): no window spans the gap, but
+    the track goes on (odometry.track_breaks, as in the node), so every pose is that of one
+    odometry over the nine scans that came."""
+    sample = shared_dir / "data" / "kitti_sample" / "sequences" / "91"
+    folder = tmp_path / "lost"
+    (folder / "velodyne").mkdir(parents=True)
+    kept = [n for n in range(10) if n != 4]
+    scans = sorted((sample / "velodyne").glob("*.bin"))
+    for number, original in enumerate(kept):
+        (folder / "velodyne" / f"{number:06d}.bin").symlink_to(scans[original])
+    (folder / "times.txt").write_text("".join(f"{0.1 * n:.6f}\n" for n in kept))
+    odometry = StreamOdometry()
+    windows = list(evaluation_windows(KittiSequence(folder), 2, 2, KITTI_HDL64, odometry=odometry))
+    assert [w.indices for w in windows] == [
+        (0, 1, 2, 3),
+        *((n, n + 1, n + 2, n + 3) for n in range(4, 6)),
+    ]
+    assert odometry.scans == 9  # never started over
+    one_run = kiss_icp_poses([s.xyz for s in KittiSequence(folder)])
+    for window in windows:
+        np.testing.assert_allclose(window.poses, one_run[list(window.indices)], rtol=0, atol=1e-9)
+
+
 def test_rigid_world_of_two_scans_beats_constant_velocity_on_the_real_window(scans, poses):
     """The newest two scans moved together, holes filled: below constant velocity on the mean
     over the sample's window (KISS-ICP poses)."""

@@ -2,7 +2,7 @@
 
 evaluate SOURCE --out DIR [--model FILE] [--methods model,repeat_last,constant_velocity,rigid_world]
          [--workers N] [--window N] [--max-windows N] [--topic TOPIC]
-         [--semantic-model FILE [--label-model FILE]]
+         [--semantic-model FILE [--label-model FILE] [--labelling predicted|carried|both]]
 evaluate SOURCE --out DIR --live [--rate R] [--input-topic T]   (a predictor node is running)
 
 SOURCE is a rosbag2 bag, a KITTI sequence folder or sim:seed=S,scans=M. Writes metrics.json,
@@ -26,6 +26,7 @@ from pcpnet_ros.evaluation import (
     write_report,
 )
 from pcpnet_ros.evaluation.methods import BASELINES
+from pcpnet_ros.evaluation.scoring import LABELLING_CHOICES
 from pcpnet_ros.model.runtime import default_model_path
 from pcpnet_ros.ros.topics import DEFAULT_TOPIC
 from pcpnet_ros.sources import ScanSource, open_source
@@ -71,6 +72,15 @@ def _parser() -> argparse.ArgumentParser:
         "labels (default: the source's labels; without either, no semantic similarity)",
     )
     parser.add_argument(
+        "--labelling",
+        choices=LABELLING_CHOICES,
+        default="predicted",
+        help="with --semantic-model, how PCPNet's predictions are labelled: 'predicted' (the "
+        "network on each predicted range image, the paper's), 'carried' (once on the newest "
+        "past scan, its labels carried to the predicted pixels: column 'PCPNet (carried "
+        "labels)') or 'both' side by side (default predicted)",
+    )
+    parser.add_argument(
         "--live",
         action="store_true",
         help="play SOURCE into the running predictor node and score what it publishes (column "
@@ -108,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             methods,
             semantic_model_path=args.semantic_model,
             label_model_path=args.label_model,
+            labelling=args.labelling,
         )
         with open_source(args.source, topic=args.topic) as source:
             if args.live:

@@ -17,7 +17,7 @@ from pcpnet_ros.baselines import NEIGHBOURS
 from pcpnet_ros.evaluation import plots
 from pcpnet_ros.evaluation.methods import BASELINE_MASK_LOGIT, POSED, STRONGEST_BASELINE
 from pcpnet_ros.evaluation.runner import Evaluation
-from pcpnet_ros.evaluation.scoring import METRICS, WindowScores
+from pcpnet_ros.evaluation.scoring import CARRIED, METRICS, WindowScores
 from pcpnet_ros.evaluation.semantics import (
     LABELS_FROM_MODEL,
     LABELS_FROM_SOURCE,
@@ -42,6 +42,7 @@ GROUND_TRUTH = "ground_truth"
 
 LABELS = {
     "model": "PCPNet",
+    CARRIED: "PCPNet (carried labels)",
     "node": "Node (live)",
     "repeat_last": "Repeat last",
     "constant_velocity": "Constant velocity",
@@ -91,6 +92,13 @@ NO_LABELS_NOTE = (
     "../shared/models/rangenet_squeezeseg_semantickitti --out FILE)."
 )
 
+CARRIED_NOTE = (
+    "PCPNet (carried labels): the semantic network runs once per window, on the newest past "
+    "scan (its own x, y, z and remission), and each pixel of PCPNet's range before masking "
+    "takes the probabilities of the newest scan's pixel its point comes from (moved back by the "
+    "last step's ego-motion, repeated; the same pixel without poses)."
+)
+
 SEMANTIC_PAPER = (
     "Paper (KITTI): L_S 0.0423 (PCPNet, validation); semantic similarity PCPNet 2.876, "
     "PCPNet-Semantic 2.913, ground truth 3.877."
@@ -109,9 +117,10 @@ Summary = dict[str, dict[str, dict[str, Any]]]
 
 
 def _summarise(values: list[Values], metrics: tuple[str, ...]) -> dict[str, dict[str, Any]]:
-    """metric -> {"steps", "mean", "windows"} of one column's values in every window."""
+    """metric -> {"steps", "mean", "windows"} of one column's values in every window, for the
+    `metrics` it has."""
     result = {}
-    for metric in metrics:
+    for metric in (metric for metric in metrics if metric in values[0]):
         columns = zip(*(window[metric] for window in values), strict=True)
         defined = [[v for v in column if v is not None] for column in columns]
         steps = [float(np.mean(column)) if column else None for column in defined]
@@ -127,7 +136,8 @@ def _summarise(values: list[Values], metrics: tuple[str, ...]) -> dict[str, dict
 def summary(evaluation: Evaluation) -> Summary:
     """method -> metric -> {"steps": F means over the windows where the step is defined (None
     where it is in none), "mean": the mean of those F (None unless all are defined), "windows":
-    F counts of windows where defined}."""
+    F counts of windows where defined}, for the metrics the method has (CARRIED: the semantic
+    ones; with carried labels alone, the model: the others)."""
     windows, metrics = evaluation.windows, evaluation.config.metrics
     return {
         method: _summarise([w.methods[method].values for w in windows], metrics)
@@ -169,6 +179,7 @@ def to_json(evaluation: Evaluation) -> dict[str, Any]:
         "seed": config.seed,
         "semantic_model": _path(config.semantic_model_path),
         "label_model": _path(config.label_model_path),
+        "labelling": config.labelling,
         "methods": list(evaluation.windows[0].methods),
         "summary": summary(evaluation),
         GROUND_TRUTH: truth_summary(evaluation),
@@ -181,7 +192,10 @@ def to_json(evaluation: Evaluation) -> dict[str, Any]:
                 "odometry": window.odometry,
                 "labels": window.labels,
                 "methods": {
-                    name: {**{m: list(s.values[m]) for m in metrics}, "points": list(s.points)}
+                    name: {
+                        **{m: list(s.values[m]) for m in metrics if m in s.values},
+                        "points": list(s.points),
+                    }
                     for name, s in window.methods.items()
                 },
                 GROUND_TRUTH: None
@@ -235,6 +249,12 @@ def _table(
     return lines
 
 
+def _having(table: Summary, metrics: tuple[str, ...]) -> list[str]:
+    """The methods of the summary `table` that have `metrics` (CARRIED has only the semantic
+    ones), in order."""
+    return [name for name, entry in table.items() if set(metrics) <= set(entry)]
+
+
 def _semantics(evaluation: Evaluation, table: Summary) -> list[str]:
     """The semantic table (methods and the ground truth) with its notes."""
     config, windows = evaluation.config, evaluation.windows
@@ -248,7 +268,7 @@ def _semantics(evaluation: Evaluation, table: Summary) -> list[str]:
         None: "none",
     }
     origin = [f"{text} in {sources.count(key)}" for key, text in origins.items() if key in sources]
-    columns = {name: {m: table[name][m] for m in SEMANTIC_METRICS} for name in table}
+    columns = {name: table[name] for name in _having(table, SEMANTIC_METRICS)}
     return [
         "",
         "## Semantics (the paper's Table III)",
@@ -256,10 +276,11 @@ def _semantics(evaluation: Evaluation, table: Summary) -> list[str]:
         f"Semantic model {config.semantic_model_path.name}; target labels of the {len(windows)} "
         f"windows: {', '.join(origin)}.",
         "",
-        *_table({**columns, GROUND_TRUTH: truth}, SEMANTIC_METRICS, evaluation, list(table)),
+        *_table({**columns, GROUND_TRUTH: truth}, SEMANTIC_METRICS, evaluation, list(columns)),
         "",
         SEMANTIC_NOTE.format(classes=len(LEARNING_MAP_INV)),
         *([NO_LABELS_NOTE] if sources.count(None) else []),
+        *([CARRIED_NOTE] if CARRIED in table else []),
         SEMANTIC_PAPER,
     ]
 
@@ -282,6 +303,7 @@ def markdown(evaluation: Evaluation) -> str:
     the semantic table when there is one."""
     table = summary(evaluation)
     methods = list(table)
+    geometric = _having(table, METRICS)
     windows = len(evaluation.windows)
     metadata = evaluation.metadata
     steps = metadata.future_steps
@@ -292,7 +314,7 @@ def markdown(evaluation: Evaluation) -> str:
         "",
         f"Windows: {windows} of {metadata.past_steps} past -> {steps} future scans; model {model}.",
         "",
-        *_table(table, METRICS, evaluation, methods),
+        *_table({name: table[name] for name in geometric}, METRICS, evaluation, geometric),
     ]
     lines += [
         "",
@@ -315,18 +337,34 @@ def markdown(evaluation: Evaluation) -> str:
 
 
 def timing(evaluation: Evaluation) -> str:
-    """One line: mean seconds per window of each method (predicting + scoring) and overall."""
+    """One line: mean seconds per window of each method (predicting + scoring) and overall;
+    with a semantic model a second: the labelling within scoring (CARRIED's predicting is the
+    model's, so its scoring stands alone)."""
     windows = evaluation.windows
+    count = len(windows)
     parts = []
     for method in windows[0].methods:
         predict = np.mean([w.methods[method].predict_seconds for w in windows])
         score = np.mean([w.methods[method].score_seconds for w in windows])
-        parts.append(f"{method} {predict:.3f} + {score:.3f} s")
-    wall = evaluation.wall_seconds / len(windows)
-    return (
-        f"time per window (predict + score, mean of {len(windows)}): {', '.join(parts)}; "
+        parts.append(
+            f"{method} {score:.3f} s"
+            if method == CARRIED
+            else f"{method} {predict:.3f} + {score:.3f} s"
+        )
+    wall = evaluation.wall_seconds / count
+    line = (
+        f"time per window (predict + score, mean of {count}): {', '.join(parts)}; "
         f"{wall:.2f} s wall with {evaluation.workers} worker(s)"
     )
+    labels = []
+    for method in windows[0].methods:
+        seconds = [w.methods[method].label_seconds for w in windows]
+        known = [value for value in seconds if value is not None]
+        if len(known) == count:
+            labels.append(f"{method} {np.mean(known):.3f} s")
+    if not labels:
+        return line
+    return f"{line}\nlabelling per window (within scoring, mean of {count}): {', '.join(labels)}"
 
 
 def _write_csv(evaluation: Evaluation, path: Path) -> None:
@@ -367,7 +405,9 @@ def write_report(evaluation: Evaluation, folder: Path) -> list[Path]:
     written[0].write_text(json.dumps(to_json(evaluation), indent=1) + "\n")
     _write_csv(evaluation, written[1])
     written[2].write_text(markdown(evaluation))
-    written.append(plots.chamfer_per_step(summary(evaluation), folder / "chamfer_per_step.png"))
+    table = summary(evaluation)
+    geometric = {name: table[name] for name in _having(table, METRICS)}
+    written.append(plots.chamfer_per_step(geometric, folder / "chamfer_per_step.png"))
     prefix = f"window_{evaluation.picture}"
     written.append(plots.birds_eye(evaluation.images, folder / f"{prefix}_birds_eye.png"))
     written.append(plots.range_images(evaluation.images, folder / f"{prefix}_range_images.png"))

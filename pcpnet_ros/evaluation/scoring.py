@@ -5,6 +5,9 @@ true ones (re-projected pixels of the true scan's range image: both sides alike)
 full clouds and on `samples` random points of each (the paper's 65,536, seeded); L_R on the range
 before masking and L_M on the mask logits, as metrics.range_loss / mask_loss define them; with a
 semantic model, L_S and semantic similarity (see `semantics`), and the latter of the true images.
+With carried labels (`EvaluationConfig.labelling`), the model's semantic metrics are also (or
+instead) those of its labels carried from the newest past scan: a column of its own (CARRIED)
+holding only the semantic metrics.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+import torch
 
 from pcpnet_ros.evaluation.errors import EvaluationError
 from pcpnet_ros.evaluation.methods import (
@@ -28,9 +32,11 @@ from pcpnet_ros.evaluation.methods import (
 from pcpnet_ros.evaluation.semantics import SEMANTIC_METRICS, Semantics, Values, WindowTruth
 from pcpnet_ros.metrics import PAPER_SAMPLED_POINTS, chamfer_distance, mask_loss, range_loss
 from pcpnet_ros.model.runtime import ModelMetadata, read_metadata
-from pcpnet_ros.pipeline import EvaluationWindow, Prediction
+from pcpnet_ros.pipeline import LABELLINGS, EvaluationWindow, Prediction
 
 __all__ = [
+    "CARRIED",
+    "LABELLING_CHOICES",
     "METRICS",
     "EvaluationConfig",
     "MethodScores",
@@ -42,13 +48,21 @@ __all__ = [
 METRICS = ("chamfer", "chamfer_sampled", "range_loss", "mask_loss")
 """Names of the per-step metrics, in the order tables list them."""
 
+LABELLING_CHOICES = (*LABELLINGS, "both")
+"""How the model's predictions are labelled for the semantic metrics (pipeline.LABELLINGS, or
+both side by side)."""
+
+CARRIED = "model_carried"
+"""The model's semantic scores with carried labels: their name in the scores and the files."""
+
 
 @dataclass(frozen=True)
 class EvaluationConfig:
     """What to evaluate: the model file (its geometry, P and F hold for every method), the
     methods, the sampled Chamfer distance's points per cloud and seed, and for the semantic
-    metrics the semantic model file and the label model file (labels of the true future scans
-    of windows whose source has none)."""
+    metrics the semantic model file, the label model file (labels of the true future scans
+    of windows whose source has none) and how the model's predictions are labelled (of
+    LABELLING_CHOICES)."""
 
     model_path: Path
     methods: tuple[str, ...] = METHODS
@@ -56,6 +70,7 @@ class EvaluationConfig:
     seed: int = 0
     semantic_model_path: Path | None = None
     label_model_path: Path | None = None
+    labelling: str = "predicted"
 
     def __post_init__(self) -> None:
         check_methods(self.methods)
@@ -64,6 +79,25 @@ class EvaluationConfig:
                 f"--label-model {self.label_model_path}: the semantic metrics need "
                 "--semantic-model (the network that labels the predicted range images)"
             )
+        if self.labelling not in LABELLING_CHOICES:
+            raise EvaluationError(
+                f"--labelling {self.labelling}: choose from {', '.join(LABELLING_CHOICES)}"
+            )
+        if self.carries and (self.semantic_model_path is None or "model" not in self.methods):
+            raise EvaluationError(
+                f"--labelling {self.labelling}: carried labels are the model's semantic "
+                "metrics: they need --semantic-model and the model among the methods"
+            )
+
+    @property
+    def carries(self) -> bool:
+        """Whether the model's labels are carried from the newest past scan (CARRIED's column)."""
+        return self.labelling != "predicted"
+
+    @property
+    def predicts(self) -> bool:
+        """Whether the model's predicted range images are labelled (its own column)."""
+        return self.labelling != "carried"
 
     @property
     def metrics(self) -> tuple[str, ...]:
@@ -81,12 +115,13 @@ class EvaluationConfig:
 class MethodScores:
     """One method on one window: each metric's F values, step 1 first (None where undefined:
     an empty predicted cloud, or fewer points than sampled), predicted points per step, and the
-    seconds spent predicting and scoring."""
+    seconds spent predicting and scoring, and labelling within scoring (None: not labelled)."""
 
     values: dict[str, tuple[float | None, ...]]
     points: tuple[int, ...]
     predict_seconds: float
     score_seconds: float
+    label_seconds: float | None = None
 
 
 @dataclass(frozen=True)
@@ -146,8 +181,13 @@ class Scorer:
         )
 
     def _score(
-        self, window: EvaluationWindow, output: MethodOutput, semantic: WindowTruth | None
+        self,
+        window: EvaluationWindow,
+        output: MethodOutput,
+        semantic: WindowTruth | None,
+        labelled: bool = True,
     ) -> MethodScores:
+        """Every metric of one method's output; the semantic ones only when `labelled`."""
         start = time.perf_counter()
         values: dict[str, list[float | None]] = {name: [] for name in METRICS}
         points = []
@@ -162,15 +202,46 @@ class Scorer:
             values["range_loss"].append(float(range_loss(output.range[step], target)))
             values["mask_loss"].append(float(mask_loss(output.mask_logits[step], target)))
         scores: Values = {name: tuple(value) for name, value in values.items()}
-        if self.semantics is not None and semantic is not None:
+        label_seconds = None
+        if self.semantics is not None and semantic is not None and labelled:
+            label_start = time.perf_counter()
             probabilities = self.semantics.probabilities(output.range, window.past.remission)
+            label_seconds = time.perf_counter() - label_start
             scores.update(semantic.score(probabilities))
         return MethodScores(
             scores,
             tuple(points),
             output.seconds,
             time.perf_counter() - start,
+            label_seconds,
         )
+
+    def _carried(
+        self,
+        window: EvaluationWindow,
+        output: MethodOutput,
+        semantic: WindowTruth,
+        model: MethodScores,
+    ) -> MethodScores:
+        """The semantic metrics of the model's output (scored as `model`) labelled by carrying."""
+        assert self.semantics is not None  # the config's check: carried labels need one
+        start = time.perf_counter()
+        labelling = self.semantics.carried(window, output.range)
+        values = semantic.score(torch.from_numpy(labelling.probabilities))
+        seconds = time.perf_counter() - start
+        return MethodScores(values, model.points, output.seconds, seconds, labelling.seconds)
+
+    def _scores(
+        self, window: EvaluationWindow, outputs: dict[str, MethodOutput], truth: WindowTruth | None
+    ) -> dict[str, MethodScores]:
+        """Every method's scores, the model's carried labels (CARRIED) right after its own."""
+        scores = {}
+        for name, output in outputs.items():
+            model = name == "model"
+            scores[name] = self._score(window, output, truth, not model or self.config.predicts)
+            if model and truth is not None and self.config.carries:
+                scores[CARRIED] = self._carried(window, output, truth, scores[name])
+        return scores
 
     def __call__(self, number: int, window: EvaluationWindow, keep_images: bool) -> WindowScores:
         """Window `number`'s scores, with its images when `keep_images`."""
@@ -186,7 +257,7 @@ class Scorer:
             window.past.stamp_ns,
             window.past_poses is not None and not window.odometry,
             window.odometry,
-            {name: self._score(window, output, truth) for name, output in outputs.items()},
+            self._scores(window, outputs, truth),
             images,
             None if truth is None else truth.score(truth.probabilities),
             None if truth is None else truth.labels_from,

@@ -5,7 +5,10 @@ them (PCPNet's loss.py, `loss_semantic`; metrics.semantic_loss / semantic_simila
 The semantic network labels a method's range images as the node labels a prediction (Labeller:
 a five-channel network gets x, y, z re-projected from the range and the newest past scan's
 remission): the model's range before masking (the reference feeds its raw output), a
-baseline's image (-1 where empty). The true range images go through the same Labeller, so the
+baseline's image (-1 where empty); with carried labels (`carried`), the model's range before
+masking takes the labels of the newest past scan, labelled once with its own points and
+remission, as a node labelling that way publishes them. The true range images go through the
+same Labeller as a prediction, so the
 upper bound is a perfect range prediction labelled as a prediction is; their L_S is 0 by
 definition (the true images are L_S's reference). Target labels for the similarity: the future
 scans' own labels (pipeline.label_image: winners through learning_map, 0 where empty), else the
@@ -26,8 +29,9 @@ from pcpnet_ros.evaluation.errors import EvaluationError
 from pcpnet_ros.metrics import semantic_loss, semantic_similarity
 from pcpnet_ros.pipeline import EvaluationWindow
 from pcpnet_ros.range_image import SensorGeometry
+from pcpnet_ros.semantics.carry import carry_window
 from pcpnet_ros.semantics.errors import SemanticModelError
-from pcpnet_ros.semantics.labelling import Labeller, open_labeller
+from pcpnet_ros.semantics.labelling import Labeller, Labelling, open_labeller
 
 __all__ = [
     "LABELS_FROM_MODEL",
@@ -110,6 +114,11 @@ class Semantics:
     ) -> torch.Tensor:
         """The semantic network's class probabilities [F, C, H, W] on range images [F, H, W]."""
         return torch.from_numpy(self.labeller.label(ranges, None, remission).probabilities)
+
+    def carried(self, window: EvaluationWindow, ranges: npt.NDArray[np.float32]) -> Labelling:
+        """The window's newest past scan labelled once and its labels carried to range images
+        [F, H, W] predicted from it (semantics.carry), as a node with carried labels gives."""
+        return carry_window(self.labeller, window.past, ranges)
 
     def _targets(self, window: EvaluationWindow) -> tuple[torch.Tensor | None, str | None]:
         if window.future_labels is not None:

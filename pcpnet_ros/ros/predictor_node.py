@@ -42,7 +42,7 @@ from sensor_msgs.msg import PointCloud2
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.memory import release_freed_memory
 from pcpnet_ros.model.runtime import ModelRuntime, default_model_path
-from pcpnet_ros.odometry import OdometryError, StreamOdometry
+from pcpnet_ros.odometry import OdometryError, StreamOdometry, track_breaks
 from pcpnet_ros.pipeline import (
     Arrival,
     Prediction,
@@ -85,7 +85,6 @@ from pcpnet_ros.ros.outputs import (
     Toggles,
 )
 from pcpnet_ros.ros.transport import use_large_data_profile
-from pcpnet_ros.scan_period import PAUSE_PERIODS
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.labelling import Labeller, Labelling, open_labeller
 from pcpnet_ros.semantics.runtime import default_semantic_model_path
@@ -427,23 +426,17 @@ class PredictorNode(Node):
         self._accept(waiting.projected, pose, waiting.arrival, self.settings.odometry_frame)
 
     def _register(self, projected: ProjectedScan) -> npt.NDArray[np.float64] | None:
-        """KISS-ICP's pose of a scan (None for a duplicate, which the window drops unregistered).
-        The odometry starts over first where the window will restart for a break the map cannot
-        span: another frame, an earlier stamp (a bag that loops), a pause of more than
-        PAUSE_PERIODS scan periods. Other restarts of the window keep the map: the sensor's track
-        goes on and the poses stay in one frame."""
+        """KISS-ICP's pose of a scan (None for a duplicate, which the window drops unregistered),
+        the odometry started over first where the track breaks (`odometry.track_breaks`)."""
         assert self.odometry is not None
         scan = projected.scan
         with self._lock:
             last = self._last_scan
             period_ns = self.window.scan_period_ns
-        if last is not None:
-            frame_id, stamp_ns = last
-            if frame_id == scan.frame_id and scan.stamp_ns == stamp_ns:
-                return None
-            paused = period_ns is not None and scan.stamp_ns - stamp_ns > PAUSE_PERIODS * period_ns
-            if frame_id != scan.frame_id or scan.stamp_ns < stamp_ns or paused:
-                self.odometry.reset()
+        if last == (scan.frame_id, scan.stamp_ns):
+            return None
+        if track_breaks(last, scan.frame_id, scan.stamp_ns, period_ns):
+            self.odometry.reset()
         start = time.perf_counter()
         pose = self.odometry.register(scan.points)
         self.diagnostics.timings.add("odometry_ms", (time.perf_counter() - start) * 1e3)

@@ -75,13 +75,9 @@ def step_motions(motion: npt.NDArray[np.float64], steps: Sequence[int]) -> npt.N
     return np.stack([np.linalg.matrix_power(motion, step + 1) for step in steps])
 
 
-@lru_cache(maxsize=8)
-def _neighbourhoods(geometry: SensorGeometry, neighbours: tuple[int, int]) -> torch.Tensor:
-    """[H * W, K]: the flat indices of each pixel's K neighbours within `neighbours` (rows,
-    columns; columns wrap around), nearest first (the pixel itself first); H * W (a sentinel)
-    beyond the top and bottom rows."""
-    height, width = geometry.shape
-    offsets = sorted(
+def _offsets(neighbours: tuple[int, int]) -> list[tuple[int, int]]:
+    """The (row, column) offsets within `neighbours`, nearest first (the pixel itself first)."""
+    return sorted(
         (
             (dr, dc)
             for dr in range(-neighbours[0], neighbours[0] + 1)
@@ -89,8 +85,16 @@ def _neighbourhoods(geometry: SensorGeometry, neighbours: tuple[int, int]) -> to
         ),
         key=lambda offset: (abs(offset[0]) + abs(offset[1]), offset),
     )
-    rows = torch.arange(height)[:, None, None] + torch.tensor([dr for dr, _ in offsets])
-    columns = (torch.arange(width)[None, :, None] + torch.tensor([dc for _, dc in offsets])) % width
+
+
+@lru_cache(maxsize=8)
+def _neighbourhoods(geometry: SensorGeometry, neighbours: tuple[int, int]) -> torch.Tensor:
+    """[H * W, K]: the flat indices of each pixel's K neighbours at `_offsets` (columns wrap
+    around); H * W (a sentinel) beyond the top and bottom rows."""
+    height, width = geometry.shape
+    offsets = torch.tensor(_offsets(neighbours))
+    rows = torch.arange(height)[:, None, None] + offsets[:, 0]
+    columns = (torch.arange(width)[None, :, None] + offsets[:, 1]) % width
     inside = (rows >= 0) & (rows < height)
     index = torch.where(inside, rows * width + columns, height * width)
     return index.reshape(height * width, len(offsets))
@@ -103,18 +107,22 @@ def source_pixels(
     transforms: npt.NDArray[np.float64] | None = None,
     neighbours: tuple[int, int] = NEIGHBOURS,
     fill_only: bool = False,
+    metric: str = "point",
 ) -> torch.Tensor:
     """For each pixel of range images [S, H, W] the flat index [S, H * W] of the newest scan's
     pixel (range image [H, W], -1 empty) it comes from: its point seen through transforms
-    [S, 4, 4] (None: identity) and projected, then the pixel of the nearest range within
-    `neighbours` (rows, columns) around; the projected pixel where none has a point, and the
-    pixel itself where the prediction has no point."""
+    [S, 4, 4] (None: identity) and projected, then among the pixels within `neighbours` (rows,
+    columns) around the one whose point (its range along its centre) is nearest; the projected
+    pixel where none has a point, and the pixel itself where the prediction has no point."""
     height, width = geometry.shape
     depth = torch.from_numpy(np.ascontiguousarray(ranges, dtype=np.float32))
     depth = depth.reshape(len(ranges), -1)
     pixels = torch.arange(height * width)
     if transforms is None:
-        projected, distance = pixels.expand_as(depth), depth
+        distance = depth
+        row = (pixels // width).to(torch.float32).add_(0.5).expand_as(depth)
+        column = (pixels % width).to(torch.float32).add_(0.5).expand_as(depth)
+        sine = pixel_centres(geometry)[2].expand_as(depth)  # sin(pitch)
     else:
         matrices = torch.from_numpy(transforms.astype(np.float32))
         points = depth[:, None] * pixel_centres(geometry)[None]  # [S, 3, H * W]
@@ -122,15 +130,30 @@ def source_pixels(
         x, y, z = moved.unbind(1)
         distance = (x * x + y * y + z * z).sqrt_()
         column = torch.atan2(y, x).mul_(-0.5 / math.pi).add_(0.5).mul_(width)
-        row = torch.where(distance > 0, z / distance, 0.0).clamp_(-1.0, 1.0).asin_()
-        row.add_(abs(geometry.fov_down)).mul_(-height / geometry.fov).add_(height)
-        projected = row.clamp_(0, height - 1).to(torch.int64).mul_(width)
-        projected += column.clamp_(0, width - 1).to(torch.int64)
+        sine = torch.where(distance > 0, z / distance, 0.0).clamp_(-1.0, 1.0)
+        row = torch.asin(sine).add_(abs(geometry.fov_down)).mul_(-height / geometry.fov)
+        row.add_(height)
+    rows = row.clamp(0, height - 1).floor_()
+    columns = column.clamp(0, width - 1).floor_()
+    flat = (rows * width + columns).to(torch.int64).reshape(-1)
     newest = torch.from_numpy(np.ascontiguousarray(newest_range, dtype=np.float32)).reshape(-1)
     observed = torch.cat([torch.where(newest > 0, newest, math.inf), torch.tensor([math.inf])])
     around = _neighbourhoods(geometry, neighbours)  # [H * W, K]
-    flat = projected.reshape(-1)
-    error = observed[around].index_select(0, flat).sub_(distance.reshape(-1, 1)).abs_()
+    error = observed[around].index_select(0, flat).sub_(distance.reshape(-1, 1))
+    if metric == "range":
+        error.abs_()
+    else:
+        offsets = torch.tensor(_offsets(neighbours), dtype=torch.float32)
+        error.square_()
+        row_scale = (distance * (geometry.fov / height)).reshape(-1, 1)
+        column_scale = distance * (1 - sine * sine).sqrt_() * (2 * math.pi / width)
+        column_scale = column_scale.reshape(-1, 1)
+        apart = (rows - row).add_(0.5).reshape(-1, 1) + offsets[:, 0]
+        apart.mul_(row_scale)
+        error.addcmul_(apart, apart)
+        apart = (columns - column).add_(0.5).reshape(-1, 1) + offsets[:, 1]
+        apart.mul_(column_scale)
+        error.addcmul_(apart, apart)
     if fill_only:
         error[:, 0] = torch.where(torch.isfinite(error[:, 0]), -1.0, error[:, 0])
     best, nearest = error.min(dim=1)

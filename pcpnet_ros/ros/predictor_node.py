@@ -1,17 +1,17 @@
 """`predictor`: the rclpy node that turns a live LiDAR stream into F predicted future clouds.
 
 A thin shell around the core, composed of rooms of their own: node_settings (parameters),
-outputs (publishers and messages), diagnostics (counters and the status), ego_motion (odometry
-matching and messages) and the core's LatestWorker. The subscription callback turns each message
-into a Scan once (to_scan), projects it once, gives it its pose (ego-motion: KISS-ICP registers
-it, or it waits for its odometry message) and pushes it into the ScanWindow, publishing the pose
-on pcpnet/odometry; the worker runs the model on the newest full window
-(a slow model skips windows instead of queueing them) and publishes its clouds and range images;
-the labelling stage, a worker of its own, labels the newest prediction with the semantic model
-when it is free (skipping older ones) and publishes its probability and label images, so a
-slow labeller never delays a cloud (clouds with label fields wait for their labels); a timer
-publishes diagnostics. Bad input is counted and
-warned about, never raised into the executor.
+scan_intake (the window and its ego-motion: KISS-ICP in a thread of its own, or odometry
+matched by stamp), outputs (publishers and messages), diagnostics (counters and the status) and
+the core's LatestWorker. The subscription callback turns each message into a Scan once
+(to_scan), projects it once and hands it to the intake, which gives it its pose, pushes it into
+the ScanWindow and publishes the pose on pcpnet/odometry; the inference worker runs the model on
+the newest full window (a slow model skips windows instead of queueing them) and publishes its
+clouds and range images; the labelling stage, a worker of its own, labels the newest
+prediction when it is free (skipping older ones) and publishes its probability and label
+images, so a slow labeller never delays a cloud (clouds with label fields wait for their
+labels); a timer publishes diagnostics. Bad input is counted and warned about, never raised
+into the executor.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import contextlib
 import sys
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -42,27 +42,12 @@ from sensor_msgs.msg import PointCloud2
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.memory import release_freed_memory
 from pcpnet_ros.model.runtime import ModelRuntime, default_model_path
-from pcpnet_ros.odometry import OdometryError, StreamOdometry, track_breaks
-from pcpnet_ros.pipeline import (
-    Arrival,
-    Prediction,
-    Predictor,
-    ProjectedScan,
-    ResetReason,
-    ScanWindow,
-    Window,
-    project_scan,
-)
+from pcpnet_ros.pipeline import Prediction, Predictor, ScanWindow, Window, project_scan
 from pcpnet_ros.pointcloud2 import PointCloudError, to_scan
 from pcpnet_ros.range_image import SCRATCH_POINTS, RangeImageError
 from pcpnet_ros.ros import diagnostics, messages
-from pcpnet_ros.ros.diagnostics import (
-    ODOMETRY_FAILED,
-    ODOMETRY_MISSING,
-    TRANSPORT_HINT,
-    Diagnostics,
-)
-from pcpnet_ros.ros.ego_motion import OdometryMatcher, Released, extrinsic_matrix, odometry_message
+from pcpnet_ros.ros.diagnostics import Diagnostics
+from pcpnet_ros.ros.ego_motion import odometry_message
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.node_settings import (
     DEFAULT_TOPIC,
@@ -84,6 +69,7 @@ from pcpnet_ros.ros.outputs import (
     Outputs,
     Toggles,
 )
+from pcpnet_ros.ros.scan_intake import IntakeHooks, ScanIntake
 from pcpnet_ros.ros.transport import use_large_data_profile
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.labelling import Labeller, Labelling, open_labeller
@@ -101,26 +87,10 @@ __all__ = [
 
 OUTLIER_POINTS = 4 * SCRATCH_POINTS
 """After a cloud this large the freed heap is handed back to the system (next diagnostics tick)."""
-ODOMETRY_BACKLOG = 10
-"""Scans waiting for KISS-ICP at most (a second at 10 Hz): the odometry thread registers every
-scan in order and catches up after a burst; beyond this the oldest waiting is dropped (counted
-as odometry_dropped) rather than the transport losing clouds behind a busy callback."""
 ODOMETRY_SUBSCRIPTION_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 """Reliable, as odometry is published (nav_msgs convention, KISS-ICP's node): a best-effort
 subscription loses samples of a burst under Fast DDS's data sharing. A deep history keeps a
 100 Hz odometry while the callback thread handles a cloud."""
-
-
-@dataclass(frozen=True)
-class _Waiting:
-    """A scan waiting for its ego-motion (in the odometry matcher's or KISS-ICP's queue):
-    projected (with its arrival time), or a cloud rejected while scans waited, skipped in the
-    window in its turn."""
-
-    frame_id: str
-    projected: ProjectedScan | None = None
-    arrival: float = 0.0
-    stamp_ns: int = 0
 
 
 @dataclass(frozen=True)
@@ -177,20 +147,19 @@ class PredictorNode(Node):
             f"({self.runtime.precision})"
         )
 
-        self._lock = threading.Lock()  # the window, and the last scan it saw
-        self._last_scan: tuple[str, int] | None = None
-        self.odometry: StreamOdometry | None = None
-        self.matcher: OdometryMatcher[_Waiting] | None = None
-        self._matcher_lock = threading.Lock()  # the matcher; scans leave it in order
-        if self.ego_motion == "kiss_icp":
-            self.odometry = StreamOdometry(voxel_size=self.settings.kiss_icp_voxel_size)
-        elif self.ego_motion == "odometry_topic":
-            self.matcher = OdometryMatcher(
-                extrinsic_matrix(self.settings.odometry_extrinsic),
-                round(self.settings.odometry_stamp_tolerance * 1e9),
-            )
         self.diagnostics = Diagnostics(semantics=self.labeller is not None)
         self._throttle = ReasonThrottle(self.settings.warning_period)
+        hooks = IntakeHooks(
+            self._hand_to_worker,
+            self._publish_pose,
+            self._info,
+            self._warn,
+            self._on_failure,
+            self.context.ok,
+        )
+        self.intake = ScanIntake(
+            self.window, self.settings, self.diagnostics, self._throttle, hooks
+        )
         self._last_window_number = 0
         self._release_memory = False
 
@@ -213,10 +182,14 @@ class PredictorNode(Node):
         self.subscription = self.create_subscription(
             PointCloud2, self.settings.input_topic, self._on_cloud, qos_profile_sensor_data
         )
-        if self.matcher is not None:
+        if self.intake.matcher is not None:
             self.odometry_subscription = self.create_subscription(
-                Odometry, self.settings.odometry_topic, self._on_odometry, ODOMETRY_SUBSCRIPTION_QOS
+                Odometry,
+                self.settings.odometry_topic,
+                self.intake.odometry_message,
+                ODOMETRY_SUBSCRIPTION_QOS,
             )
+            self.intake.odometry_topic = self.odometry_subscription.topic_name
         self.add_on_set_parameters_callback(self._on_set_parameters)
         # A steady clock: with use_sim_time and no /clock yet, diagnostics must still flow.
         self.create_timer(
@@ -238,14 +211,7 @@ class PredictorNode(Node):
             self._labelling.start()
         # one stage at a time writes and publishes semantic images (their messages are reused)
         self._semantic_lock = threading.Lock()
-        # KISS-ICP registers every scan in order in a thread of its own, so a slow registration
-        # delays the window instead of stalling the subscription (where DDS would drop clouds)
-        self._odometry_worker: LatestWorker[_Waiting] | None = None
-        if self.odometry is not None:
-            self._odometry_worker = LatestWorker(
-                self._register_and_accept, self._on_failure, "pcpnet-odometry", ODOMETRY_BACKLOG
-            )
-            self._odometry_worker.start()
+        self.intake.start()
         self.get_logger().info(f"ego-motion: {self._ego_motion_text()}")
         self.get_logger().info(f"listening on {self.subscription.topic_name}")
 
@@ -285,13 +251,8 @@ class PredictorNode(Node):
         )
         if settings is not None:
             self.settings = settings
-            with self._lock:
-                self.window.scan_period = settings.scan_period
-                self.window.max_gap_factor = settings.max_gap_factor
+            self.intake.configure(settings)
             self._throttle.period_s = settings.warning_period
-            if self.matcher is not None:
-                with self._matcher_lock:
-                    self.matcher.tolerance_ns = round(settings.odometry_stamp_tolerance * 1e9)
         return result
 
     # One call site per severity: rclpy refuses two severities from one line of code.
@@ -310,61 +271,13 @@ class PredictorNode(Node):
             self.get_logger().error(message)
 
     def _reject(self, message: PointCloud2, reason: str, detail: str, cause: str) -> None:
-        """Count and log (throttled per cause) a refused cloud; a cloud that is the stream's
-        next scan (same frame, later stamp) is first skipped in the window, so the gap it leaves
-        is not taken for lost scans. While scans wait for their odometry it queues behind them."""
-        stamp_ns = messages.nanoseconds(message.header.stamp)
-        frame_id = message.header.frame_id
-        skipped = None
-        queued = False
-        if self._odometry_worker is not None:  # behind the scans waiting for KISS-ICP
-            queued = True
-            self._odometry_worker.put(_Waiting(frame_id, stamp_ns=stamp_ns))
-        elif self.matcher is not None:
-            with self._matcher_lock:
-                if self.matcher.waiting:
-                    queued = True
-                    self._handle_released(self.matcher.add_scan(stamp_ns, _Waiting(frame_id)))
-        if not queued:
-            skipped = self._skip_rejected(stamp_ns, frame_id)
+        """Count and log (throttled per cause) a refused cloud, skipped in the window in its turn
+        (`ScanIntake.refused`)."""
+        self.intake.refused(messages.nanoseconds(message.header.stamp), message.header.frame_id)
         self.diagnostics.reject(reason)  # counted once the window shows it
         self._throttle(
             f"rejected_{reason}:{cause}", self._warn, f"rejected a cloud ({reason}): {detail}"
         )
-        if skipped is not None and skipped.reset is not None:
-            self._log_reset(skipped)
-
-    def _skip_rejected(self, stamp_ns: int, frame_id: str) -> Arrival | None:
-        """Skip a rejected cloud in the window when it is the stream's next scan (what that
-        did), else None."""
-        skipped = None
-        with self._lock:
-            last = self._last_scan
-            if last is not None and last[0] == frame_id and stamp_ns > last[1]:
-                skipped = self.window.skip(stamp_ns, frame_id)
-                self._last_scan = (frame_id, stamp_ns)
-        if skipped is not None:
-            self.diagnostics.arrival(skipped, kept=False)
-        return skipped
-
-    def _skip_without_odometry(
-        self, stamp_ns: int, frame_id: str, reason: str, detail: str
-    ) -> None:
-        """A scan without ego-motion: skipped in the window (a reset for ODOMETRY_FAILED when it
-        dropped scans), counted as rejected for `reason`, warned about (throttled)."""
-        with self._lock:
-            skipped = self.window.skip(stamp_ns, frame_id)
-            if not skipped.duplicate:
-                self._last_scan = (frame_id, stamp_ns)
-        if skipped.reset is ResetReason.SCAN_REJECTED:
-            skipped = replace(skipped, reset=ResetReason.ODOMETRY_FAILED)
-        self.diagnostics.arrival(skipped, kept=False)
-        if skipped.duplicate:
-            return
-        self.diagnostics.reject(reason)
-        self._throttle(f"rejected_{reason}", self._warn, f"skipped a scan ({reason}): {detail}")
-        if skipped.reset is not None:
-            self._log_reset(skipped)
 
     def _on_cloud(self, message: PointCloud2) -> None:
         """Read, project and push one scan into the window; hand a full window to the worker."""
@@ -396,126 +309,20 @@ class PredictorNode(Node):
             self._reject(message, "no_valid_points", detail, "no_valid_points")
             return
         self.diagnostics.timings.add("projection_ms", (time.perf_counter() - arrival) * 1e3)
-        if self.matcher is not None:
-            waiting = _Waiting(scan.frame_id, projected, arrival)
-            with self._matcher_lock:
-                self._handle_released(self.matcher.add_scan(scan.stamp_ns, waiting))
-            return
-        if self._odometry_worker is not None:
-            self._odometry_worker.put(_Waiting(scan.frame_id, projected, arrival, scan.stamp_ns))
-            return
-        self._accept(projected, None, arrival, self.settings.odometry_frame)
+        self.intake.scan(projected, arrival)
 
-    def _register_and_accept(self, waiting: _Waiting) -> None:
-        """The odometry thread's step: register one scan with KISS-ICP and push it with its
-        pose (skipped without one); a cloud rejected behind it is skipped in its turn."""
-        if not self.context.ok():  # Ctrl-C: the scans still waiting are not registered
-            return
-        if waiting.projected is None:
-            skipped = self._skip_rejected(waiting.stamp_ns, waiting.frame_id)
-            if skipped is not None and skipped.reset is not None:
-                self._log_reset(skipped)
-            return
-        try:
-            pose = self._register(waiting.projected)
-        except OdometryError as error:
-            self._skip_without_odometry(
-                waiting.stamp_ns, waiting.frame_id, ODOMETRY_FAILED, str(error)
-            )
-            return
-        self._accept(waiting.projected, pose, waiting.arrival, self.settings.odometry_frame)
+    def _hand_to_worker(self, window: Window, arrival: float) -> None:
+        self._worker.put((window, arrival))
 
-    def _register(self, projected: ProjectedScan) -> npt.NDArray[np.float64] | None:
-        """KISS-ICP's pose of a scan (None for a duplicate, which the window drops unregistered),
-        the odometry started over first where the track breaks (`odometry.track_breaks`)."""
-        assert self.odometry is not None
-        scan = projected.scan
-        with self._lock:
-            last = self._last_scan
-            period_ns = self.window.scan_period_ns
-        if last == (scan.frame_id, scan.stamp_ns):
-            return None
-        if track_breaks(last, scan.frame_id, scan.stamp_ns, period_ns):
-            self.odometry.reset()
-        start = time.perf_counter()
-        pose = self.odometry.register(scan.points)
-        self.diagnostics.timings.add("odometry_ms", (time.perf_counter() - start) * 1e3)
-        return pose
-
-    def _on_odometry(self, message: Odometry) -> None:
-        """Keep one odometry message; push the waiting scans it releases."""
-        self.diagnostics.count("odometry_received")
-        with self._matcher_lock:
-            assert self.matcher is not None
-            self._handle_released(self.matcher.add_odometry(message))
-
-    def _handle_released(self, released: list[Released[_Waiting]]) -> None:
-        """Scans leaving the odometry matcher, in order (the matcher lock held): pushed with
-        their pose, skipped without one, or skipped as rejected."""
-        assert self.matcher is not None
-        for item in released:
-            waiting = item.scan
-            if waiting.projected is None:
-                skipped = self._skip_rejected(item.stamp_ns, waiting.frame_id)
-                if skipped is not None and skipped.reset is not None:
-                    self._log_reset(skipped)
-            elif item.pose is None:
-                detail = (
-                    f"no odometry on {self.odometry_subscription.topic_name} within "
-                    f"{self.matcher.tolerance_ns / 1e6:g} ms of its stamp {item.stamp_ns} ns"
-                )
-                self._skip_without_odometry(
-                    item.stamp_ns, waiting.frame_id, ODOMETRY_MISSING, detail
-                )
-            else:
-                self._accept(waiting.projected, item.pose, waiting.arrival, item.frame_id)
-
-    def _accept(
-        self,
-        projected: ProjectedScan,
-        pose: npt.NDArray[np.float64] | None,
-        arrival: float,
-        odometry_frame: str,
+    def _publish_pose(
+        self, stamp_ns: int, frame_id: str, child_frame_id: str, pose: npt.NDArray[np.float64]
     ) -> None:
-        """Push a scan with its pose (publishing the pose on pcpnet/odometry, in
-        `odometry_frame`, unless the window dropped the scan as a duplicate); hand a full window
-        to the worker."""
-        scan = projected.scan
-        with self._lock:
-            pushed = self.window.push_scan(projected, pose=pose)
-            window = self.window.window()
-            if not pushed.duplicate:
-                self._last_scan = (scan.frame_id, scan.stamp_ns)
-        self.diagnostics.arrival(pushed)
-        if pushed.duplicate:
-            self._throttle(
-                "duplicate",
-                self._warn,
-                f"dropped a duplicate scan: stamp {scan.stamp_ns} ns again (sent twice?)",
-            )
+        """Publish a scan's pose on pcpnet/odometry (when the node has ego-motion)."""
+        if self.outputs.odometry is None:
             return
-        if pushed.reset is not None:
-            self._log_reset(pushed)
-        if window is not None:
-            self._worker.put((window, arrival))
-        if pose is not None and self.outputs.odometry is not None:
-            stamp = messages.stamp_ns(scan.stamp_ns)
-            self.outputs.odometry.publish(
-                odometry_message(stamp, odometry_frame, scan.frame_id, pose)
-            )
-            self.diagnostics.count("odometry_published")
-
-    def _log_reset(self, pushed: Arrival) -> None:
-        """Log a window reset, at most once per reason per warning period."""
-        assert pushed.reset is not None
-        message = f"window reset: {pushed.reset.value}"
-        log = self._info
-        if pushed.reset is ResetReason.ODOMETRY_FAILED:
-            log = self._warn
-        elif pushed.reset is ResetReason.SCANS_LOST:
-            message += f"; {pushed.lost} scan(s) lost before this one ({TRANSPORT_HINT})"
-            log = self._warn
-        self._throttle(f"reset_{pushed.reset.name}", log, message)
+        stamp = messages.stamp_ns(stamp_ns)
+        self.outputs.odometry.publish(odometry_message(stamp, frame_id, child_frame_id, pose))
+        self.diagnostics.count("odometry_published")
 
     def _on_failure(self, error: Exception) -> None:
         """A window the worker could not predict or publish. A publish refused because Ctrl-C
@@ -634,16 +441,14 @@ class PredictorNode(Node):
 
     def statistics(self) -> dict[str, Any]:
         """Counters and latency medians, as reported on /diagnostics."""
-        with self._lock:
-            period_ns = self.window.scan_period_ns
-            doubted_ns = self.window.doubted_period_ns
+        period_ns, doubted_ns = self.intake.periods()
         trained = not self.runtime.metadata.is_placeholder
         skipped = 0 if self._labelling is None else self._labelling.replaced
         values = self.diagnostics.statistics(
             period_ns, self._worker.replaced, trained, doubted_ns, skipped
         )
-        if self._odometry_worker is not None:
-            values["odometry_dropped"] = self._odometry_worker.replaced
+        if self.intake.dropped is not None:
+            values["odometry_dropped"] = self.intake.dropped
         return values
 
     def _publish_diagnostics(self) -> None:
@@ -673,8 +478,7 @@ class PredictorNode(Node):
     def close(self) -> None:
         """Stop the odometry, inference and labelling workers, waiting for a scan or window in
         progress (the latter two stop between steps), then the message builder and the node."""
-        if self._odometry_worker is not None:
-            self._odometry_worker.stop()
+        self.intake.close()
         self._worker.stop()
         if self._labelling is not None:
             self._labelling.stop()

@@ -2,7 +2,8 @@
 
 `ScanWindow` keeps the last P range images and resets itself when the stream breaks (another frame,
 time going backwards, a gap). `Predictor` turns a full window into a `Prediction`: F masked range
-images and the points re-projected from them, and, given a semantic Labeller, their labels. The
+images and the points re-projected from them, and, given a semantic Labeller, their labels
+(the network on each predicted image, or once on the newest scan and carried: LABELLINGS). The
 node, evaluation, benchmarks and training call these; none re-implements projection, windowing,
 re-projection or labelling.
 """

@@ -33,7 +33,7 @@ from pcpnet_ros.pipeline import (
     scan_channels,
 )
 from pcpnet_ros.range_image import KITTI_HDL64, project
-from pcpnet_ros.semantics.carry import carry_window, source_pixels
+from pcpnet_ros.semantics.carry import carry_window, source_pixels, step_motions
 from pcpnet_ros.semantics.labelling import Labeller, Labelling, open_labeller
 from pcpnet_ros.sources.kitti import KittiSequence
 
@@ -211,7 +211,7 @@ def test_carried_labels_follow_a_known_motion(
     ranges = np.stack([future.range for future in futures])
     carried = carry_window(labeller, moving, ranges)
     identity = carry_window(labeller, dataclasses.replace(window, poses=None), ranges)
-    sources = source_pixels(ranges, window.ranges[-1], KITTI_HDL64, poses[1 : FUTURE + 1])
+    sources = source_pixels(ranges, window.ranges[-1], KITTI_HDL64, step_motions(step, range(5)))
     for k, future in enumerate(futures):
         kept = future.index.reshape(-1) >= 0
         expected = pixels[future.index.reshape(-1)[kept]]  # the newest pixel of each point
@@ -220,11 +220,11 @@ def test_carried_labels_follow_a_known_motion(
         true_rows, true_columns = np.divmod(expected, W)
         apart = np.abs(columns - true_columns)
         near = (np.abs(rows - true_rows) <= 1) & (np.minimum(apart, W - apart) <= 1)
-        assert np.mean(found == expected) > 0.8 and np.mean(near) > 0.97
+        assert np.mean(found == expected) > 0.8 and np.mean(near) > 0.94  # 0.82 and 0.95 at t+5
         labels = newest.classes[0].reshape(-1)[expected]
         agree = np.mean(carried.classes[k].reshape(-1)[kept] == labels)
-        assert agree > 0.95
-        assert agree > np.mean(identity.classes[k].reshape(-1)[kept] == labels) + 0.05
+        assert agree > 0.97  # 0.98 at t+5
+        assert agree > np.mean(identity.classes[k].reshape(-1)[kept] == labels) + 0.2
 
 
 def test_carried_labelling_makes_one_network_call_per_window(

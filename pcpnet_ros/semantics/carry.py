@@ -6,12 +6,15 @@ the class probabilities of the newest scan's pixel its point comes from: the poi
 predicted range along the pixel centre's direction) of future step k is brought back into the
 newest scan's frame by T^k, T the last step's ego-motion (the sensor moves on as the rigid-world
 prior assumes), and projected into the newest range image as `range_image.project` projects;
-without ego-motion a pixel is its own source. Around that pixel, the newest scan's pixel whose
-range is nearest the point's depth is the source (a pixel the motion uncovered, or one whose
-point the newest scan saw behind a nearer one, takes its neighbour that saw the surface),
-which `NEIGHBOURS` bounds; a point with no observed pixel around it keeps the pixel's own
-probabilities. Classes, ids and confidence are the most likely class of the carried
-probabilities where the prediction keeps a point, 0 elsewhere, as `Labeller.label` gives them.
+without ego-motion (a window without poses) a pixel is its own source. Among the newest scan's
+pixels within `NEIGHBOURS` of that pixel, the source is the one whose point (its range along
+its centre) lies nearest the carried point: the projected pixel itself in most cases, its
+neighbour where the point fell just across a pixel edge, the motion uncovered it, or the newest
+scan saw a nearer surface there. A point with no observed pixel around it keeps the projected
+pixel's probabilities, as does a pixel the prediction leaves empty (the same pixel). Classes,
+ids and confidence are the most likely class of the carried probabilities where the prediction
+keeps a point, 0 elsewhere, as `Labeller.label` gives them; the probabilities stay
+channels-last.
 """
 
 from __future__ import annotations
@@ -19,7 +22,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import replace
 from functools import lru_cache
 from typing import TYPE_CHECKING
 
@@ -34,22 +36,16 @@ from pcpnet_ros.semantics.labelling import Labeller, Labelling, most_likely
 if TYPE_CHECKING:
     from pcpnet_ros.pipeline import Window
 
-__all__ = [
-    "NEIGHBOURS",
-    "carry_labels",
-    "carry_window",
-    "pixel_centres",
-    "source_pixels",
-    "step_motions",
-]
+__all__ = ["NEIGHBOURS", "carry_labels", "carry_window", "source_pixels", "step_motions"]
 
-NEIGHBOURS = (1, 3)
-"""Rows and columns around a carried point's pixel among which the newest scan's pixel of the
-nearest range is its source."""
+NEIGHBOURS = (1, 1)
+"""Rows and columns on each side of a carried point's pixel among which the newest scan's
+nearest point is its source: 3 x 3 pixels, chosen by measurement (README, Carried labels)."""
 
 
 @lru_cache(maxsize=8)
 def _centres(geometry: SensorGeometry) -> torch.Tensor:
+    """Unit direction [3, H * W] of each pixel's centre (read-only by convention, cached)."""
     height, width = geometry.shape
     yaw = math.pi * (1.0 - 2.0 * (torch.arange(width, dtype=torch.float64) + 0.5) / width)
     elevation = (1.0 - (torch.arange(height, dtype=torch.float64) + 0.5) / height) * geometry.fov
@@ -64,9 +60,19 @@ def _centres(geometry: SensorGeometry) -> torch.Tensor:
     return directions.to(torch.float32).reshape(3, -1)
 
 
-def pixel_centres(geometry: SensorGeometry) -> torch.Tensor:
-    """Unit direction [3, H * W] of each pixel's centre (cached; not to be written)."""
-    return _centres(geometry)
+@lru_cache(maxsize=8)
+def _neighbourhoods(geometry: SensorGeometry, neighbours: tuple[int, int]) -> torch.Tensor:
+    """[H * W, R, C]: the flat indices of the R x C pixels within `neighbours` (rows, columns
+    on each side) of each pixel, columns wrapping around; H * W (a sentinel) beyond the top and
+    bottom rows."""
+    height, width = geometry.shape
+    rows = torch.arange(height)[:, None] + torch.arange(-neighbours[0], neighbours[0] + 1)
+    columns = torch.arange(width)[:, None] + torch.arange(-neighbours[1], neighbours[1] + 1)
+    inside = (rows >= 0) & (rows < height)
+    flat_rows = torch.where(inside, rows * width, height * width)  # [H, R]
+    index = flat_rows[:, None, :, None] + (columns % width)[None, :, None, :]  # [H, W, R, C]
+    index = torch.where(inside[:, None, :, None], index, height * width)
+    return index.reshape(height * width, *index.shape[2:])
 
 
 def step_motions(motion: npt.NDArray[np.float64], steps: Sequence[int]) -> npt.NDArray[np.float64]:
@@ -75,57 +81,29 @@ def step_motions(motion: npt.NDArray[np.float64], steps: Sequence[int]) -> npt.N
     return np.stack([np.linalg.matrix_power(motion, step + 1) for step in steps])
 
 
-def _offsets(neighbours: tuple[int, int]) -> list[tuple[int, int]]:
-    """The (row, column) offsets within `neighbours`, nearest first (the pixel itself first)."""
-    return sorted(
-        (
-            (dr, dc)
-            for dr in range(-neighbours[0], neighbours[0] + 1)
-            for dc in range(-neighbours[1], neighbours[1] + 1)
-        ),
-        key=lambda offset: (abs(offset[0]) + abs(offset[1]), offset),
-    )
-
-
-@lru_cache(maxsize=8)
-def _neighbourhoods(geometry: SensorGeometry, neighbours: tuple[int, int]) -> torch.Tensor:
-    """[H * W, K]: the flat indices of each pixel's K neighbours at `_offsets` (columns wrap
-    around); H * W (a sentinel) beyond the top and bottom rows."""
-    height, width = geometry.shape
-    offsets = torch.tensor(_offsets(neighbours))
-    rows = torch.arange(height)[:, None, None] + offsets[:, 0]
-    columns = (torch.arange(width)[None, :, None] + offsets[:, 1]) % width
-    inside = (rows >= 0) & (rows < height)
-    index = torch.where(inside, rows * width + columns, height * width)
-    return index.reshape(height * width, len(offsets))
-
-
 def source_pixels(
     ranges: npt.NDArray[np.float32],
     newest_range: npt.NDArray[np.float32],
     geometry: SensorGeometry,
     transforms: npt.NDArray[np.float64] | None = None,
     neighbours: tuple[int, int] = NEIGHBOURS,
-    fill_only: bool = False,
-    metric: str = "point",
 ) -> torch.Tensor:
     """For each pixel of range images [S, H, W] the flat index [S, H * W] of the newest scan's
     pixel (range image [H, W], -1 empty) it comes from: its point seen through transforms
     [S, 4, 4] (None: identity) and projected, then among the pixels within `neighbours` (rows,
-    columns) around the one whose point (its range along its centre) is nearest; the projected
-    pixel where none has a point, and the pixel itself where the prediction has no point."""
+    columns on each side) the one whose point is nearest; the projected pixel where none has a
+    point, and the pixel itself where the prediction has no point."""
     height, width = geometry.shape
     depth = torch.from_numpy(np.ascontiguousarray(ranges, dtype=np.float32))
     depth = depth.reshape(len(ranges), -1)
     pixels = torch.arange(height * width)
     if transforms is None:
-        distance = depth
+        distance, sine = depth, _centres(geometry)[2].expand_as(depth)  # sin(pitch)
         row = (pixels // width).to(torch.float32).add_(0.5).expand_as(depth)
         column = (pixels % width).to(torch.float32).add_(0.5).expand_as(depth)
-        sine = pixel_centres(geometry)[2].expand_as(depth)  # sin(pitch)
     else:
         matrices = torch.from_numpy(transforms.astype(np.float32))
-        points = depth[:, None] * pixel_centres(geometry)[None]  # [S, 3, H * W]
+        points = depth[:, None] * _centres(geometry)[None]  # [S, 3, H * W]
         moved = torch.matmul(matrices[:, :3, :3], points) + matrices[:, :3, 3:]
         x, y, z = moved.unbind(1)
         distance = (x * x + y * y + z * z).sqrt_()
@@ -133,31 +111,27 @@ def source_pixels(
         sine = torch.where(distance > 0, z / distance, 0.0).clamp_(-1.0, 1.0)
         row = torch.asin(sine).add_(abs(geometry.fov_down)).mul_(-height / geometry.fov)
         row.add_(height)
+    # clamp(floor(v), 0, size - 1), as the projection picks a point's pixel
     rows = row.clamp(0, height - 1).floor_()
     columns = column.clamp(0, width - 1).floor_()
     flat = (rows * width + columns).to(torch.int64).reshape(-1)
+    # squared distance to each neighbour's point: range apart, and the angles apart (from the
+    # point to the neighbour's centre) times the range
     newest = torch.from_numpy(np.ascontiguousarray(newest_range, dtype=np.float32)).reshape(-1)
     observed = torch.cat([torch.where(newest > 0, newest, math.inf), torch.tensor([math.inf])])
-    around = _neighbourhoods(geometry, neighbours)  # [H * W, K]
-    error = observed[around].index_select(0, flat).sub_(distance.reshape(-1, 1))
-    if metric == "range":
-        error.abs_()
-    else:
-        offsets = torch.tensor(_offsets(neighbours), dtype=torch.float32)
-        error.square_()
-        row_scale = (distance * (geometry.fov / height)).reshape(-1, 1)
-        column_scale = distance * (1 - sine * sine).sqrt_() * (2 * math.pi / width)
-        column_scale = column_scale.reshape(-1, 1)
-        apart = (rows - row).add_(0.5).reshape(-1, 1) + offsets[:, 0]
-        apart.mul_(row_scale)
-        error.addcmul_(apart, apart)
-        apart = (columns - column).add_(0.5).reshape(-1, 1) + offsets[:, 1]
-        apart.mul_(column_scale)
-        error.addcmul_(apart, apart)
-    if fill_only:
-        error[:, 0] = torch.where(torch.isfinite(error[:, 0]), -1.0, error[:, 0])
-    best, nearest = error.min(dim=1)
-    chosen = around.reshape(-1)[flat * around.shape[1] + nearest]
+    around = _neighbourhoods(geometry, neighbours)  # [H * W, R, C]
+    error = observed[around].index_select(0, flat).sub_(distance.reshape(-1, 1, 1)).square_()
+    pitch_scale = (distance * (geometry.fov / height)).reshape(-1, 1)
+    yaw_scale = (distance * (1 - sine * sine).sqrt_() * (2 * math.pi / width)).reshape(-1, 1)
+    row_offsets = torch.arange(-neighbours[0], neighbours[0] + 1, dtype=torch.float32)
+    column_offsets = torch.arange(-neighbours[1], neighbours[1] + 1, dtype=torch.float32)
+    apart = (rows - row).add_(0.5).reshape(-1, 1) + row_offsets
+    error.add_(apart.mul_(pitch_scale).square_()[:, :, None])
+    apart = (columns - column).add_(0.5).reshape(-1, 1) + column_offsets
+    error.add_(apart.mul_(yaw_scale).square_()[:, None, :])
+    best, nearest = error.reshape(len(flat), -1).min(dim=1)
+    count = around[0].numel()
+    chosen = around.reshape(-1)[flat * count + nearest]
     source = torch.where(torch.isfinite(best), chosen, flat)
     return torch.where(depth > 0, source.reshape(depth.shape), pixels)
 
@@ -210,13 +184,11 @@ def carry_window(
     """`carry_labels` of predicted range images [F, H, W] made from `window`: its newest scan
     labelled once (its pixel points and remission where the window has them), carried along
     the last motion of its poses (identity without)."""
-    start = time.perf_counter()
     newest = window.ranges[-1]
     xyz = None if window.xyz is None else window.xyz[-1]
     observed = labeller.label_scan(newest, xyz, window.remission)
     poses = window.poses
     motion = None if poses is None or len(poses) < 2 else last_motion(poses)
-    labelling = carry_labels(
+    return carry_labels(
         observed, newest, ranges, steps, labeller.geometry, labeller.class_ids, motion
     )
-    return replace(labelling, seconds=time.perf_counter() - start)

@@ -7,7 +7,9 @@ a five-channel one gets range, x, y, z (the predicted range times the pixel's re
 direction, as the predicted cloud is built) and remission, which no prediction has: it is taken
 from the newest observed scan at the same pixel (0 where that scan had no point). Pixels the
 prediction leaves empty hold -1 in every channel, as a projection's empty pixels do, and the
-network ignores them.
+network ignores them. `label_scan` labels one observed scan instead (its own points and
+remission, as lidar-bonnetal projects it) in one call, for labels carried to a prediction
+(`semantics.carry`).
 
 load_semantic_model switches TorchScript's oneDNN fuser on process-wide, and a PCPNet export
 warmed up or re-optimised under it fails ("bad optional access"): the Labeller switches it back

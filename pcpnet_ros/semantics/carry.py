@@ -31,7 +31,7 @@ import torch
 
 from pcpnet_ros.baselines import last_motion
 from pcpnet_ros.range_image import SensorGeometry
-from pcpnet_ros.semantics.labelling import Labeller, Labelling, most_likely
+from pcpnet_ros.semantics.labelling import Labeller, Labelling, chosen_steps, most_likely
 
 if TYPE_CHECKING:
     from pcpnet_ros.pipeline import Window
@@ -68,10 +68,9 @@ def _neighbourhoods(geometry: SensorGeometry, neighbours: tuple[int, int]) -> to
     height, width = geometry.shape
     rows = torch.arange(height)[:, None] + torch.arange(-neighbours[0], neighbours[0] + 1)
     columns = torch.arange(width)[:, None] + torch.arange(-neighbours[1], neighbours[1] + 1)
-    inside = (rows >= 0) & (rows < height)
-    flat_rows = torch.where(inside, rows * width, height * width)  # [H, R]
-    index = flat_rows[:, None, :, None] + (columns % width)[None, :, None, :]  # [H, W, R, C]
-    index = torch.where(inside[:, None, :, None], index, height * width)
+    inside = ((rows >= 0) & (rows < height))[:, None, :, None]
+    index = (rows * width)[:, None, :, None] + (columns % width)[None, :, None, :]  # [H, W, R, C]
+    index = torch.where(inside, index, height * width)
     return index.reshape(height * width, *index.shape[2:])
 
 
@@ -150,9 +149,7 @@ def carry_labels(
     `newest_range`), along the last step's ego-motion `motion` [4, 4] (None: identity);
     `class_ids` is each class's raw SemanticKITTI id."""
     start = time.perf_counter()
-    chosen = tuple(sorted(set(range(len(ranges)) if steps is None else steps)))
-    if not chosen or not all(0 <= step < len(ranges) for step in chosen):
-        raise ValueError(f"steps must be non-empty and within 0..{len(ranges) - 1}: {steps}")
+    chosen = chosen_steps(steps, len(ranges))
     selected = np.asarray(ranges[list(chosen)], dtype=np.float32)
     transforms = None if motion is None else step_motions(motion, chosen)
     source = source_pixels(selected, newest_range, geometry, transforms).numpy()

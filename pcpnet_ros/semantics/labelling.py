@@ -49,6 +49,7 @@ __all__ = [
     "Labeller",
     "Labelling",
     "check_geometry",
+    "chosen_steps",
     "classes_json",
     "most_likely",
     "network_geometry",
@@ -99,6 +100,15 @@ class Labelling:
     def position(self, step: int) -> int | None:
         """Index into the arrays of step `step` (0-based), or None when it was not labelled."""
         return self.steps.index(step) if step in self.steps else None
+
+
+def chosen_steps(steps: Sequence[int] | None, count: int) -> tuple[int, ...]:
+    """The steps to label of `count` (0-based, ascending, once each; None: all); ValueError
+    when none or one outside 0..count - 1."""
+    chosen = tuple(sorted(set(range(count) if steps is None else steps)))
+    if not chosen or not all(0 <= step < count for step in chosen):
+        raise ValueError(f"steps must be non-empty and within 0..{count - 1}: {steps}")
+    return chosen
 
 
 def check_geometry(metadata: SemanticMetadata, geometry: SensorGeometry) -> None:
@@ -257,9 +267,7 @@ class Labeller:
         network call: on a CPU five calls of one image take 0.71 s, one call of five 1.19 s
         (2 threads, 64 x 2048: one image's activations stay in cache)."""
         start = time.perf_counter()
-        chosen = tuple(sorted(set(range(len(ranges)) if steps is None else steps)))
-        if not chosen or not all(0 <= step < len(ranges) for step in chosen):
-            raise ValueError(f"steps must be non-empty and within 0..{len(ranges) - 1}: {steps}")
+        chosen = chosen_steps(steps, len(ranges))
         selected = np.asarray(ranges[list(chosen)], dtype=np.float32)
         channels = torch.from_numpy(self.inputs(selected, remission))
         network_start = time.perf_counter()

@@ -51,6 +51,11 @@ pcpnet_predictor:
     # network runs only while someone receives a labelled output (semantics or label images, or
     # clouds here).
     cloud_labels: false
+    # carried: label the newest observed scan once (its real remission for a five-channel
+    # network) and carry each label to the predicted points that come from it (one network call
+    # a window; needs ego-motion, else predicted); predicted: label each predicted range image
+    # (one call per step, the paper's).
+    labelling: carried
     # Probability images: 32FC (32FC<C>: float32 per class) or 8UC (8UC<C>: each probability
     # times 255, rounded, one byte: a quarter of the bytes, to within 1/510).
     semantic_encoding: 32FC

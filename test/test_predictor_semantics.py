@@ -19,7 +19,8 @@ from sensor_msgs.msg import Image, PointCloud2
 from std_msgs.msg import String
 
 from pcpnet_ros.model.runtime import ModelRuntime
-from pcpnet_ros.pipeline import Predictor, ScanWindow, observed_remission
+from pcpnet_ros.odometry import kiss_icp_poses
+from pcpnet_ros.pipeline import Predictor, ScanWindow, observed_remission, project_scan
 from pcpnet_ros.pointcloud2 import read_fields
 from pcpnet_ros.range_image import (
     EMPTY,
@@ -31,6 +32,7 @@ from pcpnet_ros.range_image import (
 )
 from pcpnet_ros.ros import messages
 from pcpnet_ros.ros.predictor_node import CLASSES_QOS
+from pcpnet_ros.scan import Scan
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.labelling import Labeller, most_likely
 from pcpnet_ros.semantics.runtime import (
@@ -84,27 +86,43 @@ def _one_window(graph: Graph, scans: list[np.ndarray]) -> None:
         graph.publish_and_wait(np.ascontiguousarray(points[:, :3]), STAMP0 + 0.1 * number)
 
 
-def _offline(visible_model: Path, semantic_model: Path, scans: list[np.ndarray]) -> Any:
-    """What the core computes for the first window of `scans`: prediction with semantics."""
+def _offline(
+    visible_model: Path,
+    semantic_model: Path,
+    scans: list[np.ndarray],
+    labelling: str = "carried",
+    first: int = 0,
+) -> Any:
+    """What the core computes for the window of `scans` starting at scan `first`, with the
+    poses the node's KISS-ICP gives them (one odometry from scan 0): the prediction labelled as
+    `labelling` labels it."""
     runtime = ModelRuntime(visible_model)
     geometry = runtime.metadata.geometry
     labeller = Labeller(load_semantic_model(semantic_model), geometry)
-    predictor = Predictor(runtime, geometry, runtime.metadata.mask_threshold, labeller)
+    mask_threshold = runtime.metadata.mask_threshold
+    predictor = Predictor(runtime, geometry, mask_threshold, labeller, labelling=labelling)
     window = ScanWindow(runtime.metadata.past_steps)
-    for number, points in enumerate(scans[:5]):
-        window.push(STAMP0_NS + PERIOD_NS * number, "velodyne", project(points).range)
+    poses = kiss_icp_poses([points[:, :3] for points in scans[: first + 5]])
+    for number in range(first, first + 5):
+        points = np.ascontiguousarray(scans[number][:, :3])
+        scan = Scan(STAMP0_NS + PERIOD_NS * number, "velodyne", points)
+        window.push_scan(project_scan(scan, geometry), pose=poses[number])
     full = window.window()
     assert full is not None
-    return predictor.predict(full.ranges)
+    return predictor.label_window(predictor.predict_window(full, []), full)
 
 
+@pytest.mark.parametrize("labelling", ["carried", "predicted"])
 def test_every_step_gets_probabilities_labels_and_labelled_clouds(
-    visible_model, range_semantic_model, sample
+    visible_model, range_semantic_model, sample, labelling
 ):
+    """Both labelling modes: the same topics, classes, stamps and frames; the images are what
+    the core computes in that mode."""
     parameters = {
         "semantic_model_path": str(range_semantic_model),
         "cloud_labels": True,
         "diagnostics_period": 0.2,
+        "labelling": labelling,
     }
     with ros_graph(visible_model, parameters) as graph:
         node = graph.predictor
@@ -140,7 +158,7 @@ def test_every_step_gets_probabilities_labels_and_labelled_clouds(
         assert diagnostics["label_images_published"] == str(future)
         received = {t: graph.messages(t)[0] for t in topics}
 
-    expected = _offline(visible_model, range_semantic_model, sample)
+    expected = _offline(visible_model, range_semantic_model, sample, labelling)
     semantics = expected.semantics
     assert semantics.steps == tuple(range(future))
     palette = np.asarray(listed["colours_rgb"], dtype=np.uint8)
@@ -279,7 +297,7 @@ def test_the_next_window_is_written_into_the_messages_published_before(
         received = {name: graph.messages(t) for name, t in zip(topics, names, strict=True)}
     palette = np.asarray(read_semantic_metadata(range_semantic_model).colours_rgb, np.uint8)
     for window, (semantics, labels, cloud) in enumerate(zip(*received.values(), strict=True)):
-        expected = _offline(visible_model, range_semantic_model, sample[window:])
+        expected = _offline(visible_model, range_semantic_model, sample, first=window)
         labelling = expected.semantics
         for message in (semantics, labels, cloud):
             stamp_ns = STAMP0_NS + (5 + window) * PERIOD_NS
@@ -410,11 +428,18 @@ class _HeldLabeller:
         self.entered = threading.Event()
         self.calls = 0
 
-    def label(self, *args: Any, **kwargs: Any) -> Any:
+    def _held(self) -> None:
         self.calls += 1
         self.entered.set()
         assert self.release.wait(120.0)
+
+    def label(self, *args: Any, **kwargs: Any) -> Any:  # predicted labels
+        self._held()
         return self.inner.label(*args, **kwargs)
+
+    def label_scan(self, *args: Any, **kwargs: Any) -> Any:  # carried labels (the default)
+        self._held()
+        return self.inner.label_scan(*args, **kwargs)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)

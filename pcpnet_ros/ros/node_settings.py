@@ -20,6 +20,7 @@ from rclpy.validate_topic_name import validate_topic_name
 
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.odometry import VOXEL_SIZE
+from pcpnet_ros.pipeline import LABELLINGS
 from pcpnet_ros.precision import PRECISIONS
 from pcpnet_ros.ros.ego_motion import EGO_MOTION_SOURCES, IDENTITY_EXTRINSIC, extrinsic_matrix
 from pcpnet_ros.ros.topics import DEFAULT_TOPIC
@@ -83,6 +84,7 @@ class PredictorSettings:
     publish_labels: bool = True
     cloud_labels: bool = False
     semantic_encoding: str = "32FC"
+    labelling: str = "carried"
     semantic_steps: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5])
     diagnostics_period: float = 1.0
     warning_period: float = 5.0
@@ -98,6 +100,8 @@ class PredictorSettings:
         against the model's F once it is known, when a semantic model is set)."""
         if self.stamp_mode not in STAMP_MODES:
             raise SettingsError(f"stamp_mode must be one of {STAMP_MODES}, got {self.stamp_mode!r}")
+        if self.labelling not in LABELLINGS:
+            raise SettingsError(f"labelling must be one of {LABELLINGS}, got {self.labelling!r}")
         if self.semantic_encoding not in SEMANTIC_ENCODINGS:
             raise SettingsError(
                 f"semantic_encoding must be one of {SEMANTIC_ENCODINGS}, got "
@@ -173,6 +177,12 @@ _PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
         "clouds of labelled steps carry label and probability fields (their subscribers then "
         "make the node label)",
         False,
+        None,
+    ),
+    "labelling": (
+        "carried: label the newest scan once and carry its labels to the predicted points "
+        "(with ego-motion); predicted: label each predicted range image (the paper's)",
+        True,
         None,
     ),
     "semantic_encoding": (

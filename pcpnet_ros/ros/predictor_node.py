@@ -132,6 +132,7 @@ class PredictorNode(Node):
             metadata.mask_threshold,
             self.labeller,
             prior_steps=self.future_steps if metadata.ego_motion else 0,
+            labelling=self._labelling_mode(),
         )
         self.window = ScanWindow(
             metadata.past_steps, self.settings.scan_period, self.settings.max_gap_factor
@@ -226,6 +227,19 @@ class PredictorNode(Node):
                 f"{settings.odometry_stamp_tolerance * 1e3:g} ms"
             )
         return "none"
+
+    def _labelling_mode(self) -> str:
+        """The `labelling` parameter's mode; carried labels need ego-motion (carried by the
+        identity they were worse on a street measured), so without it the predicted ones."""
+        mode = self.settings.labelling
+        if self.labeller is None:
+            return mode
+        if mode == "carried" and self.ego_motion == "none":
+            mode = "predicted"
+            self.get_logger().info("labelling: predicted (carried labels need ego-motion)")
+        else:
+            self.get_logger().info(f"labelling: {mode}")
+        return mode
 
     def _load_labeller(self) -> Labeller | None:
         """The semantic model of semantic_model_path (empty: the packaged one) on this node's

@@ -362,6 +362,43 @@ def test_default_model_is_packaged_trained_and_predicts_real_scans(shared_dir: P
     assert np.isfinite(ranges).all() and ranges.min() >= KITTI_HDL64.min_range
 
 
+STANDING = "sim:seed=161,scans=60"
+"""A drive standing at a light until scan 19, never trained on."""
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 17, not met: the default shifts every range by about +3 cm (the bias it "
+    "learned on moving drives) and scores 34-84 % above repeat-last on standing drives",
+)
+def test_default_model_predicts_a_standing_car_standing() -> None:
+    """Issue 17's bound on drives that stand still the whole time (never trained on): the
+    default's mean Chamfer distance within 10 % of repeat-last's, the right answer there up to
+    the sensor's noise and dropouts."""
+    from pcpnet_ros.evaluation import EvaluationConfig, evaluate
+    from pcpnet_ros.sources import open_source
+
+    config = EvaluationConfig(default_model_path(), methods=("model", "repeat_last"))
+    with open_source(STANDING) as source:  # the first 4 windows: scans 0-12
+        evaluation = evaluate(source, config, max_windows=4)
+        assert all(np.allclose(source[n].pose, np.eye(4), atol=1e-6) for n in range(13))
+    windows = len(evaluation.windows)
+    assert windows == 4
+
+    def mean(method: str) -> float:
+        values = [
+            value
+            for window in evaluation.windows
+            for value in window.methods[method].values["chamfer"]
+            if value is not None
+        ]
+        assert len(values) == 5 * windows  # every step of every window scored
+        return float(np.mean(values))
+
+    model, repeat_last = mean("model"), mean("repeat_last")
+    assert model <= 1.10 * repeat_last, (model, repeat_last)
+
+
 @needs_cpu_bf16
 def test_default_model_runs_bf16_as_its_export_verdict_says() -> None:
     """The default's bf16 verdict was measured at export (on a bf16 CPU, on the real sample's

@@ -283,7 +283,8 @@ def test_bad_source_and_bad_resume_one_line_exit_2(
         str(cache),
     )
     assert status == 2
-    assert "trained with other val, model, lr;" in stderr and stderr.count("\n") == 1
+    assert "trained with other val, model, lr, max_grad_norm;" in stderr
+    assert stderr.count("\n") == 1
 
 
 @pytest.mark.parametrize(

@@ -17,7 +17,9 @@ warning, unless `--topics` names it (an error). The shipped Fast DDS large-data 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -194,10 +196,12 @@ def play(
     rate: float = 1.0,
     loop: bool = False,
     progress: Callable[[], None] | None = None,
-) -> Playback:
+    stop: threading.Event | None = None,
+) -> Playback | None:
     """Publish the `selection` of the open bag `reader` with `publishers` (one per topic) at
     `rate` times the recorded pace (again and again with `loop`), calling `progress` after each
-    message; BagError when the bag cannot be read."""
+    message, until done or `stop` is set (then None); BagError when the bag cannot be read."""
+    stop = stop or threading.Event()
     connections = [c for c in reader.connections if c.topic in selection.topics]
     window = (selection.start_ns, selection.stop_ns)
     published, late, t0, first_ns, offset_ns, last_ns = 0, 0.0, 0.0, 0, 0, 0
@@ -209,7 +213,9 @@ def play(
                 last_ns = offset_ns + log_ns - first_ns
                 due = t0 + last_ns / 1e9 / rate
                 if (wait := due - time.monotonic()) > 0:
-                    time.sleep(wait)
+                    stop.wait(wait)
+                if stop.is_set():
+                    return None
                 late = max(late, time.monotonic() - due)
                 publishers[connection.topic].publish(bytes(raw))
                 published += 1
@@ -312,6 +318,10 @@ def _replay(reader: AnyReader, args: argparse.Namespace) -> int:
     use_large_data_profile()
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("pcpnet_replay", start_parameter_services=False)
+    # Ctrl-C stops the playback between two messages: a KeyboardInterrupt raised at any point
+    # inside rclpy once left a loop that never ended (destroy_node waiting on a publisher)
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
         publishers = {
             topic: node.create_publisher(cls, topic, qos)
@@ -322,11 +332,20 @@ def _replay(reader: AnyReader, args: argparse.Namespace) -> int:
         total = sum(c.msgcount for c in reader.connections if c.topic in publishers)
         with tqdm(total=total if whole else None, unit="msg", desc="replay", disable=None) as bar:
             playback = play(
-                reader, selection, publishers, rate=args.rate, loop=args.loop, progress=bar.update
+                reader,
+                selection,
+                publishers,
+                rate=args.rate,
+                loop=args.loop,
+                progress=bar.update,
+                stop=stop,
             )
+        if playback is None:  # Ctrl-C: no summary
+            return 0
         for publisher in publishers.values():  # the last messages reach reliable subscribers
             publisher.wait_for_all_acked(_ACK_TIMEOUT)
     finally:
+        signal.signal(signal.SIGINT, previous)
         node.destroy_node()
         rclpy.shutdown()
     print(

@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from pcpnet_ros.baselines import fill_holes
+from pcpnet_ros.baselines import fill_holes, last_motion
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.pipeline import Window
 from pcpnet_ros.range_image import EMPTY, SensorGeometry
@@ -76,8 +76,8 @@ def render_ranges(
 
 
 def _motions(poses: npt.NDArray[np.float64], steps: int) -> npt.NDArray[np.float64]:
-    """[F, 4, 4]: inv(T)^k for k = 1..F, T the last step's motion inv(pose_{t-1}) @ pose_t."""
-    inverse = np.linalg.inv(np.linalg.solve(poses[-2], poses[-1]))
+    """[F, 4, 4]: inv(T)^k for k = 1..F, T the last step's motion (`baselines.last_motion`)."""
+    inverse = np.linalg.inv(last_motion(poses))
     transforms = np.empty((steps, 4, 4))
     transform = np.eye(4)
     for k in range(steps):

@@ -44,8 +44,7 @@ FUTURE_STEPS = 5
 class StreamRun:
     """What crossed the processes: the scans sent (stamp -> wall ns), the predicted clouds (and,
     with every output subscribed, label images) received per subscribed step, the node's last
-    diagnostics, every (level, message) its diagnostics
-    reported, and its log."""
+    diagnostics, every (level, message) its diagnostics reported, and its log."""
 
     sent: dict[int, int]
     period_ns: int

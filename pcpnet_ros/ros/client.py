@@ -239,11 +239,8 @@ class PredictorClient:
             labelled = int(diagnostics.get("windows_labelled", "-1"))
             skipped = int(diagnostics.get("windows_labelling_skipped", "0"))
             labels = len(self.labels(self.steps[-1]))
-            return (
-                steady
-                and predicted == arrived
-                and labelled + skipped == predicted == labels + skipped
-            )
+            every_one = labelled + skipped == predicted and labels == labelled
+            return steady and predicted == arrived and every_one
 
         if not wait_for(settled, timeout, 0.0):
             raise ClientTimeoutError(f"the predictor's outputs did not settle in {timeout:.0f} s")

@@ -311,15 +311,16 @@ def _run(
         if csv_log is not None:
             csv_log.append(row)
         headline = None if scores is None else task.headline(scores)
-        improved = headline is not None and headline < best
-        if improved:
-            best = headline  # type: ignore[assignment]  # not None when improved
-        if last or step % config.checkpoint_every == 0 or improved:
+        improved = False
+        if headline is not None and headline < best:
+            best, improved = headline, True
+        periodic = last or step % config.checkpoint_every == 0
+        names = [CHECKPOINT] * periodic + [BEST_CHECKPOINT] * improved
+        if names:
             states = processes.gather(random_state())
             if processes.main:
                 epochs_done = step // steps_per_epoch
-                names = [CHECKPOINT] if last or step % config.checkpoint_every == 0 else []
-                for name in [*names, *([BEST_CHECKPOINT] if improved else [])]:
+                for name in names:
                     _checkpoint(
                         task, optimizer, scheduler, position, epochs_done, states, best, name
                     )

@@ -344,10 +344,13 @@ class RangeModel(Protocol):
     """What the predictor needs of a model runtime (pcpnet_ros.model.runtime.ModelRuntime)."""
 
     def predict(
-        self, past_range: npt.NDArray[np.float32], prior: npt.NDArray[np.float32] | None = None
+        self,
+        past_range: npt.NDArray[np.float32],
+        prior: npt.NDArray[np.float32] | None = None,
+        motion: float | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """[P, H, W] raw ranges (and a model with a prior: its images [F, H, W]) -> (range
-        [F, H, W], mask_logits [F, H, W])."""
+        """[P, H, W] raw ranges (and a model with a prior: its images [F, H, W]; with
+        motion_input: the step's motion, metres) -> (range [F, H, W], mask_logits [F, H, W])."""
         ...
 
 
@@ -384,7 +387,8 @@ class Predictor:
     """A model plus the geometry and mask threshold that turn its output into clouds, and
     optionally a semantic labeller of its predictions. `prior_steps` is F for a model
     conditioned on ego-motion (each window's rigid-world prior is rendered for it), else 0;
-    `labelling` (of LABELLINGS) is how `label_window` labels."""
+    `motion_input` gives such a model the step's motion too; `labelling` (of LABELLINGS) is
+    how `label_window` labels."""
 
     def __init__(
         self,
@@ -394,6 +398,7 @@ class Predictor:
         labeller: Labeller | None = None,
         prior_steps: int = 0,
         labelling: str = "predicted",
+        motion_input: bool = False,
     ) -> None:
         if not 0.0 < mask_threshold < 1.0:
             raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
@@ -404,6 +409,7 @@ class Predictor:
         self.mask_threshold = mask_threshold
         self.labeller = labeller
         self.prior_steps = prior_steps
+        self.motion_input = motion_input
         self.labelling = labelling
         # sigmoid(logit) >= threshold  <=>  logit >= log(threshold / (1 - threshold))
         self._logit_threshold = math.log(mask_threshold / (1.0 - mask_threshold))
@@ -414,12 +420,13 @@ class Predictor:
         remission: npt.NDArray[np.float32] | None = None,
         label_steps: Sequence[int] | None = None,
         prior: npt.NDArray[np.float32] | None = None,
+        motion: float | None = None,
     ) -> Prediction:
-        """Run the model on a window [P, H, W] (with a prior's images [F, H, W] for a model that
-        has one) and mask its output; with a labeller, label `label_steps` (0-based; default
-        all, empty: none) given the newest scan's remission."""
+        """Run the model on a window [P, H, W] (with a prior's images [F, H, W] and the step's
+        motion for a model that takes them) and mask its output; with a labeller, label
+        `label_steps` (0-based; default all, empty: none) given the newest scan's remission."""
         start = time.perf_counter()
-        ranges, logits = self.model.predict(past_range, prior)
+        ranges, logits = self.model.predict(past_range, prior, motion)
         prediction = self.from_output(ranges, logits, time.perf_counter() - start)
         return self.label(prediction, remission, label_steps)
 
@@ -469,15 +476,26 @@ class Predictor:
 
         return rigid_prior(window, self.prior_steps, self.geometry)
 
+    def motion(self, window: Window) -> float | None:
+        """The window's step motion (metres) when the model takes it, else None;
+        prior.PriorError when the window has no ego-motion."""
+        if not self.motion_input:
+            return None
+        from pcpnet_ros.prior import step_motion
+
+        return step_motion(window)
+
     def predict_window(
         self, window: Window, label_steps: Sequence[int] | None = None
     ) -> Prediction:
         """`predict` on a full window: its ranges, remission and, for a model with a prior, the
-        prior rendered from its poses and pixel points (timed as prior_seconds)."""
+        prior rendered from its poses and pixel points (timed as prior_seconds) and, with
+        motion_input, the step's motion."""
         start = time.perf_counter()
         prior = self.prior(window)
         rendered = time.perf_counter() - start
-        prediction = self.predict(window.ranges, window.remission, label_steps, prior)
+        motion = self.motion(window)
+        prediction = self.predict(window.ranges, window.remission, label_steps, prior, motion)
         return replace(prediction, prior_seconds=rendered)
 
     def from_output(

@@ -23,7 +23,15 @@ from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.pipeline import Window
 from pcpnet_ros.range_image import EMPTY, SensorGeometry
 
-__all__ = ["PRIORS", "PRIOR_SCANS", "PRIOR_VERSION", "PriorError", "render_ranges", "rigid_prior"]
+__all__ = [
+    "PRIORS",
+    "PRIOR_SCANS",
+    "PRIOR_VERSION",
+    "PriorError",
+    "render_ranges",
+    "rigid_prior",
+    "step_motion",
+]
 
 PRIOR_VERSION = 3
 """Bumped whenever the prior's images change (training caches hold them)."""
@@ -109,3 +117,11 @@ def rigid_prior(
     images = render_ranges(clouds, np.stack(transforms), geometry)
     fill_holes(images, window.ranges[-1])
     return images
+
+
+def step_motion(window: Window) -> float:
+    """The distance (metres) the sensor moved in the window's last step, what a model with
+    motion_input takes; PriorError when the window has no poses."""
+    if window.poses is None or len(window.poses) < 2:
+        raise PriorError("the step's motion needs the poses of the window's last two scans")
+    return float(np.linalg.norm(last_motion(window.poses)[:3, 3]))

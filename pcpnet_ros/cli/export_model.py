@@ -52,28 +52,37 @@ def _parser() -> argparse.ArgumentParser:
         choices=PRIORS,
         help="with --random: a network conditioned on ego-motion, predicting around this prior",
     )
+    parser.add_argument(
+        "--motion-input",
+        action="store_true",
+        help="with --random --prior: the network also takes the step's motion (zero weights)",
+    )
     parser.add_argument("--out", type=Path, required=True, help="TorchScript file to write")
     parser.add_argument(
         "--check-input",
         type=Path,
-        help="npz whose past_range [P, H, W] (and prior [F, H, W] for a network with a prior; "
-        "with --rangenet: range [H, W] or channels [5, H, W]) the parity self-check runs on "
-        "(default: synthetic)",
+        help="npz whose past_range [P, H, W] (and prior [F, H, W] for a network with a prior, "
+        "motion (metres) for one with the step's motion; with --rangenet: range [H, W] or "
+        "channels [5, H, W]) the parity self-check runs on (default: synthetic)",
     )
     return parser
 
 
-def _check_input(path: Path | None, prior: bool) -> torch.Tensor | None:
+def _check_input(path: Path | None, prior: bool, motion: bool) -> torch.Tensor | None:
     if path is None:
         return None
     names = ("past_range", "prior") if prior else ("past_range",)
     try:
         with np.load(path) as archive:
             images = [np.asarray(archive[name], dtype=np.float32) for name in names]
-    except (OSError, KeyError, ValueError) as error:
-        raise ModelError(f"{path}: cannot read {' and '.join(names)} from it: {error}") from None
-    if images[0].ndim != 3:  # already the network's input [B, C, P, H, W]
-        return torch.from_numpy(images[0])
+            if images[0].ndim != 3:  # already the network's input [B, C, P, H, W]
+                return torch.from_numpy(images[0])
+            if motion:
+                step = float(archive["motion"])
+                images.append(np.full_like(images[0], step))
+    except (OSError, KeyError, ValueError, TypeError) as error:
+        wanted = " and ".join(names + (("motion",) if motion else ()))
+        raise ModelError(f"{path}: cannot read {wanted} from it: {error}") from None
     return torch.from_numpy(np.stack(images))[None]
 
 
@@ -126,15 +135,19 @@ def main(argv: list[str] | None = None) -> int:
         if args.random:
             print(f"[model] {args.random} PCPNet with random weights, seed {args.seed} (UNTRAINED)")
             torch.manual_seed(args.seed)
-            model = PCPNet(replace(PRESETS[args.random], prior=args.prior or "")).eval()
+            preset = PRESETS[args.random]
+            config = replace(preset, prior=args.prior or "", motion_input=args.motion_input)
+            model = PCPNet(config).eval()
             weights = {
                 "source": "random",
                 "preset": args.random,
                 "seed": args.seed,
                 "trained": False,
             }
-        elif args.prior:
-            raise ModelError("--prior goes with --random (a checkpoint keeps its network)")
+        elif args.prior or args.motion_input:
+            raise ModelError(
+                "--prior and --motion-input go with --random (a checkpoint keeps its network)"
+            )
         else:
             print(f"[model] reading checkpoint {args.checkpoint} (weights only, safe unpickling)")
             model, checkpoint = load_model(args.checkpoint)
@@ -147,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{config.past_steps}, {config.geometry.height} x {config.geometry.width}, "
             f"{parameters:,} parameters"
         )
-        check = _check_input(args.check_input, bool(config.prior))
+        check = _check_input(args.check_input, bool(config.prior), config.motion_input)
         result = export_model(model, weights, args.out, check_input=check)
     except PcpnetError as error:
         print(f"export_model: error: {error}", file=sys.stderr)

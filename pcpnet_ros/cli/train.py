@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 
 from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.model.checkpoint import read_checkpoint
 from pcpnet_ros.model.config import PRESETS, PCPNetConfig
 from pcpnet_ros.prior import PRIORS
 from pcpnet_ros.training import TrainingConfig, TrainingError, train
@@ -70,6 +71,12 @@ def _parser() -> argparse.ArgumentParser:
         choices=PRIORS,
         help="condition the network on ego-motion: predict around this prior, rendered from "
         "the sources' poses (starts at the prior; with --preset)",
+    )
+    parser.add_argument(
+        "--motion-input",
+        action="store_true",
+        help="give the network with a prior the step's motion as an input (with --prior, or "
+        "with --init: its network gains the input with zero weights)",
     )
     parser.add_argument(
         "--accumulate", type=int, default=default["accumulate"], help="passes per optimiser step"
@@ -128,8 +135,20 @@ def _model_config(args: argparse.Namespace) -> PCPNetConfig:
         raise TrainingError(
             f"--{chosen[0]} goes with --preset (--init keeps its checkpoint's network)"
         )
+    if args.init is not None and args.motion_input:  # the checkpoint's network, grown by it
+        initial = read_checkpoint(args.init).config
+        if not initial.prior:
+            raise TrainingError(f"--motion-input: {args.init} has no prior to go with it")
+        return replace(initial, motion_input=True)
     if args.model_config is None:
-        return replace(PRESETS[args.preset], residual=args.residual, prior=args.prior or "")
+        return replace(
+            PRESETS[args.preset],
+            residual=args.residual,
+            prior=args.prior or "",
+            motion_input=args.motion_input,
+        )
+    if args.motion_input:
+        raise TrainingError("--motion-input goes with --preset; set motion_input in --model-config")
     if chosen:
         raise TrainingError(f"--{chosen[0]} goes with --preset; set {chosen[0]} in --model-config")
     try:

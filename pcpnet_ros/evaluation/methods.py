@@ -73,11 +73,19 @@ Method = Callable[[EvaluationWindow], MethodOutput]
 def _model(runtime: ModelRuntime) -> Method:
     metadata = runtime.metadata
     prior_steps = metadata.future_steps if metadata.ego_motion else 0
-    predictor = Predictor(runtime, metadata.geometry, metadata.mask_threshold, None, prior_steps)
+    predictor = Predictor(
+        runtime,
+        metadata.geometry,
+        metadata.mask_threshold,
+        None,
+        prior_steps,
+        motion_input=metadata.motion_input,
+    )
 
     def predict(window: EvaluationWindow) -> MethodOutput:
         start = time.perf_counter()  # a conditioned model's prior is part of its prediction
-        ranges, logits = runtime.predict(window.past.ranges, predictor.prior(window.past))
+        past = window.past
+        ranges, logits = runtime.predict(past.ranges, predictor.prior(past), predictor.motion(past))
         seconds = time.perf_counter() - start
         return MethodOutput(predictor.from_output(ranges, logits, seconds), ranges, logits, seconds)
 

@@ -26,10 +26,12 @@ from pcpnet_ros.model.pcpnet import PCPNet
 
 __all__ = [
     "LIGHTNING_ATTRIBUTE_DICT",
+    "MOTION_INPUT_WEIGHT",
     "Checkpoint",
     "CheckpointError",
     "load_model",
     "read_checkpoint",
+    "with_motion_input",
 ]
 
 LIGHTNING_ATTRIBUTE_DICT = "pytorch_lightning.utilities.parsing.AttributeDict"
@@ -137,6 +139,10 @@ def _torch_load(path: Path) -> Any:
         raise _unreadable(path, error) from None
 
 
+MOTION_INPUT_WEIGHT = "input_layer.conv.weight"
+"""The state_dict entry that motion_input grows (one input channel more)."""
+
+
 def read_checkpoint(path: str | Path, config: PCPNetConfig | None = None) -> Checkpoint:
     """Read a Lightning checkpoint (or a dict with a "state_dict") safely.
 
@@ -214,6 +220,16 @@ def _check_state_dict(
             f"{path}: its weights do not fit the PCPNet configuration {list(config.channels)}: "
             + "; ".join(problems)
         )
+
+
+def with_motion_input(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The weights of a network with a prior, grown by the motion_input channel: its input
+    layer's weights for that channel are zero, so the grown network computes what it did."""
+    grown = dict(state_dict)
+    weight = grown[MOTION_INPUT_WEIGHT]
+    zeros = weight.new_zeros((weight.size(0), 1, *weight.shape[2:]))
+    grown[MOTION_INPUT_WEIGHT] = torch.cat((weight, zeros), dim=1)
+    return grown
 
 
 def load_model(path: str | Path, config: PCPNetConfig | None = None) -> tuple[PCPNet, Checkpoint]:

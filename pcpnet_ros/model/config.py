@@ -57,6 +57,12 @@ class PCPNetConfig:
     It takes a second input channel, the F images of that prior (pcpnet_ros.prior: "rigid_world",
     the newest scans moved by the window's poses), and predicts a change to the prior and mask
     logits around its hit pixels; it starts out as the prior (a small output layer).
+
+    `motion_input` (with a prior, off by default): a third input channel, the distance the
+    sensor moved in the window's last step (metres, the same at every pixel and step), so that
+    the network tells a standing sensor from a moving one without inferring the speed from the
+    images (a standing car's future is its newest scan; a moving one's is distorted and lies
+    beyond the merged prior). It starts with zero weights: the network without it.
     """
 
     channels: tuple[int, ...] = (16, 32, 64)
@@ -72,6 +78,7 @@ class PCPNetConfig:
     circular_padding: bool = True
     residual: bool = False
     prior: str = ""
+    motion_input: bool = False
     geometry: SensorGeometry = KITTI_HDL64
     mean: tuple[float, ...] = field(default=KITTI_MEAN)
     std: tuple[float, ...] = field(default=KITTI_STD)
@@ -104,6 +111,8 @@ class PCPNetConfig:
             raise ConfigError(
                 f"prior must be one of {', '.join(PRIORS)} or empty, got {self.prior!r}"
             )
+        if self.motion_input and not self.prior:
+            raise ConfigError("motion_input needs a prior (the step's motion comes with it)")
         if self.prior and self.residual:
             raise ConfigError("a network with a prior predicts around it: residual must be off")
         if not 0.0 < self.mask_threshold < 1.0:
@@ -122,8 +131,9 @@ class PCPNetConfig:
 
     @property
     def input_channels(self) -> int:
-        """Input channels: the past ranges, and the prior's images when there is a prior."""
-        return 2 if self.prior else 1
+        """Input channels: the past ranges, the prior's images when there is a prior, and the
+        step's motion when motion_input."""
+        return 1 + bool(self.prior) + self.motion_input
 
     @property
     def downsamplings(self) -> int:
@@ -222,6 +232,7 @@ class PCPNetConfig:
                 dropout=float(model.get("DROPOUT", DEFAULT_DROPOUT)),
                 residual=bool(model.get("RESIDUAL", False)),
                 prior=str(model.get("PRIOR", "")),
+                motion_input=bool(model.get("MOTION_INPUT", False)),
                 **sensor,
             )
         except KeyError as error:

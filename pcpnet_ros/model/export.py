@@ -15,7 +15,7 @@ from pcpnet_ros import __version__
 from pcpnet_ros.model.config import PCPNetConfig
 from pcpnet_ros.model.errors import ModelError
 from pcpnet_ros.model.inference import REWRITES, InferencePCPNet
-from pcpnet_ros.model.pcpnet import PCPNet
+from pcpnet_ros.model.pcpnet import MOTION_CHANNEL, PCPNet
 from pcpnet_ros.model.runtime import (
     METADATA_NAME,
     REDUCED_AGREEMENT_LIMIT,
@@ -70,13 +70,21 @@ def build_inference_module(model: PCPNet) -> torch.jit.ScriptModule:
     return torch.jit.script(inference.eval())
 
 
+SAMPLE_MOTION = 0.8
+"""The step motion (metres, about 29 km/h at 10 Hz) of sample_input."""
+
+
 def sample_input(config: PCPNetConfig, seed: int = 0) -> torch.Tensor:
-    """A deterministic stand-in input [1, C, P, H, W]: ranges of 2-60 m, a tenth of them empty."""
+    """A deterministic stand-in input [1, C, P, H, W]: ranges of 2-60 m, a tenth of them empty
+    (and with motion_input a step of SAMPLE_MOTION metres)."""
     generator = torch.Generator().manual_seed(seed)
     shape = (1, config.input_channels, config.past_steps, *config.geometry.shape)
     ranges = 2.0 + 58.0 * torch.rand(shape, generator=generator)
     empty = torch.rand(shape, generator=generator) < 0.1
-    return torch.where(empty, torch.full_like(ranges, EMPTY), ranges)
+    sample = torch.where(empty, torch.full_like(ranges, EMPTY), ranges)
+    if config.motion_input:
+        sample[:, MOTION_CHANNEL] = SAMPLE_MOTION
+    return sample
 
 
 @dataclass(frozen=True)

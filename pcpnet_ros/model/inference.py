@@ -28,7 +28,7 @@ from torch import nn
 
 from pcpnet_ros.model.axial_transformer import AxialTransformer
 from pcpnet_ros.model.layers import ECA, NEGATIVE_SLOPE, DownBlock, Norm3d, PaddedConv3d, UpBlock
-from pcpnet_ros.model.pcpnet import PCPNet, prior_outputs, residual_outputs
+from pcpnet_ros.model.pcpnet import PCPNet, normalize_input, prior_outputs, residual_outputs
 from pcpnet_ros.range_image import EMPTY
 
 __all__ = [
@@ -448,6 +448,7 @@ class InferencePCPNet(nn.Module):
         self.residual = config.residual
         self.conditioned = bool(config.prior)
         self.input_channels = config.input_channels
+        self.range_channels = 1 + int(self.conditioned)
         self.register_buffer("range_mean", model.mean[0].detach().clone())
         self.register_buffer("range_std", model.std[0].detach().clone())
         conv = model.input_layer.conv
@@ -473,8 +474,13 @@ class InferencePCPNet(nn.Module):
                 f"this PCPNet model wants P, H, W = {[self.past_steps, self.height, self.width]}, "
                 f"got {[t, h, w]}"
             )
-        x = past_range.to(torch.float32)
-        x = (x - self.range_mean) / self.range_std * (x != self.empty)
+        x = normalize_input(
+            past_range.to(torch.float32),
+            self.range_mean,
+            self.range_std,
+            self.range_channels,
+            self.empty,
+        )
         pad = self.pad
         if pad > 0:
             x = torch.cat((x[..., -pad:], x, x[..., :pad]), dim=-1)

@@ -19,12 +19,17 @@ from pcpnet_ros.range_image import EMPTY
 
 __all__ = [
     "MASK_PRIOR",
+    "MOTION_CHANNEL",
     "PRIOR_OUTPUT_SCALE",
     "PCPNet",
     "check_input",
+    "normalize_input",
     "prior_outputs",
     "residual_outputs",
 ]
+
+MOTION_CHANNEL = 2
+"""The input channel of the step's motion (motion_input), after the ranges and the prior."""
 
 MASK_PRIOR = 3.0
 """Mask logit a residual network adds where the newest past pixel is hit (minus where empty)."""
@@ -70,10 +75,23 @@ def residual_outputs(
     return prior_outputs(change, logits, newest, range_mean, range_std, min_range, empty, prior)
 
 
+def normalize_input(
+    x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, ranges: int, empty: float = EMPTY
+) -> torch.Tensor:
+    """The input [B, C, P, H, W] standardised: its first `ranges` channels (the past ranges and
+    prior images) as ranges, 0 where empty; the rest (the step's motion, metres) as given."""
+    scaled = (x[:, :ranges] - mean) / std * (x[:, :ranges] != empty)
+    if ranges == x.size(1):
+        return scaled
+    return torch.cat((scaled, x[:, ranges:]), dim=1)
+
+
 def check_input(past_range: torch.Tensor, channels: int) -> None:
     """ValueError unless past_range is [B, channels, P, H, W]."""
     if past_range.dim() != 5 or past_range.shape[1] != channels:
-        what = "ranges" if channels == 1 else "ranges and prior images"
+        what = {1: "ranges", 2: "ranges and prior images"}.get(
+            channels, "ranges, prior images and the step's motion"
+        )
         raise ValueError(
             f"PCPNet wants [B, {channels}, P, H, W] {what}, got {tuple(past_range.shape)}"
         )
@@ -81,7 +99,8 @@ def check_input(past_range: torch.Tensor, channels: int) -> None:
 
 class PCPNet(nn.Module):
     """Range-image sequence predictor: [B, C, P, H, W] metres -> (range, mask_logits), each
-    [B, F, H, W]; C is 1 (the past ranges) or, with a prior, 2 (then the prior's F images)."""
+    [B, F, H, W]; C is 1 (the past ranges) or, with a prior, 2 (then the prior's F images) and
+    with motion_input 3 (then the step's motion)."""
 
     def __init__(self, config: PCPNetConfig) -> None:
         super().__init__()
@@ -122,11 +141,13 @@ class PCPNet(nn.Module):
                 self.output_layer.conv.weight.mul_(PRIOR_OUTPUT_SCALE)
                 assert self.output_layer.conv.bias is not None
                 self.output_layer.conv.bias.zero_()
+                if config.motion_input:  # the network without it, until it learns to use it
+                    self.input_layer.conv.weight[:, MOTION_CHANNEL].zero_()
 
     def normalize(self, past_range: torch.Tensor) -> torch.Tensor:
-        """Standardised ranges, 0 where the pixel is empty (EMPTY)."""
-        valid = past_range != EMPTY
-        return (past_range - self.mean[0]) / self.std[0] * valid
+        """Standardised input (`normalize_input`): ranges 0 where the pixel is empty (EMPTY)."""
+        ranges = 1 + bool(self.config.prior)
+        return normalize_input(past_range, self.mean[0], self.std[0], ranges)
 
     def forward(self, past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(range in metres, mask logits), each [B, F, H, W], from raw ranges [B, C, P, H, W]."""

@@ -73,9 +73,16 @@ class ModelMetadata:
         return str(self.config.get("prior", ""))
 
     @property
+    def motion_input(self) -> bool:
+        """True when the network also takes the step's motion (the distance the sensor moved in
+        the window's last step) as an input channel."""
+        return bool(self.config.get("motion_input", False))
+
+    @property
     def input_channels(self) -> int:
-        """Channels of the network's input: the past ranges, then the prior's F images."""
-        return 2 if self.prior else 1
+        """Channels of the network's input: the past ranges, then the prior's F images, then the
+        step's motion."""
+        return 1 + bool(self.prior) + self.motion_input
 
     @property
     def ego_motion(self) -> bool:
@@ -112,7 +119,11 @@ class ModelMetadata:
                     "unit": "m",
                     "empty": -1.0,
                     "order": "oldest first",
-                    "channels": ["past range", *([f"{self.prior} prior"] if self.prior else [])],
+                    "channels": [
+                        "past range",
+                        *([f"{self.prior} prior"] if self.prior else []),
+                        *(["step motion (m, every pixel)"] if self.motion_input else []),
+                    ],
                 },
                 "outputs": {"range": output, "mask_logits": output},
                 "config": self.config,
@@ -256,10 +267,12 @@ class ModelRuntime:
         self,
         past_range: npt.NDArray[np.float32],
         prior: npt.NDArray[np.float32] | None = None,
+        motion: float | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         """One window [P, H, W] (metres, -1 empty, oldest first), with the prior's images
-        [F, H, W] for a model that has a prior (metadata.prior) -> (range [F, H, W] metres,
-        mask_logits [F, H, W]), float32 numpy arrays on the CPU."""
+        [F, H, W] for a model that has a prior (metadata.prior) and the step's motion (metres)
+        for one with metadata.motion_input -> (range [F, H, W] metres, mask_logits [F, H, W]),
+        float32 numpy arrays on the CPU."""
         window = np.asarray(past_range, dtype=np.float32)
         if window.shape != self.input_shape:
             raise ModelError(
@@ -276,11 +289,24 @@ class ModelRuntime:
                     else "this model has no prior (it sees the past ranges only)"
                 )
             )
+        if (motion is None) == self.metadata.motion_input:
+            raise ModelError(
+                f"{self.path}: "
+                + (
+                    "this model needs the step's motion (ego-motion: the poses of the window's "
+                    "scans)"
+                    if motion is None
+                    else "this model does not take the step's motion"
+                )
+            )
         if prior is not None:
             images = np.asarray(prior, dtype=np.float32)
             if images.shape != window.shape:
                 raise ModelError(f"prior images must be {window.shape}, got {images.shape}")
-            window = np.stack([window, images])
+            channels = [window, images]
+            if motion is not None:
+                channels.append(np.full_like(window, motion))
+            window = np.stack(channels)
         else:
             window = window[None]
         tensor = torch.from_numpy(np.ascontiguousarray(window))[None]

@@ -133,6 +133,7 @@ class PredictorNode(Node):
             self.labeller,
             prior_steps=self.future_steps if metadata.ego_motion else 0,
             labelling=self._labelling_mode(),
+            motion_input=metadata.motion_input,
         )
         self.window = ScanWindow(
             metadata.past_steps, self.settings.scan_period, self.settings.max_gap_factor

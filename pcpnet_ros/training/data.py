@@ -4,11 +4,11 @@ a memory-mapped cache, concatenated, sampled and augmented (flip and azimuth rol
 A source's cache folder, named by a hash of its spec, the geometry and P, F, holds ranges.npy
 [scans, H, W] float32 (rows of scans in no window stay zero) and windows.npy [windows, P + F],
 the source indices of each window of pipeline.evaluation_windows (so its resets hold); for a
-network with a prior also priors.npy [windows, F, H, W], each window's prior images, rendered
-from the source's poses (one KISS-ICP over a source without them, or over every source with
-prior_poses "kiss_icp": the odometry the node runs, its errors included; a window the odometry
-failed in is left out). It is built in a temporary folder and renamed into place, so an
-interrupted build leaves nothing.
+network with a prior also priors.npy [windows, F, H, W], each window's prior images, and
+motions.npy [windows], the distance its last step moved (metres), from the source's poses (one
+KISS-ICP over a source without them, or over every source with prior_poses "kiss_icp": the
+odometry the node runs, its errors included; a window the odometry failed in is left out). It
+is built in a temporary folder and renamed into place, so an interrupted build leaves nothing.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from pcpnet_ros.odometry import ODOMETRY_VERSION, StreamOdometry
 from pcpnet_ros.pipeline import evaluation_windows
-from pcpnet_ros.prior import PRIOR_VERSION, PriorError, rigid_prior
+from pcpnet_ros.prior import PRIOR_VERSION, PriorError, rigid_prior, step_motion
 from pcpnet_ros.range_image import SensorGeometry
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.sources import ScanSource, open_source
@@ -39,6 +39,7 @@ from pcpnet_ros.training.errors import TrainingError
 
 __all__ = [
     "CACHE_VERSION",
+    "PRIOR_FILES_VERSION",
     "CachedSource",
     "StepOrder",
     "WindowSet",
@@ -51,6 +52,10 @@ __all__ = [
 
 CACHE_VERSION = 2
 """Bumped whenever the cache layout or the projection changes."""
+
+PRIOR_FILES_VERSION = 2
+"""Bumped whenever the files of an entry with a prior change (2: motions.npy beside priors.npy);
+entries without a prior keep their names."""
 
 
 def _canonical(spec: str) -> str:
@@ -78,6 +83,7 @@ def cache_key(
     }
     if prior:  # entries without a prior keep their names
         identity["prior"] = f"{prior}-{PRIOR_VERSION}"
+        identity["prior_files"] = PRIOR_FILES_VERSION
         identity["prior_poses"] = f"{prior_poses}-{ODOMETRY_VERSION}"
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
 
@@ -104,7 +110,7 @@ def building(folder: Path) -> Iterator[Path]:
 @dataclass(frozen=True, eq=False)
 class CachedSource:
     """One source's cached range images (read-only memory map), windows and, for a network with
-    a prior, each window's prior images; equal only to itself."""
+    a prior, each window's prior images and step motion; equal only to itself."""
 
     spec: str
     name: str
@@ -112,14 +118,21 @@ class CachedSource:
     ranges: npt.NDArray[np.float32]
     windows: npt.NDArray[np.int64]
     priors: npt.NDArray[np.float32] | None = None
+    motions: npt.NDArray[np.float32] | None = None
 
-    def window(self, number: int) -> npt.NDArray[np.float32]:
+    def window(self, number: int, motion: bool = False) -> npt.NDArray[np.float32]:
         """Range images [P + F, H, W] of window `number`, oldest first, then its F prior images
-        when the cache has priors ([P + 2F, H, W])."""
+        when the cache has priors ([P + 2F, H, W]) and, with `motion`, an image filled with its
+        step motion ([P + 2F + 1, H, W]: augmenting it keeps it constant)."""
         images = np.asarray(self.ranges[self.windows[number]])
         if self.priors is None:
             return images
-        return np.concatenate([images, self.priors[number]])
+        stacked = [images, self.priors[number]]
+        if motion:
+            if self.motions is None:
+                raise TrainingError(f"{self.spec}: its cache entry has no step motions")
+            stacked.append(np.full((1, *images.shape[1:]), self.motions[number], np.float32))
+        return np.concatenate(stacked)
 
 
 def _build(
@@ -135,7 +148,7 @@ def _build(
     """Project every window of `source` (and render its prior) into a new cache folder, renamed
     into place at the end."""
     with building(folder) as temporary:
-        priors = []
+        priors, motions = [], []
         left_out = 0
         ranges = np.lib.format.open_memmap(
             temporary / "ranges.npy",
@@ -154,6 +167,7 @@ def _build(
             if prior:
                 try:
                     priors.append(rigid_prior(window.past, future, geometry))
+                    motions.append(step_motion(window.past))
                 except PriorError:  # the odometry failed inside this window
                     left_out += 1
                     continue
@@ -173,6 +187,7 @@ def _build(
         np.save(temporary / "windows.npy", np.asarray(windows, dtype=np.int64))
         if prior:
             np.save(temporary / "priors.npy", np.stack(priors))
+            np.save(temporary / "motions.npy", np.asarray(motions, dtype=np.float32))
         meta = {
             "spec": spec,
             "name": str(source),
@@ -204,14 +219,15 @@ def cached_source(
     ranges = np.load(folder / "ranges.npy", mmap_mode="r")
     windows = np.load(folder / "windows.npy")
     priors = np.load(folder / "priors.npy", mmap_mode="r") if prior else None
-    return CachedSource(spec, meta["name"], folder, ranges, windows, priors)
+    motions = np.load(folder / "motions.npy") if prior else None
+    return CachedSource(spec, meta["name"], folder, ranges, windows, priors, motions)
 
 
 class WindowSet(Dataset[npt.NDArray[np.float32]]):
     """The windows of several cached sources, numbered one after the other."""
 
-    def __init__(self, sources: Sequence[CachedSource]) -> None:
-        self.sources = tuple(sources)
+    def __init__(self, sources: Sequence[CachedSource], motion: bool = False) -> None:
+        self.sources, self.motion = tuple(sources), motion
         self._ends = np.cumsum([len(source.windows) for source in self.sources])
 
     def __len__(self) -> int:
@@ -224,7 +240,7 @@ class WindowSet(Dataset[npt.NDArray[np.float32]]):
 
     def __getitem__(self, index: int) -> npt.NDArray[np.float32]:
         source, number = self.locate(index)
-        return source.window(number)
+        return source.window(number, self.motion)
 
 
 def augment(
@@ -256,11 +272,14 @@ def load_batch(
 
 
 def network_input(images: torch.Tensor, past: int, future: int) -> torch.Tensor:
-    """The network's input [B, C, P, H, W] of windows [B, P + F (+ F prior), H, W]: the past
-    ranges, and the prior's images when the windows have them."""
+    """The network's input [B, C, P, H, W] of windows [B, P + F (+ F prior (+ 1 motion)), H, W]:
+    the past ranges, the prior's images and the step motion when the windows have them."""
     if images.shape[1] == past + future:
         return images[:, None, :past]
-    return torch.stack([images[:, :past], images[:, past + future :]], dim=1)
+    channels = [images[:, :past], images[:, past + future : past + 2 * future]]
+    if images.shape[1] > past + 2 * future:
+        channels.append(images[:, -1:].expand(-1, past, -1, -1))
+    return torch.stack(channels, dim=1)
 
 
 class StepOrder:

@@ -71,6 +71,7 @@ def hyper_parameters(config: PCPNetConfig, training: dict[str, Any]) -> dict[str
         "DROPOUT": config.dropout,
         "RESIDUAL": config.residual,
         "PRIOR": config.prior,
+        "MOTION_INPUT": config.motion_input,
     }
     data = {
         "HEIGHT": geometry.height,

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
-from pcpnet_ros.model.checkpoint import read_checkpoint
+from pcpnet_ros.model.checkpoint import read_checkpoint, with_motion_input
 from pcpnet_ros.model.export import export_model
 from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import PCPNet
@@ -89,7 +89,8 @@ class PCPNetTask:
         shape = model.geometry, model.past_steps, model.future_steps
         prior = model.prior, config.prior_poses
         self.windows = WindowSet(
-            [cached_source(spec, *shape, config.cache, *prior) for spec in config.train]
+            [cached_source(spec, *shape, config.cache, *prior) for spec in config.train],
+            motion=model.motion_input,
         )
         if config.val and processes.main:
             val = [cached_source(spec, *shape, config.cache, *prior) for spec in config.val]
@@ -100,7 +101,11 @@ class PCPNetTask:
         config = self.config
         self.model = PCPNet(config.model)
         if config.init is not None:
-            self.model.load_state_dict(read_checkpoint(config.init, config.model).state_dict)
+            initial = read_checkpoint(config.init)
+            state = initial.state_dict
+            if config.model.motion_input and not initial.config.motion_input:
+                state = with_motion_input(state)
+            self.model.load_state_dict(state)
         self.model.to(processes.device)
         # the fast forward shares model's modules, so the synchronised batch norms reach both
         fast = fast_training_module(self.model) if processes.device.type == "cpu" else self.model
@@ -230,10 +235,15 @@ class PCPNetTask:
 
 def train(config: TrainingConfig, log: Callable[[str], None] = print) -> TrainingResult:
     """Run `config` (continuing config.resume; from config.init's network and weights when
-    given) in every process of a torchrun or initialised process group, rank 0 writing. Raises
-    TrainingError (or a source's error) on a bad input."""
+    given, gaining the step-motion input when config.model has it) in every process of a
+    torchrun or initialised process group, rank 0 writing. Raises TrainingError (or a source's
+    error) on a bad input."""
     if config.init is not None:
-        config = replace(config, model=read_checkpoint(config.init).config)
+        initial = read_checkpoint(config.init).config
+        if config.model.motion_input and not initial.prior:
+            raise TrainingError(f"{config.init}: the step's motion needs a network with a prior")
+        grown = replace(initial, motion_input=initial.motion_input or config.model.motion_input)
+        config = replace(config, model=grown)
     task = PCPNetTask(config)
     end = run(task, log)
     return TrainingResult(

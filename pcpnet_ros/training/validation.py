@@ -24,7 +24,7 @@ from pcpnet_ros.model.runtime import ModelMetadata
 from pcpnet_ros.pipeline import Predictor, evaluation_windows
 from pcpnet_ros.range_image import SensorGeometry, reproject
 from pcpnet_ros.sources import open_source
-from pcpnet_ros.training.data import CachedSource
+from pcpnet_ros.training.data import CachedSource, network_input
 
 __all__ = ["BASELINES", "METRICS", "Scores", "Validation", "score_cells", "score_columns"]
 
@@ -150,9 +150,10 @@ class Validation:
         values = []
         for first in range(0, len(self.windows), self.batch):
             chosen = self.windows[first : first + self.batch]
-            images = np.stack([source.window(number) for source, number in chosen])
-            priors = images[:, past + future :] if images.shape[1] > past + future else None
-            ranges, logits = forward.batch(images[:, :past], priors)
+            motion = self.config.motion_input
+            images = np.stack([source.window(number, motion) for source, number in chosen])
+            inputs = network_input(torch.from_numpy(images), past, future)
+            ranges, logits = forward.batch(inputs)
             for window, predicted, mask_logits in zip(images, ranges, logits, strict=True):
                 clouds = predictor.from_output(predicted, mask_logits).points
                 truth = window[past : past + future]
@@ -168,22 +169,27 @@ class _Forward:
         self.model, self.device, self.dtype = model, device, dtype
 
     def batch(
-        self, past: npt.NDArray[np.float32], prior: npt.NDArray[np.float32] | None = None
+        self, inputs: torch.Tensor
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """[B, P, H, W] ranges (and [B, F, H, W] prior images) -> (range, mask_logits), each
-        [B, F, H, W]."""
-        images = past[:, None] if prior is None else np.stack([past, prior], axis=1)
-        inputs = torch.from_numpy(np.ascontiguousarray(images)).to(self.device)
+        """The network's inputs [B, C, P, H, W] -> (range, mask_logits), each [B, F, H, W]."""
+        inputs = inputs.to(self.device)
         autocast = torch.autocast(self.device.type, self.dtype, enabled=self.dtype != torch.float32)
         with torch.inference_mode(), autocast:
             ranges, logits = self.model(inputs)
         return ranges.float().cpu().numpy(), logits.float().cpu().numpy()
 
     def predict(
-        self, past_range: npt.NDArray[np.float32], prior: npt.NDArray[np.float32] | None = None
+        self,
+        past_range: npt.NDArray[np.float32],
+        prior: npt.NDArray[np.float32] | None = None,
+        motion: float | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """[P, H, W] (and prior [F, H, W]) -> (range, mask_logits), each [F, H, W]."""
-        ranges, logits = self.batch(past_range[None], None if prior is None else prior[None])
+        """[P, H, W] (and prior [F, H, W], the step's motion) -> (range, mask_logits), each
+        [F, H, W]."""
+        channels = [past_range] + ([] if prior is None else [prior])
+        if motion is not None:
+            channels.append(np.full_like(past_range, motion))
+        ranges, logits = self.batch(torch.from_numpy(np.stack(channels))[None])
         return ranges[0], logits[0]
 
 

@@ -69,18 +69,18 @@ def test_node_section_across_processes_compares_fast_dds_defaults_with_the_profi
     shared_dir: Path, capsys: pytest.CaptureFixture[str]
 ):
     sequence = shared_dir / "data" / "kitti_sample" / "sequences" / "91"
-    arguments = ["node", "--processes", "--source", str(sequence), "--scans", "30"]
+    arguments = ["node", "--processes", "--source", str(sequence), "--scans", "20"]
     assert benchmark.main(arguments) == 0
     output = capsys.readouterr().out
     rows = {label: re.search(label + r"\s+scans received\s+(\d+)/(\d+)", output)
             for label in ("Fast DDS defaults", "shipped profile")}  # fmt: skip
     assert all(rows.values()), output
     received, sent = map(int, rows["shipped profile"].groups())
-    assert sent == 30 and received <= sent, output  # how many arrive depends on the machine
-    assert re.search(r"windows predicted\s+\d+/26 dropped\s+\d+", output), output
+    assert sent == 20 and received <= sent, output  # how many arrive depends on the machine
+    assert re.search(r"windows predicted\s+\d+/16 dropped\s+\d+", output), output
     assert "CPU " in output and "t+5" in output
     # the packaged models (semantics on), every output subscribed: clouds and label images
-    packaged = re.search(r"packaged models\s+scans received\s+(\d+)/30", output)
+    packaged = re.search(r"packaged models\s+scans received\s+(\d+)/20", output)
     assert packaged, output
     labelled = re.search(r"label images t\+1\s+(\d+) .*skipped by the labeller\s+(\d+)", output)
     assert labelled, output

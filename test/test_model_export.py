@@ -353,7 +353,10 @@ def test_default_model_is_packaged_trained_and_predicts_real_scans(shared_dir: P
         window = next(iter(evaluation_windows(source, 5, 5, KITTI_HDL64)))
     past = dataclasses.replace(window.past, poses=kiss_icp_poses(window.past_points))
     runtime = ModelRuntime(path)
-    prediction = Predictor(runtime, KITTI_HDL64, 0.5, prior_steps=5).predict_window(past)
+    predictor = Predictor(
+        runtime, KITTI_HDL64, 0.5, prior_steps=5, motion_input=metadata.motion_input
+    )
+    prediction = predictor.predict_window(past)
     assert prediction.range.shape == (5, 64, 2048)
     kept = prediction.mask.mean(axis=(1, 2))
     observed = (past.ranges[-1] > 0).mean()

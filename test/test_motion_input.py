@@ -17,7 +17,7 @@ from pcpnet_ros.model.checkpoint import MOTION_INPUT_WEIGHT, read_checkpoint, wi
 from pcpnet_ros.model.config import SMALL
 from pcpnet_ros.model.errors import ConfigError, ModelError
 from pcpnet_ros.model.export import build_inference_module, export_model, sample_input
-from pcpnet_ros.model.pcpnet import MOTION_CHANNEL, PCPNet
+from pcpnet_ros.model.pcpnet import MOTION_CHANNEL, MOTION_SCALE, PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime
 from pcpnet_ros.odometry import kiss_icp_poses
 from pcpnet_ros.pipeline import EvaluationWindow, Predictor, evaluation_windows
@@ -76,7 +76,8 @@ def test_a_grown_network_computes_what_it_did_without_the_motion() -> None:
         inputs[:, MOTION_CHANNEL] = 1.0
         shift = grown.input_layer(grown.normalize(inputs)) - features
     weight = grown.input_layer.conv.weight[:, MOTION_CHANNEL, 0, 0, 0]
-    assert torch.allclose(shift, weight[None, :, None, None, None].expand_as(shift), atol=1e-5)
+    expected_shift = weight[None, :, None, None, None].expand_as(shift) / MOTION_SCALE
+    assert torch.allclose(shift, expected_shift, atol=1e-4)  # one metre, in MOTION_SCALE units
     with pytest.raises(ConfigError, match="motion_input needs a prior"):
         dataclasses.replace(SMALL, motion_input=True)
     with pytest.raises(ValueError, match="the step's motion"):

@@ -33,8 +33,7 @@ from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.model.benchmark import benchmark_model, calibrate_batch_norm
 from pcpnet_ros.model.checkpoint import load_model
 from pcpnet_ros.model.config import PRESETS
-from pcpnet_ros.model.errors import ModelError
-from pcpnet_ros.model.export import sample_input
+from pcpnet_ros.model.export import npz_input, sample_input
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.precision import CPU_PRECISIONS, REDUCED_PRECISIONS
 from pcpnet_ros.prior import PRIORS
@@ -85,16 +84,7 @@ def _add_model_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
 
 
 def _past_range(args: argparse.Namespace, model: PCPNet) -> torch.Tensor:
-    if args.input is None:
-        past = sample_input(model.config)
-    else:
-        names = ("past_range", "prior") if model.config.prior else ("past_range",)
-        with np.load(args.input) as archive:
-            missing = [name for name in names if name not in archive]
-            if missing:
-                raise ModelError(f"--input {args.input}: no {missing[0]!r} array in it")
-            images = [np.asarray(archive[name], dtype=np.float32) for name in names]
-        past = torch.from_numpy(np.stack(images))[None]
+    past = sample_input(model.config) if args.input is None else npz_input(args.input, model.config)
     return past.expand(args.batch, -1, -1, -1, -1).contiguous()
 
 

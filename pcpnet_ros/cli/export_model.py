@@ -19,7 +19,7 @@ from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.model.checkpoint import load_model
 from pcpnet_ros.model.config import PRESETS
 from pcpnet_ros.model.errors import ModelError
-from pcpnet_ros.model.export import PARITY_TOLERANCE, export_model
+from pcpnet_ros.model.export import PARITY_TOLERANCE, export_model, npz_input
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.prior import PRIORS
 from pcpnet_ros.semantics.bonnetal import load_bonnetal
@@ -66,24 +66,6 @@ def _parser() -> argparse.ArgumentParser:
         "channels [5, H, W]) the parity self-check runs on (default: synthetic)",
     )
     return parser
-
-
-def _check_input(path: Path | None, prior: bool, motion: bool) -> torch.Tensor | None:
-    if path is None:
-        return None
-    names = ("past_range", "prior") if prior else ("past_range",)
-    try:
-        with np.load(path) as archive:
-            images = [np.asarray(archive[name], dtype=np.float32) for name in names]
-            if images[0].ndim != 3:  # already the network's input [B, C, P, H, W]
-                return torch.from_numpy(images[0])
-            if motion:
-                step = float(archive["motion"])
-                images.append(np.full_like(images[0], step))
-    except (OSError, KeyError, ValueError, TypeError) as error:
-        wanted = " and ".join(names + (("motion",) if motion else ()))
-        raise ModelError(f"{path}: cannot read {wanted} from it: {error}") from None
-    return torch.from_numpy(np.stack(images))[None]
 
 
 def _rangenet_check_input(path: Path | None) -> torch.Tensor | None:
@@ -160,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{config.past_steps}, {config.geometry.height} x {config.geometry.width}, "
             f"{parameters:,} parameters"
         )
-        check = _check_input(args.check_input, bool(config.prior), config.motion_input)
+        check = None if args.check_input is None else npz_input(args.check_input, config)
         result = export_model(model, weights, args.out, check_input=check)
     except PcpnetError as error:
         print(f"export_model: error: {error}", file=sys.stderr)

@@ -9,6 +9,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from pcpnet_ros import __version__
@@ -34,6 +35,7 @@ __all__ = [
     "ExportResult",
     "build_inference_module",
     "export_model",
+    "npz_input",
     "sample_input",
 ]
 
@@ -85,6 +87,25 @@ def sample_input(config: PCPNetConfig, seed: int = 0) -> torch.Tensor:
     if config.motion_input:
         sample[:, MOTION_CHANNEL] = SAMPLE_MOTION
     return sample
+
+
+def npz_input(path: Path, config: PCPNetConfig) -> torch.Tensor:
+    """The network's input [1, C, P, H, W] of an npz holding past_range [P, H, W] (and prior
+    [F, H, W] for a network with a prior, motion in metres for one with motion_input) or the
+    input itself as past_range [B, C, P, H, W]; ModelError naming what is missing."""
+    names = ("past_range", "prior") if config.prior else ("past_range",)
+    wanted = " and ".join(names + (("motion",) if config.motion_input else ()))
+    try:
+        with np.load(path) as archive:
+            images = [np.asarray(archive[name], dtype=np.float32) for name in names[:1]]
+            if images[0].ndim != 3:  # already the network's input [B, C, P, H, W]
+                return torch.from_numpy(images[0])
+            images += [np.asarray(archive[name], dtype=np.float32) for name in names[1:]]
+            if config.motion_input:
+                images.append(np.full_like(images[0], float(archive["motion"])))
+    except (OSError, KeyError, ValueError, TypeError) as error:
+        raise ModelError(f"{path}: cannot read {wanted} from it: {error}") from None
+    return torch.from_numpy(np.stack(images))[None]
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from pcpnet_ros.range_image import EMPTY
 __all__ = [
     "MASK_PRIOR",
     "MOTION_CHANNEL",
+    "MOTION_SCALE",
     "PRIOR_OUTPUT_SCALE",
     "PCPNet",
     "check_input",
@@ -30,6 +31,11 @@ __all__ = [
 
 MOTION_CHANNEL = 2
 """The input channel of the step's motion (motion_input), after the ranges and the prior."""
+
+MOTION_SCALE = 0.1
+"""Metres of step motion that make one unit of the motion channel: the zero-initialised weights
+of that channel move by about the learning rate each Adam step, so unscaled metres (0-1.5 a
+step) barely mattered after 150 steps (weights 0.01 against the ranges' 0.3-0.6)."""
 
 MASK_PRIOR = 3.0
 """Mask logit a residual network adds where the newest past pixel is hit (minus where empty)."""
@@ -76,14 +82,19 @@ def residual_outputs(
 
 
 def normalize_input(
-    x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, ranges: int, empty: float = EMPTY
+    x: torch.Tensor,
+    mean: torch.Tensor,
+    std: torch.Tensor,
+    ranges: int,
+    empty: float = EMPTY,
+    motion_scale: float = MOTION_SCALE,
 ) -> torch.Tensor:
     """The input [B, C, P, H, W] standardised: its first `ranges` channels (the past ranges and
-    prior images) as ranges, 0 where empty; the rest (the step's motion, metres) as given."""
+    prior images) as ranges, 0 where empty; the rest (the step's motion) in MOTION_SCALE."""
     scaled = (x[:, :ranges] - mean) / std * (x[:, :ranges] != empty)
     if ranges == x.size(1):
         return scaled
-    return torch.cat((scaled, x[:, ranges:]), dim=1)
+    return torch.cat((scaled, x[:, ranges:] / motion_scale), dim=1)
 
 
 def check_input(past_range: torch.Tensor, channels: int) -> None:

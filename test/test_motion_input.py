@@ -17,7 +17,7 @@ from pcpnet_ros.model.checkpoint import MOTION_INPUT_WEIGHT, read_checkpoint, wi
 from pcpnet_ros.model.config import SMALL
 from pcpnet_ros.model.errors import ConfigError, ModelError
 from pcpnet_ros.model.export import build_inference_module, export_model, sample_input
-from pcpnet_ros.model.pcpnet import MOTION_CHANNEL, MOTION_SCALE, PCPNet
+from pcpnet_ros.model.pcpnet import MOTION_CENTRE, MOTION_CHANNEL, MOTION_SCALE, PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime
 from pcpnet_ros.odometry import kiss_icp_poses
 from pcpnet_ros.pipeline import EvaluationWindow, Predictor, evaluation_windows
@@ -69,9 +69,12 @@ def test_a_grown_network_computes_what_it_did_without_the_motion() -> None:
         moving = grown(inputs)[0]
         inputs[:, MOTION_CHANNEL] = 0.0
         standing = grown(inputs)[0]
-    assert torch.allclose(standing, expected[0])  # no motion: still the network it was
+        inputs[:, MOTION_CHANNEL] = MOTION_CENTRE
+        centred = grown(inputs)[0]
+    assert torch.allclose(centred, expected[0])  # the channel's zero: the network it was
     assert not torch.equal(moving, standing)  # the motion now matters (untrained: a little)
     with torch.no_grad():
+        inputs[:, MOTION_CHANNEL] = 0.0
         features = grown.input_layer(grown.normalize(inputs))
         inputs[:, MOTION_CHANNEL] = 1.0
         shift = grown.input_layer(grown.normalize(inputs)) - features

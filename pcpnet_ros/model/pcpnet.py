@@ -19,6 +19,7 @@ from pcpnet_ros.range_image import EMPTY
 
 __all__ = [
     "MASK_PRIOR",
+    "MOTION_CENTRE",
     "MOTION_CHANNEL",
     "MOTION_SCALE",
     "PRIOR_OUTPUT_SCALE",
@@ -32,10 +33,12 @@ __all__ = [
 MOTION_CHANNEL = 2
 """The input channel of the step's motion (motion_input), after the ranges and the prior."""
 
-MOTION_SCALE = 0.1
-"""Metres of step motion that make one unit of the motion channel: the zero-initialised weights
-of that channel move by about the learning rate each Adam step, so unscaled metres (0-1.5 a
-step) barely mattered after 150 steps (weights 0.01 against the ranges' 0.3-0.6)."""
+MOTION_CENTRE, MOTION_SCALE = 0.5, 0.1
+"""The motion channel is (metres - MOTION_CENTRE) / MOTION_SCALE. Centred near the training
+drives' mean step (0.59 m), so a standing window is far from zero and its error reaches the
+channel's weights (a standing car's 0 m gave them no gradient); scaled, because the
+zero-initialised weights move by about the learning rate each Adam step (in plain metres they
+were 0.01 after 150 steps, against the ranges' 0.3-0.6)."""
 
 MASK_PRIOR = 3.0
 """Mask logit a residual network adds where the newest past pixel is hit (minus where empty)."""
@@ -87,14 +90,15 @@ def normalize_input(
     std: torch.Tensor,
     ranges: int,
     empty: float = EMPTY,
+    motion_centre: float = MOTION_CENTRE,
     motion_scale: float = MOTION_SCALE,
 ) -> torch.Tensor:
     """The input [B, C, P, H, W] standardised: its first `ranges` channels (the past ranges and
-    prior images) as ranges, 0 where empty; the rest (the step's motion) in MOTION_SCALE."""
+    prior images) as ranges, 0 where empty; the rest (the step's motion) centred and scaled."""
     scaled = (x[:, :ranges] - mean) / std * (x[:, :ranges] != empty)
     if ranges == x.size(1):
         return scaled
-    return torch.cat((scaled, x[:, ranges:] / motion_scale), dim=1)
+    return torch.cat((scaled, (x[:, ranges:] - motion_centre) / motion_scale), dim=1)
 
 
 def check_input(past_range: torch.Tensor, channels: int) -> None:

@@ -16,7 +16,7 @@ from pcpnet_ros.cli import train as train_cli
 from pcpnet_ros.model.checkpoint import MOTION_INPUT_WEIGHT, read_checkpoint, with_motion_input
 from pcpnet_ros.model.config import SMALL
 from pcpnet_ros.model.errors import ConfigError, ModelError
-from pcpnet_ros.model.export import build_inference_module, export_model, sample_input
+from pcpnet_ros.model.export import build_inference_module, export_model, npz_input, sample_input
 from pcpnet_ros.model.pcpnet import MOTION_CENTRE, MOTION_CHANNEL, MOTION_SCALE, PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime
 from pcpnet_ros.odometry import kiss_icp_poses
@@ -171,3 +171,17 @@ def test_train_init_with_motion_input_grows_the_network(tmp_path: Path) -> None:
     assert bool((weight[:, MOTION_CHANNEL] != 0).any())  # one step taught it something
     refused = ["--train", spec, "--preset", "small", "--motion-input", "--out", str(tmp_path)]
     assert train_cli.main(refused) == 2  # no prior to go with it
+
+
+def test_check_inputs_from_npz_carry_the_motion(tmp_path: Path) -> None:
+    shape = (PAST, *KITTI_HDL64.shape)
+    path = tmp_path / "window.npz"
+    np.savez(path, past_range=np.full(shape, 9.0), prior=np.full(shape, 8.0), motion=0.7)
+    inputs = npz_input(path, MOVING)
+    assert inputs.shape == (1, 3, *shape)
+    assert bool((inputs[0, 0] == 9.0).all() and (inputs[0, 1] == 8.0).all())
+    assert torch.allclose(inputs[0, 2], torch.full(shape, 0.7))
+    assert npz_input(path, CONDITIONED).shape == (1, 2, *shape)
+    np.savez(path, past_range=np.full(shape, 9.0), prior=np.full(shape, 8.0))
+    with pytest.raises(ModelError, match="cannot read past_range and prior and motion"):
+        npz_input(path, MOVING)

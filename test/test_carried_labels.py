@@ -74,9 +74,12 @@ class RepeatLast:
     """A RangeModel predicting the newest past scan for every step, every pixel kept."""
 
     def predict(
-        self, past_range: npt.NDArray[np.float32], prior: npt.NDArray[np.float32] | None = None
+        self,
+        past_range: npt.NDArray[np.float32],
+        prior: npt.NDArray[np.float32] | None = None,
+        motion: float | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        assert prior is None  # not conditioned: no prior_steps
+        assert prior is None and motion is None  # not conditioned: no prior_steps
         ranges = repeat_last(past_range, FUTURE)
         return ranges, np.full_like(ranges, 10.0)
 

@@ -133,7 +133,13 @@ class PCPNetConfig:
     def input_channels(self) -> int:
         """Input channels: the past ranges, the prior's images when there is a prior, and the
         step's motion when motion_input."""
-        return 1 + bool(self.prior) + self.motion_input
+        return self.range_channels + self.motion_input
+
+    @property
+    def range_channels(self) -> int:
+        """The input channels that hold ranges (standardised as ranges): the past ranges, and
+        the prior's images when there is a prior."""
+        return 1 + bool(self.prior)
 
     @property
     def downsamplings(self) -> int:

@@ -448,7 +448,7 @@ class InferencePCPNet(nn.Module):
         self.residual = config.residual
         self.conditioned = bool(config.prior)
         self.input_channels = config.input_channels
-        self.range_channels = 1 + int(self.conditioned)
+        self.range_channels = config.range_channels
         self.register_buffer("range_mean", model.mean[0].detach().clone())
         self.register_buffer("range_std", model.std[0].detach().clone())
         conv = model.input_layer.conv

@@ -161,7 +161,7 @@ class PCPNet(nn.Module):
 
     def normalize(self, past_range: torch.Tensor) -> torch.Tensor:
         """Standardised input (`normalize_input`): ranges 0 where the pixel is empty (EMPTY)."""
-        ranges = 1 + bool(self.config.prior)
+        ranges = self.config.range_channels
         return normalize_input(past_range, self.mean[0], self.std[0], ranges)
 
     def forward(self, past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

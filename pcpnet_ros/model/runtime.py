@@ -33,6 +33,7 @@ __all__ = [
     "ModelRuntime",
     "default_model_path",
     "read_metadata",
+    "stack_input",
     "verdict_refusal",
 ]
 
@@ -162,6 +163,21 @@ def read_metadata(path: str | Path) -> ModelMetadata:
         return ModelMetadata.from_json(text)
     except ModelError as error:
         raise ModelError(f"{path}: {error}") from None
+
+
+def stack_input(
+    past_range: npt.NDArray[np.float32],
+    prior: npt.NDArray[np.float32] | None = None,
+    motion: float | None = None,
+) -> npt.NDArray[np.float32]:
+    """The network's input [C, P, H, W] of one window: its past ranges [P, H, W], then the
+    prior's images [F, H, W] and an image of the step's motion (metres) where given."""
+    channels = [np.asarray(past_range, dtype=np.float32)]
+    if prior is not None:
+        channels.append(np.asarray(prior, dtype=np.float32))
+    if motion is not None:
+        channels.append(np.full_like(channels[0], motion))
+    return np.stack(channels)
 
 
 def default_model_path() -> Path:
@@ -299,16 +315,8 @@ class ModelRuntime:
                     else "this model does not take the step's motion"
                 )
             )
-        if prior is not None:
-            images = np.asarray(prior, dtype=np.float32)
-            if images.shape != window.shape:
-                raise ModelError(f"prior images must be {window.shape}, got {images.shape}")
-            channels = [window, images]
-            if motion is not None:
-                channels.append(np.full_like(window, motion))
-            window = np.stack(channels)
-        else:
-            window = window[None]
-        tensor = torch.from_numpy(np.ascontiguousarray(window))[None]
+        if prior is not None and np.shape(prior) != window.shape:
+            raise ModelError(f"prior images must be {window.shape}, got {np.shape(prior)}")
+        tensor = torch.from_numpy(stack_input(window, prior, motion))[None]
         predicted, mask_logits = self.forward(tensor)
         return predicted[0].cpu().numpy(), mask_logits[0].cpu().numpy()

@@ -20,7 +20,7 @@ from torch import nn
 from pcpnet_ros.evaluation.methods import BASELINES, build_methods
 from pcpnet_ros.metrics import chamfer_distance, mask_loss, range_loss
 from pcpnet_ros.model.config import PCPNetConfig
-from pcpnet_ros.model.runtime import ModelMetadata
+from pcpnet_ros.model.runtime import ModelMetadata, stack_input
 from pcpnet_ros.pipeline import Predictor, evaluation_windows
 from pcpnet_ros.range_image import SensorGeometry, reproject
 from pcpnet_ros.sources import open_source
@@ -186,10 +186,7 @@ class _Forward:
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         """[P, H, W] (and prior [F, H, W], the step's motion) -> (range, mask_logits), each
         [F, H, W]."""
-        channels = [past_range] + ([] if prior is None else [prior])
-        if motion is not None:
-            channels.append(np.full_like(past_range, motion))
-        ranges, logits = self.batch(torch.from_numpy(np.stack(channels))[None])
+        ranges, logits = self.batch(torch.from_numpy(stack_input(past_range, prior, motion))[None])
         return ranges[0], logits[0]
 
 

@@ -92,3 +92,8 @@ pcpnet_predictor:
     odometry_extrinsic: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
     # Seconds an odometry stamp may differ from its scan's (0 .. 0.05; the nearest one wins).
     odometry_stamp_tolerance: 0.005
+    # Metres (0 .. 1): with a model conditioned on ego-motion, a window whose last step moved the
+    # sensor less is a standing (or creeping) sensor's and is predicted as its newest scan
+    # repeated, without the network (counted as windows_standing on /diagnostics); 0 = the
+    # network on every window. 0.1 (1 m/s at 10 Hz): below it repeat-last beat the default.
+    standing_step: 0.1

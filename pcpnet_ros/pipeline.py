@@ -31,9 +31,12 @@ if TYPE_CHECKING:
     from pcpnet_ros.semantics.labelling import Labeller, Labelling
 
 __all__ = [
+    "CERTAIN_MASK_LOGIT",
     "LABELLINGS",
+    "STANDING_STEP",
     "Arrival",
     "EvaluationWindow",
+    "ModelOutput",
     "Prediction",
     "Predictor",
     "ProjectedScan",
@@ -53,6 +56,16 @@ LABELLINGS = ("predicted", "carried")
 """How a Predictor labels a prediction: the segmentation network on each predicted range image
 (the paper's way), or once on the newest observed scan, its labels carried to the predicted
 pixels that come from it (semantics.carry)."""
+
+STANDING_STEP = 0.1
+"""Metres (1 m/s at 10 Hz): a conditioned model's window whose last step moved the sensor less
+is a standing (or creeping) sensor's, predicted as its newest scan repeated without the network:
+below it repeat-last beat the default network on the validation drive with a stop (README,
+"A standing sensor")."""
+
+CERTAIN_MASK_LOGIT = 100.0
+"""The mask logit of a pixel a hand-made prediction is certain of (+ hit, - empty); torch's
+binary cross-entropy clamps log p at -100 the same way."""
 
 
 class ResetReason(enum.Enum):
@@ -355,11 +368,24 @@ class RangeModel(Protocol):
 
 
 @dataclass(frozen=True)
+class ModelOutput:
+    """A window's F steps before masking: range and mask logits [F, H, W], the seconds the
+    network and the prior took, and whether the window was a standing sensor's (the newest scan
+    repeated with certain logits, no network call: STANDING_STEP)."""
+
+    range: npt.NDArray[np.float32]
+    mask_logits: npt.NDArray[np.float32]
+    model_seconds: float = 0.0
+    prior_seconds: float = 0.0
+    standing: bool = False
+
+
+@dataclass(frozen=True)
 class Prediction:
     """F future steps: range images with rejected pixels set to -1 and the mask; points are
     re-projected on demand, so steps nobody uses cost nothing. `model_seconds` is the forward pass
     alone, `prior_seconds` the rendering of a conditioned model's prior; `semantics` the labelled
-    steps when the Predictor has a labeller."""
+    steps when the Predictor has a labeller; `standing` when the sensor stood (STANDING_STEP)."""
 
     range: npt.NDArray[np.float32]
     mask: npt.NDArray[np.bool_]
@@ -367,6 +393,7 @@ class Prediction:
     model_seconds: float = 0.0
     semantics: Labelling | None = None
     prior_seconds: float = 0.0
+    standing: bool = False
 
     @property
     def future_steps(self) -> int:
@@ -387,8 +414,9 @@ class Predictor:
     """A model plus the geometry and mask threshold that turn its output into clouds, and
     optionally a semantic labeller of its predictions. `prior_steps` is F for a model
     conditioned on ego-motion (each window's rigid-world prior is rendered for it), else 0;
-    `motion_input` gives such a model the step's motion too; `labelling` (of LABELLINGS) is
-    how `label_window` labels."""
+    `motion_input` gives such a model the step's motion too; `standing_step` (metres, 0: never)
+    is the step below which such a model's window is a standing sensor's (STANDING_STEP);
+    `labelling` (of LABELLINGS) is how `label_window` labels."""
 
     def __init__(
         self,
@@ -399,17 +427,21 @@ class Predictor:
         prior_steps: int = 0,
         labelling: str = "predicted",
         motion_input: bool = False,
+        standing_step: float = STANDING_STEP,
     ) -> None:
         if not 0.0 < mask_threshold < 1.0:
             raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
         if labelling not in LABELLINGS:
             raise ValueError(f"labelling must be one of {', '.join(LABELLINGS)}, got {labelling!r}")
+        if not standing_step >= 0.0:
+            raise ValueError(f"standing_step must be >= 0 metres, got {standing_step}")
         self.model = model
         self.geometry = geometry
         self.mask_threshold = mask_threshold
         self.labeller = labeller
         self.prior_steps = prior_steps
         self.motion_input = motion_input
+        self.standing_step = standing_step
         self.labelling = labelling
         # sigmoid(logit) >= threshold  <=>  logit >= log(threshold / (1 - threshold))
         self._logit_threshold = math.log(mask_threshold / (1.0 - mask_threshold))
@@ -485,18 +517,45 @@ class Predictor:
 
         return step_motion(window)
 
-    def predict_window(
-        self, window: Window, label_steps: Sequence[int] | None = None
-    ) -> Prediction:
-        """`predict` on a full window: its ranges, remission and, for a model with a prior, the
-        prior rendered from its poses and pixel points (timed as prior_seconds) and, with
-        motion_input, the step's motion."""
+    def standing(self, window: Window) -> bool:
+        """Whether the window is a standing sensor's: a model conditioned on ego-motion, and a
+        last step shorter than standing_step; prior.PriorError when the window has no poses."""
+        if not self.prior_steps or not self.standing_step:
+            return False
+        from pcpnet_ros.prior import step_motion
+
+        return step_motion(window) < self.standing_step
+
+    def output_window(self, window: Window) -> ModelOutput:
+        """A full window's F steps before masking: for a standing sensor its newest range image
+        repeated with certain logits; else the model on its ranges and, for a model with a prior,
+        the prior rendered from its poses and pixel points (and with motion_input, the step's
+        motion)."""
+        if self.standing(window):
+            newest = np.repeat(window.ranges[-1:], self.prior_steps, axis=0)
+            hit = np.float32(CERTAIN_MASK_LOGIT)
+            logits = np.where(newest > 0, hit, -hit).astype(np.float32)
+            return ModelOutput(newest.astype(np.float32, copy=False), logits, standing=True)
         start = time.perf_counter()
         prior = self.prior(window)
         rendered = time.perf_counter() - start
         motion = self.motion(window)
-        prediction = self.predict(window.ranges, window.remission, label_steps, prior, motion)
-        return replace(prediction, prior_seconds=rendered)
+        start = time.perf_counter()
+        ranges, logits = self.model.predict(window.ranges, prior, motion)
+        return ModelOutput(ranges, logits, time.perf_counter() - start, rendered)
+
+    def predict_window(
+        self, window: Window, label_steps: Sequence[int] | None = None
+    ) -> Prediction:
+        """`predict` on a full window (`output_window`: a standing sensor's newest scan, else the
+        model with the window's prior and step motion as it needs them), masked and labelled."""
+        output = self.output_window(window)
+        prediction = replace(
+            self.from_output(output.range, output.mask_logits, output.model_seconds),
+            prior_seconds=output.prior_seconds,
+            standing=output.standing,
+        )
+        return self.label(prediction, window.remission, label_steps)
 
     def from_output(
         self,

@@ -123,5 +123,8 @@ def step_motion(window: Window) -> float:
     """The distance (metres) the sensor moved in the window's last step, what a model with
     motion_input takes; PriorError when the window has no poses."""
     if window.poses is None or len(window.poses) < 2:
-        raise PriorError("the step's motion needs the poses of the window's last two scans")
+        raise PriorError(
+            "the step's motion needs the poses of the window's last two scans (ego-motion: "
+            "odometry or a source with poses); this window has none"
+        )
     return float(np.linalg.norm(last_motion(window.poses)[:3, 3]))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from pcpnet_ros.baselines import rigid_world
+from pcpnet_ros.baselines import repeat_last, rigid_world
 from pcpnet_ros.model.config import SMALL
 from pcpnet_ros.model.errors import ConfigError, ModelError
 from pcpnet_ros.model.pcpnet import PCPNet
@@ -64,6 +64,42 @@ def test_an_untrained_conditioned_network_predicts_its_prior(
     kept = prediction.mask
     assert np.median(np.abs(prediction.range[kept] - prior[kept])) < 0.05
     assert prediction.prior_seconds > 0
+
+
+class _Unused:
+    """A RangeModel that must not be called."""
+
+    def predict(self, *_: object) -> tuple[np.ndarray, np.ndarray]:
+        raise AssertionError("the network ran on a standing sensor's window")
+
+
+def test_a_standing_sensor_s_window_is_its_newest_scan_without_the_network(
+    conditioned_model: Path, real_window: EvaluationWindow
+) -> None:
+    moving = real_window.past
+    standing = dataclasses.replace(moving, poses=np.repeat(np.eye(4)[None], PAST, axis=0))
+    creeping = standing.poses.copy()
+    creeping[-1, 0, 3] = 0.09  # 9 cm in the last step: below STANDING_STEP
+    creeping_window = dataclasses.replace(moving, poses=creeping)
+    predictor = Predictor(_Unused(), KITTI_HDL64, 0.5, prior_steps=FUTURE)
+    assert predictor.standing(standing) and predictor.standing(creeping_window)
+    assert not predictor.standing(moving)
+    prediction = predictor.predict_window(creeping_window)
+    assert prediction.standing and prediction.model_seconds == 0.0
+    newest = repeat_last(moving.ranges, FUTURE)
+    np.testing.assert_array_equal(prediction.range, newest)
+    np.testing.assert_array_equal(prediction.mask, newest > 0)
+    # standing_step 0: the network on every window (untrained: its prior, two scans unmoved)
+    runtime = ModelRuntime(conditioned_model)
+    network = Predictor(runtime, KITTI_HDL64, 0.5, prior_steps=FUTURE, standing_step=0.0)
+    assert not network.standing(standing)
+    ran = network.predict_window(standing)
+    assert not ran.standing and ran.model_seconds > 0
+    assert not np.array_equal(ran.range, prediction.range)
+    # a paper model (no prior) has no standing rule: it needs no poses
+    assert not Predictor(_Unused(), KITTI_HDL64, 0.5).standing(moving)
+    with pytest.raises(ValueError, match="standing_step must be >= 0"):
+        Predictor(runtime, KITTI_HDL64, 0.5, prior_steps=FUTURE, standing_step=-0.1)
 
 
 def test_ego_motion_missing_or_unexpected_is_refused(

@@ -1,7 +1,8 @@
 """Ego-motion in the predictor node, which runs in a process of its own: the KISS-ICP poses it
 publishes on pcpnet/odometry, its restarts (a degenerate scan, a bag that loops), odometry from a
 topic matched by stamp with the extrinsic applied, no odometry with `ego_motion:=none`, and a
-model conditioned on ego-motion: predicting from KISS-ICP's poses, refusing `none`."""
+model conditioned on ego-motion: predicting from KISS-ICP's poses, a standing sensor's window as
+its newest scan, refusing `none`."""
 
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from rclpy.node import Node
 from pcpnet_ros.benchmarks.processes import predictor_process
 from pcpnet_ros.metrics import chamfer_distance
 from pcpnet_ros.odometry import kiss_icp_poses
+from pcpnet_ros.range_image import KITTI_HDL64, project, reproject
 from pcpnet_ros.ros import messages
 from pcpnet_ros.ros.client import OUTPUT_QOS, ClientTimeoutError, PredictorClient
 from pcpnet_ros.ros.ego_motion import odometry_message, pose_matrix, pose_of
@@ -238,6 +240,26 @@ def test_a_model_that_needs_ego_motion_predicts_from_kiss_icp_poses(
     assert window[1].size > 1000  # the untrained network predicts its prior: the rigid world
     assert diagnostics["windows_failed"] == "0"
     assert diagnostics["odometry_published"] == "5"
+
+
+def test_a_standing_sensor_s_window_is_predicted_as_its_newest_scan(
+    conditioned_model, sample, tmp_path
+):
+    """One real scan five times (a sensor standing still: KISS-ICP's steps are 0 m): the
+    window is counted standing and its t+1 cloud is that scan's pixels, not the network's."""
+    with _predictor(conditioned_model, tmp_path) as node:
+        node.client.keep = True
+        for number in range(5):
+            node.send(sample[0], number)
+        window = node.client.wait_window(STAMP0_NS + 4 * PERIOD_NS, PERIOD_NS, 120.0)
+        node.wait(lambda: node.diagnostic("windows_standing") == "1", "the standing window")
+        diagnostics = node.client.diagnostics()
+    newest = reproject(project(sample[0], KITTI_HDL64).range, KITTI_HDL64)
+    cloud = window[1].kept()
+    assert len(cloud) == len(newest) > 10_000
+    np.testing.assert_allclose(np.sort(cloud, axis=0), np.sort(newest, axis=0), atol=1e-5)
+    assert diagnostics["windows_predicted"] == "1" and diagnostics["windows_failed"] == "0"
+    assert "prior_ms" not in diagnostics and "inference_ms" not in diagnostics  # neither ran
 
 
 def _first_window(

@@ -369,15 +369,11 @@ STANDING = "sim:seed=161,scans=60"
 """A drive standing at a light until scan 19, never trained on."""
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 17, not met: the default shifts every range by about +3 cm (the bias it "
-    "learned on moving drives) and scores 34-84 % above repeat-last on standing drives",
-)
 def test_default_model_predicts_a_standing_car_standing() -> None:
-    """Issue 17's bound on drives that stand still the whole time (never trained on): the
-    default's mean Chamfer distance within 10 % of repeat-last's, the right answer there up to
-    the sensor's noise and dropouts."""
+    """Issue 17's bound on a drive standing at a light (never trained on): the default's mean
+    Chamfer distance within 10 % of repeat-last's, the right answer there up to the sensor's
+    noise and dropouts. Met by the standing rule (KISS-ICP's step below STANDING_STEP: the
+    newest scan repeated); the network alone scores 1.4-1.8x repeat-last there (README)."""
     from pcpnet_ros.evaluation import EvaluationConfig, evaluate
     from pcpnet_ros.sources import open_source
 

@@ -1,7 +1,7 @@
 """`evaluate`: score the model and the baselines on every complete window of a source.
 
 evaluate SOURCE --out DIR [--model FILE] [--methods model,repeat_last,constant_velocity,rigid_world]
-         [--workers N] [--window N] [--max-windows N] [--topic TOPIC]
+         [--workers N] [--window N] [--max-windows N] [--topic TOPIC] [--standing-step M]
          [--semantic-model FILE [--label-model FILE] [--labelling predicted|carried|both]]
 evaluate SOURCE --out DIR --live [--rate R] [--input-topic T]   (a predictor node is running)
 
@@ -28,6 +28,7 @@ from pcpnet_ros.evaluation import (
 from pcpnet_ros.evaluation.methods import BASELINES
 from pcpnet_ros.evaluation.scoring import LABELLING_CHOICES
 from pcpnet_ros.model.runtime import default_model_path
+from pcpnet_ros.pipeline import STANDING_STEP
 from pcpnet_ros.ros.topics import DEFAULT_TOPIC
 from pcpnet_ros.sources import ScanSource, open_source
 
@@ -59,6 +60,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--max-windows", type=int, help="evaluate only the first N windows")
     parser.add_argument("--topic", help="the bag's PointCloud2 topic, when it has several")
+    parser.add_argument(
+        "--standing-step",
+        type=float,
+        default=STANDING_STEP,
+        help="metres: a conditioned model predicts a window whose last step moved less as its "
+        f"newest scan repeated, without the network (default {STANDING_STEP}; 0: the network "
+        "on every window)",
+    )
     parser.add_argument(
         "--semantic-model",
         type=Path,
@@ -119,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             semantic_model_path=args.semantic_model,
             label_model_path=args.label_model,
             labelling=args.labelling,
+            standing_step=args.standing_step,
         )
         with open_source(args.source, topic=args.topic) as source:
             if args.live:

@@ -14,7 +14,13 @@ import numpy.typing as npt
 from pcpnet_ros.baselines import constant_velocity, last_motion, repeat_last, rigid_world
 from pcpnet_ros.evaluation.errors import EvaluationError
 from pcpnet_ros.model.runtime import ModelMetadata, ModelRuntime
-from pcpnet_ros.pipeline import EvaluationWindow, Prediction, Predictor
+from pcpnet_ros.pipeline import (
+    CERTAIN_MASK_LOGIT,
+    STANDING_STEP,
+    EvaluationWindow,
+    Prediction,
+    Predictor,
+)
 from pcpnet_ros.range_image import SensorGeometry
 
 __all__ = [
@@ -48,10 +54,9 @@ POSED = frozenset({"constant_velocity", "rigid_world"})
 NODE = "node"
 """The predictions a running predictor node published (`evaluate --live`, the demo)."""
 
-BASELINE_MASK_LOGIT = 100.0
+BASELINE_MASK_LOGIT = CERTAIN_MASK_LOGIT
 """A baseline's mask is certain: logit +100 where its pixel is not empty, -100 where it is, so its
-L_M is 100 x the fraction of pixels whose validity it gets wrong (torch's binary cross-entropy
-clamps log p at -100 the same way)."""
+L_M is 100 x the fraction of pixels whose validity it gets wrong."""
 
 
 @dataclass(frozen=True)
@@ -70,7 +75,7 @@ Method = Callable[[EvaluationWindow], MethodOutput]
 """A predictor under evaluation."""
 
 
-def _model(runtime: ModelRuntime) -> Method:
+def _model(runtime: ModelRuntime, standing_step: float) -> Method:
     metadata = runtime.metadata
     prior_steps = metadata.future_steps if metadata.ego_motion else 0
     predictor = Predictor(
@@ -80,13 +85,14 @@ def _model(runtime: ModelRuntime) -> Method:
         None,
         prior_steps,
         motion_input=metadata.motion_input,
+        standing_step=standing_step,
     )
 
     def predict(window: EvaluationWindow) -> MethodOutput:
         start = time.perf_counter()  # a conditioned model's prior is part of its prediction
-        past = window.past
-        ranges, logits = runtime.predict(past.ranges, predictor.prior(past), predictor.motion(past))
+        output = predictor.output_window(window.past)
         seconds = time.perf_counter() - start
+        ranges, logits = output.range, output.mask_logits
         return MethodOutput(predictor.from_output(ranges, logits, seconds), ranges, logits, seconds)
 
     return predict
@@ -144,15 +150,19 @@ def check_methods(names: Sequence[str]) -> None:
 
 
 def build_methods(
-    names: Sequence[str], model_path: str, metadata: ModelMetadata
+    names: Sequence[str],
+    model_path: str,
+    metadata: ModelMetadata,
+    standing_step: float = STANDING_STEP,
 ) -> dict[str, Method]:
     """The methods `names` (of METHODS), in METHODS order, for windows of the model file's
-    geometry and F; the model is loaded only when asked for. Constant velocity and the rigid
-    world take each window's ego-motion from `past_poses`."""
+    geometry and F; the model is loaded only when asked for, and predicts a standing sensor's
+    windows (`Predictor.standing`, standing_step) as its newest scan. Constant velocity and the
+    rigid world take each window's ego-motion from `past_poses`."""
     steps, geometry = metadata.future_steps, metadata.geometry
     methods: dict[str, Method] = {}
     if "model" in names:
-        methods["model"] = _model(ModelRuntime(model_path))
+        methods["model"] = _model(ModelRuntime(model_path), standing_step)
     if "repeat_last" in names:
         methods["repeat_last"] = _baseline(
             geometry, lambda window: repeat_last(window.past.ranges, steps)

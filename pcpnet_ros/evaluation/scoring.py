@@ -32,7 +32,7 @@ from pcpnet_ros.evaluation.methods import (
 from pcpnet_ros.evaluation.semantics import SEMANTIC_METRICS, Semantics, Values, WindowTruth
 from pcpnet_ros.metrics import PAPER_SAMPLED_POINTS, chamfer_distance, mask_loss, range_loss
 from pcpnet_ros.model.runtime import ModelMetadata, read_metadata
-from pcpnet_ros.pipeline import LABELLINGS, EvaluationWindow, Prediction
+from pcpnet_ros.pipeline import LABELLINGS, STANDING_STEP, EvaluationWindow, Prediction
 
 __all__ = [
     "CARRIED",
@@ -62,7 +62,8 @@ class EvaluationConfig:
     methods, the sampled Chamfer distance's points per cloud and seed, and for the semantic
     metrics the semantic model file, the label model file (labels of the true future scans
     of windows whose source has none) and how the model's predictions are labelled (of
-    LABELLING_CHOICES)."""
+    LABELLING_CHOICES); `standing_step` the model's standing-sensor step (Predictor,
+    STANDING_STEP; 0: the network on every window)."""
 
     model_path: Path
     methods: tuple[str, ...] = METHODS
@@ -71,9 +72,12 @@ class EvaluationConfig:
     semantic_model_path: Path | None = None
     label_model_path: Path | None = None
     labelling: str = "predicted"
+    standing_step: float = STANDING_STEP
 
     def __post_init__(self) -> None:
         check_methods(self.methods)
+        if not self.standing_step >= 0.0:
+            raise EvaluationError(f"--standing-step {self.standing_step}: must be >= 0 metres")
         if self.label_model_path is not None and self.semantic_model_path is None:
             raise EvaluationError(
                 f"--label-model {self.label_model_path}: the semantic metrics need "
@@ -173,7 +177,9 @@ class Scorer:
         self.config = config
         metadata = config.metadata
         self.methods = {**(extra or {})}
-        self.methods.update(build_methods(config.methods, str(config.model_path), metadata))
+        self.methods.update(
+            build_methods(config.methods, str(config.model_path), metadata, config.standing_step)
+        )
         self.semantics = (
             None
             if config.semantic_model_path is None

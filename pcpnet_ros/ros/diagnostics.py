@@ -112,10 +112,14 @@ class Diagnostics:
         self._recent.add("buffered", int(kept and not pushed.duplicate))
         self._recent.add("lost", pushed.lost)
 
-    def window_done(self, published: collections.Counter[str], labelled: bool) -> None:
-        """Count one predicted window and the outputs of each kind it published."""
+    def window_done(
+        self, published: collections.Counter[str], labelled: bool, standing: bool = False
+    ) -> None:
+        """Count one predicted window (`standing`: a standing sensor's, no network call) and the
+        outputs of each kind it published."""
         with self._lock:
             self._counters["predicted"] += 1
+            self._counters["standing"] += standing
             self._count_published(published, labelled)
 
     def labels_done(self, published: collections.Counter[str]) -> None:
@@ -159,6 +163,7 @@ class Diagnostics:
                 "scan_period_s": period_ns / 1e9 if period_ns else 0.0,
                 "scan_spacing_doubted_s": doubted_period_ns / 1e9 if doubted_period_ns else 0.0,
                 "windows_predicted": counters["predicted"],
+                "windows_standing": counters["standing"],
                 "windows_dropped": windows_dropped,
                 "windows_failed": counters["failed"],
                 "model_trained": model_trained,

@@ -20,7 +20,7 @@ from rclpy.validate_topic_name import validate_topic_name
 
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.odometry import VOXEL_SIZE
-from pcpnet_ros.pipeline import LABELLINGS
+from pcpnet_ros.pipeline import LABELLINGS, STANDING_STEP
 from pcpnet_ros.precision import PRECISIONS
 from pcpnet_ros.ros.ego_motion import EGO_MOTION_SOURCES, IDENTITY_EXTRINSIC, extrinsic_matrix
 from pcpnet_ros.ros.topics import DEFAULT_TOPIC
@@ -94,6 +94,7 @@ class PredictorSettings:
     odometry_extrinsic: list[float] = field(default_factory=lambda: list(IDENTITY_EXTRINSIC))
     odometry_stamp_tolerance: float = 0.005
     odometry_frame: str = "pcpnet_odom"
+    standing_step: float = STANDING_STEP
 
     def check(self, future_steps: int | None = None) -> PredictorSettings:
         """Raise SettingsError naming the first parameter with an invalid value (semantic_steps
@@ -213,6 +214,12 @@ _PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
         (0.0, 0.05),
     ),
     "odometry_frame": ("frame_id of pcpnet/odometry with kiss_icp", True, None),
+    "standing_step": (
+        "metres: with a model conditioned on ego-motion, a window whose last step moved less "
+        "is predicted as its newest scan repeated, without the network; 0 = never",
+        False,
+        (0.0, 1.0),
+    ),
 }
 FIXED = frozenset(name for name, (_, fixed, _) in _PARAMETERS.items() if fixed)
 """Parameters fixed once the node runs: nobody on the network can make it load another file.

@@ -134,6 +134,7 @@ class PredictorNode(Node):
             prior_steps=self.future_steps if metadata.ego_motion else 0,
             labelling=self._labelling_mode(),
             motion_input=metadata.motion_input,
+            standing_step=self.settings.standing_step,
         )
         self.window = ScanWindow(
             metadata.past_steps, self.settings.scan_period, self.settings.max_gap_factor
@@ -267,6 +268,7 @@ class PredictorNode(Node):
         if settings is not None:
             self.settings = settings
             self.intake.configure(settings)
+            self.predictor.standing_step = settings.standing_step
             self._throttle.period_s = settings.warning_period
         return result
 
@@ -381,13 +383,16 @@ class PredictorNode(Node):
             return
         done = time.perf_counter()
         semantics = prediction.semantics
-        self.diagnostics.window_done(published, labelled=semantics is not None)
+        self.diagnostics.window_done(
+            published, labelled=semantics is not None, standing=prediction.standing
+        )
         timings = self.diagnostics.timings
         model_ms = prediction.model_seconds * 1e3
         networks_ms = model_ms + (semantics.network_seconds * 1e3 if semantics else 0.0)
-        timings.add("inference_ms", model_ms)
-        if self.predictor.prior_steps:
-            timings.add("prior_ms", prediction.prior_seconds * 1e3)
+        if not prediction.standing:  # a standing window runs neither
+            timings.add("inference_ms", model_ms)
+            if self.predictor.prior_steps:
+                timings.add("prior_ms", prediction.prior_seconds * 1e3)
         if semantics is not None:
             self._time_labelling(semantics, done - arrival)
         timings.add("end_to_end_ms", (done - arrival) * 1e3)

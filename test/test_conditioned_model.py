@@ -20,7 +20,9 @@ from pcpnet_ros.pipeline import EvaluationWindow, Predictor, Window, evaluation_
 from pcpnet_ros.prior import PriorError, rigid_prior
 from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.sources.kitti import KittiSequence
-from pcpnet_ros.training.data import cached_source, network_input
+from pcpnet_ros.training import TrainingConfig
+from pcpnet_ros.training.data import WindowSet, cached_source, network_input
+from pcpnet_ros.training.errors import TrainingError
 
 PAST = FUTURE = 5
 
@@ -155,6 +157,22 @@ def test_the_training_cache_holds_each_window_s_prior(tmp_path: Path) -> None:
         )
     plain = cached_source(spec, KITTI_HDL64, PAST, FUTURE, tmp_path)
     assert plain.priors is None and plain.folder != cached.folder
+    # --min-step: only the windows whose last step moved that far (the rest never reach the
+    # network in the pipeline); this drive moves about 1 m a scan
+    assert cached.motions is not None
+    slowest = float(np.min(cached.motions))
+    assert slowest > 0.5
+    both = WindowSet([cached, cached])
+    assert len(both) == 4 and len(WindowSet([cached], min_step=slowest)) >= 1
+    faster = WindowSet([cached, cached], min_step=float(np.max(cached.motions)))
+    kept = int(np.argmax(cached.motions))
+    assert len(faster) == 2 and faster.locate(1) == (cached, kept)
+    assert np.array_equal(faster[1], cached.window(kept))
+    assert len(WindowSet([cached], min_step=float(np.max(cached.motions)) + 0.01)) == 0
+    with pytest.raises(TrainingError, match="--min-step needs a prior"):
+        WindowSet([plain], min_step=0.1)
+    with pytest.raises(TrainingError, match="--min-step"):
+        TrainingConfig(train=(spec,), out=tmp_path, model=SMALL, min_step=0.1)
 
 
 def test_the_training_cache_renders_priors_from_kiss_icp_as_the_node_would(tmp_path: Path):

@@ -126,6 +126,14 @@ def _parser() -> argparse.ArgumentParser:
         help="the prior's poses: the sources' own (KISS-ICP where a source has none) or "
         "KISS-ICP over every source, as the node runs it, its errors included",
     )
+    parser.add_argument(
+        "--min-step",
+        type=float,
+        default=default["min_step"],
+        help="metres: train and validate a network with a prior only on windows whose last "
+        "step moved at least this far (0: all; the pipeline predicts those below its "
+        "standing step without the network)",
+    )
     return parser
 
 
@@ -174,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
             semantic_weight=args.semantic_weight,
             max_grad_norm=args.max_grad_norm,
             prior_poses=args.prior_poses,
+            min_step=args.min_step,
         )
         result = train(config)
         speaking = not torch.distributed.is_initialized() or torch.distributed.get_rank() == 0

@@ -31,6 +31,7 @@ EXACT_FIELDS = (
     "semantic_weight",
     "max_grad_norm",
     "prior_poses",
+    "min_step",
 )
 """Fields a resumed run must share with its checkpoint to continue it exactly."""
 
@@ -42,7 +43,9 @@ KISS-ICP where it has none), or KISS-ICP over every source, the odometry the nod
 @dataclass(frozen=True, kw_only=True)
 class TrainingConfig(RunControl):
     """A PCPNet training run: the run control, the network, loss, Adam's step and mixed
-    precision. A step is one optimiser step of batch_size x accumulate x processes windows."""
+    precision. A step is one optimiser step of batch_size x accumulate x processes windows;
+    with min_step, training and validation leave out the windows whose last step moved less
+    (those the pipeline predicts without the network: pipeline.STANDING_STEP)."""
 
     SOURCES: ClassVar[str] = "training scans"
 
@@ -59,6 +62,7 @@ class TrainingConfig(RunControl):
     semantic_weight: float | None = None
     max_grad_norm: float = 0.0
     prior_poses: str = "source"
+    min_step: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -80,6 +84,11 @@ class TrainingConfig(RunControl):
             raise TrainingError(f"--prior-poses {self.prior_poses}: choose from {PRIOR_POSES}")
         if self.prior_poses != "source" and not self.model.prior and self.init is None:
             raise TrainingError("--prior-poses: only a network with a prior uses poses")
+        if not self.min_step >= 0 or (self.min_step and not self.model.prior):
+            raise TrainingError(
+                f"--min-step {self.min_step}: need 0 (every window) or, for a network with a "
+                "prior (whose windows have step motions), more"
+            )
         if self.precision not in PRECISIONS:
             raise TrainingError(f"--precision {self.precision}: choose from {PRECISIONS}")
         if self.precision != "fp32" and not self.device.startswith("cuda"):

@@ -47,6 +47,7 @@ __all__ = [
     "building",
     "cached_source",
     "load_batch",
+    "moving_windows",
     "network_input",
 ]
 
@@ -223,12 +224,26 @@ def cached_source(
     return CachedSource(spec, meta["name"], folder, ranges, windows, priors, motions)
 
 
-class WindowSet(Dataset[npt.NDArray[np.float32]]):
-    """The windows of several cached sources, numbered one after the other."""
+def moving_windows(source: CachedSource, min_step: float) -> npt.NDArray[np.int64]:
+    """The numbers of the source's windows whose last step moved at least min_step metres (all
+    of them for 0); TrainingError when min_step needs step motions the entry has not."""
+    if not min_step:
+        return np.arange(len(source.windows))
+    if source.motions is None:
+        raise TrainingError(f"{source.spec}: --min-step needs a prior's step motions")
+    return np.flatnonzero(np.asarray(source.motions) >= min_step)
 
-    def __init__(self, sources: Sequence[CachedSource], motion: bool = False) -> None:
+
+class WindowSet(Dataset[npt.NDArray[np.float32]]):
+    """The windows of several cached sources, numbered one after the other; with min_step only
+    those that moved at least that far in their last step (`moving_windows`)."""
+
+    def __init__(
+        self, sources: Sequence[CachedSource], motion: bool = False, min_step: float = 0.0
+    ) -> None:
         self.sources, self.motion = tuple(sources), motion
-        self._ends = np.cumsum([len(source.windows) for source in self.sources])
+        self._numbers = [moving_windows(source, min_step) for source in self.sources]
+        self._ends = np.cumsum([len(numbers) for numbers in self._numbers])
 
     def __len__(self) -> int:
         return int(self._ends[-1]) if len(self._ends) else 0
@@ -236,7 +251,8 @@ class WindowSet(Dataset[npt.NDArray[np.float32]]):
     def locate(self, index: int) -> tuple[CachedSource, int]:
         """The source of window `index` and its number there."""
         number = int(np.searchsorted(self._ends, index, side="right"))
-        return self.sources[number], index - (int(self._ends[number - 1]) if number else 0)
+        first = int(self._ends[number - 1]) if number else 0
+        return self.sources[number], int(self._numbers[number][index - first])
 
     def __getitem__(self, index: int) -> npt.NDArray[np.float32]:
         source, number = self.locate(index)

@@ -16,7 +16,7 @@ import math
 import random
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Generic, Protocol, TypeVar
 
@@ -382,7 +382,13 @@ def _resume(
     content = read_training_checkpoint(path, task.key, task.tool)
     stored = content[task.key]
     mine = task.stored_config
-    different = [name for name in task.exact_fields if stored["config"].get(name) != mine[name]]
+    # a field added after the checkpoint was written stands at its default there
+    defaults = {f.name: f.default for f in fields(task.config) if f.default is not MISSING}
+    different = [
+        name
+        for name in task.exact_fields
+        if stored["config"].get(name, defaults.get(name)) != mine[name]
+    ]
     if different:
         raise TrainingError(
             f"--resume {path}: it was trained with other {', '.join(different)}; "

@@ -91,10 +91,13 @@ class PCPNetTask:
         self.windows = WindowSet(
             [cached_source(spec, *shape, config.cache, *prior) for spec in config.train],
             motion=model.motion_input,
+            min_step=config.min_step,
         )
         if config.val and processes.main:
             val = [cached_source(spec, *shape, config.cache, *prior) for spec in config.val]
-            self.validation = Validation(val, config.val_windows, model, config.batch_size)
+            self.validation = Validation(
+                val, config.val_windows, model, config.batch_size, config.min_step
+            )
         return self.windows
 
     def build(self, processes: Processes) -> tuple[nn.Module, torch.optim.Optimizer]:

@@ -24,7 +24,7 @@ from pcpnet_ros.model.runtime import ModelMetadata, stack_input
 from pcpnet_ros.pipeline import Predictor, evaluation_windows
 from pcpnet_ros.range_image import SensorGeometry, reproject
 from pcpnet_ros.sources import open_source
-from pcpnet_ros.training.data import CachedSource, network_input
+from pcpnet_ros.training.data import CachedSource, moving_windows, network_input
 
 __all__ = ["BASELINES", "METRICS", "Scores", "Validation", "score_cells", "score_columns"]
 
@@ -78,9 +78,14 @@ def _average(windows: Sequence[WindowValues]) -> Scores:
     return Scores(steps)
 
 
-def _spread(sources: Sequence[CachedSource], count: int) -> list[tuple[CachedSource, int]]:
-    """`count` windows evenly spaced over the sources' windows one after the other."""
-    every = [(source, number) for source in sources for number in range(len(source.windows))]
+def _spread(
+    sources: Sequence[CachedSource], count: int, min_step: float
+) -> list[tuple[CachedSource, int]]:
+    """`count` windows evenly spaced over the sources' windows (those that moved at least
+    min_step in their last step) one after the other."""
+    every = [
+        (source, int(number)) for source in sources for number in moving_windows(source, min_step)
+    ]
     picks = np.unique(np.linspace(0, len(every) - 1, min(count, len(every))).round().astype(int))
     return [every[pick] for pick in picks]
 
@@ -125,10 +130,15 @@ class Validation:
     """The chosen validation windows, the baselines' scores on them, and the model's on demand."""
 
     def __init__(
-        self, sources: Sequence[CachedSource], windows: int, config: PCPNetConfig, batch: int
+        self,
+        sources: Sequence[CachedSource],
+        windows: int,
+        config: PCPNetConfig,
+        batch: int,
+        min_step: float = 0.0,
     ) -> None:
         self.config, self.batch = config, batch
-        self.windows = _spread(sources, windows)
+        self.windows = _spread(sources, windows, min_step)
         per_baseline: dict[str, list[WindowValues]] = {name: [] for name in BASELINES}
         for source in dict.fromkeys(source for source, _ in self.windows):
             numbers = [number for owner, number in self.windows if owner is source]

@@ -165,7 +165,9 @@ def test_max_grad_norm_clips_the_gradient_of_a_step(cache: Path, tmp_path: Path,
 
 def test_resumed_run_equals_uninterrupted_bit_for_bit(cache: Path, tmp_path: Path) -> None:
     """Dropout, flip and roll, sampled Chamfer and accumulation on; the resumed part crosses an
-    epoch boundary (learning-rate decay, a new order)."""
+    epoch boundary (learning-rate decay, a new order). The checkpoint it resumes lacks a config
+    field added later (min_step), as one written before it existed does: it stands at its
+    default."""
     base = TrainingConfig(
         train=(TRAIN,),
         out=tmp_path / "whole",
@@ -184,7 +186,10 @@ def test_resumed_run_equals_uninterrupted_bit_for_bit(cache: Path, tmp_path: Pat
     whole = train(base, quiet)
     first = replace(base, out=tmp_path / "parts", max_steps=1)
     train(first, quiet)
-    resumed = train(replace(first, max_steps=3, resume=first.out / "last.ckpt"), quiet)
+    older = torch.load(first.out / "last.ckpt", weights_only=True)
+    del older[TRAINING_KEY]["config"]["min_step"]
+    torch.save(older, first.out / "older.ckpt")
+    resumed = train(replace(first, max_steps=3, resume=first.out / "older.ckpt"), quiet)
     assert resumed.position.step == whole.position.step == 3
     a = torch.load(whole.checkpoint, weights_only=True)
     b = torch.load(resumed.checkpoint, weights_only=True)

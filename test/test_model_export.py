@@ -372,8 +372,8 @@ STANDING = "sim:seed=161,scans=60"
 def test_default_model_predicts_a_standing_car_standing() -> None:
     """Issue 17's bound on a drive standing at a light (never trained on): the default's mean
     Chamfer distance within 10 % of repeat-last's, the right answer there up to the sensor's
-    noise and dropouts. Met by the standing rule (KISS-ICP's step below STANDING_STEP: the
-    newest scan repeated); the network alone scores 1.4-1.8x repeat-last there (README)."""
+    noise and dropouts. Met by the standing rule (the poses' last step below STANDING_STEP:
+    the newest scan repeated); the network alone scores 1.4-1.8x repeat-last there (README)."""
     from pcpnet_ros.evaluation import EvaluationConfig, evaluate
     from pcpnet_ros.sources import open_source
 

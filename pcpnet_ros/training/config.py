@@ -84,7 +84,7 @@ class TrainingConfig(RunControl):
             raise TrainingError(f"--prior-poses {self.prior_poses}: choose from {PRIOR_POSES}")
         if self.prior_poses != "source" and not self.model.prior and self.init is None:
             raise TrainingError("--prior-poses: only a network with a prior uses poses")
-        if not self.min_step >= 0 or (self.min_step and not self.model.prior):
+        if not self.min_step >= 0 or (self.min_step and not self.model.prior and self.init is None):
             raise TrainingError(
                 f"--min-step {self.min_step}: need 0 (every window) or, for a network with a "
                 "prior (whose windows have step motions), more"

@@ -61,7 +61,9 @@ def test_node_section_with_a_semantic_model_times_every_output(
     arguments = ["node", "--kitti", str(kitti), "--windows", "1", "--semantic-model", str(semantic)]
     assert benchmark.main(arguments) == 0
     output = capsys.readouterr().out
-    assert _figure(output, "every output + semantics end-to-end minus both networks") > 0
+    for encoding in ("32FC", "8UC"):  # the probability images as float32 and as 8-bit
+        label = f"every output + semantics ({encoding}<C>) end-to-end minus both networks"
+        assert _figure(output, label) > 0
     assert re.search(r"semantic network \d+\.\d+ ms, labelling \d+\.\d+ ms in all", output)
 
 

@@ -4,8 +4,9 @@ The figure is the node's own: from a scan's arrival in the subscription callback
 publication of its F-th output, minus the model's forward pass, for real 125k-point scans, with a
 subscriber on every cloud topic (and, in a second run, on every range-image topic as well). The
 model keeps every pixel (the worst case for the clouds: 131,072 points per step). With a semantic
-model, a third run labels all F steps and subscribes to every output (clouds with labels, range,
-probability and label images): its figure subtracts both networks' forward passes.
+model, two more runs label all F steps and subscribe to every output (clouds with labels, range,
+probability and label images), the probability images as float32 and as 8-bit: their figures
+subtract both networks' forward passes.
 
 The node registers every scan with KISS-ICP (its default ego-motion) before pushing it: the
 end-to-end figure includes that, and the odometry time is printed beside it; the sample is
@@ -70,9 +71,11 @@ def _run(
     windows: int,
     range_images: bool,
     semantic_model: Path | None = None,
+    semantic_encoding: str = "32FC",
 ) -> dict[str, float]:
     """The node's diagnostics (numbers) after `windows` windows, each awaited in full by a client
-    in this process before the next scan is sent."""
+    in this process before the next scan is sent; with `semantic_model` every output, its
+    probability images in `semantic_encoding`."""
     from pcpnet_ros.benchmarks.processes import predictor_process
     from pcpnet_ros.model.runtime import read_metadata
     from pcpnet_ros.ros.client import ClientTimeoutError, PredictorClient, wait_for
@@ -86,7 +89,10 @@ def _run(
     if semantic_model is None:
         command += ["-p", "semantics:=false"]
     else:  # every output: clouds with label fields too
-        command += ["-p", f"semantic_model_path:={semantic_model}", "-p", "cloud_labels:=true"]
+        command += [
+            "-p", f"semantic_model_path:={semantic_model}", "-p", "cloud_labels:=true",
+            "-p", f"semantic_encoding:={semantic_encoding}",
+        ]  # fmt: skip
     semantics = semantic_model is not None
     with tempfile.TemporaryDirectory() as folder:
         log = Path(folder) / "predictor.log"
@@ -138,6 +144,7 @@ def node_timings(
     """Printable rows: callback-to-F-th-output latency minus model time (KISS-ICP included), two
     output sets, and with `semantic_model` a third with every output, minus both networks; then
     KISS-ICP's registration time per voxel size."""
+    from pcpnet_ros.ros.node_settings import SEMANTIC_ENCODINGS
     from pcpnet_ros.ros.transport import use_large_data_profile
 
     profile = use_large_data_profile()  # this process and the node's, before any participant
@@ -158,15 +165,16 @@ def node_timings(
         if semantic_model is None:
             rows.append("  semantic outputs: not measured (pass --semantic-model FILE)")
             return rows + ego_motion_timings(scans)
-        result = _run(model, scans, windows, True, semantic_model)
-        rows.append(
-            f"  {'every output + semantics':<24} end-to-end minus both networks "
-            f"{result['overhead_ms']:7.1f} ms   (model {result['inference_ms']:.1f} ms, "
-            f"semantic network {result['semantic_inference_ms']:.1f} ms, labelling "
-            f"{result['labelling_ms']:.1f} ms in all, projection {result['projection_ms']:.1f} ms,"
-            f" odometry {result['odometry_ms']:.1f} ms, dropped {result['windows_dropped']:.0f},"
-            " median of last 50)"
-        )
+        for encoding in SEMANTIC_ENCODINGS:
+            result = _run(model, scans, windows, True, semantic_model, encoding)
+            rows.append(
+                f"  every output + semantics ({encoding}<C>) end-to-end minus both networks "
+                f"{result['overhead_ms']:7.1f} ms   (model {result['inference_ms']:.1f} ms, "
+                f"semantic network {result['semantic_inference_ms']:.1f} ms, labelling "
+                f"{result['labelling_ms']:.1f} ms in all, projection "
+                f"{result['projection_ms']:.1f} ms, odometry {result['odometry_ms']:.1f} ms, "
+                f"dropped {result['windows_dropped']:.0f}, median of last 50)"
+            )
     return rows + ego_motion_timings(scans)
 
 

@@ -21,6 +21,8 @@ import numpy as np
 import pytest
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
 
 from pcpnet_ros.benchmarks.processes import predictor_process
 from pcpnet_ros.metrics import chamfer_distance
@@ -246,7 +248,9 @@ def test_a_standing_sensor_s_window_is_predicted_as_its_newest_scan(
     conditioned_model, sample, tmp_path
 ):
     """One real scan five times (a sensor standing still: KISS-ICP's steps are 0 m): the
-    window is counted standing and its t+1 cloud is that scan's pixels, not the network's."""
+    window is counted standing and its t+1 cloud is that scan's pixels, not the network's.
+    `standing_step` set to 0 at run time (from this process, over DDS) puts the network on the
+    next window; a value out of its range is refused."""
     with _predictor(conditioned_model, tmp_path) as node:
         node.client.keep = True
         for number in range(5):
@@ -254,12 +258,26 @@ def test_a_standing_sensor_s_window_is_predicted_as_its_newest_scan(
         window = node.client.wait_window(STAMP0_NS + 4 * PERIOD_NS, PERIOD_NS, 120.0)
         node.wait(lambda: node.diagnostic("windows_standing") == "1", "the standing window")
         diagnostics = node.client.diagnostics()
+        parameters = AsyncParameterClient(node.node, "pcpnet_predictor")
+        assert parameters.wait_for_services(60.0)
+        results = {}
+        for value in (2.0, 0.0):  # out of 0-1 m, then the network on every window
+            future = parameters.set_parameters([Parameter("standing_step", value=value)])
+            node.wait(future.done, f"setting standing_step to {value}")
+            results[value] = future.result().results[0].successful
+        node.send(sample[0], 5)
+        node.wait(lambda: node.diagnostic("windows_predicted") == "2", "the second window")
+        node.wait(lambda: node.diagnostic("inference_ms") is not None, "the network's time")
+        after = node.client.diagnostics()
     newest = reproject(project(sample[0], KITTI_HDL64).range, KITTI_HDL64)
     cloud = window[1].kept()
     assert len(cloud) == len(newest) > 10_000
     np.testing.assert_allclose(np.sort(cloud, axis=0), np.sort(newest, axis=0), atol=1e-5)
     assert diagnostics["windows_predicted"] == "1" and diagnostics["windows_failed"] == "0"
     assert "prior_ms" not in diagnostics and "inference_ms" not in diagnostics  # neither ran
+    assert results == {2.0: False, 0.0: True}
+    assert after["windows_standing"] == "1" and after["windows_failed"] == "0"
+    assert "prior_ms" in after  # the second window ran the prior and the network
 
 
 def _first_window(

@@ -206,6 +206,16 @@ def test_bad_source_is_one_line_and_exit_2(tmp_path: Path):
     assert line.startswith("evaluate: error: ") and str(missing) in line
 
 
+def test_a_negative_standing_step_is_one_line_and_exit_2(tmp_path: Path):
+    command = [sys.executable, "-m", "pcpnet_ros.cli.evaluate", "sim:seed=1,scans=10"]
+    command += ["--out", str(tmp_path), "--standing-step", "-0.5"]
+    result = subprocess.run(command, capture_output=True, text=True, check=False)
+    assert result.returncode == 2 and result.stdout == ""
+    (line,) = result.stderr.splitlines()
+    assert line == "evaluate: error: --standing-step -0.5: must be >= 0 metres"
+    assert not any(tmp_path.iterdir())  # refused before anything was written
+
+
 def test_the_command_line_does_not_load_ros():
     """Offline evaluation needs no ROS: the tool imports rclpy only for --live."""
     loaded = subprocess.run(

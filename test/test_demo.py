@@ -63,6 +63,9 @@ def test_demo_scores_the_node_on_a_simulated_drive(
         f"{record['windows_dropped']} while busy" in output
     )
     assert f"scored the node on the {scored} of its windows with true future scans" in output
+    published = record["diagnostics"]["odometry_published"]  # a KISS-ICP pose per scan
+    assert 0 < int(published) <= record["scans_received"]
+    assert f"its ego-motion: kiss_icp ({published} poses published on pcpnet/odometry" in output
     assert len(list((tmp_path / "drive" / "sequences" / "00" / "velodyne").glob("*.bin"))) == 11
     assert (tmp_path / "drive_bag" / "metadata.yaml").is_file()
     header = next(line for line in output.splitlines() if line.startswith("| Metric"))

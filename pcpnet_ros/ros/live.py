@@ -181,8 +181,8 @@ class LiveEvaluation:
         }
 
     def summary(self) -> str:
-        """Four lines: what the source offered, what the node did with it, what came back and
-        what was scored."""
+        """Five lines: what the source offered, what the node did with it, the ego-motion it
+        used, what came back and what was scored."""
         r, diagnostics = self.record(), self.live.diagnostics
         missed = f" (last scan stamps {self.missed[:10]})" if self.missed else ""
         faults = f", {len(r['repeated'])} twice" if r["repeated"] else ""
@@ -198,6 +198,11 @@ class LiveEvaluation:
                 f"{diagnostics.get('overhead_ms', '?')} ms per window; a scan every "
                 f"{diagnostics.get('scan_period_s', '?')} s); {r['windows_failed']} failed, "
                 f"{r['windows_not_formed']} never formed (scans missing)",
+                f"live: its ego-motion: {diagnostics.get('odometry_source', '?')} "
+                f"({diagnostics.get('odometry_published', '0')} poses published on "
+                f"pcpnet/odometry, {diagnostics.get('odometry_failures', '0')} scans without; "
+                f"odometry {diagnostics.get('odometry_ms', '-')} ms a scan); "
+                f"{diagnostics.get('windows_standing', '0')} windows standing (the newest scan)",
                 f"live: {len(r['complete'])} of its windows came back complete, "
                 f"{len(r['incomplete'])} incomplete{faults}",
                 f"live: scored the node on the {len(r['scored'])} of its windows with true future "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -9,7 +10,11 @@ from pathlib import Path
 import pytest
 import torch
 
+from pcpnet_ros.odometry import kiss_icp_poses
+from pcpnet_ros.pipeline import EvaluationWindow, evaluation_windows
+from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.ros.transport import use_large_data_profile
+from pcpnet_ros.sources.kitti import KittiSequence
 
 from ros2_cli import unavailable
 
@@ -34,6 +39,16 @@ def shared_dir() -> Path:
     if not SHARED_DIR.is_dir():
         unavailable(f"{SHARED_DIR} (real KITTI scans, reference fixtures, models) is not present")
     return SHARED_DIR
+
+
+@pytest.fixture(scope="module")
+def real_window(shared_dir: Path) -> EvaluationWindow:
+    """The real sample's first window of 5 past and 5 future scans, its past poses from
+    KISS-ICP (the ego-motion a conditioned model gets from the node)."""
+    with KittiSequence(shared_dir / "data/kitti_sample/sequences/91") as source:
+        window = next(iter(evaluation_windows(source, 5, 5, KITTI_HDL64)))
+    poses = kiss_icp_poses(window.past_points)
+    return dataclasses.replace(window, past=dataclasses.replace(window.past, poses=poses))
 
 
 @pytest.fixture

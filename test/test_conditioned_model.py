@@ -15,25 +15,15 @@ from pcpnet_ros.model.config import SMALL
 from pcpnet_ros.model.errors import ConfigError, ModelError
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime, read_metadata
-from pcpnet_ros.odometry import StreamOdometry, kiss_icp_poses
+from pcpnet_ros.odometry import StreamOdometry
 from pcpnet_ros.pipeline import EvaluationWindow, Predictor, Window, evaluation_windows
 from pcpnet_ros.prior import PriorError, rigid_prior
 from pcpnet_ros.range_image import KITTI_HDL64
-from pcpnet_ros.sources.kitti import KittiSequence
 from pcpnet_ros.training import TrainingConfig
 from pcpnet_ros.training.data import WindowSet, cached_source, network_input
 from pcpnet_ros.training.errors import TrainingError
 
 PAST = FUTURE = 5
-
-
-@pytest.fixture(scope="module")
-def real_window(shared_dir: Path) -> EvaluationWindow:
-    """The real sample's first window, its past poses from KISS-ICP."""
-    with KittiSequence(shared_dir / "data/kitti_sample/sequences/91") as source:
-        window = next(iter(evaluation_windows(source, PAST, FUTURE, KITTI_HDL64)))
-    poses = kiss_icp_poses(window.past_points)
-    return dataclasses.replace(window, past=dataclasses.replace(window.past, poses=poses))
 
 
 def test_the_prior_is_the_rigid_world_of_the_window_pixels(real_window: EvaluationWindow) -> None:

@@ -32,11 +32,9 @@ from pcpnet_ros.model.runtime import (
     read_metadata,
     verdict_refusal,
 )
-from pcpnet_ros.odometry import kiss_icp_poses
-from pcpnet_ros.pipeline import Predictor, evaluation_windows
+from pcpnet_ros.pipeline import EvaluationWindow, Predictor
 from pcpnet_ros.precision import cpu_bf16_supported
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
-from pcpnet_ros.sources.kitti import KittiSequence
 
 from model_presets import TINY
 
@@ -338,7 +336,9 @@ def test_not_a_model_file(tmp_path: Path) -> None:
         ModelMetadata.from_json("{")
 
 
-def test_default_model_is_packaged_trained_and_predicts_real_scans(shared_dir: Path) -> None:
+def test_default_model_is_packaged_trained_and_predicts_real_scans(
+    real_window: EvaluationWindow,
+) -> None:
     """The packaged default is trained, conditioned on ego-motion, small enough to ship, and
     predicts clouds (not empty masks) from the real sample's scans and their KISS-ICP poses."""
     path = default_model_path()
@@ -349,9 +349,7 @@ def test_default_model_is_packaged_trained_and_predicts_real_scans(shared_dir: P
     assert metadata.weights["trained"] is True
     assert metadata.geometry == KITTI_HDL64
     assert metadata.ego_motion and metadata.prior == "rigid_world"
-    with KittiSequence(shared_dir / "data/kitti_sample/sequences/91") as source:
-        window = next(iter(evaluation_windows(source, 5, 5, KITTI_HDL64)))
-    past = dataclasses.replace(window.past, poses=kiss_icp_poses(window.past_points))
+    past = real_window.past
     runtime = ModelRuntime(path)
     predictor = Predictor(
         runtime, KITTI_HDL64, 0.5, prior_steps=5, motion_input=metadata.motion_input

@@ -19,12 +19,10 @@ from pcpnet_ros.model.errors import ConfigError, ModelError
 from pcpnet_ros.model.export import build_inference_module, export_model, npz_input, sample_input
 from pcpnet_ros.model.pcpnet import MOTION_CENTRE, MOTION_CHANNEL, MOTION_SCALE, PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime
-from pcpnet_ros.odometry import kiss_icp_poses
 from pcpnet_ros.pipeline import EvaluationWindow, Predictor, evaluation_windows
 from pcpnet_ros.prior import PriorError, rigid_prior, step_motion
 from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.sources import open_source
-from pcpnet_ros.sources.kitti import KittiSequence
 from pcpnet_ros.training import TrainingConfig, train
 from pcpnet_ros.training.data import cached_source, network_input
 
@@ -33,15 +31,6 @@ from model_presets import TINY
 PAST = FUTURE = 5
 CONDITIONED = dataclasses.replace(SMALL, prior="rigid_world")
 MOVING = dataclasses.replace(CONDITIONED, motion_input=True)
-
-
-@pytest.fixture(scope="module")
-def real_window(shared_dir: Path) -> EvaluationWindow:
-    """The real sample's first window, its past poses from KISS-ICP."""
-    with KittiSequence(shared_dir / "data/kitti_sample/sequences/91") as source:
-        window = next(iter(evaluation_windows(source, PAST, FUTURE, KITTI_HDL64)))
-    poses = kiss_icp_poses(window.past_points)
-    return dataclasses.replace(window, past=dataclasses.replace(window.past, poses=poses))
 
 
 def _trained_motion(model: PCPNet, seed: int = 1) -> PCPNet:

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from pcpnet_ros.baselines import repeat_last
 from pcpnet_ros.labels import TABLE_SIZE, learning_map_table
 from pcpnet_ros.range_image import EMPTY, Projection, SensorGeometry, project, reproject
 from pcpnet_ros.scan import Scan
@@ -44,6 +45,7 @@ __all__ = [
     "ResetReason",
     "ScanWindow",
     "Window",
+    "certain_logits",
     "evaluation_windows",
     "label_image",
     "observed_remission",
@@ -66,6 +68,12 @@ below it repeat-last beat the default network on the validation drive with a sto
 CERTAIN_MASK_LOGIT = 100.0
 """The mask logit of a pixel a hand-made prediction is certain of (+ hit, - empty); torch's
 binary cross-entropy clamps log p at -100 the same way."""
+
+
+def certain_logits(images: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    """The mask logits of a hand-made prediction's range images (-1 empty): certain
+    (+-CERTAIN_MASK_LOGIT) of every pixel, hit where it has a range."""
+    return np.where(images > 0, np.float32(CERTAIN_MASK_LOGIT), np.float32(-CERTAIN_MASK_LOGIT))
 
 
 class ResetReason(enum.Enum):
@@ -532,10 +540,8 @@ class Predictor:
         the prior rendered from its poses and pixel points (and with motion_input, the step's
         motion)."""
         if self.standing(window):
-            newest = np.repeat(window.ranges[-1:], self.prior_steps, axis=0)
-            hit = np.float32(CERTAIN_MASK_LOGIT)
-            logits = np.where(newest > 0, hit, -hit).astype(np.float32)
-            return ModelOutput(newest.astype(np.float32, copy=False), logits, standing=True)
+            newest = repeat_last(window.ranges, self.prior_steps)
+            return ModelOutput(newest, certain_logits(newest), standing=True)
         start = time.perf_counter()
         prior = self.prior(window)
         rendered = time.perf_counter() - start

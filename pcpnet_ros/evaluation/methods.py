@@ -20,6 +20,7 @@ from pcpnet_ros.pipeline import (
     EvaluationWindow,
     Prediction,
     Predictor,
+    certain_logits,
 )
 from pcpnet_ros.range_image import SensorGeometry
 
@@ -105,10 +106,8 @@ def _baseline(
         start = time.perf_counter()
         ranges = images(window)
         seconds = time.perf_counter() - start
-        mask = ranges > 0
-        logits = np.where(mask, BASELINE_MASK_LOGIT, -BASELINE_MASK_LOGIT).astype(np.float32)
-        prediction = Prediction(ranges, mask, geometry, seconds)
-        return MethodOutput(prediction, ranges, logits, seconds)
+        prediction = Prediction(ranges, ranges > 0, geometry, seconds)
+        return MethodOutput(prediction, ranges, certain_logits(ranges), seconds)
 
     return predict
 
@@ -120,9 +119,8 @@ def recorded(geometry: SensorGeometry, ranges: Mapping[int, npt.NDArray[np.float
 
     def predict(window: EvaluationWindow) -> MethodOutput:
         images = ranges[window.past.stamp_ns]
-        mask = images > 0
-        logits = np.where(mask, BASELINE_MASK_LOGIT, -BASELINE_MASK_LOGIT).astype(np.float32)
-        return MethodOutput(Prediction(images, mask, geometry), images, logits, 0.0)
+        prediction = Prediction(images, images > 0, geometry)
+        return MethodOutput(prediction, images, certain_logits(images), 0.0)
 
     return predict
 

@@ -315,3 +315,56 @@ def test_train_semantic_bad_inputs_one_line_exit_2(
         semantic_cli.main, *base, "--size", SIZE, "--resume", str(tmp_path / "none.ckpt")
     )
     assert status == 2 and "no such checkpoint file" in stderr and stderr.count("\n") == 1
+
+
+def test_pixel_drop_empties_points_with_their_labels_and_nothing_else(cache: Path) -> None:
+    source = labelled_source(LABELLED, TINY.geometry, 1, cache)
+    channels, labels = ScanSet([source])[0]
+    valid = channels[0] > 0
+    same, _ = augment_scan(channels, labels, np.random.default_rng(0), False, False)
+    assert np.array_equal(same, channels)
+    fractions = []
+    for seed in range(8):
+        dropped, classes = augment_scan(
+            channels, labels, np.random.default_rng(seed), False, False, pixel_drop=0.5
+        )
+        emptied = valid & (dropped[0] < 0)
+        assert np.all(dropped[:, emptied] == -1.0) and np.all(classes[emptied] == 0)
+        kept = ~emptied
+        assert np.array_equal(dropped[:, kept], channels[:, kept])
+        assert np.array_equal(classes[kept], labels[kept])
+        fractions.append(emptied.sum() / valid.sum())
+    assert 0 < min(fractions) < max(fractions) < 0.5  # drawn per scan, below the cap
+
+
+def test_geometry_network_reads_range_and_xyz_and_ignores_remission(
+    cache: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "geometry"
+    args = _semantic_args(out, cache, "--max-steps", "1", "--channels", "geometry")
+    status, _, stderr = run(semantic_cli.main, *args, "--pixel-drop", "0.05")
+    assert status == 0, stderr
+    source = labelled_source(LABELLED, TINY.geometry, 4, cache)
+    assert source.channels.shape[1] == 4
+    assert np.array_equal(
+        source.channels[0], labelled_source(LABELLED, TINY.geometry, 5, cache).channels[0, :4]
+    )
+    bonnetal = read_bonnetal(out / "rangenet")
+    assert bonnetal.channels == ("range", "x", "y", "z")
+    model = load_semantic_model(out / "semantic.pt")
+    assert model.metadata.input_channels == 5
+    inputs = torch.from_numpy(
+        labelled_source(LABELLED, TINY.geometry, 5, cache).channels[:1].copy()
+    )
+    changed = inputs.clone()
+    changed[:, 4] = torch.where(inputs[:, 0] > 0, 1.0 - inputs[:, 4], inputs[:, 4])
+    moved = inputs.clone()
+    moved[:, 3] = torch.where(inputs[:, 0] > 0, inputs[:, 3] + 1.0, inputs[:, 3])
+    with torch.no_grad():
+        assert torch.equal(model(inputs), model(changed))
+        assert not torch.allclose(model(inputs), model(moved))  # it reads z
+    status, _, stderr = run(semantic_cli.main, *args, "--pixel-drop", "1")
+    assert (status, stderr) == (
+        2,
+        "train_semantic: error: --pixel-drop 1.0: give a fraction in [0, 1)\n",
+    )

@@ -1,7 +1,8 @@
 """`train_semantic`: a RangeNet++ trained on labelled scans, alone or under torchrun.
 
 train_semantic --train SOURCE [--train SOURCE ...] [--val SOURCE ...] --out DIR
-      [--backbone squeezesegV2|squeezeseg] [--channels range|all] [--sensor PRESET] [--size HxW]
+      [--backbone squeezesegV2|squeezeseg] [--channels range|geometry|all]
+      [--pixel-drop P] [--sensor PRESET] [--size HxW]
       [--epochs N] [--max-steps N] [--batch-size B] [--lr LR] [--gamma G] [--resume CKPT] ...
 torchrun --nproc-per-node 2 -m pcpnet_ros.cli.train_semantic ...   (DDP: gloo on CPU)
 
@@ -57,7 +58,8 @@ def _parser() -> argparse.ArgumentParser:
         "--channels",
         choices=sorted(CHANNEL_CHOICES),
         default=default["channels"],
-        help="range only (for train --semantic-model) or all: range, x, y, z, remission",
+        help="range only (for train --semantic-model), geometry: range, x, y, z, or all: "
+        "range, x, y, z, remission",
     )
     parser.add_argument(
         "--sensor", choices=sorted(PRESETS), default="kitti_hdl64", help="image geometry"
@@ -83,6 +85,13 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         help="train on this many consecutive columns from a random azimuth (multiple of 16; "
         "validation and the exported network use the full width)",
+    )
+    parser.add_argument(
+        "--pixel-drop",
+        type=float,
+        default=default["pixel_drop"],
+        help="empty up to this fraction of each training scan's points (drawn per scan), as "
+        "real sensors miss more isolated returns than the simulator does",
     )
     parser.add_argument(
         "--val-scans",
@@ -118,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             weight_decay=args.weight_decay,
             epsilon_w=args.epsilon_w,
             crop_width=args.crop_width,
+            pixel_drop=args.pixel_drop,
             val_scans=args.val_scans,
         )
         result = train_semantic(config)

@@ -28,7 +28,7 @@ __all__ = ["write_bonnetal"]
 
 def _arch(config: SemanticTrainingConfig) -> dict[str, Any]:
     """arch_cfg.yaml of the run: its training options, network and sensor."""
-    geometry, range_only = config.geometry, config.channels == "range"
+    geometry, channels = config.geometry, config.channels
     return {
         "train": {
             "loss": "xentropy",
@@ -42,7 +42,11 @@ def _arch(config: SemanticTrainingConfig) -> dict[str, Any]:
         },
         "backbone": {
             "name": config.backbone,
-            "input_depth": {"range": True, "xyz": not range_only, "remission": not range_only},
+            "input_depth": {
+                "range": True,
+                "xyz": channels != "range",
+                "remission": channels == "all",
+            },
             "dropout": config.dropout,
             "OS": 16,
         },

@@ -145,7 +145,14 @@ class SemanticTask:
     ) -> torch.Tensor:
         config = self.config
         channels, labels = load_scans(
-            self.scans, indices, config.seed, epoch, config.flip, config.roll, config.crop_width
+            self.scans,
+            indices,
+            config.seed,
+            epoch,
+            config.flip,
+            config.roll,
+            config.crop_width,
+            config.pixel_drop,
         )
         optimizer.zero_grad(set_to_none=True)
         loss = segmentation_loss(

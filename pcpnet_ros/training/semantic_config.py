@@ -23,8 +23,9 @@ __all__ = [
     "SemanticTrainingConfig",
 ]
 
-CHANNEL_CHOICES = {"range": 1, "all": len(CHANNELS)}
-"""--channels: range only, or range, x, y, z, remission."""
+CHANNEL_CHOICES = {"range": 1, "geometry": 4, "all": len(CHANNELS)}
+"""--channels: range only; range, x, y, z (geometry: no remission, which the simulator does not
+match); or range, x, y, z, remission. Always the first ones of CHANNELS."""
 
 IMG_MEANS = (12.12, 10.88, 0.23, -1.04, 0.21)
 IMG_STDS = (12.32, 11.47, 6.91, 0.86, 0.16)
@@ -47,6 +48,7 @@ EXACT_FIELDS = (
     "flip",
     "roll",
     "crop_width",
+    "pixel_drop",
     "seed",
     "val_scans",
 )
@@ -77,6 +79,7 @@ class SemanticTrainingConfig(RunControl):
     weight_decay: float = 0.0001
     epsilon_w: float = 0.001
     crop_width: int | None = None
+    pixel_drop: float = 0.0
     val_scans: int = 32
 
     def __post_init__(self) -> None:
@@ -101,6 +104,8 @@ class SemanticTrainingConfig(RunControl):
                 f"need --lr > 0, 0 < --gamma <= 1 and --epsilon-w > 0; got {self.lr}, "
                 f"{self.gamma} and {self.epsilon_w}"
             )
+        if not 0 <= self.pixel_drop < 1:
+            raise TrainingError(f"--pixel-drop {self.pixel_drop}: give a fraction in [0, 1)")
         if self.optimizer not in OPTIMIZERS:
             raise TrainingError(f"--optimizer {self.optimizer}: choose from {OPTIMIZERS}")
         if not 0 <= self.dropout < 1 or self.momentum < 0 or self.weight_decay < 0:
@@ -115,7 +120,7 @@ class SemanticTrainingConfig(RunControl):
 
     @property
     def in_channels(self) -> int:
-        """Network input channels: 1 (range) or 5."""
+        """Network input channels: the first 1, 4 or 5 of CHANNELS."""
         return CHANNEL_CHOICES[self.channels]
 
     def network_config(self) -> RangeNetConfig:

@@ -1,11 +1,12 @@
 """Labelled scans for train_semantic: each scan of a labelled source projected once into a
 memory-mapped cache of lidar-bonnetal's input channels and per-pixel training classes,
-concatenated, sampled and augmented (flip and azimuth roll, x and y turned with the image).
+concatenated, sampled and augmented (flip and azimuth roll, x and y turned with the image, and
+optionally points dropped at random).
 
 A source's cache folder, named by a hash of its spec, the geometry and the channel count, holds
-channels.npy [scans, C, H, W] float32 (range, or range, x, y, z, remission; -1 where a pixel is
-empty) and labels.npy [scans, H, W] uint8 (SemanticKITTI training classes via LEARNING_MAP, 0 at
-empty pixels). It is built in a temporary folder and renamed into place.
+channels.npy [scans, C, H, W] float32 (the first C of range, x, y, z, remission; -1 where a
+pixel is empty) and labels.npy [scans, H, W] uint8 (SemanticKITTI training classes via
+LEARNING_MAP, 0 at empty pixels). It is built in a temporary folder and renamed into place.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from pcpnet_ros.pipeline import label_image, observed_remission, scan_channels
-from pcpnet_ros.range_image import SensorGeometry, project
+from pcpnet_ros.range_image import EMPTY, SensorGeometry, project
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.training.data import building
@@ -78,17 +79,19 @@ def _project(
             f"{spec}: scan {number} has no labels (train_semantic needs labelled scans: "
             "simulated drives, SemanticKITTI labels/ folders, bags with a label field)"
         )
-    if count > 1 and scan.points.shape[1] < 4:
+    if count > 4 and scan.points.shape[1] < 4:
         raise TrainingError(
-            f"{spec}: scan {number} has no remission; train a range-only network (--channels range)"
+            f"{spec}: scan {number} has no remission; train without it (--channels range or "
+            "geometry)"
         )
     projection = project(scan.points, geometry)
     classes = label_image(projection.index, scan.labels)
     if count == 1:
         return projection.range[None], classes
-    remission = observed_remission(projection.index, scan.points[:, 3])
-    channels = scan_channels(projection, remission)
-    return channels, classes
+    remission = None
+    if count > 4:
+        remission = observed_remission(projection.index, scan.points[:, 3])
+    return np.ascontiguousarray(scan_channels(projection, remission)[:count]), classes
 
 
 def _build(spec: str, geometry: SensorGeometry, count: int, cache: Path) -> Path:
@@ -120,7 +123,7 @@ def _build(spec: str, geometry: SensorGeometry, count: int, cache: Path) -> Path
 def labelled_source(
     spec: str, geometry: SensorGeometry, channels: int, cache: Path
 ) -> LabelledSource:
-    """The cache entry of `spec` with `channels` (1 or 5) input channels; SourceError on a bad
+    """The cache entry of `spec` with `channels` (1, 4 or 5) input channels; SourceError on a bad
     spec, TrainingError on scans without labels (or remission, for 5)."""
     folder = _build(spec, geometry, channels, cache)
     meta = json.loads((folder / "source.json").read_text())
@@ -157,10 +160,12 @@ def augment_scan(
     flip: bool,
     roll: bool,
     crop: int | None = None,
+    pixel_drop: float = 0.0,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]]:
     """A scan mirrored (columns reversed, y -> -y) with probability 1/2, rolled by a random
-    whole number of columns (a rotation about z, x and y turned with it) and, with `crop`, cut
-    to that many consecutive columns from a random azimuth (wrapping around)."""
+    whole number of columns (a rotation about z, x and y turned with it), with `crop` cut to
+    that many consecutive columns from a random azimuth (wrapping around) and, with
+    `pixel_drop`, a fraction drawn from [0, pixel_drop) of its points emptied (label 0)."""
     mirror, shift = rng.random() < 0.5, int(rng.integers(channels.shape[-1]))
     channels, labels = np.array(channels), np.array(labels)
     valid = channels[0] > 0
@@ -181,6 +186,10 @@ def augment_scan(
     if crop is not None and crop < channels.shape[-1]:
         columns = (int(rng.integers(channels.shape[-1])) + np.arange(crop)) % channels.shape[-1]
         channels, labels = channels[..., columns], labels[..., columns]
+    if pixel_drop > 0:
+        dropped = (rng.random(labels.shape) < rng.random() * pixel_drop) & (channels[0] > 0)
+        channels, labels = np.array(channels), np.array(labels)
+        channels[:, dropped], labels[dropped] = EMPTY, 0
     return np.ascontiguousarray(channels), np.ascontiguousarray(labels)
 
 
@@ -192,13 +201,15 @@ def load_scans(
     flip: bool,
     roll: bool,
     crop: int | None = None,
+    pixel_drop: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Scans `indices` augmented (and cut to `crop` columns): channels [B, C, H, W] and classes
-    [B, H, W] (int64); the augmentation depends only on (seed, epoch, scan index)."""
+    """Scans `indices` augmented (cut to `crop` columns, `pixel_drop` as augment_scan): channels
+    [B, C, H, W] and classes [B, H, W] (int64); the augmentation depends only on (seed, epoch,
+    scan index)."""
     channels, labels = [], []
     for index in indices:
         rng = np.random.default_rng((seed, epoch, index))
-        image, classes = augment_scan(*scans[index], rng, flip, roll, crop)
+        image, classes = augment_scan(*scans[index], rng, flip, roll, crop, pixel_drop)
         channels.append(image)
         labels.append(classes)
     return torch.from_numpy(np.stack(channels)), torch.from_numpy(np.stack(labels)).long()

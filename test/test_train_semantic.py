@@ -368,3 +368,33 @@ def test_geometry_network_reads_range_and_xyz_and_ignores_remission(
         2,
         "train_semantic: error: --pixel-drop 1.0: give a fraction in [0, 1)\n",
     )
+
+
+def test_init_starts_from_a_bonnetal_folder_and_refuses_another_network(
+    semantic_run: tuple[Path, str], cache: Path, tmp_path: Path
+) -> None:
+    start = semantic_run[0] / "rangenet"
+    out = tmp_path / "init"
+    short = ("--max-steps", "1", "--no-export", "--val-every", "0")
+    args = _semantic_args(out, cache, *short)
+    status, _, stderr = run(
+        semantic_cli.main, *args, "--optimizer", "adam", "--lr", "1e-12", "--init", str(start)
+    )
+    assert status == 0, stderr
+    trained = torch.load(out / "last.ckpt", weights_only=True)["backbone"]
+    initial = read_bonnetal(start).parts["backbone"]
+    weights = [key for key in initial if key.endswith("weight") and initial[key].dim() == 4]
+    assert weights and all(torch.allclose(trained[k], initial[k], atol=1e-6) for k in weights)
+    fresh_args = _semantic_args(tmp_path / "fresh", cache, *short, "--optimizer", "adam")
+    status, _, stderr = run(semantic_cli.main, *fresh_args, "--lr", "1e-12")
+    assert status == 0, stderr
+    fresh = torch.load(tmp_path / "fresh" / "last.ckpt", weights_only=True)["backbone"]
+    assert not all(torch.allclose(fresh[k], initial[k], atol=1e-6) for k in weights)
+    status, _, stderr = run(
+        semantic_cli.main, *args, "--channels", "geometry", "--init", str(start)
+    )
+    assert status == 2 and stderr.count("\n") == 1
+    assert "--init" in stderr and "its channels is ('range',)" in stderr
+    status, _, stderr = run(semantic_cli.main, *args, "--init", str(tmp_path / "nowhere"))
+    assert status == 2 and stderr.startswith("train_semantic: error: --init: ")
+    assert stderr.count("\n") == 1

@@ -2,7 +2,7 @@
 
 train_semantic --train SOURCE [--train SOURCE ...] [--val SOURCE ...] --out DIR
       [--backbone squeezesegV2|squeezeseg] [--channels range|geometry|all]
-      [--pixel-drop P] [--sensor PRESET] [--size HxW]
+      [--pixel-drop P] [--init BONNETAL_DIR] [--sensor PRESET] [--size HxW]
       [--epochs N] [--max-steps N] [--batch-size B] [--lr LR] [--gamma G] [--resume CKPT] ...
 torchrun --nproc-per-node 2 -m pcpnet_ros.cli.train_semantic ...   (DDP: gloo on CPU)
 
@@ -18,6 +18,7 @@ import argparse
 import re
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import torch
 
@@ -87,6 +88,13 @@ def _parser() -> argparse.ArgumentParser:
         "validation and the exported network use the full width)",
     )
     parser.add_argument(
+        "--init",
+        type=Path,
+        metavar="DIR",
+        help="start from this lidar-bonnetal model folder's weights (an earlier run's "
+        "rangenet/, or the published ones) instead of random ones",
+    )
+    parser.add_argument(
         "--pixel-drop",
         type=float,
         default=default["pixel_drop"],
@@ -128,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
             epsilon_w=args.epsilon_w,
             crop_width=args.crop_width,
             pixel_drop=args.pixel_drop,
+            init=args.init,
             val_scans=args.val_scans,
         )
         result = train_semantic(config)

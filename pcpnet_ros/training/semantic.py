@@ -18,12 +18,14 @@ from typing import Any
 import torch
 from torch import nn
 
+from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.metrics import SegmentationScores
-from pcpnet_ros.semantics.bonnetal import read_bonnetal
+from pcpnet_ros.semantics.bonnetal import CHANNELS, read_bonnetal
 from pcpnet_ros.semantics.export import export_semantic_model
 from pcpnet_ros.semantics.rangenet import RangeNet
 from pcpnet_ros.training.bonnetal_writer import write_bonnetal
 from pcpnet_ros.training.distributed import Processes, data_parallel
+from pcpnet_ros.training.errors import TrainingError
 from pcpnet_ros.training.log import plot_semantic_curves
 from pcpnet_ros.training.loop import LOOP_COLUMNS, run
 from pcpnet_ros.training.semantic_config import (
@@ -92,6 +94,34 @@ class InputScaling(nn.Module):
         return (x - self.means) / self.stds * (x[:, 0:1] > 0)
 
 
+def initial_parts(config: SemanticTrainingConfig) -> dict[str, dict[str, torch.Tensor]]:
+    """The three state dicts of the lidar-bonnetal folder config.init; TrainingError unless it
+    is the network, input and geometry the run trains."""
+    assert config.init is not None
+    try:
+        model = read_bonnetal(config.init)
+    except PcpnetError as error:
+        raise TrainingError(f"--init: {error}") from None
+    depth = config.in_channels
+    wanted: dict[str, tuple[object, object]] = {
+        "backbone": (model.config.backbone, config.backbone),
+        "channels": (model.channels, CHANNELS[:depth]),
+        "classes": (model.config.n_classes, CLASSES),
+        "image size": (
+            (int(model.geometry["height"]), int(model.geometry["width"])),
+            config.geometry.shape,
+        ),
+        "input scaling": (
+            (model.means, model.stds),
+            (IMG_MEANS[:depth], IMG_STDS[:depth]),
+        ),
+    }
+    for name, (theirs, mine) in wanted.items():
+        if theirs != mine:
+            raise TrainingError(f"--init {config.init}: its {name} is {theirs}, this run's {mine}")
+    return model.parts
+
+
 class SemanticTask:
     """A RangeNet++ trained on labelled scans, its weights kept in lidar-bonnetal's three
     state dicts."""
@@ -106,6 +136,7 @@ class SemanticTask:
         self.summary = f"{config.backbone} on {config.channels}, "
         self.stored_config = config.to_dict()
         self.validation: SemanticValidation | None = None
+        self.initial = None if config.init is None else initial_parts(config)
 
     @property
     def validating(self) -> bool:
@@ -128,7 +159,10 @@ class SemanticTask:
         """The network behind its input scaling; SGD with momentum (lidar-bonnetal's) or Adam,
         both with the run's weight decay."""
         config = self.config
-        self.network = RangeNet(config.network_config()).to(processes.device)
+        self.network = RangeNet(config.network_config())
+        if self.initial is not None:
+            self.network.load_parts(self.initial)
+        self.network.to(processes.device)
         self.model = nn.Sequential(InputScaling(config.in_channels), self.network)
         net = data_parallel(self.model.to(processes.device), processes)
         parameters = self.network.parameters()

@@ -4,6 +4,7 @@ anything is read. Defaults are lidar-bonnetal's squeezesegV2 arch_cfg.yaml excep
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, ClassVar
 
 from pcpnet_ros.labels import TRAINING_CLASSES
@@ -81,6 +82,7 @@ class SemanticTrainingConfig(RunControl):
     crop_width: int | None = None
     pixel_drop: float = 0.0
     val_scans: int = 32
+    init: Path | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -129,4 +131,5 @@ class SemanticTrainingConfig(RunControl):
 
     def to_dict(self) -> dict[str, Any]:
         """Plain values, as stored in checkpoints."""
-        return {**super().to_dict(), "geometry": self.geometry.to_dict()}
+        init = None if self.init is None else str(self.init)
+        return {**super().to_dict(), "geometry": self.geometry.to_dict(), "init": init}

@@ -90,6 +90,21 @@ def test_vegetation_and_clutter_can_be_removed() -> None:
     assert {semantic.VEGETATION, semantic.TRUNK, semantic.POLE} <= green
 
 
+def test_front_hedges_put_vegetation_between_sidewalk_and_facade() -> None:
+    counts = {}
+    for share in (0.0, 0.8):
+        with open_source(f"sim:seed=3,scans=1,urban=0.9,vegetation=0,front_hedges={share}") as s:
+            scan = s.scan(0)
+        assert scan.labels is not None
+        classes = scan.labels & 0xFFFF
+        counts[share] = int(np.count_nonzero(classes == semantic.VEGETATION))
+        if share:  # the hedges stand in front of buildings: nearer than the facades behind
+            near = np.linalg.norm(scan.points[:, :2], axis=1)
+            hedge = near[classes == semantic.VEGETATION]
+            assert np.median(hedge) < np.median(near[classes == semantic.BUILDING])
+    assert counts[0.0] == 0 and counts[0.8] > 1000
+
+
 def test_narrowest_sidewalks_still_carry_people() -> None:
     # sidewalks drawn down to 0 m wide (knob 1.0, spread 1 m) once crashed the people's draw
     narrow = SceneChoice(overrides=(("sidewalk", 1.0), ("clutter", 2.0)))
@@ -112,6 +127,9 @@ def test_varied_drives_differ_and_reproduce() -> None:
     assert scenes[2] == varied(4, 2) and varied(5, 2) != scenes[2]
     for knob in KNOBS:
         values = [getattr(scene, knob.name) for scene in scenes]
+        if knob.name not in VARY_RANGES:  # added later: kept, so varied drives stay the same
+            assert set(values) == {getattr(Scene(), knob.name)}
+            continue
         low, high = VARY_RANGES[knob.name]
         assert low <= min(values) < max(values) <= high
     assert min(s.parked_cars for s in scenes) < 0.25 and max(s.parked_cars for s in scenes) > 0.75

@@ -1,11 +1,11 @@
 """Scene knobs, named presets and per-drive variety: what kind of street a simulated drive is in.
 
 `Scene` holds the few user-facing knobs (parked cars, street and sidewalk width, vegetation,
-clutter, traffic, urban share) and maps them onto `SceneConfig` and `TrafficConfig`; its defaults
-map exactly onto their defaults (the `sample` preset, matched to the real KITTI sample), so
-drives without scene options are unchanged. `SceneChoice` is what a command line or a source spec
-asks for: a preset or `vary` (each drive's knobs drawn from its seed and sequence) plus knobs
-given one by one, which override either.
+clutter, traffic, urban share, hedged front gardens) and maps them onto `SceneConfig` and
+`TrafficConfig`; its defaults map exactly onto their defaults (the `sample` preset, matched to
+the real KITTI sample), so drives without scene options are unchanged. `SceneChoice` is what a
+command line or a source spec asks for: a preset or `vary` (each drive's knobs drawn from its
+seed and sequence) plus knobs given one by one, which override either.
 """
 
 from __future__ import annotations
@@ -77,6 +77,12 @@ KNOBS = (
         "clutter", 0.0, 4.0, "lamp poles, signs, standing people and bicycles, times the sample's"
     ),
     Knob("traffic", 0.0, 5.0, "moving cars, cyclists and pedestrians, times the sample's"),
+    Knob(
+        "front_hedges",
+        0.0,
+        1.0,
+        "share of urban buildings behind a hedge or bushes between sidewalk and facade",
+    ),
 )
 """The knobs, in the order they are documented and printed."""
 
@@ -95,6 +101,7 @@ class Scene:
     vegetation: float = 1.0
     clutter: float = 1.0
     traffic: float = 1.0
+    front_hedges: float = 0.0
 
     def __post_init__(self) -> None:
         for knob in KNOBS:
@@ -123,6 +130,7 @@ class Scene:
             bike_lane_probability=self.bike_lanes,
             sidewalk_width=(self.sidewalk - SIDEWALK_SPREAD, self.sidewalk + SIDEWALK_SPREAD),
             urban_probability=self.urban,
+            front_hedge_probability=self.front_hedges,
             street_tree_probability=min(1.0, base.street_tree_probability * trees),
             tree_spacing=_scaled(base.tree_spacing, max(trees, 1.0)),
             backyard_tree_density=base.backyard_tree_density * trees,
@@ -217,20 +225,20 @@ VARY_RANGES: dict[str, tuple[float, float]] = {
     "clutter": (0.4, 2.0),
     "traffic": (0.3, 3.0),
 }
-"""Uniform ranges `varied` draws each knob from: from no parked car to lined streets, narrow to
-wide, bare to green, quiet to busy."""
+"""Uniform ranges `varied` draws these knobs from: from no parked car to lined streets, narrow to
+wide, bare to green, quiet to busy (the others keep their defaults, so that a varied drive stays
+the drive it was before they were added)."""
 
 
 def varied(seed: int, sequence: int) -> Scene:
     """The knobs of drive `sequence` of dataset `seed` under `vary`: each drawn uniformly from
     VARY_RANGES by a generator of its own (seed, sequence), so the same drive always gets them."""
     rng = np.random.default_rng([VARY_STREAM, seed, sequence])
-    draws = rng.random(len(KNOBS))
+    draws = rng.random(len(VARY_RANGES))
     return Scene(
         **{
-            knob.name: VARY_RANGES[knob.name][0]
-            + float(draw) * (VARY_RANGES[knob.name][1] - VARY_RANGES[knob.name][0])
-            for knob, draw in zip(KNOBS, draws, strict=True)
+            name: low + float(draw) * (high - low)
+            for (name, (low, high)), draw in zip(VARY_RANGES.items(), draws, strict=True)
         }
     )
 

@@ -63,6 +63,7 @@ class SceneConfig:
     pedestrian_density: float = 0.02
     backyard_tree_density: float = 0.004
     populate_radius: float = 140.0
+    front_hedge_probability: float = 0.0
 
     def __post_init__(self) -> None:
         low, high = self.block_length
@@ -369,9 +370,29 @@ class _Generator:
                 continue
             depth = min(self.uniform(10.0, 18.0), depth_limit)
             setback = self.uniform(0.0, 2.5) if self.rng.random() < 0.3 else 0.0
+            hedged = self.config.front_hedge_probability > 0.0  # no draw by default
+            if hedged and self.rng.random() < self.config.front_hedge_probability:
+                setback = self.front_hedge(start, yaw, along, width, depth_limit - depth)
             center = self.point(start, yaw, along + width / 2, setback + depth / 2)
             self.building(center, yaw + math.pi, (width / 2, depth / 2))
             along += width
+
+    def front_hedge(
+        self, start: Float, yaw: float, along: float, width: float, room: float
+    ) -> float:
+        """A hedge (or row of bushes) along the front of a building `width` long from `along`,
+        between the sidewalk and the facade; returns the building's setback behind it."""
+        thickness = self.uniform(0.6, 1.6)
+        inward = self.uniform(0.0, 0.8)
+        self.shapes.box(
+            self.point(start, yaw, along + width / 2, inward + thickness / 2),
+            yaw,
+            (width / 2 - self.uniform(0.0, 1.0), thickness / 2),
+            (0.0, self.uniform(1.0, 2.8)),
+            semantic.VEGETATION,
+            opacity=self.uniform(0.85, 0.97),
+        )
+        return min(inward + thickness + self.uniform(1.0, 4.0), max(room, 0.0))
 
     def suburban_edge(self, start: Float, end: Float, depth_limit: float) -> None:
         length, yaw = self.edge(start, end)

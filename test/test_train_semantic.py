@@ -86,6 +86,25 @@ def semantic_file(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) ->
     return export_semantic_model(model.build(), model, out, log=quiet).path
 
 
+@pytest.fixture(scope="module")
+def geometry_semantic_file(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A random-weight SqueezeSegV2 reading range, x, y, z (train_semantic --channels
+    geometry) exported at the tiny geometry."""
+    model = _fixture_model(shared_dir, TINY.geometry.height, TINY.geometry.width)
+    torch.manual_seed(0)
+    config = RangeNetConfig(in_channels=4)
+    model = replace(
+        model,
+        config=config,
+        channels=CHANNELS[:4],
+        means=(12.12, 10.88, 0.23, -1.04),
+        stds=(12.32, 11.47, 6.91, 0.86),
+        parts=RangeNet(config).part_state_dicts(),
+    )
+    out = tmp_path_factory.mktemp("semantic") / "tiny_geometry.pt"
+    return export_semantic_model(model.build(), model, out, log=quiet).path
+
+
 def _config(out: Path, cache: Path, semantic: Path, **changes: object) -> TrainingConfig:
     values: dict[str, object] = {
         "train": (TRAIN,),
@@ -118,14 +137,20 @@ def test_train_with_semantic_model_logs_finite_semantic_loss(
     assert content["hyper_parameters"]["TRAIN"]["LOSS_WEIGHT_SEMANTIC"] == 1.0
 
 
-def test_semantic_gradients_reach_pcpnet(semantic_file: Path, cache: Path) -> None:
+@pytest.mark.parametrize("network", ["semantic_file", "geometry_semantic_file"])
+def test_semantic_gradients_reach_pcpnet(
+    network: str, cache: Path, request: pytest.FixtureRequest
+) -> None:
+    semantic_file = request.getfixturevalue(network)
     source = cached_source(TRAIN, TINY.geometry, 5, 5, cache)
     images, seeds = load_batch(WindowSet([source]), [0, 1], 0, 0, False, False)
     torch.manual_seed(0)
     model = PCPNet(TINY)
     ranges, _ = model(images[:, None, :5])
     term = load_semantic_term(semantic_file, 1.0, TINY.geometry, torch.device("cpu"))
-    loss = semantic_term_loss(ranges, images[:, 5:], term.network, seeds)
+    assert (term.directions is None) == (network == "semantic_file")
+    loss = semantic_term_loss(ranges, images[:, 5:], term, seeds)
+    assert 0 < float(loss.detach()) < 2
     loss.backward()  # type: ignore[no-untyped-call]
     gradients = [p.grad for p in model.parameters() if p.grad is not None]
     assert gradients and all(torch.isfinite(g).all() for g in gradients)

@@ -108,7 +108,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--semantic-model",
         type=Path,
-        help="L_S with this frozen range-only RangeNet++ file (export of train_semantic)",
+        help="L_S with this frozen RangeNet++ file reading no remission (export of train_semantic "
+        "--channels range or geometry)",
     )
     parser.add_argument(
         "--semantic-weight", type=float, help="alpha_S (default 1 with --semantic-model)"

@@ -10,10 +10,12 @@ L_S is the authors' (pcpnet/models/loss.py, loss_semantic): a frozen RangeNet++ 
 classifies a random future step of the predicted range image (the raw prediction, no mask) and
 of the true one; L_S = metrics.semantic_loss, the mean L1 between the two softmaxes with both
 set to -1 where the true image is empty. The gradient flows through the network into the
-prediction only. The network is an exported range-only TorchScript file (frozen: constant
-weights, batch norm folded), called outside inference mode so it is differentiable in its
-input. The step is drawn per window from its seed (the authors draw one per batch), so the loss
-does not depend on how windows are split into batches or processes.
+prediction only. The network is an exported TorchScript file (frozen: constant weights, batch
+norm folded) reading the range, or the range and x, y, z (`train_semantic --channels geometry`:
+each pixel's point along its centre's direction, as a labelled prediction's), called outside
+inference mode so it is differentiable in its input. The step is drawn per window from its seed
+(the authors draw one per batch), so the loss does not depend on how windows are split into
+batches or processes.
 """
 
 from __future__ import annotations
@@ -59,29 +61,39 @@ class LossTerms:
 
 @dataclass(frozen=True)
 class SemanticTerm:
-    """alpha_S and the frozen segmentation network of L_S (raw ranges [B, 1, H, W] -> softmax
-    [B, classes, H, W]); sha256 identifies its file for resumption."""
+    """alpha_S and the frozen segmentation network of L_S (raw channels [B, C, H, W] -> softmax
+    [B, classes, H, W]); `directions` [3, H, W], each pixel centre's unit vector, for a network
+    that reads x, y, z (C = 5, its remission unread), None for a range-only one (C = 1); sha256
+    identifies its file for resumption."""
 
     weight: float
     network: torch.jit.ScriptModule
     sha256: str
+    directions: torch.Tensor | None = None
+
+    def inputs(self, ranges: torch.Tensor) -> torch.Tensor:
+        """The network's raw input for range images [B, H, W] (differentiable)."""
+        if self.directions is None:
+            return ranges[:, None]
+        points = ranges[:, None] * self.directions[None]
+        return torch.cat([ranges[:, None], points, torch.zeros_like(ranges[:, None])], dim=1)
 
 
 def load_semantic_term(
     path: Path, weight: float, geometry: SensorGeometry, device: torch.device
 ) -> SemanticTerm:
-    """The exported RangeNet++ `path` as L_S's network; TrainingError unless it is range-only
-    and made for `geometry`."""
+    """The exported RangeNet++ `path` as L_S's network; TrainingError unless it reads no
+    remission (which predictions lack) and is made for `geometry`."""
     try:
         metadata = read_semantic_metadata(path)
         network = load_module(path, device, SemanticModelError)
     except PcpnetError as error:
         raise TrainingError(f"--semantic-model: {error}") from None
-    if metadata.input_channels != 1:
+    if "remission" in metadata.channels:
         raise TrainingError(
             f"--semantic-model {path}: a {metadata.input_channels}-channel network needs "
-            "remission, which the training cache (ranges only) does not hold; give a range-only "
-            "one (train_semantic --channels range)"
+            "remission, which the training cache (ranges only) does not hold; give one without "
+            "(train_semantic --channels range or geometry)"
         )
     theirs = metadata.geometry
     mine = (geometry.height, geometry.width, geometry.fov_up_deg, geometry.fov_down_deg)
@@ -97,13 +109,17 @@ def load_semantic_term(
             f"{geometry.fov_down_deg} deg)"
         )
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    return SemanticTerm(weight, network.eval(), digest)
+    directions = None
+    if metadata.input_channels > 1:
+        factors = reprojection_factors(geometry).transpose(2, 0, 1)
+        directions = torch.from_numpy(factors.copy()).to(device)
+    return SemanticTerm(weight, network.eval(), digest, directions)
 
 
 def semantic_term_loss(
     predicted_range: torch.Tensor,
     target_range: torch.Tensor,
-    network: torch.jit.ScriptModule,
+    term: SemanticTerm,
     seeds: Sequence[int],
 ) -> torch.Tensor:
     """L_S on outputs and targets [B, F, H, W]: each window's step drawn from its seed."""
@@ -112,8 +128,8 @@ def semantic_term_loss(
     chosen = torch.tensor(steps, device=predicted_range.device)
     predicted, target = predicted_range[windows, chosen], target_range[windows, chosen]
     with torch.no_grad():
-        truth = network(target[:, None])
-    return semantic_loss(network(predicted[:, None]), truth, target)
+        truth = term.network(term.inputs(target))
+    return semantic_loss(term.network(term.inputs(predicted)), truth, target)
 
 
 def _sampled(
@@ -182,7 +198,7 @@ def training_loss(
     l_r, l_m = range_loss(ranges, target_range), mask_loss(logits, target_range)
     total, l_s, l_c = l_r + l_m, None, None
     if semantic is not None:
-        l_s = semantic_term_loss(ranges, target_range, semantic.network, seeds)
+        l_s = semantic_term_loss(ranges, target_range, semantic, seeds)
         total = total + semantic.weight * l_s
     if chamfer_weight != 0:
         l_c = chamfer_loss(ranges, logits, target_range, geometry, mask_threshold, points, seeds)

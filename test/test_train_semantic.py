@@ -370,17 +370,14 @@ def test_geometry_network_reads_range_and_xyz_and_ignores_remission(
     status, _, stderr = run(semantic_cli.main, *args, "--pixel-drop", "0.05")
     assert status == 0, stderr
     source = labelled_source(LABELLED, TINY.geometry, 4, cache)
+    five = labelled_source(LABELLED, TINY.geometry, 5, cache)
     assert source.channels.shape[1] == 4
-    assert np.array_equal(
-        source.channels[0], labelled_source(LABELLED, TINY.geometry, 5, cache).channels[0, :4]
-    )
+    assert np.array_equal(source.channels[0], five.channels[0, :4])
     bonnetal = read_bonnetal(out / "rangenet")
     assert bonnetal.channels == ("range", "x", "y", "z")
     model = load_semantic_model(out / "semantic.pt")
     assert model.metadata.input_channels == 5
-    inputs = torch.from_numpy(
-        labelled_source(LABELLED, TINY.geometry, 5, cache).channels[:1].copy()
-    )
+    inputs = torch.from_numpy(five.channels[:1].copy())
     changed = inputs.clone()
     changed[:, 4] = torch.where(inputs[:, 0] > 0, 1.0 - inputs[:, 4], inputs[:, 4])
     moved = inputs.clone()

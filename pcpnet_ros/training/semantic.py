@@ -162,7 +162,6 @@ class SemanticTask:
         self.network = RangeNet(config.network_config())
         if self.initial is not None:
             self.network.load_parts(self.initial)
-        self.network.to(processes.device)
         self.model = nn.Sequential(InputScaling(config.in_channels), self.network)
         net = data_parallel(self.model.to(processes.device), processes)
         parameters = self.network.parameters()

@@ -188,8 +188,7 @@ def augment_scan(
         channels, labels = channels[..., columns], labels[..., columns]
     if pixel_drop > 0:
         dropped = (rng.random(labels.shape) < rng.random() * pixel_drop) & (channels[0] > 0)
-        channels, labels = np.array(channels), np.array(labels)
-        channels[:, dropped], labels[dropped] = EMPTY, 0
+        channels[:, dropped], labels[dropped] = EMPTY, 0  # own arrays: copied above
     return np.ascontiguousarray(channels), np.ascontiguousarray(labels)
 
 

@@ -1,6 +1,7 @@
 """The evaluation's pictures, drawn with matplotlib's Agg renderer (no display, no pyplot state):
 Chamfer distance per step for every method; for one window, a bird's-eye view of predicted vs
-true points and the predicted range and mask images beside the true ones."""
+true points, the predicted range and mask images beside the true ones and, where the source has
+labels, a top view of its movers with each method's points around them."""
 
 from __future__ import annotations
 
@@ -11,15 +12,22 @@ import numpy as np
 import numpy.typing as npt
 from matplotlib.figure import Figure
 
+from pcpnet_ros.evaluation.movers import MOVER_RADIUS, near_movers
 from pcpnet_ros.evaluation.scoring import WindowImages
 from pcpnet_ros.range_image import reproject
 from pcpnet_ros.visualize import ROW_STRETCH, colorize_range
 
-__all__ = ["birds_eye", "chamfer_per_step", "occupancy", "range_images"]
+__all__ = ["birds_eye", "chamfer_per_step", "movers", "occupancy", "range_images"]
 
 TRUE_COLOUR = np.array([0.1, 0.55, 1.0])
 PREDICTED_COLOUR = np.array([1.0, 0.4, 0.0])
 """Bird's-eye colours: true points blue, predicted orange, both (their sum, clipped) white-ish."""
+
+OTHER_COLOUR = np.array([0.7, 0.7, 0.7])
+"""Mover view: a method's points outside the movers' neighbourhood."""
+
+MOVER_VIEW = 10.0
+"""Half-width (m) of the mover view's square, centred on the window's movers' busiest square."""
 
 DPI = 100
 
@@ -105,4 +113,48 @@ def range_images(images: WindowImages, path: Path) -> Path:
         right.set_title(f"{title}: mask", fontsize=8, loc="left")
         left.set_axis_off()
         right.set_axis_off()
+    return _save(figure, path)
+
+
+def movers(images: WindowImages, path: Path) -> Path:
+    """Top views of the window's true mover points (blue) and each method's predicted points,
+    orange within MOVER_RADIUS of them (the mover Chamfer distance's neighbourhood), grey
+    elsewhere, one row per method and one column per future step (x up, y left), over the
+    square of MOVER_VIEW around the mean of the mover points in the grid cell of that size that
+    holds most of them (the busiest mover); writes the PNG `path`."""
+    assert images.movers is not None  # write_report draws it only for a labelled window
+    methods = list(images.predictions)
+    geometry = images.predictions[methods[0]].geometry
+    truth = [
+        reproject(np.where(mask, ranges, np.float32(0.0)), geometry).astype(np.float64)
+        for mask, ranges in zip(images.movers, images.truth, strict=True)
+    ]
+    xy = np.concatenate(truth)[:, :2]
+    cells = np.floor(xy / (2 * MOVER_VIEW)).astype(np.int64)
+    found, counts = np.unique(cells, axis=0, return_counts=True)
+    centre = xy[np.all(cells == found[np.argmax(counts)], axis=1)].mean(axis=0)
+    half = MOVER_VIEW
+    figure = Figure(figsize=(3 * len(truth), 3 * len(methods) + 0.4), layout="constrained")
+    grid = figure.subplots(len(methods), len(truth), squeeze=False)
+    for step, movers_points in enumerate(truth):
+        for row, method in enumerate(methods):
+            predicted = images.predictions[method].cloud(step).astype(np.float64)
+            shown = np.all(np.abs(predicted[:, :2] - centre) <= half, axis=1)
+            predicted = predicted[shown]
+            near = np.isfinite(near_movers(movers_points, predicted, MOVER_RADIUS))
+            axes = grid[row, step]
+            for points, colour in (
+                (predicted[~near], OTHER_COLOUR),
+                (predicted[near], PREDICTED_COLOUR),
+                (movers_points, TRUE_COLOUR),
+            ):
+                axes.scatter(points[:, 1], points[:, 0], s=2, color=colour, alpha=0.6, lw=0)
+            axes.set_xlim(centre[1] + half, centre[1] - half)
+            axes.set_ylim(centre[0] - half, centre[0] + half)
+            axes.set_aspect("equal")
+            axes.set_title(f"{method} t+{step + 1}", fontsize=9)
+            axes.tick_params(labelsize=7)
+    figure.suptitle(
+        f"movers (m): true blue, predicted within {MOVER_RADIUS:g} m orange, other predicted grey"
+    )
     return _save(figure, path)

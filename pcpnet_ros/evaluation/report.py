@@ -1,8 +1,8 @@
 """An evaluation written out: metrics.json (every window, method and step, plus the summary),
 metrics.csv (one row per window, method and step), metrics.md (the summary shaped like the
 paper's Table I: one column per method, one row per metric and step, then the mean; with a
-semantic model a second table like its Table III, with the ground truth's column) and the
-pictures of `plots`."""
+semantic model a second table like its Table III, with the ground truth's column; where the
+source has labels a table of the mover metrics) and the pictures of `plots`."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ import numpy as np
 from pcpnet_ros.baselines import NEIGHBOURS
 from pcpnet_ros.evaluation import plots
 from pcpnet_ros.evaluation.methods import BASELINE_MASK_LOGIT, POSED, STRONGEST_BASELINE
+from pcpnet_ros.evaluation.movers import MOVER_METRICS, MOVER_RADIUS, RANGE_TOLERANCE
 from pcpnet_ros.evaluation.runner import Evaluation
 from pcpnet_ros.evaluation.scoring import CARRIED, METRICS, WindowScores
 from pcpnet_ros.evaluation.semantics import (
@@ -30,6 +31,7 @@ __all__ = [
     "GROUND_TRUTH",
     "LABELS",
     "markdown",
+    "reported_metrics",
     "summary",
     "timing",
     "to_json",
@@ -64,9 +66,12 @@ METRIC_TITLES = {
     "mask_loss": "L_M",
     "semantic_loss": "L_S",
     "semantic_similarity": "Semantic similarity",
+    "mover_range_median": "Mover range error, median (m)",
+    "mover_range_within": f"Mover pixels within {RANGE_TOLERANCE:g} m",
+    "mover_chamfer": f"Mover Chamfer distance, R = {MOVER_RADIUS:g} m (m²)",
 }
 
-HIGHER_IS_BETTER = frozenset({"semantic_similarity"})
+HIGHER_IS_BETTER = frozenset({"semantic_similarity", "mover_range_within"})
 """Metrics whose best value in a row (bold) is the highest; for the others it is the lowest."""
 
 PAPER = (
@@ -113,6 +118,25 @@ RIGID_WORLD_NOTE = (
     "range there (what moves with the car stays where it was)."
 )
 
+MOVERS_NOTE = (
+    "Mover pixels: those of the true future range image whose point has a moving class "
+    "(SemanticKITTI's moving-car, moving-person, ...). Range error: |predicted - true range| on "
+    "them; its median over the pixels the method keeps (per window, then the mean over windows), "
+    f"and the share of all of them kept with an error of at most {RANGE_TOLERANCE:g} m (a "
+    "dropped pixel is a miss). Mover Chamfer distance: the true movers' points P against the "
+    f"predicted points within R = {MOVER_RADIUS:g} m of them, Q: the mean over P of the squared "
+    "distance to the nearest of Q (at most R²) plus the mean over Q of that to the nearest true "
+    "point (any: the road beside a mover costs nothing where predicted right); nothing predicted "
+    f"near the movers costs 2R² = {2 * MOVER_RADIUS**2:g} m². A step whose "
+    "true scan has no mover pixel is left out of that step's mean ((k/N): defined in k of N "
+    "windows). PCPNet, TCNet and ATPPNet report no metric on moving objects."
+)
+
+NO_MOVERS_NOTE = (
+    "Moving objects: not scored, the source has no labels (simulated drives, KITTI labels/ and a "
+    "bag's label field have them)."
+)
+
 Summary = dict[str, dict[str, dict[str, Any]]]
 
 
@@ -133,14 +157,25 @@ def _summarise(values: list[Values], metrics: tuple[str, ...]) -> dict[str, dict
     return result
 
 
+def _labelled(evaluation: Evaluation) -> bool:
+    """Whether any window's future scans had labels, so the mover metrics were scored."""
+    return any(window.movers is not None for window in evaluation.windows)
+
+
+def reported_metrics(evaluation: Evaluation) -> tuple[str, ...]:
+    """The per-step metrics reported: the config's, then MOVER_METRICS where the source had
+    labels (the others' values are None)."""
+    return evaluation.config.metrics + (MOVER_METRICS if _labelled(evaluation) else ())
+
+
 def summary(evaluation: Evaluation) -> Summary:
     """method -> metric -> {"steps": F means over the windows where the step is defined (None
     where it is in none), "mean": the mean of those F (None unless all are defined), "windows":
     F counts of windows where defined}, for the metrics the method has (CARRIED: the semantic
     ones; with carried labels alone, the model: the others)."""
-    windows, metrics = evaluation.windows, evaluation.config.metrics
+    windows, names = evaluation.windows, reported_metrics(evaluation)
     return {
-        method: _summarise([w.methods[method].values for w in windows], metrics)
+        method: _summarise([w.methods[method].values for w in windows], names)
         for method in windows[0].methods
     }
 
@@ -167,7 +202,7 @@ def to_json(evaluation: Evaluation) -> dict[str, Any]:
     one) and every window's scores (in window order; timings are left out, so that any number
     of workers gives the same file)."""
     config, metadata = evaluation.config, evaluation.metadata
-    metrics = config.metrics
+    names = reported_metrics(evaluation)
     return {
         "source": evaluation.source,
         "scans": evaluation.scans,
@@ -180,6 +215,7 @@ def to_json(evaluation: Evaluation) -> dict[str, Any]:
         "semantic_model": _path(config.semantic_model_path),
         "label_model": _path(config.label_model_path),
         "labelling": config.labelling,
+        "mover_radius": MOVER_RADIUS if _labelled(evaluation) else None,
         "methods": list(evaluation.windows[0].methods),
         "summary": summary(evaluation),
         GROUND_TRUTH: truth_summary(evaluation),
@@ -191,9 +227,10 @@ def to_json(evaluation: Evaluation) -> dict[str, Any]:
                 "posed": window.posed,
                 "odometry": window.odometry,
                 "labels": window.labels,
+                "mover_pixels": None if window.movers is None else list(window.movers),
                 "methods": {
                     name: {
-                        **{m: list(s.values[m]) for m in metrics if m in s.values},
+                        **{m: list(s.values[m]) for m in names if m in s.values},
                         "points": list(s.points),
                     }
                     for name, s in window.methods.items()
@@ -285,6 +322,25 @@ def _semantics(evaluation: Evaluation, table: Summary) -> list[str]:
     ]
 
 
+def _movers(evaluation: Evaluation, table: Summary) -> list[str]:
+    """The mover table with its notes, or the note that the source has no labels."""
+    if not _labelled(evaluation):
+        return ["", NO_MOVERS_NOTE]
+    windows = evaluation.windows
+    seen = sum(window.movers is not None and any(window.movers) for window in windows)
+    columns = _having(table, MOVER_METRICS)
+    return [
+        "",
+        "## Moving objects",
+        "",
+        f"Windows whose true future scans have mover pixels: {seen} of {len(windows)}.",
+        "",
+        *_table({name: table[name] for name in columns}, MOVER_METRICS, evaluation, columns),
+        "",
+        MOVERS_NOTE,
+    ]
+
+
 def _ego_motion(evaluation: Evaluation) -> str:
     """Where the posed baselines' ego-motion came from, counted over the windows."""
     windows = evaluation.windows
@@ -331,6 +387,7 @@ def markdown(evaluation: Evaluation) -> str:
         *([NODE_NOTE] if "node" in methods else []),
         PAPER,
     ]
+    lines += _movers(evaluation, table)
     if evaluation.config.semantic_model_path is not None:
         lines += _semantics(evaluation, table)
     return "\n".join([*lines, ""])
@@ -370,10 +427,10 @@ def timing(evaluation: Evaluation) -> str:
 def _write_csv(evaluation: Evaluation, path: Path) -> None:
     """One row per window, method and step; with a semantic model also the ground truth's rows
     (only its semantic metrics, no points)."""
-    metrics = evaluation.config.metrics
+    names = reported_metrics(evaluation)
     with path.open("w", newline="") as file:
         writer = csv.writer(file)
-        writer.writerow(["window", "first_scan", "last_scan", "method", "step", *metrics, "points"])
+        writer.writerow(["window", "first_scan", "last_scan", "method", "step", *names, "points"])
         for window in evaluation.windows:
             rows: list[tuple[str, Values, list[int | str]]] = [
                 (name, scores.values, list(scores.points))
@@ -384,7 +441,7 @@ def _write_csv(evaluation: Evaluation, path: Path) -> None:
                 rows.append((GROUND_TRUTH, window.truth, [""] * steps))
             for name, values, points in rows:
                 for step, count in enumerate(points):
-                    cells = [values[m][step] if m in values else None for m in metrics]
+                    cells = [values[m][step] if m in values else None for m in names]
                     writer.writerow(
                         [
                             window.number,
@@ -411,4 +468,7 @@ def write_report(evaluation: Evaluation, folder: Path) -> list[Path]:
     prefix = f"window_{evaluation.picture}"
     written.append(plots.birds_eye(evaluation.images, folder / f"{prefix}_birds_eye.png"))
     written.append(plots.range_images(evaluation.images, folder / f"{prefix}_range_images.png"))
+    movers = evaluation.images.movers
+    if movers is not None and movers.any():
+        written.append(plots.movers(evaluation.images, folder / f"{prefix}_movers.png"))
     return written

@@ -4,7 +4,8 @@ Per step: the Chamfer distance (m^2) of the predicted points (re-projected kept 
 true ones (re-projected pixels of the true scan's range image: both sides alike), exact on the
 full clouds and on `samples` random points of each (the paper's 65,536, seeded); L_R on the range
 before masking and L_M on the mask logits, as metrics.range_loss / mask_loss define them; with a
-semantic model, L_S and semantic similarity (see `semantics`), and the latter of the true images.
+semantic model, L_S and semantic similarity (see `semantics`), and the latter of the true images;
+the mover metrics of `movers` (None without the source's labels of the future scans).
 With carried labels (`EvaluationConfig.labelling`), the model's semantic metrics are also (or
 instead) those of its labels carried from the newest past scan: a column of its own (CARRIED)
 holding only the semantic metrics.
@@ -29,6 +30,7 @@ from pcpnet_ros.evaluation.methods import (
     build_methods,
     check_methods,
 )
+from pcpnet_ros.evaluation.movers import MOVER_METRICS, mover_scores
 from pcpnet_ros.evaluation.semantics import SEMANTIC_METRICS, Semantics, Values, WindowTruth
 from pcpnet_ros.metrics import PAPER_SAMPLED_POINTS, chamfer_distance, mask_loss, range_loss
 from pcpnet_ros.model.runtime import ModelMetadata, read_metadata
@@ -130,10 +132,12 @@ class MethodScores:
 
 @dataclass(frozen=True)
 class WindowImages:
-    """A window's pictures: its true future range images [F, H, W] and each method's Prediction."""
+    """A window's pictures: its true future range images [F, H, W], each method's Prediction and
+    the true images' mover pixels [F, H, W] (None: the source has no labels)."""
 
     truth: npt.NDArray[np.float32]
     predictions: dict[str, Prediction]
+    movers: npt.NDArray[np.bool_] | None = None
 
 
 @dataclass(frozen=True)
@@ -143,7 +147,8 @@ class WindowScores:
     `odometry` when the stream odometry gave them (neither: KISS-ICP over its past scans alone,
     where a method needed them); `images` for the window chosen for pictures, else None. With a
     semantic model, `truth` holds the true range images' semantic metrics and `labels` where the
-    target labels came from (semantics.LABELS_FROM_*; None: none, so no semantic similarity)."""
+    target labels came from (semantics.LABELS_FROM_*; None: none, so no semantic similarity).
+    `movers` counts each true future image's mover pixels (None: the source has no labels)."""
 
     number: int
     indices: tuple[int, ...]
@@ -154,6 +159,7 @@ class WindowScores:
     images: WindowImages | None
     truth: Values | None
     labels: str | None
+    movers: tuple[int, ...] | None = None
 
 
 def _chamfer(
@@ -191,9 +197,11 @@ class Scorer:
         window: EvaluationWindow,
         output: MethodOutput,
         semantic: WindowTruth | None,
+        movers: npt.NDArray[np.bool_] | None,
         labelled: bool = True,
     ) -> MethodScores:
-        """Every metric of one method's output; the semantic ones only when `labelled`."""
+        """Every metric of one method's output; the semantic ones only when `labelled`, the
+        mover ones None without `movers` (the true future images' mover pixels)."""
         start = time.perf_counter()
         values: dict[str, list[float | None]] = {name: [] for name in METRICS}
         points = []
@@ -208,6 +216,14 @@ class Scorer:
             values["range_loss"].append(float(range_loss(output.range[step], target)))
             values["mask_loss"].append(float(mask_loss(output.mask_logits[step], target)))
         scores: Values = {name: tuple(value) for name, value in values.items()}
+        steps = len(window.future_range)
+        scores.update(
+            dict.fromkeys(MOVER_METRICS, (None,) * steps)
+            if movers is None
+            else mover_scores(
+                window.future_range, movers, output.prediction.range, output.prediction.geometry
+            )
+        )
         label_seconds = None
         if self.semantics is not None and semantic is not None and labelled:
             label_start = time.perf_counter()
@@ -238,24 +254,36 @@ class Scorer:
         return MethodScores(values, model.points, output.seconds, seconds, labelling.seconds)
 
     def _scores(
-        self, window: EvaluationWindow, outputs: dict[str, MethodOutput], truth: WindowTruth | None
+        self,
+        window: EvaluationWindow,
+        outputs: dict[str, MethodOutput],
+        truth: WindowTruth | None,
+        movers: npt.NDArray[np.bool_] | None,
     ) -> dict[str, MethodScores]:
         """Every method's scores, the model's carried labels (CARRIED) right after its own."""
         scores = {}
         for name, output in outputs.items():
             model = name == "model"
-            scores[name] = self._score(window, output, truth, not model or self.config.predicts)
+            labelled = not model or self.config.predicts
+            scores[name] = self._score(window, output, truth, movers, labelled)
             if model and truth is not None and self.config.carries:
                 scores[CARRIED] = self._carried(window, output, truth, scores[name])
         return scores
 
-    def __call__(self, number: int, window: EvaluationWindow, keep_images: bool) -> WindowScores:
-        """Window `number`'s scores, with its images when `keep_images`."""
+    def __call__(
+        self,
+        number: int,
+        window: EvaluationWindow,
+        keep_images: bool,
+        movers: npt.NDArray[np.bool_] | None = None,
+    ) -> WindowScores:
+        """Window `number`'s scores, with its images when `keep_images`; `movers` [F, H, W] are
+        its true future images' mover pixels (None: the source has no labels)."""
         outputs = {name: method(window) for name, method in self.methods.items()}
         images = None
         if keep_images:
             predictions = {name: output.prediction for name, output in outputs.items()}
-            images = WindowImages(window.future_range, predictions)
+            images = WindowImages(window.future_range, predictions, movers)
         truth = None if self.semantics is None else self.semantics.truth(window)
         return WindowScores(
             number,
@@ -263,8 +291,9 @@ class Scorer:
             window.past.stamp_ns,
             window.past_poses is not None and not window.odometry,
             window.odometry,
-            self._scores(window, outputs, truth),
+            self._scores(window, outputs, truth, movers),
             images,
             None if truth is None else truth.score(truth.probabilities),
             None if truth is None else truth.labels_from,
+            None if movers is None else tuple(int(n) for n in movers.sum(axis=(1, 2))),
         )

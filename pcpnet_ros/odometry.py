@@ -120,6 +120,21 @@ class StreamOdometry:
         self.scans += 1
         return pose
 
+    @property
+    def can_coast(self) -> bool:
+        """Whether `coast` can extrapolate: two scans registered since the last reset."""
+        return self.scans >= 2
+
+    def coast(self) -> npt.NDArray[np.float64]:
+        """The pose of a scan not registered (a node shedding work), extrapolated at the last
+        step's motion; the next `register` starts from one step further, so the track goes on."""
+        if not self.can_coast:
+            raise OdometryError("coasting needs two registered scans")
+        pose: npt.NDArray[np.float64] = self._odometry.last_pose @ self._odometry.last_delta
+        self._odometry.last_pose = pose
+        self.scans += 1
+        return np.array(pose, dtype=np.float64)
+
 
 def track_breaks(
     last: tuple[str, int] | None, frame_id: str, stamp_ns: int, period_ns: int | None

@@ -52,6 +52,12 @@ class LatestWorker(Generic[T]):
             return self._replaced
 
     @property
+    def waiting(self) -> int:
+        """Items put and not yet taken by the handler."""
+        with self._condition:
+            return len(self._items)
+
+    @property
     def cancelled(self) -> bool:
         """True once `stop` was called: a handler checks it between steps and returns early."""
         return self._cancelled.is_set()

@@ -23,6 +23,7 @@ __all__ = [
     "TRANSPORT_HINT",
     "Diagnostics",
     "Timings",
+    "loss_cause",
 ]
 
 LOSS_WINDOW_S = 10.0
@@ -33,6 +34,23 @@ STATUS_NAME = "pcpnet_ros: predictor"
 ODOMETRY_FAILED, ODOMETRY_MISSING = "odometry_failed", "odometry_missing"
 """Rejection reasons of scans without ego-motion: registration failed or jumped, or no odometry
 message matched the scan's stamp; `odometry_failures` counts both."""
+
+
+def loss_cause(dropped_busy: int, lost_in_transport: int) -> str:
+    """What lost scans are put down to, from what the node sees: scans its intake dropped while
+    starved of CPU, samples DDS reported lost in transport (a gap in the writer's sequence), or
+    neither, when the scans never reached this node's reader."""
+    causes = []
+    if dropped_busy:
+        causes.append(f"{dropped_busy} dropped by this node, starved of CPU for seconds")
+    if lost_in_transport:
+        causes.append(f"{lost_in_transport} reported lost in transport by DDS ({TRANSPORT_HINT})")
+    if causes:
+        return "; ".join(causes)
+    return (
+        "this node was keeping up and DDS reported no loss: the publisher did not send them, or "
+        f"they were lost before reaching this node's reader ({TRANSPORT_HINT})"
+    )
 
 
 class Timings:
@@ -90,10 +108,15 @@ class Diagnostics:
         self._resets: collections.Counter[str] = collections.Counter()
 
     def count(self, name: str, number: int = 1) -> None:
-        """Add `number` to counter `name` (received, failed, memory_trims, odometry_received,
-        odometry_published)."""
+        """Add `number` to counter `name` (received, failed, memory_trims, transport_lost,
+        odometry_received, odometry_published, odometry_shed, odometry_restarts)."""
         with self._lock:
             self._counters[name] += number
+
+    def counter(self, name: str) -> int:
+        """The value of counter `name` (0 before its first count)."""
+        with self._lock:
+            return self._counters[name]
 
     def reject(self, reason: str) -> None:
         with self._lock:
@@ -145,10 +168,12 @@ class Diagnostics:
         model_trained: bool,
         doubted_period_ns: int | None = None,
         labelling_skipped: int = 0,
+        dropped_busy: int = 0,
     ) -> dict[str, Any]:
         """Counters and latency medians, as reported on /diagnostics; `doubted_period_ns` is
         ScanWindow.doubted_period_ns (0 s in the values when there is none);
-        `labelling_skipped` the predictions the labelling stage skipped for a newer one."""
+        `labelling_skipped` the predictions the labelling stage skipped for a newer one;
+        `dropped_busy` the scans the intake dropped from its full queue."""
         lost_per_s, lost_fraction = self.recent_loss()
         with self._lock:
             counters = self._counters
@@ -158,6 +183,8 @@ class Diagnostics:
                 "scans_rejected": sum(self._rejections.values()),
                 "scans_duplicate": counters["duplicates"],
                 "scans_lost": counters["lost"],
+                "scans_dropped_busy": dropped_busy,
+                "scans_lost_in_transport": counters["transport_lost"],
                 "scans_lost_per_s": round(lost_per_s, 2),
                 "scans_lost_fraction": round(lost_fraction, 4),
                 "scan_period_s": period_ns / 1e9 if period_ns else 0.0,
@@ -171,6 +198,8 @@ class Diagnostics:
                 "memory_trims": counters["memory_trims"],
                 "odometry_received": counters["odometry_received"],
                 "odometry_published": counters["odometry_published"],
+                "odometry_shed": counters["odometry_shed"],
+                "odometry_restarts": counters["odometry_restarts"],
                 "odometry_failures": sum(
                     self._rejections[reason] for reason in (ODOMETRY_FAILED, ODOMETRY_MISSING)
                 ),
@@ -200,9 +229,10 @@ def status(
     lost_fraction = values["scans_lost_fraction"]
     if lost_fraction > HIGH_LOSS_FRACTION:
         level = DiagnosticStatus.WARN
+        cause = loss_cause(values["scans_dropped_busy"], values["scans_lost_in_transport"])
         warnings["high_loss"] = (
-            f"losing {lost_fraction:.0%} of scans ({values['scans_lost_per_s']}/s): "
-            f"{TRANSPORT_HINT}"
+            f"losing {lost_fraction:.0%} of scans ({values['scans_lost_per_s']}/s); since the "
+            f"start: {cause}"
         )
         problems.append(warnings["high_loss"])
     spacing, period = values["scan_spacing_doubted_s"], values["scan_period_s"]

@@ -1,13 +1,15 @@
 """`predictor`: the rclpy node that turns a live LiDAR stream into F predicted future clouds.
 
 A thin shell around the core, composed of rooms of their own: node_settings (parameters),
-scan_intake (the window and its ego-motion: KISS-ICP in a thread of its own, or odometry
+scan_intake (the window and its ego-motion, in a thread of its own: KISS-ICP, or odometry
 matched by stamp), outputs (publishers and messages), diagnostics (counters and the status) and
-the core's LatestWorker. The subscription callback turns each message into a Scan once
-(to_scan), projects it once and hands it to the intake, which gives it its pose, pushes it into
-the ScanWindow and publishes the pose on pcpnet/odometry; the inference worker runs the model on
-the newest full window (a slow model skips windows instead of queueing them) and publishes its
-clouds and range images; the labelling stage, a worker of its own, labels the newest
+the core's LatestWorker. The subscription callback only turns each message into a Scan (a view
+of its buffer, to_scan) and queues it, so the DDS reader never waits on the node; the intake
+projects it, gives it its pose, pushes it into the ScanWindow and publishes the pose on
+pcpnet/odometry; the inference worker runs the model on the newest full window (a slow model
+skips windows instead of queueing them) and publishes its clouds and range images, recording
+per step the latency from the scan's arrival and the lead of the predicted moment over the
+publication; the labelling stage, a worker of its own, labels the newest
 prediction when it is free (skipping older ones) and publishes its probability and label
 images, so a slow labeller never delays a cloud (clouds with label fields wait for their
 labels); a timer publishes diagnostics. Bad input is counted and warned about, never raised
@@ -22,6 +24,7 @@ import contextlib
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,6 +35,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import QoSMessageLostInfo, SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -42,9 +46,9 @@ from sensor_msgs.msg import PointCloud2
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.memory import release_freed_memory
 from pcpnet_ros.model.runtime import ModelRuntime, default_model_path
-from pcpnet_ros.pipeline import Prediction, Predictor, ScanWindow, Window, project_scan
+from pcpnet_ros.pipeline import Prediction, Predictor, ScanWindow, Window
 from pcpnet_ros.pointcloud2 import PointCloudError, to_scan
-from pcpnet_ros.range_image import SCRATCH_POINTS, RangeImageError
+from pcpnet_ros.range_image import SCRATCH_POINTS
 from pcpnet_ros.ros import diagnostics, messages
 from pcpnet_ros.ros.diagnostics import Diagnostics
 from pcpnet_ros.ros.ego_motion import odometry_message
@@ -161,7 +165,7 @@ class PredictorNode(Node):
             self.context.ok,
         )
         self.intake = ScanIntake(
-            self.window, self.settings, self.diagnostics, self._throttle, hooks
+            self.window, self.geometry, self.settings, self.diagnostics, self._throttle, hooks
         )
         self._last_window_number = 0
         self._release_memory = False
@@ -183,7 +187,11 @@ class PredictorNode(Node):
             self.class_names = list(self.labeller.metadata.class_names)
             declare_class_names(self, self.class_names)
         self.subscription = self.create_subscription(
-            PointCloud2, self.settings.input_topic, self._on_cloud, qos_profile_sensor_data
+            PointCloud2,
+            self.settings.input_topic,
+            self._on_cloud,
+            qos_profile_sensor_data,
+            event_callbacks=SubscriptionEventCallbacks(message_lost=self._on_message_lost),
         )
         if self.intake.matcher is not None:
             self.odometry_subscription = self.create_subscription(
@@ -288,16 +296,20 @@ class PredictorNode(Node):
             self.get_logger().error(message)
 
     def _reject(self, message: PointCloud2, reason: str, detail: str, cause: str) -> None:
-        """Count and log (throttled per cause) a refused cloud, skipped in the window in its turn
-        (`ScanIntake.refused`)."""
-        self.intake.refused(messages.nanoseconds(message.header.stamp), message.header.frame_id)
-        self.diagnostics.reject(reason)  # counted once the window shows it
+        """Log (throttled per cause) a refused cloud, skipped in the window and counted in its
+        turn (`ScanIntake.refused`)."""
+        stamp_ns = messages.nanoseconds(message.header.stamp)
+        self.intake.refused(stamp_ns, message.header.frame_id, reason)
         self._throttle(
             f"rejected_{reason}:{cause}", self._warn, f"rejected a cloud ({reason}): {detail}"
         )
 
+    def _on_message_lost(self, info: QoSMessageLostInfo) -> None:
+        """DDS saw samples of the input topic lost in transport (counted, named as a cause)."""
+        self.diagnostics.count("transport_lost", info.total_count_change)
+
     def _on_cloud(self, message: PointCloud2) -> None:
-        """Read, project and push one scan into the window; hand a full window to the worker."""
+        """Decode one scan (a view of the message's buffer) and queue it for the intake."""
         arrival = time.perf_counter()
         self.diagnostics.count("received")
         points = int(message.height) * int(message.width)
@@ -316,17 +328,8 @@ class PredictorNode(Node):
         if not len(scan.points):
             self._reject(message, "empty", "the cloud has no points", "empty")
             return
-        try:
-            projected = project_scan(scan, self.geometry)
-        except RangeImageError as error:
-            self._reject(message, "unprojectable", str(error), "unprojectable")
-            return
-        if not projected.projection.valid.any():
-            detail = "no finite point with a range above 0"
-            self._reject(message, "no_valid_points", detail, "no_valid_points")
-            return
-        self.diagnostics.timings.add("projection_ms", (time.perf_counter() - arrival) * 1e3)
-        self.intake.scan(projected, arrival)
+        self.diagnostics.timings.add("decode_ms", (time.perf_counter() - arrival) * 1e3)
+        self.intake.scan(scan, arrival)
 
     def _hand_to_worker(self, window: Window, arrival: float) -> None:
         self._worker.put((window, arrival))
@@ -378,7 +381,14 @@ class PredictorNode(Node):
         if coupled:
             prediction = self.predictor.label_window(prediction, window, label_steps)
         kinds = (CLOUD, RANGE, SEMANTICS, LABELS) if coupled else (CLOUD, RANGE)
-        published = self._publish(window, prediction, kinds, self._worker)
+
+        def step_published(step: int) -> None:
+            timings = self.diagnostics.timings
+            timings.add(f"latency_ms_t{step}", (time.perf_counter() - arrival) * 1e3)
+            lead_ns = window.future_stamp_ns(step) - self.get_clock().now().nanoseconds
+            timings.add(f"lead_ms_t{step}", lead_ns / 1e6)
+
+        published = self._publish(window, prediction, kinds, self._worker, step_published)
         if published is None:
             return
         done = time.perf_counter()
@@ -423,10 +433,11 @@ class PredictorNode(Node):
         prediction: Prediction,
         kinds: tuple[str, ...],
         worker: LatestWorker[Any],
+        step_published: Callable[[int], None] | None = None,
     ) -> collections.Counter[str] | None:
         """Build and publish the outputs among `kinds` someone receives, step after step (step
-        k + 1 built while step k is published); the count per kind, None once `worker` was
-        cancelled (it stops between steps)."""
+        k + 1 built while step k is published, `step_published(k)` told once step k is out);
+        the count per kind, None once `worker` was cancelled (it stops between steps)."""
         settings, toggles = self.settings, self._toggles()
         semantics = prediction.semantics
         future = settings.stamp_mode == "future"
@@ -457,6 +468,8 @@ class PredictorNode(Node):
                 for output, message in built:
                     output.publisher.publish(message)
                     published[output.kind] += 1
+                if built and step_published is not None:
+                    step_published(step + 1)
         return published
 
     def statistics(self) -> dict[str, Any]:
@@ -464,12 +477,9 @@ class PredictorNode(Node):
         period_ns, doubted_ns = self.intake.periods()
         trained = not self.runtime.metadata.is_placeholder
         skipped = 0 if self._labelling is None else self._labelling.replaced
-        values = self.diagnostics.statistics(
-            period_ns, self._worker.replaced, trained, doubted_ns, skipped
+        return self.diagnostics.statistics(
+            period_ns, self._worker.replaced, trained, doubted_ns, skipped, self.intake.dropped
         )
-        if self.intake.dropped is not None:
-            values["odometry_dropped"] = self.intake.dropped
-        return values
 
     def _publish_diagnostics(self) -> None:
         self._throttle.flush()
@@ -496,7 +506,7 @@ class PredictorNode(Node):
         self.outputs.diagnostics.publish(array)
 
     def close(self) -> None:
-        """Stop the odometry, inference and labelling workers, waiting for a scan or window in
+        """Stop the intake, inference and labelling workers, waiting for a scan or window in
         progress (the latter two stop between steps), then the message builder and the node."""
         self.intake.close()
         self._worker.stop()

@@ -1,8 +1,14 @@
-"""The predictor's way in: projected scans into the ScanWindow in arrival order, each with its
-pose (KISS-ICP registering every scan in a thread of its own, or a nav_msgs/Odometry message
-matched by stamp), clouds the node refused skipped in their turn, and every full window handed
-to the node. The node decodes and projects; the intake owns the window, its lock and the
-odometry, and reports through IntakeHooks, so it holds no publisher of its own."""
+"""The predictor's way in: decoded scans into the ScanWindow in arrival order, each projected and
+given its pose (KISS-ICP, or a nav_msgs/Odometry message matched by stamp) in a thread of its
+own, clouds refused skipped in their turn, and every full window handed to the node.
+
+The subscription callback only decodes (a view of the message's buffer) and queues, so the DDS
+reader is always taken from and no scan is lost because the node is busy. When the intake thread
+falls behind (a CPU shared with other processes), it sheds work instead of queueing it: a scan
+that arrived more than a scan period ago while newer ones wait is not registered, its pose
+extrapolated at constant velocity (`StreamOdometry.coast`), so windows stay within about one
+scan of the newest. The intake owns the window, its lock and the odometry, and reports through
+IntakeHooks, so it holds no publisher of its own."""
 
 from __future__ import annotations
 
@@ -16,24 +22,31 @@ import numpy.typing as npt
 from nav_msgs.msg import Odometry
 
 from pcpnet_ros.odometry import OdometryError, StreamOdometry, track_breaks
-from pcpnet_ros.pipeline import Arrival, ProjectedScan, ResetReason, ScanWindow, Window
-from pcpnet_ros.ros.diagnostics import (
-    ODOMETRY_FAILED,
-    ODOMETRY_MISSING,
-    TRANSPORT_HINT,
-    Diagnostics,
+from pcpnet_ros.pipeline import (
+    Arrival,
+    ProjectedScan,
+    ResetReason,
+    ScanWindow,
+    Window,
+    project_scan,
 )
+from pcpnet_ros.range_image import RangeImageError, SensorGeometry
+from pcpnet_ros.ros.diagnostics import ODOMETRY_FAILED, ODOMETRY_MISSING, Diagnostics, loss_cause
 from pcpnet_ros.ros.ego_motion import OdometryMatcher, Released, extrinsic_matrix
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.node_settings import PredictorSettings
+from pcpnet_ros.scan import Scan
 from pcpnet_ros.worker import LatestWorker
 
-__all__ = ["ODOMETRY_BACKLOG", "IntakeHooks", "ScanIntake"]
+__all__ = ["DEFAULT_PERIOD_S", "INTAKE_BACKLOG", "IntakeHooks", "ScanIntake"]
 
-ODOMETRY_BACKLOG = 10
-"""Scans waiting for KISS-ICP at most (a second at 10 Hz): the odometry thread registers every
-scan in order and catches up after a burst; beyond this the oldest waiting is dropped (counted
-as odometry_dropped) rather than the transport losing clouds behind a busy callback."""
+INTAKE_BACKLOG = 50
+"""Decoded scans waiting for the intake thread at most (5 s at 10 Hz). Shedding keeps the queue
+short; only a node starved for seconds fills it, and then the oldest waiting is dropped (counted
+as scans_dropped_busy, named as the cause of the gap it leaves)."""
+
+DEFAULT_PERIOD_S = 0.1
+"""The scan period shedding assumes until the window has measured one (a 10 Hz LiDAR)."""
 
 
 @dataclass(frozen=True)
@@ -52,30 +65,33 @@ class IntakeHooks:
 
 @dataclass(frozen=True)
 class _Waiting:
-    """A scan waiting for its ego-motion (in the odometry matcher's or KISS-ICP's queue):
-    projected (with its arrival time), or a cloud refused while scans waited, skipped in the
-    window in its turn."""
+    """A scan waiting in the intake's queue (decoded, with its arrival time) or in the odometry
+    matcher's (projected), or a cloud refused, skipped in the window in its turn."""
 
     frame_id: str
-    projected: ProjectedScan | None = None
+    stamp_ns: int
     arrival: float = 0.0
-    stamp_ns: int = 0
+    scan: Scan | None = None
+    projected: ProjectedScan | None = None
+    refused: str = ""
 
 
 class ScanIntake:
-    """The window and the ego-motion of the node with `settings` (`odometry_topic`: the
-    resolved name the node subscribed, for messages); `start` before the first scan, `close`
-    at the end."""
+    """The window and the ego-motion of the node with `settings`, projecting onto `geometry`
+    (`odometry_topic`: the resolved name the node subscribed, for messages); `start` before the
+    first scan, `close` at the end."""
 
     def __init__(
         self,
         window: ScanWindow,
+        geometry: SensorGeometry,
         settings: PredictorSettings,
         diagnostics: Diagnostics,
         throttle: ReasonThrottle,
         hooks: IntakeHooks,
     ) -> None:
         self.window = window
+        self.geometry = geometry
         self.settings = settings
         self.diagnostics = diagnostics
         self.throttle = throttle
@@ -83,37 +99,33 @@ class ScanIntake:
         self.odometry_topic = settings.odometry_topic
         self._lock = threading.Lock()  # the window, and the last scan it saw
         self._last_scan: tuple[str, int] | None = None
+        self._loss_marks = (0, 0)  # busy drops and transport losses at the last loss reported
         self.odometry: StreamOdometry | None = None
         self.matcher: OdometryMatcher[_Waiting] | None = None
         self._matcher_lock = threading.Lock()  # the matcher; scans leave it in order
-        self._worker: LatestWorker[_Waiting] | None = None
         if settings.ego_motion == "kiss_icp":
             self.odometry = StreamOdometry(voxel_size=settings.kiss_icp_voxel_size)
-            # a slow registration delays the window instead of stalling the subscription
-            # (where DDS would drop clouds)
-            self._worker = LatestWorker(
-                self._register_and_accept, hooks.failure, "pcpnet-odometry", ODOMETRY_BACKLOG
-            )
         elif settings.ego_motion == "odometry_topic":
             self.matcher = OdometryMatcher(
                 extrinsic_matrix(settings.odometry_extrinsic),
                 round(settings.odometry_stamp_tolerance * 1e9),
             )
+        self._worker: LatestWorker[_Waiting] = LatestWorker(
+            self._take, hooks.failure, "pcpnet-intake", INTAKE_BACKLOG
+        )
 
     def start(self) -> None:
-        """Start the odometry thread (with kiss_icp)."""
-        if self._worker is not None:
-            self._worker.start()
+        """Start the intake thread."""
+        self._worker.start()
 
     def close(self) -> None:
-        """Stop the odometry thread, waiting for a scan in progress."""
-        if self._worker is not None:
-            self._worker.stop()
+        """Stop the intake thread, waiting for a scan in progress."""
+        self._worker.stop()
 
     @property
-    def dropped(self) -> int | None:
-        """Scans dropped from KISS-ICP's full queue (None without kiss_icp)."""
-        return None if self._worker is None else self._worker.replaced
+    def dropped(self) -> int:
+        """Scans dropped from the intake's full queue (the node starved for seconds)."""
+        return self._worker.replaced
 
     def periods(self) -> tuple[int | None, int | None]:
         """The window's scan period and doubted period (ns; None where there is none)."""
@@ -130,32 +142,15 @@ class ScanIntake:
             with self._matcher_lock:
                 self.matcher.tolerance_ns = round(settings.odometry_stamp_tolerance * 1e9)
 
-    def scan(self, projected: ProjectedScan, arrival: float) -> None:
-        """A projected scan: to its ego-motion first (KISS-ICP's queue, the matcher), else
-        straight into the window."""
-        scan = projected.scan
-        if self.matcher is not None:
-            waiting = _Waiting(scan.frame_id, projected, arrival)
-            with self._matcher_lock:
-                self._handle_released(self.matcher.add_scan(scan.stamp_ns, waiting))
-        elif self._worker is not None:
-            self._worker.put(_Waiting(scan.frame_id, projected, arrival, scan.stamp_ns))
-        else:
-            self._accept(projected, None, arrival, self.settings.odometry_frame)
+    def scan(self, scan: Scan, arrival: float) -> None:
+        """A decoded scan: queued for the intake thread (never waits)."""
+        self._worker.put(_Waiting(scan.frame_id, scan.stamp_ns, arrival, scan))
 
-    def refused(self, stamp_ns: int, frame_id: str) -> None:
-        """A cloud the node refused: skipped in the window when it is the stream's next scan
-        (same frame, later stamp), so the gap it leaves is not taken for lost scans; while scans
-        wait for their odometry it queues behind them."""
-        if self._worker is not None:  # behind the scans waiting for KISS-ICP
-            self._worker.put(_Waiting(frame_id, stamp_ns=stamp_ns))
-            return
-        if self.matcher is not None:
-            with self._matcher_lock:
-                if self.matcher.waiting:
-                    self._handle_released(self.matcher.add_scan(stamp_ns, _Waiting(frame_id)))
-                    return
-        self._skip_refused(stamp_ns, frame_id)
+    def refused(self, stamp_ns: int, frame_id: str, reason: str) -> None:
+        """A cloud the node refused for `reason`: queued behind the scans before it, then
+        skipped in the window when it is the stream's next scan (same frame, later stamp), so
+        the gap it leaves is not taken for lost scans, and counted as rejected."""
+        self._worker.put(_Waiting(frame_id, stamp_ns, refused=reason))
 
     def odometry_message(self, message: Odometry) -> None:
         """Keep one odometry message; push the waiting scans it releases."""
@@ -163,6 +158,51 @@ class ScanIntake:
         with self._matcher_lock:
             assert self.matcher is not None
             self._handle_released(self.matcher.add_odometry(message))
+
+    def _take(self, waiting: _Waiting) -> None:
+        """The intake thread's step: project one scan (refused when it cannot be), then give it
+        its ego-motion and push it; a refused cloud is skipped in its turn."""
+        if not self.hooks.running():  # Ctrl-C: the scans still waiting are not handled
+            return
+        if waiting.scan is None:
+            self._refused_in_turn(waiting.stamp_ns, waiting.frame_id)
+            self.diagnostics.reject(waiting.refused)
+            return
+        start = time.perf_counter()
+        try:
+            projected = project_scan(waiting.scan, self.geometry)
+        except RangeImageError as error:
+            self._reject(waiting, "unprojectable", str(error))
+            return
+        if not projected.projection.valid.any():
+            self._reject(waiting, "no_valid_points", "no finite point with a range above 0")
+            return
+        self.diagnostics.timings.add("projection_ms", (time.perf_counter() - start) * 1e3)
+        if self.matcher is not None:
+            with self._matcher_lock:
+                queued = replace(waiting, scan=None, projected=projected)
+                self._handle_released(self.matcher.add_scan(waiting.stamp_ns, queued))
+        elif self.odometry is not None:
+            self._register_and_accept(projected, waiting.arrival)
+        else:
+            self._accept(projected, None, waiting.arrival, self.settings.odometry_frame)
+
+    def _reject(self, waiting: _Waiting, reason: str, detail: str) -> None:
+        """Skip in turn, count and log (throttled per reason) a scan the intake cannot use."""
+        self._refused_in_turn(waiting.stamp_ns, waiting.frame_id)
+        self.diagnostics.reject(reason)
+        message = f"rejected a cloud ({reason}): {detail}"
+        self.throttle(f"rejected_{reason}", self.hooks.warn, message)
+
+    def _refused_in_turn(self, stamp_ns: int, frame_id: str) -> None:
+        """Skip a refused cloud in the window, behind the scans still waiting for odometry."""
+        if self.matcher is not None:
+            with self._matcher_lock:
+                if self.matcher.waiting:
+                    queued = _Waiting(frame_id, stamp_ns)
+                    self._handle_released(self.matcher.add_scan(stamp_ns, queued))
+                    return
+        self._skip_refused(stamp_ns, frame_id)
 
     def _skip_refused(self, stamp_ns: int, frame_id: str) -> None:
         skipped = None
@@ -195,26 +235,31 @@ class ScanIntake:
         if skipped.reset is not None:
             self._log_reset(skipped)
 
-    def _register_and_accept(self, waiting: _Waiting) -> None:
-        """The odometry thread's step: register one scan with KISS-ICP and push it with its
-        pose (skipped without one); a cloud refused behind it is skipped in its turn."""
-        if not self.hooks.running():  # Ctrl-C: the scans still waiting are not registered
-            return
-        if waiting.projected is None:
-            self._skip_refused(waiting.stamp_ns, waiting.frame_id)
-            return
+    def _register_and_accept(self, projected: ProjectedScan, arrival: float) -> None:
+        """Register one scan with KISS-ICP (or coast over it when behind) and push it with its
+        pose; skipped without one."""
+        scan = projected.scan
         try:
-            pose = self._register(waiting.projected)
+            pose = self._register(projected, arrival)
         except OdometryError as error:
-            self._skip_without_odometry(
-                waiting.stamp_ns, waiting.frame_id, ODOMETRY_FAILED, str(error)
-            )
+            self.diagnostics.count("odometry_restarts")
+            self._skip_without_odometry(scan.stamp_ns, scan.frame_id, ODOMETRY_FAILED, str(error))
             return
-        self._accept(waiting.projected, pose, waiting.arrival, self.settings.odometry_frame)
+        self._accept(projected, pose, arrival, self.settings.odometry_frame)
 
-    def _register(self, projected: ProjectedScan) -> npt.NDArray[np.float64] | None:
+    def _behind(self, arrival: float) -> bool:
+        """Whether the intake is behind the stream: newer scans wait, and this one arrived more
+        than a scan period ago (registering it would delay every later window)."""
+        if not self._worker.waiting:
+            return False
+        period_ns = self.periods()[0]
+        period_s = period_ns / 1e9 if period_ns else DEFAULT_PERIOD_S
+        return time.perf_counter() - arrival > period_s
+
+    def _register(self, projected: ProjectedScan, arrival: float) -> npt.NDArray[np.float64] | None:
         """KISS-ICP's pose of a scan (None for a duplicate, which the window drops unregistered),
-        the odometry started over first where the track breaks (`odometry.track_breaks`)."""
+        the odometry started over first where the track breaks (`odometry.track_breaks`); when
+        the intake is behind, the pose extrapolated instead (`StreamOdometry.coast`)."""
         assert self.odometry is not None
         scan = projected.scan
         with self._lock:
@@ -223,7 +268,12 @@ class ScanIntake:
         if last == (scan.frame_id, scan.stamp_ns):
             return None
         if track_breaks(last, scan.frame_id, scan.stamp_ns, period_ns):
+            if self.odometry.scans:
+                self.diagnostics.count("odometry_restarts")
             self.odometry.reset()
+        elif self.odometry.can_coast and self._behind(arrival):
+            self.diagnostics.count("odometry_shed")
+            return self.odometry.coast()
         start = time.perf_counter()
         pose = self.odometry.register(scan.points)
         self.diagnostics.timings.add("odometry_ms", (time.perf_counter() - start) * 1e3)
@@ -286,6 +336,9 @@ class ScanIntake:
         if pushed.reset is ResetReason.ODOMETRY_FAILED:
             log = self.hooks.warn
         elif pushed.reset is ResetReason.SCANS_LOST:
-            message += f"; {pushed.lost} scan(s) lost before this one ({TRANSPORT_HINT})"
+            busy, transport = self.dropped, self.diagnostics.counter("transport_lost")
+            cause = loss_cause(busy - self._loss_marks[0], transport - self._loss_marks[1])
+            self._loss_marks = (busy, transport)
+            message += f"; {pushed.lost} scan(s) lost before this one: {cause}"
             log = self.hooks.warn
         self.throttle(f"reset_{pushed.reset.name}", log, message)

@@ -40,8 +40,9 @@ def _parser() -> argparse.ArgumentParser:
         prog="evaluate",
         description="Score PCPNet, repeat-last, constant velocity and the rigid world (the "
         "strongest hand-made predictor) on every window of P scans followed by F more (Chamfer "
-        "distance per step, full and 65,536 points, L_R, L_M; with --semantic-model also L_S and "
-        "semantic similarity).",
+        "distance per step, full and 65,536 points, L_R, L_M; on a labelled source also the "
+        "range error and Chamfer distance of the moving objects; with --semantic-model also L_S "
+        "and semantic similarity).",
     )
     parser.add_argument("source", metavar="SOURCE", help="bag, KITTI sequence folder or sim:...")
     parser.add_argument("--out", type=Path, required=True, help="folder for tables and pictures")

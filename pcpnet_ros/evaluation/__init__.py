@@ -1,7 +1,7 @@
 """Evaluation: every complete window of a source scored with the model and the baselines, per
 future step (Chamfer distance on full and sampled clouds, L_R, L_M; with a semantic model L_S and
-semantic similarity, also of the true images), written as tables and pictures. `evaluate`
-scores, `write_report` writes."""
+semantic similarity, also of the true images; on a labelled source the mover metrics of
+`movers`), written as tables and pictures. `evaluate` scores, `write_report` writes."""
 
 from __future__ import annotations
 

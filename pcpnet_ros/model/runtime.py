@@ -18,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from pcpnet_ros.memory import keep_freed_memory
 from pcpnet_ros.model.errors import ModelError
 from pcpnet_ros.model_file import check_device, load_module, parse_metadata, read_entry
 from pcpnet_ros.precision import DTYPES, PRECISIONS, has_onednn, unavailable_reason
@@ -232,6 +233,7 @@ class ModelRuntime:
         torch_device = check_device(device, ModelError)
         dtype = _check_precision(precision, torch_device)
         self.metadata = read_metadata(self.path)
+        keep_freed_memory()  # each forward pass reuses the last one's pages
         refusal = verdict_refusal(self.metadata, precision)
         if refusal is not None:
             raise ModelError(f"{self.path}: {refusal}")

@@ -19,6 +19,7 @@ from typing import Any
 import torch
 
 from pcpnet_ros.labels import LEARNING_MAP_INV
+from pcpnet_ros.memory import keep_freed_memory
 from pcpnet_ros.model_file import load_module, parse_metadata, read_entry
 from pcpnet_ros.range_image import EMPTY
 from pcpnet_ros.semantics.bonnetal import CHANNELS
@@ -210,6 +211,7 @@ def load_semantic_model(path: str | Path, onednn_fusion: bool = True) -> Semanti
     path = Path(path)
     fused = onednn_fusion and bool(torch.backends.mkldnn.is_available())  # type: ignore[no-untyped-call]
     metadata = read_semantic_metadata(path)
+    keep_freed_memory()  # each forward pass reuses the last one's pages
     module = load_module(path, torch.device("cpu"), SemanticModelError)
     loaded = SemanticModel(path, module.eval(), metadata, fused)
     h, w = metadata.geometry["height"], metadata.geometry["width"]

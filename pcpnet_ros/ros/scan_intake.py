@@ -7,8 +7,9 @@ reader is always taken from and no scan is lost because the node is busy. When t
 falls behind (a CPU shared with other processes), it sheds work instead of queueing it: a scan
 that arrived more than a scan period ago while newer ones wait is not registered, its pose
 extrapolated at constant velocity (`StreamOdometry.coast`), so windows stay within about one
-scan of the newest. The intake owns the window, its lock and the odometry, and reports through
-IntakeHooks, so it holds no publisher of its own."""
+scan of the newest. KISS-ICP runs in a process of its own (`OdometryProcess`): in this one it
+held the GIL long enough to starve the DDS executor. The intake owns the window, its lock and
+the odometry, and reports through IntakeHooks, so it holds no publisher of its own."""
 
 from __future__ import annotations
 
@@ -21,7 +22,8 @@ import numpy as np
 import numpy.typing as npt
 from nav_msgs.msg import Odometry
 
-from pcpnet_ros.odometry import OdometryError, StreamOdometry, track_breaks
+from pcpnet_ros.odometry import OdometryError, track_breaks
+from pcpnet_ros.odometry_process import OdometryProcess
 from pcpnet_ros.pipeline import (
     Arrival,
     ProjectedScan,
@@ -100,11 +102,11 @@ class ScanIntake:
         self._lock = threading.Lock()  # the window, and the last scan it saw
         self._last_scan: tuple[str, int] | None = None
         self._loss_marks = (0, 0)  # busy drops and transport losses at the last loss reported
-        self.odometry: StreamOdometry | None = None
+        self.odometry: OdometryProcess | None = None
         self.matcher: OdometryMatcher[_Waiting] | None = None
         self._matcher_lock = threading.Lock()  # the matcher; scans leave it in order
         if settings.ego_motion == "kiss_icp":
-            self.odometry = StreamOdometry(voxel_size=settings.kiss_icp_voxel_size)
+            self.odometry = OdometryProcess(voxel_size=settings.kiss_icp_voxel_size)
         elif settings.ego_motion == "odometry_topic":
             self.matcher = OdometryMatcher(
                 extrinsic_matrix(settings.odometry_extrinsic),
@@ -119,8 +121,10 @@ class ScanIntake:
         self._worker.start()
 
     def close(self) -> None:
-        """Stop the intake thread, waiting for a scan in progress."""
+        """Stop the intake thread, waiting for a scan in progress, then the odometry process."""
         self._worker.stop()
+        if self.odometry is not None:
+            self.odometry.close()
 
     @property
     def dropped(self) -> int:

@@ -1,0 +1,169 @@
+"""The predictor's intake without a node: every decoded scan reaches the window in order, and an
+intake behind the stream coasts over the registration of older scans instead of queueing it, so
+its windows keep every scan, each with a pose, on one odometry track."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pcpnet_ros.odometry import OdometryError, kiss_icp_poses
+from pcpnet_ros.odometry_process import OdometryProcess
+from pcpnet_ros.pipeline import ScanWindow, Window
+from pcpnet_ros.range_image import KITTI_HDL64
+from pcpnet_ros.ros.diagnostics import Diagnostics
+from pcpnet_ros.ros.log_throttle import ReasonThrottle
+from pcpnet_ros.ros.node_settings import PredictorSettings
+from pcpnet_ros.ros.scan_intake import IntakeHooks, ScanIntake
+from pcpnet_ros.scan import Scan
+from pcpnet_ros.sources.kitti import KittiSequence
+
+PERIOD_NS = 100_000_000
+STAMP0_NS = 1_000_000_000_000
+SCANS = 8
+
+
+@pytest.fixture(scope="module")
+def sample(shared_dir: Path) -> list[np.ndarray]:
+    """The first SCANS real scans, x, y, z."""
+    sequence = KittiSequence(shared_dir / "data" / "kitti_sample", "91")
+    return [np.ascontiguousarray(scan.xyz) for scan in list(sequence)[:SCANS]]
+
+
+class _Recorder:
+    """The intake's hooks: the windows and poses it hands on, its warnings and failures."""
+
+    def __init__(self, expected_poses: int) -> None:
+        self.windows: list[Window] = []
+        self.poses: list[tuple[int, np.ndarray]] = []
+        self.warnings: list[str] = []
+        self.failures: list[Exception] = []
+        self._expected = expected_poses
+        self.done = threading.Event()
+
+    def pose(self, stamp_ns: int, _frame: str, _child: str, pose: np.ndarray) -> None:
+        self.poses.append((stamp_ns, pose))
+        if len(self.poses) == self._expected:
+            self.done.set()
+
+    def hooks(self) -> IntakeHooks:
+        return IntakeHooks(
+            lambda window, _arrival: self.windows.append(window),
+            self.pose,
+            lambda _message: None,
+            self.warnings.append,
+            self.failures.append,
+            lambda: True,
+        )
+
+
+def _intake(recorder: _Recorder, diagnostics: Diagnostics) -> ScanIntake:
+    return ScanIntake(
+        ScanWindow(5),
+        KITTI_HDL64,
+        PredictorSettings(),  # ego_motion: kiss_icp
+        diagnostics,
+        ReasonThrottle(10.0),
+        recorder.hooks(),
+    )
+
+
+def test_an_intake_behind_the_stream_coasts_over_older_scans_and_keeps_every_scan(sample):
+    """Eight scans that arrived a second ago wait before the intake starts: the first two are
+    registered (coasting needs a step), the next five, each with a newer one waiting, coast,
+    and the newest is registered from the coasted track, near where KISS-ICP on every scan
+    puts it."""
+    recorder, diagnostics = _Recorder(SCANS), Diagnostics(semantics=False)
+    intake = _intake(recorder, diagnostics)
+    arrived = time.perf_counter() - 1.0
+    for number, points in enumerate(sample):
+        intake.scan(Scan(STAMP0_NS + number * PERIOD_NS, "velodyne", points), arrived)
+    intake.start()
+    try:
+        assert recorder.done.wait(60.0), recorder.failures
+    finally:
+        intake.close()
+    assert not recorder.failures and not recorder.warnings
+    assert diagnostics.counter("odometry_shed") == SCANS - 3
+    assert diagnostics.counter("odometry_restarts") == 0
+    assert [stamp for stamp, _ in recorder.poses] == [
+        STAMP0_NS + number * PERIOD_NS for number in range(SCANS)
+    ]
+    ends = [window.stamp_ns for window in recorder.windows]
+    assert ends == [STAMP0_NS + number * PERIOD_NS for number in range(4, SCANS)]
+    for window in recorder.windows:  # five consecutive scans, each with its pose
+        assert window.poses is not None and len(window.poses) == 5
+    registered = kiss_icp_poses(sample)
+    newest = recorder.poses[-1][1]
+    assert np.linalg.norm(newest[:3, 3] - registered[-1][:3, 3]) < 0.5
+    moved = np.linalg.norm(registered[-1][:3, 3] - registered[0][:3, 3])
+    assert moved > 2.0  # the sample moves: coasting had ground to cover
+
+
+def test_an_intake_that_keeps_up_registers_every_scan(sample):
+    """Scans handed one at a time, each after the last was pushed: nothing is shed, and the
+    poses are KISS-ICP's on every scan."""
+    recorder, diagnostics = _Recorder(SCANS), Diagnostics(semantics=False)
+    intake = _intake(recorder, diagnostics)
+    intake.start()
+    try:
+        for number, points in enumerate(sample):
+            intake.scan(
+                Scan(STAMP0_NS + number * PERIOD_NS, "velodyne", points), time.perf_counter()
+            )
+            deadline = time.monotonic() + 30.0
+            while len(recorder.poses) <= number and time.monotonic() < deadline:
+                time.sleep(0.005)
+    finally:
+        intake.close()
+    assert diagnostics.counter("odometry_shed") == 0
+    assert len(recorder.poses) == SCANS
+    np.testing.assert_allclose(
+        np.stack([pose for _, pose in recorder.poses]), kiss_icp_poses(sample), atol=1e-6
+    )
+
+
+def test_clouds_refused_by_the_node_are_skipped_in_turn_and_counted(sample):
+    """A refused cloud queued between two scans is counted once handled, and the window restarts
+    after it (a rejection, not a loss)."""
+    recorder, diagnostics = _Recorder(SCANS - 1), Diagnostics(semantics=False)
+    intake = _intake(recorder, diagnostics)
+    now = time.perf_counter()
+    for number, points in enumerate(sample):
+        stamp = STAMP0_NS + number * PERIOD_NS
+        if number == 3:
+            intake.refused(stamp, "velodyne", "empty")
+        else:
+            intake.scan(Scan(stamp, "velodyne", points), now)
+    intake.start()
+    try:
+        assert recorder.done.wait(60.0), recorder.failures
+    finally:
+        intake.close()
+    values = diagnostics.statistics(PERIOD_NS, 0, True)
+    assert values["rejected_empty"] == 1
+    assert values["scans_lost"] == 0
+    assert values["reset_scan_rejected"] == 1
+    assert recorder.windows == []  # four scans after the refused one: no full window yet
+
+
+def test_the_odometry_process_reports_kiss_icp_errors_and_its_own_end(sample):
+    """A degenerate scan is KISS-ICP's OdometryError through the socket (the track starts over);
+    once closed, the child is gone and a registration says so instead of hanging."""
+    odometry = OdometryProcess()
+    try:
+        odometry.register(sample[0])
+        odometry.register(sample[1])
+        assert odometry.can_coast
+        with pytest.raises(OdometryError, match="odometry needs 100"):
+            odometry.register(np.zeros((50, 3), np.float32))
+        assert odometry.scans == 0 and not odometry.can_coast
+        np.testing.assert_allclose(odometry.register(sample[2]), np.eye(4))  # a new track
+    finally:
+        odometry.close()
+    with pytest.raises(OdometryError, match="odometry process ended"):
+        odometry.register(sample[3])

@@ -12,10 +12,12 @@ import sys
 from pathlib import Path
 
 import pytest
+from slow_predictor import SLOW_S
 
 from pcpnet_ros.benchmarks.processes import FUTURE_STEPS, StreamRun, run_stream
 from pcpnet_ros.ros.scan_player import dropped
 from pcpnet_ros.ros.transport import large_data_profile, profile_environment
+from pcpnet_ros.sim.simulator import write_dataset
 
 from ros2_cli import ROS2, ros2, start
 
@@ -84,12 +86,16 @@ def _assert_losses_match_the_stamps(run: StreamRun) -> None:
 
 def _assert_windows_add_up(run: StreamRun, windows: int) -> None:
     """Each of the stream's `windows` was predicted, dropped while the node was busy, or never
-    formed because a scan of it did not arrive: all were formed when every scan arrived."""
+    formed because a scan of it did not arrive or was refused (the odometry fails where the
+    looped sample jumps back): when every scan arrived, a refused scan un-forms at most the
+    PAST windows holding it, and with none refused every window was formed."""
     formed = sum(run.value(f"windows_{k}") for k in ("predicted", "dropped", "failed"))
     assert run.value("windows_failed") == 0
     assert len(run.windows()) <= run.value("windows_predicted") <= formed <= windows
     if run.value("scans_received") == len(run.sent):
-        assert formed == windows, run.diagnostics
+        refused = run.value("scans_rejected")
+        assert windows - PAST * refused <= formed, run.diagnostics
+        assert formed == windows or refused, run.diagnostics
 
 
 def test_the_sample_at_10_hz_from_another_process_gives_windows_of_consecutive_scans(
@@ -131,6 +137,7 @@ def test_a_lossy_stream_never_yields_a_window_of_non_consecutive_scans(
     warnings = {message for level, message in run.statuses if level == 1}  # WARN
     assert any("Large clouds across processes" in message for message in warnings), run.statuses
     assert "window reset: scans missing" in run.log
+    assert "the publisher did not send them" in run.log  # the cause the node can see
 
 
 def test_ros2_topic_echo_and_hz_see_the_predictions(fast_model, ros2_environment, sequence):
@@ -160,3 +167,38 @@ def test_ros2_topic_echo_and_hz_see_the_predictions(fast_model, ros2_environment
             player.wait()
         node.interrupt()
         node.kill()
+
+
+DRIVE_SCANS = 30
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A simulated drive of DRIVE_SCANS scans, played once (no loop: one odometry track)."""
+    folder = tmp_path_factory.mktemp("drive")
+    write_dataset(folder, 1, DRIVE_SCANS, 5)
+    return folder / "sequences" / "00"
+
+
+def test_a_model_slower_than_the_stream_drops_windows_never_scans(
+    fast_model, ros2_environment, drive
+):
+    """The network sleeps SLOW_S (three scan periods) a window, in the node's own process: every
+    scan sent at 10 Hz is received and registered on one KISS-ICP track (a pose for each, no
+    restart), and the windows the network could not take are dropped, each window published
+    once, of consecutive scans."""
+    environment = profile_environment(large_data_profile(), ros2_environment)
+    slow = str(Path(__file__).with_name("slow_predictor.py"))
+    predictor = [sys.executable, slow, "--ros-args", "-p", f"model_path:={fast_model}",
+                 "-p", "diagnostics_period:=0.5", "-p", "semantics:=false"]  # fmt: skip
+    run = run_stream(predictor, environment, drive, DRIVE_SCANS, steps=STEPS)
+    assert len(run.sent) == DRIVE_SCANS
+    assert run.value("scans_received") == DRIVE_SCANS, run.log
+    assert run.value("scans_lost") == 0 and run.value("scans_dropped_busy") == 0
+    assert run.value("odometry_published") == DRIVE_SCANS
+    assert run.value("odometry_restarts") == 0 and run.value("odometry_failures") == 0
+    assert float(run.diagnostics["inference_ms"]) >= SLOW_S * 1e3  # the slow network ran
+    assert run.windows(), run.log
+    _assert_exact_stamps(run)
+    _assert_consecutive(run)
+    _assert_windows_add_up(run, DRIVE_SCANS - PAST + 1)

@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "StreamRun",
+    "cpu_load",
     "labelled_stream_row",
     "predictor_process",
     "run_stream",
@@ -164,17 +165,27 @@ def _median(values: list[float]) -> str:
 
 
 def stream_row(label: str, run: StreamRun, past: int = 5) -> str:
-    """One printable row: scans delivered and lost, the stream's windows predicted and dropped by
-    the node, and median latencies from a scan leaving the publisher to its window's first and
-    last predicted clouds arriving here."""
+    """Printable rows: scans delivered, lost, dropped by the busy node and shed by its odometry;
+    the stream's windows predicted and dropped; the node's median latency from a scan's arrival
+    to the publication of t+1 and t+F and their lead (the step's moment minus its publication,
+    negative: late); and, across the three processes, scan sent -> t+1 and t+F received."""
     windows = max(0, len(run.sent) - past + 1)
+    diagnostics, last = run.diagnostics, FUTURE_STEPS
     return (
         f"  {label:<18} scans received {run.value('scans_received'):3d}/{len(run.sent)} lost "
-        f"{run.value('scans_lost'):3d}  windows predicted {run.value('windows_predicted'):3d}/"
-        f"{windows} dropped {run.value('windows_dropped'):3d} (model "
-        f"{run.diagnostics.get('inference_ms', '?')} ms)  scan sent -> t+1 received "
-        f"{_median(_latencies_ms(run, 1))}, t+{FUTURE_STEPS} "
-        f"{_median(_latencies_ms(run, FUTURE_STEPS))} (medians)"
+        f"{run.value('scans_lost'):3d} (dropped busy {run.value('scans_dropped_busy')}, DDS "
+        f"{run.value('scans_lost_in_transport')}), odometry shed {run.value('odometry_shed')}; "
+        f"windows predicted {run.value('windows_predicted'):3d}/{windows} dropped "
+        f"{run.value('windows_dropped'):3d} (model {diagnostics.get('inference_ms', '?')} ms, "
+        f"prior {diagnostics.get('prior_ms', '?')} ms, odometry "
+        f"{diagnostics.get('odometry_ms', '?')} ms, projection "
+        f"{diagnostics.get('projection_ms', '?')} ms)\n"
+        f"  {'':<18} node: arrival -> t+1 published {diagnostics.get('latency_ms_t1', '?')} ms "
+        f"(lead {diagnostics.get('lead_ms_t1', '?')} ms), t+{last} "
+        f"{diagnostics.get(f'latency_ms_t{last}', '?')} ms (lead "
+        f"{diagnostics.get(f'lead_ms_t{last}', '?')} ms); scan sent -> t+1 received "
+        f"{_median(_latencies_ms(run, 1))}, t+{last} {_median(_latencies_ms(run, last))} "
+        "(medians)"
     )
 
 
@@ -193,10 +204,23 @@ def labelled_stream_row(label: str, run: StreamRun, past: int = 5) -> str:
     )
 
 
-def stream_timings(sequence: Path, model: Path, scans: int = 100) -> list[str]:
+@contextlib.contextmanager
+def cpu_load(processes: int) -> Iterator[None]:
+    """`processes` CPU-bound processes (busy loops, as a robot's other nodes) while inside."""
+    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(processes)]
+    try:
+        yield
+    finally:
+        for process in busy:
+            process.kill()
+            process.wait()
+
+
+def stream_timings(sequence: Path, model: Path, scans: int = 100, load: int = 0) -> list[str]:
     """Printable rows: delivery, windows and latency at 10 Hz, Fast DDS defaults vs the profile
-    (the dense `model`, clouds only), then the packaged models with every output subscribed, on
-    this machine's CPU."""
+    (the dense `model`, clouds only), then the packaged PCPNet with its clouds and the packaged
+    models with every output subscribed, on this machine's CPU, with `load` CPU-bound processes
+    running beside them."""
     from pcpnet_ros.benchmarks.core import cpu_description
     from pcpnet_ros.ros.transport import (
         large_data_profile,
@@ -210,9 +234,11 @@ def stream_timings(sequence: Path, model: Path, scans: int = 100) -> list[str]:
     ]  # fmt: skip
     rows = [
         f"node across processes: {scans} scans of {sequence} at 10 Hz from another process, "
-        f"model {model.name}; {cpu_description()}"
+        f"model {model.name}; {cpu_description()}; {load} CPU-bound process(es) beside"
     ]
-    with tempfile.TemporaryDirectory() as folder:
+    packaged = [*predictor[:4], "-p", "diagnostics_period:=0.5"]  # no model_path: the defaults
+    environment = profile_environment(large_data_profile())
+    with tempfile.TemporaryDirectory() as folder, cpu_load(load):
         profiles = {
             "Fast DDS defaults": write_defaults_profile(Path(folder) / "defaults.xml"),
             "shipped profile": large_data_profile(),
@@ -220,8 +246,9 @@ def stream_timings(sequence: Path, model: Path, scans: int = 100) -> list[str]:
         for label, profile in profiles.items():
             run = run_stream(predictor, profile_environment(profile), sequence, scans)
             rows.append(stream_row(label, run))
-    packaged = [*predictor[:4], "-p", "diagnostics_period:=0.5"]  # no model_path: the defaults
-    environment = profile_environment(large_data_profile())
-    run = run_stream(packaged, environment, sequence, scans, every_output=True)
-    rows.append(labelled_stream_row("packaged models", run))
+        clouds = [*packaged, "-p", "semantics:=false"]
+        run = run_stream(clouds, environment, sequence, scans)
+        rows.append(stream_row("default PCPNet", run))
+        run = run_stream(packaged, environment, sequence, scans, every_output=True)
+        rows.append(labelled_stream_row("packaged models", run))
     return rows

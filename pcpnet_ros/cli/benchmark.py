@@ -5,9 +5,10 @@ benchmark core [--source SOURCE]  projection, PointCloud2 decoding/encoding, Cha
 benchmark node [--source SOURCE] [--semantic-model FILE]
                                   the predictor's scan-to-last-output latency minus model time
                                   (and with semantics, minus both networks; labelling latency)
-benchmark node --processes [--source SEQUENCE_DIR] [--scans 100]
+benchmark node --processes [--source SEQUENCE_DIR] [--scans 100] [--load 2]
                                   across processes at 10 Hz: scans lost, windows predicted and
-                                  dropped, latency medians, on the CPU named
+                                  dropped, latency and lead medians, on the CPU named, with
+                                  --load CPU-bound processes beside
 benchmark evaluate [--source SOURCE] [--model FILE]  evaluate's time per window per method
 benchmark odometry SOURCE...      KISS-ICP's step errors against sources with poses
 benchmark train [--config C]... [--batch N]... [--precision fp32|bf16]... [--input NPZ]
@@ -157,7 +158,7 @@ def _run_node_processes(args: argparse.Namespace) -> int:
             write_dataset(Path(folder) / "drive", 1, 10, 0)
             sequence = Path(folder) / "drive" / "sequences" / "00"
         model = dense_model(Path(folder), REALTIME, name="realtime")
-        print("\n".join(stream_timings(sequence, model, scans=args.scans)))
+        print("\n".join(stream_timings(sequence, model, args.scans, args.load)))
     return 0
 
 
@@ -278,6 +279,13 @@ def _add_core_and_node_parsers(
         "sequence folder); Fast DDS defaults against the shipped profile",
     )
     node.add_argument("--scans", type=int, default=100, help="scans to send with --processes")
+    node.add_argument(
+        "--load",
+        type=int,
+        default=0,
+        help="with --processes: this many CPU-bound processes run beside the node (a robot's "
+        "other nodes)",
+    )
     node.add_argument(
         "--semantic-model",
         type=Path,

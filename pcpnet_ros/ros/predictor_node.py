@@ -383,10 +383,13 @@ class PredictorNode(Node):
         kinds = (CLOUD, RANGE, SEMANTICS, LABELS) if coupled else (CLOUD, RANGE)
 
         def step_published(step: int) -> None:
-            timings = self.diagnostics.timings
-            timings.add(f"latency_ms_t{step}", (time.perf_counter() - arrival) * 1e3)
-            lead_ns = window.future_stamp_ns(step) - self.get_clock().now().nanoseconds
-            timings.add(f"lead_ms_t{step}", lead_ns / 1e6)
+            """Step `step`'s latency from the scan's arrival, and its lead: how long before the
+            moment it predicts (k scan periods after the scan) it was out, for a scan that
+            arrives at its stamp (a clock-free measure: replayed stamps are not the node's time)."""
+            latency_ms = (time.perf_counter() - arrival) * 1e3
+            ahead_ms = step * window.scan_period_ns / 1e6
+            self.diagnostics.timings.add(f"latency_ms_t{step}", latency_ms)
+            self.diagnostics.timings.add(f"lead_ms_t{step}", ahead_ms - latency_ms)
 
         published = self._publish(window, prediction, kinds, self._worker, step_published)
         if published is None:

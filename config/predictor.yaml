@@ -3,8 +3,8 @@
 # Fixed once the node runs (nobody on the network can swap the model; setting one to its current
 # value succeeds, so `ros2 param load` of a `ros2 param dump` works): model_path,
 # semantics, semantic_model_path, device, precision, input_topic, output_qos_depth,
-# diagnostics_period, ego_motion, kiss_icp_voxel_size, odometry_topic, odometry_extrinsic,
-# odometry_frame.
+# diagnostics_period, ego_motion, kiss_icp_voxel_size, kiss_icp_point_stride, odometry_topic,
+# odometry_extrinsic, odometry_frame.
 # Standard node parameters (use_sim_time, ...) are accepted as for any ROS 2 node.
 pcpnet_predictor:
   ros__parameters:
@@ -82,6 +82,9 @@ pcpnet_predictor:
     # Metres: KISS-ICP's map voxel (0.1 .. 5; its own choice for a 64-beam car LiDAR is 1.0,
     # the one evaluate and train use; 1.5 registers about twice as fast, see README).
     kiss_icp_voxel_size: 1.0
+    # KISS-ICP registers every n-th point of a scan (1 .. 16): 2 keeps the step errors of every
+    # point on simulated drives and halves a KITTI scan's registration time (see README).
+    kiss_icp_point_stride: 2
     # frame_id of pcpnet/odometry with kiss_icp: the frame of the odometry's first scan. With
     # odometry_topic the messages keep the odometry's own frame_id.
     odometry_frame: pcpnet_odom

@@ -24,22 +24,32 @@ import numpy.typing as npt
 
 from pcpnet_ros.odometry import MAX_RANGE, MIN_RANGE, VOXEL_SIZE, OdometryError, StreamOdometry
 
-__all__ = ["OdometryProcess"]
+__all__ = ["POINT_STRIDE", "OdometryProcess"]
+
+POINT_STRIDE = 2
+"""The node registers every second point of a scan: on simulated drives with true poses the step
+errors stay those of every point (median 14-20 mm against 17-25, voxel 1.0) and a real KITTI scan
+registers in about 25 instead of 45 ms (README, Ego-motion)."""
 
 CLOSE_TIMEOUT_S = 5.0
 """How long `close` waits for the child before killing it."""
 
 
 class OdometryProcess:
-    """StreamOdometry's register / coast / reset, run in a child process; `close` at the end.
-    OdometryError as StreamOdometry raises it, or when the child is gone."""
+    """StreamOdometry's register / coast / reset, run in a child process, registering every
+    `point_stride`-th point of a scan; `close` at the end. OdometryError as StreamOdometry
+    raises it, or when the child is gone."""
 
     def __init__(
         self,
         max_range: float = MAX_RANGE,
         min_range: float = MIN_RANGE,
         voxel_size: float = VOXEL_SIZE,
+        point_stride: int = 1,
     ) -> None:
+        if point_stride < 1:
+            raise ValueError(f"point_stride must be >= 1, got {point_stride}")
+        self.point_stride = point_stride
         ours, theirs = socket.socketpair()
         command = [
             sys.executable, "-m", "pcpnet_ros.odometry_process", str(theirs.fileno()),
@@ -62,7 +72,7 @@ class OdometryProcess:
         if array.ndim != 2 or array.shape[1] < 3:
             self.reset()
             raise OdometryError(f"a scan must be an (N, >=3) array, got shape {array.shape}")
-        xyz = np.ascontiguousarray(array[:, :3], dtype=np.float32)
+        xyz = np.ascontiguousarray(array[:: self.point_stride, :3], dtype=np.float32)
         return self._pose(self._call("register", xyz))
 
     def coast(self) -> npt.NDArray[np.float64]:

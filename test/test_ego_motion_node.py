@@ -27,6 +27,7 @@ from rclpy.parameter_client import AsyncParameterClient
 from pcpnet_ros.benchmarks.processes import predictor_process
 from pcpnet_ros.metrics import chamfer_distance
 from pcpnet_ros.odometry import kiss_icp_poses
+from pcpnet_ros.odometry_process import POINT_STRIDE
 from pcpnet_ros.range_image import KITTI_HDL64, project, reproject
 from pcpnet_ros.ros import messages
 from pcpnet_ros.ros.client import OUTPUT_QOS, ClientTimeoutError, PredictorClient
@@ -39,6 +40,11 @@ from ros_harness import wait_for
 PERIOD_NS = 100_000_000
 STAMP0_NS = 1_000_000_000_000
 ODOMETRY = "/pcpnet/odometry"
+
+
+def _node_poses(scans: list[np.ndarray]) -> np.ndarray:
+    """kiss_icp_poses of the points the node registers (every POINT_STRIDE-th of each scan)."""
+    return kiss_icp_poses([scan[::POINT_STRIDE] for scan in scans])
 
 
 @pytest.fixture(scope="module")
@@ -152,8 +158,8 @@ def test_kiss_icp_poses_on_pcpnet_odometry_restart_after_a_failure_and_a_bag_loo
     }
     assert all(m.pose.covariance[0] == -1.0 and m.twist.covariance[0] == -1.0 for m in odometry)
     poses = _poses(odometry)
-    np.testing.assert_allclose(poses[:10], kiss_icp_poses(sample), rtol=0, atol=1e-9)
-    np.testing.assert_allclose(poses[10:14], kiss_icp_poses(sample[1:5]), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(poses[:10], _node_poses(sample), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(poses[10:14], _node_poses(sample[1:5]), rtol=0, atol=1e-9)
     np.testing.assert_allclose(poses[14:], poses[:5], rtol=0, atol=1e-9)
     for restart in (10, 14):
         np.testing.assert_allclose(poses[restart], np.eye(4), rtol=0, atol=1e-12)
@@ -311,7 +317,7 @@ def test_odometry_from_a_topic_and_from_kiss_icp_give_the_same_windows(
     KISS-ICP inside: the same poses published, the same prior (the untrained conditioned
     model predicts its prior), the same cloud."""
     scans = sample[:5]
-    poses = kiss_icp_poses(scans)
+    poses = _node_poses(scans)
     clouds, published = [], []
     for parameters in [(), ("ego_motion:=odometry_topic", "odometry_topic:=/test/odom")]:
         with _predictor(conditioned_model, tmp_path, *parameters) as node:

@@ -20,6 +20,7 @@ from rclpy.validate_topic_name import validate_topic_name
 
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.odometry import VOXEL_SIZE
+from pcpnet_ros.odometry_process import POINT_STRIDE
 from pcpnet_ros.pipeline import LABELLINGS, STANDING_STEP
 from pcpnet_ros.precision import PRECISIONS
 from pcpnet_ros.ros.ego_motion import EGO_MOTION_SOURCES, IDENTITY_EXTRINSIC, extrinsic_matrix
@@ -90,6 +91,7 @@ class PredictorSettings:
     warning_period: float = 5.0
     ego_motion: str = "kiss_icp"
     kiss_icp_voxel_size: float = VOXEL_SIZE
+    kiss_icp_point_stride: int = POINT_STRIDE
     odometry_topic: str = "/odom"
     odometry_extrinsic: list[float] = field(default_factory=lambda: list(IDENTITY_EXTRINSIC))
     odometry_stamp_tolerance: float = 0.005
@@ -201,6 +203,11 @@ _PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
         None,
     ),
     "kiss_icp_voxel_size": ("metres: KISS-ICP's map voxel (kiss_icp)", True, (0.1, 5.0)),
+    "kiss_icp_point_stride": (
+        "KISS-ICP registers every n-th point of a scan (kiss_icp)",
+        True,
+        (1, 16),
+    ),
     "odometry_topic": ("nav_msgs/Odometry topic (odometry_topic)", True, None),
     "odometry_extrinsic": (
         "x, y, z, qx, qy, qz, qw of the cloud's frame in the odometry's child frame "

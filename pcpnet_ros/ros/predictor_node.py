@@ -229,7 +229,10 @@ class PredictorNode(Node):
     def _ego_motion_text(self) -> str:
         settings = self.settings
         if self.ego_motion == "kiss_icp":
-            return f"KISS-ICP on the scans (voxel {settings.kiss_icp_voxel_size:g} m)"
+            return (
+                f"KISS-ICP on 1 in {settings.kiss_icp_point_stride} points of the scans (voxel "
+                f"{settings.kiss_icp_voxel_size:g} m), in a process of its own"
+            )
         if self.ego_motion == "odometry_topic":
             return (
                 f"nav_msgs/Odometry on {self.odometry_subscription.topic_name}, extrinsic "

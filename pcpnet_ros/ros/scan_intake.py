@@ -106,7 +106,10 @@ class ScanIntake:
         self.matcher: OdometryMatcher[_Waiting] | None = None
         self._matcher_lock = threading.Lock()  # the matcher; scans leave it in order
         if settings.ego_motion == "kiss_icp":
-            self.odometry = OdometryProcess(voxel_size=settings.kiss_icp_voxel_size)
+            self.odometry = OdometryProcess(
+                voxel_size=settings.kiss_icp_voxel_size,
+                point_stride=settings.kiss_icp_point_stride,
+            )
         elif settings.ego_motion == "odometry_topic":
             self.matcher = OdometryMatcher(
                 extrinsic_matrix(settings.odometry_extrinsic),

@@ -112,25 +112,36 @@ def _in_newest_frame(
     return transformed
 
 
+def _nearest_or_inf(
+    images: npt.NDArray[np.float32], rows: int, columns: int
+) -> npt.NDArray[np.float32]:
+    """`nearest_neighbour` with inf where there is none. The columns' minimum runs over the row
+    padded by its wrapped ends, its window doubling with each step (slices, no rolled copies)."""
+    along_row = np.where(images > 0, images, np.float32(np.inf))
+    reach = min(columns, images.shape[2])
+    if reach:
+        window, span = 2 * reach + 1, 1
+        wrapped = np.concatenate([along_row[..., -reach:], along_row, along_row[..., :reach]], 2)
+        while span < window:  # wrapped[..., i] is the minimum of span padded columns from i
+            step = min(span, window - span)
+            wrapped = np.minimum(wrapped[..., :-step], wrapped[..., step:])
+            span += step
+        along_row = wrapped
+    nearest = along_row.copy()
+    for row in range(1, min(rows, images.shape[1] - 1) + 1):  # rows do not wrap
+        np.minimum(nearest[:, row:], along_row[:, :-row], out=nearest[:, row:])
+        np.minimum(nearest[:, :-row], along_row[:, row:], out=nearest[:, :-row])
+    return nearest
+
+
 def nearest_neighbour(
     images: npt.NDArray[np.float32], rows: int, columns: int
 ) -> npt.NDArray[np.float32]:
     """For each pixel of range images [F, H, W] (-1 empty) the smallest range among the
     non-empty pixels at most `rows` rows and `columns` columns away, itself included (columns
     wrap: a full turn), -1 where there is none: the surface nearest the sensor around it, as a
-    z-buffer sees it. A separable minimum whose column reach doubles with each shift."""
-    far = np.float32(np.inf)
-    along_row = np.where(images > 0, images, far)
-    reach = 0
-    while reach < columns:
-        step = min(reach + 1, columns - reach)  # [-reach, reach] grows to [-reach - step, ...]
-        shifted = np.minimum(np.roll(along_row, step, axis=2), np.roll(along_row, -step, axis=2))
-        along_row = np.minimum(along_row, shifted)
-        reach += step
-    nearest = along_row.copy()
-    for row in range(1, min(rows, images.shape[1] - 1) + 1):  # rows do not wrap
-        np.minimum(nearest[:, row:], along_row[:, :-row], out=nearest[:, row:])
-        np.minimum(nearest[:, :-row], along_row[:, row:], out=nearest[:, :-row])
+    z-buffer sees it. A separable minimum."""
+    nearest = _nearest_or_inf(images, rows, columns)
     nearest[np.isinf(nearest)] = -1.0
     return nearest
 
@@ -187,10 +198,11 @@ def fill_holes(
 ) -> None:
     """Fill, in place, the holes of moved range images [F, H, W]: pixels left empty where the
     newest range image [H, W] has a point take the nearest range among their neighbours up to
-    `neighbours` (rows, columns) away, else the newest image's; the rigid world's last step."""
-    holes = (images < 0) & (newest_range > 0)
-    fill = np.broadcast_to(newest_range, images.shape)
+    `neighbours` (rows, columns) away, else the newest image's; the rigid world's last step.
+    It works on the flat indices of the holes alone, without masked copies."""
+    holes = np.flatnonzero((images < 0) & (newest_range > 0))
+    fill = newest_range.reshape(-1)[holes % newest_range.size]
     if any(neighbours):
-        nearest = nearest_neighbour(images, *neighbours)
-        fill = np.where(nearest > 0, nearest, fill)
-    images[holes] = fill[holes]
+        nearest = _nearest_or_inf(images, *neighbours).reshape(-1)[holes]
+        fill = np.where(np.isfinite(nearest), nearest, fill)
+    np.put(images, holes, fill)

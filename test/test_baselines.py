@@ -12,6 +12,7 @@ import pytest
 from pcpnet_ros.baselines import (
     BaselineError,
     constant_velocity,
+    fill_holes,
     last_motion,
     nearest_neighbour,
     predict_constant_velocity,
@@ -144,6 +145,21 @@ def test_nearest_neighbour_wraps_columns_not_rows():
     np.testing.assert_array_equal(nearest_neighbour(image, 1, 1)[0], expected)
     np.testing.assert_array_equal(nearest_neighbour(image, 0, 0), image)
     np.testing.assert_array_equal(nearest_neighbour(image, 0, 2)[0, 1], [-1.0] + [9.0] * 5)
+    np.testing.assert_array_equal(nearest_neighbour(image, 0, 10)[0, 1], [9.0] * 6)  # > a turn
+
+
+def test_fill_holes_fills_strided_images_in_place():
+    images = np.full((2, 3, 12), -1.0, dtype=np.float32)
+    view = images[:, :, ::2]  # [2, 3, 6], not contiguous
+    view[0, 1, 3] = 9.0
+    newest = np.full((3, 6), 4.0, dtype=np.float32)
+    newest[2] = -1.0  # the newest scan's empty pixels stay empty
+    fill_holes(view, newest, (1, 1))
+    expected = np.full((2, 3, 6), 4.0, dtype=np.float32)
+    expected[0, :2, 2:5] = 9.0
+    expected[:, 2] = -1.0
+    np.testing.assert_array_equal(view, expected)
+    np.testing.assert_array_equal(images[:, :, 1::2], -1.0)
 
 
 def test_one_odometry_over_the_stream_gives_every_window_its_poses(

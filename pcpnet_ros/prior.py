@@ -4,7 +4,7 @@ repeats k = 1..F times (nearest point wins), the holes the motion opened filled 
 world baseline fills them (`baselines.fill_holes`), so an untrained network is that baseline.
 
 It is `baselines.rigid_world` computed from the window's pixel points instead of the raw scans,
-rendered for all F steps at once (one scatter-min, float32 angles without the projection's
+rendered for all F steps at once (a scatter-min per scan, float32 angles without the projection's
 pixel-edge recomputation: a prior, not a measurement), so the node, `evaluate` and
 `train` share it at the cost of a few projections.
 """
@@ -55,32 +55,32 @@ def render_ranges(
 ) -> npt.NDArray[np.float32]:
     """Range images [F, H, W] (EMPTY where no point) of the clouds [N_s, 3] seen through
     transforms [S, F, 4, 4] (cloud s at step k: T[s, k] @ points), the nearest point winning
-    each pixel. Torch, not numpy: its vectorised atan2 and scatter-min are what make the prior
-    affordable at the sensor's rate."""
+    each pixel. Torch's vectorised atan2 and asin, in place on one cloud at a time, and numpy's
+    minimum.at (the scatter-min, order-free and so exact) make the prior affordable at the
+    sensor's rate."""
     height, width = geometry.shape
     steps = transforms.shape[1]
+    pixels = height * width
     matrices = torch.from_numpy(transforms.astype(np.float32))
-    moved = torch.cat(
-        [
-            torch.matmul(matrix[:, :3, :3], torch.from_numpy(points).T) + matrix[:, :3, 3:]
-            for points, matrix in zip(clouds, matrices, strict=True)
-        ],
-        dim=2,
-    )  # [F, 3, N]
-    x, y, z = moved.unbind(1)
-    depth = (x * x + y * y + z * z).sqrt_()
-    column = torch.atan2(y, x).mul_(-0.5 / math.pi).add_(0.5).mul_(width)
-    row = torch.where(depth > 0, z / depth, 0.0).clamp_(-1.0, 1.0).asin_()
-    row.add_(abs(geometry.fov_down)).mul_(-height / geometry.fov).add_(height)
-    # clamp(floor(v), 0, size - 1): truncation equals floor once negatives are clamped to 0
-    pixel = row.clamp_(0, height - 1).to(torch.int64).mul_(width)
-    pixel += column.clamp_(0, width - 1).to(torch.int64)
-    pixel += (torch.arange(steps) * (height * width))[:, None]
-    nearest = torch.full((steps * height * width,), math.inf)
-    nearest.scatter_reduce_(0, pixel.reshape(-1), depth.reshape(-1), reduce="amin")
-    nearest.masked_fill_(torch.isinf(nearest), EMPTY)
-    images: npt.NDArray[np.float32] = nearest.reshape(steps, height, width).numpy()
-    return images
+    offsets = torch.arange(0, steps * pixels, pixels, dtype=torch.float32)[:, None]  # exact
+    nearest = np.full(steps * pixels, np.inf, dtype=np.float32)
+    for points, matrix in zip(clouds, matrices, strict=True):
+        moved = torch.matmul(matrix[:, :3, :3], torch.from_numpy(np.ascontiguousarray(points.T)))
+        x, y, z = moved.add_(matrix[:, :3, 3:]).unbind(1)  # [F, N] each
+        depth = x * x
+        depth += y * y
+        depth += z * z
+        depth.sqrt_()
+        column = torch.atan2(y, x).mul_(-0.5 / math.pi).add_(0.5).mul_(width)
+        # z / depth, 0 where depth is 0 (0 / 0 and z / 0 alike): asin's argument
+        row = z.div_(depth).nan_to_num_(0.0, 0.0, 0.0).clamp_(-1.0, 1.0).asin_()
+        row.add_(abs(geometry.fov_down)).mul_(-height / geometry.fov).add_(height)
+        # clamp(floor(v), 0, size - 1), in floats: integers below 2^24 add up exactly
+        pixel = torch.add(offsets, row.clamp_(0, height - 1).trunc_(), alpha=width)
+        pixel += column.clamp_(0, width - 1).trunc_()
+        np.minimum.at(nearest, pixel.to(torch.int64).numpy().ravel(), depth.numpy().ravel())
+    images = torch.from_numpy(nearest).nan_to_num_(math.nan, EMPTY, EMPTY).numpy()  # inf: no point
+    return images.reshape(steps, height, width)
 
 
 def _motions(poses: npt.NDArray[np.float64], steps: int) -> npt.NDArray[np.float64]:
@@ -112,7 +112,10 @@ def rigid_prior(
     for image, points, pose in zip(
         window.ranges[-scans:], window.xyz[-scans:], window.poses[-scans:], strict=True
     ):
-        clouds.append(np.ascontiguousarray(points[image > 0], dtype=np.float32))
+        hits = (image > 0).reshape(-1)  # compress: far cheaper than points[image > 0]
+        clouds.append(
+            np.compress(hits, points.reshape(-1, 3).astype(np.float32, copy=False), axis=0)
+        )
         transforms.append(motions @ np.linalg.solve(newest, pose))  # via the newest scan's frame
     images = render_ranges(clouds, np.stack(transforms), geometry)
     fill_holes(images, window.ranges[-1])

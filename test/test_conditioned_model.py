@@ -40,6 +40,58 @@ def test_the_prior_is_the_rigid_world_of_the_window_pixels(real_window: Evaluati
         rigid_prior(dataclasses.replace(past, poses=None), FUTURE, KITTI_HDL64)
 
 
+def _reference_prior(window: Window) -> np.ndarray:
+    """The prior as first written, straightforwardly: one torch scatter-min over both scans'
+    moved pixel points, the neighbours' minimum over a padded copy, the holes filled by mask."""
+    assert window.poses is not None and window.xyz is not None
+    height, width = KITTI_HDL64.shape
+    newest = window.poses[-1]
+    inverse = np.linalg.inv(np.linalg.solve(window.poses[-2], newest))
+    motions = [inverse]
+    while len(motions) < FUTURE:
+        motions.append(inverse @ motions[-1])
+    moved = []
+    scans = zip(window.ranges[-2:], window.xyz[-2:], window.poses[-2:], strict=True)
+    for image, points, pose in scans:
+        matrix = torch.from_numpy(
+            (np.stack(motions) @ np.linalg.solve(newest, pose)).astype(np.float32)
+        )
+        cloud = torch.from_numpy(np.ascontiguousarray(points[image > 0], dtype=np.float32))
+        moved.append(torch.matmul(matrix[:, :3, :3], cloud.T) + matrix[:, :3, 3:])
+    x, y, z = torch.cat(moved, dim=2).unbind(1)
+    depth = (x * x + y * y + z * z).sqrt_()
+    column = torch.atan2(y, x).mul_(-0.5 / np.pi).add_(0.5).mul_(width)
+    row = torch.where(depth > 0, z / depth, 0.0).clamp_(-1.0, 1.0).asin_()
+    row.add_(abs(KITTI_HDL64.fov_down)).mul_(-height / KITTI_HDL64.fov).add_(height)
+    pixel = row.clamp_(0, height - 1).to(torch.int64).mul_(width)
+    pixel += column.clamp_(0, width - 1).to(torch.int64)
+    pixel += (torch.arange(FUTURE) * (height * width))[:, None]
+    nearest = torch.full((FUTURE * height * width,), np.inf)
+    nearest.scatter_reduce_(0, pixel.reshape(-1), depth.reshape(-1), reduce="amin")
+    images = nearest.masked_fill_(torch.isinf(nearest), -1.0).reshape(FUTURE, height, width)
+    images = images.numpy()
+    far = np.where(images > 0, images, np.inf)
+    far = np.pad(far, ((0, 0), (1, 1), (0, 0)), constant_values=np.inf)  # rows do not wrap
+    far = np.pad(far, ((0, 0), (0, 0), (3, 3)), "wrap")  # columns do
+    around = np.min(
+        [far[:, r : r + height, c : c + width] for r in range(3) for c in range(7)], axis=0
+    )
+    newest_range = np.broadcast_to(window.ranges[-1], images.shape)
+    holes = (images < 0) & (newest_range > 0)
+    images[holes] = np.where(np.isfinite(around), around, newest_range)[holes]
+    return images
+
+
+def test_the_prior_equals_its_straightforward_computation(real_window: EvaluationWindow) -> None:
+    """The optimised prior is bit for bit the reference's (training caches and trained models
+    hold it): the same pixel of every moved point, the same nearest range, the same fill."""
+    prior = rigid_prior(real_window.past, FUTURE, KITTI_HDL64)
+    reference = _reference_prior(real_window.past)
+    assert (prior > 0).mean() > 0.5
+    np.testing.assert_array_equal(prior > 0, reference > 0)
+    np.testing.assert_array_equal(prior.view(np.uint32), reference.view(np.uint32))
+
+
 def test_an_untrained_conditioned_network_predicts_its_prior(
     conditioned_model: Path, placeholder_model: Path, real_window: EvaluationWindow
 ) -> None:

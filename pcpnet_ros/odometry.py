@@ -14,6 +14,7 @@ from pcpnet_ros.scan_period import PAUSE_PERIODS
 
 __all__ = [
     "CONVERGENCE",
+    "MAX_ITERATIONS",
     "MAX_STEP_ROTATION",
     "MAX_STEP_TRANSLATION",
     "ODOMETRY_VERSION",
@@ -39,6 +40,12 @@ CONVERGENCE = 1e-3
 """ICP stops once an iteration moves the pose less than this (KISS-ICP's default: 1e-4). On
 the real sample the poses move by at most 5 mm (a tenth of a pixel at 30 m) and a
 registration takes about 70 % of the time (README, Ego-motion)."""
+
+MAX_ITERATIONS = 50
+"""ICP gives up after this many iterations (KISS-ICP's default: 500). Every scan of the real
+sample and of simulated drives converges well before (their poses are those of 500); a scan
+that does not (a jump in the stream) took up to 1.5 s on a busy 2-core CPU, holding up every
+scan behind it, and now about 0.2 s."""
 
 
 MAX_STEP_TRANSLATION = 5.0
@@ -80,7 +87,11 @@ class StreamOdometry:
         self._config = KISSConfig(
             data=DataConfig(max_range=max_range, min_range=min_range, deskew=False),
             mapping=MappingConfig(voxel_size=voxel_size),
-            registration=RegistrationConfig(max_num_threads=1, convergence_criterion=CONVERGENCE),
+            registration=RegistrationConfig(
+                max_num_iterations=MAX_ITERATIONS,
+                max_num_threads=1,
+                convergence_criterion=CONVERGENCE,
+            ),
         )
         self.min_range, self.max_range = min_range, max_range
         self.reset()

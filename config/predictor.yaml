@@ -2,7 +2,7 @@
 #   ros2 run pcpnet_ros predictor --ros-args --params-file config/predictor.yaml
 # Fixed once the node runs (nobody on the network can swap the model; setting one to its current
 # value succeeds, so `ros2 param load` of a `ros2 param dump` works): model_path,
-# semantics, semantic_model_path, device, precision, input_topic, output_qos_depth,
+# semantics, semantic_model_path, device, precision, network_threads, input_topic, output_qos_depth,
 # diagnostics_period, ego_motion, kiss_icp_voxel_size, kiss_icp_point_stride, odometry_topic,
 # odometry_extrinsic, odometry_frame.
 # Standard node parameters (use_sim_time, ...) are accepted as for any ROS 2 node.
@@ -23,6 +23,10 @@ pcpnet_predictor:
     device: cpu
     # fp32; bf16 (CPUs with AMX, or CUDA); fp16 (CUDA only).
     precision: fp32
+    # CPU threads of the networks' forward passes (0 .. 256); 0 = torch's choice, one per core.
+    # On a CPU shared with KISS-ICP and other nodes, fewer threads can predict as fast with
+    # less waiting on each other (benchmark node --processes measures it).
+    network_threads: 0
     # PointCloud2 input (sensor-data QoS). KITTI bags use /kitti/velo/pointcloud; remap with
     # --ros-args -r /kitti/velo/pointcloud:=/your/points
     input_topic: /kitti/velo/pointcloud

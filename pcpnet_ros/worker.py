@@ -12,6 +12,8 @@ without an active exception"). No ROS here.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
 from collections import deque
 from collections.abc import Callable
@@ -25,7 +27,9 @@ T = TypeVar("T")
 class LatestWorker(Generic[T]):
     """Runs `handle` on the items put, oldest first, in a thread of its own, until stopped,
     keeping at most `capacity` waiting; an exception from `handle` goes to `on_error` and the
-    worker goes on with the next item."""
+    worker goes on with the next item. `nice` > 0 lowers the thread's scheduling priority by as
+    much (Linux), and with it that of the threads it starts (a network's OpenMP team), so that
+    on a busy CPU the other threads of the process come first."""
 
     def __init__(
         self,
@@ -33,11 +37,13 @@ class LatestWorker(Generic[T]):
         on_error: Callable[[Exception], None],
         name: str = "latest-worker",
         capacity: int = 1,
+        nice: int = 0,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         self._handle = handle
         self._on_error = on_error
+        self._nice = nice
         self._condition = threading.Condition()
         self._items: deque[T] = deque(maxlen=capacity)
         self._replaced = 0
@@ -84,6 +90,8 @@ class LatestWorker(Generic[T]):
             return self._items.popleft()
 
     def _run(self) -> None:
+        if self._nice:
+            _lower_priority(self._nice)
         while True:
             item = self._take()
             if item is None:
@@ -102,3 +110,13 @@ class LatestWorker(Generic[T]):
             self._condition.notify_all()
         if self._thread.is_alive():
             self._thread.join()
+
+
+def _lower_priority(nice: int) -> None:
+    """Add `nice` to the calling thread's nice value (Linux: per thread; threads it creates
+    inherit it); nothing where the system has no per-thread priority."""
+    if not hasattr(os, "setpriority"):
+        return
+    thread = threading.get_native_id()
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, thread, os.getpriority(os.PRIO_PROCESS, thread) + nice)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from pcpnet_ros.odometry import OdometryError, kiss_icp_poses
-from pcpnet_ros.odometry_process import OdometryProcess
+from pcpnet_ros.odometry_process import POINT_STRIDE, OdometryProcess
 from pcpnet_ros.pipeline import ScanWindow, Window
 from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.ros.diagnostics import Diagnostics
@@ -106,7 +106,7 @@ def test_an_intake_behind_the_stream_coasts_over_older_scans_and_keeps_every_sca
 
 def test_an_intake_that_keeps_up_registers_every_scan(sample):
     """Scans handed one at a time, each after the last was pushed: nothing is shed, and the
-    poses are KISS-ICP's on every scan."""
+    poses are KISS-ICP's on every scan (of the points the node registers)."""
     recorder, diagnostics = _Recorder(SCANS), Diagnostics(semantics=False)
     intake = _intake(recorder, diagnostics)
     intake.start()
@@ -122,8 +122,9 @@ def test_an_intake_that_keeps_up_registers_every_scan(sample):
         intake.close()
     assert diagnostics.counter("odometry_shed") == 0
     assert len(recorder.poses) == SCANS
+    registered = kiss_icp_poses([points[::POINT_STRIDE] for points in sample])
     np.testing.assert_allclose(
-        np.stack([pose for _, pose in recorder.poses]), kiss_icp_poses(sample), atol=1e-6
+        np.stack([pose for _, pose in recorder.poses]), registered, atol=1e-9
     )
 
 

@@ -73,6 +73,7 @@ class PredictorSettings:
     semantic_model_path: str = ""
     device: str = "cpu"
     precision: str = "fp32"
+    network_threads: int = 0
     input_topic: str = DEFAULT_TOPIC
     stamp_mode: str = "future"
     scan_period: float = 0.0
@@ -154,6 +155,11 @@ _PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
     ),
     "device": ("cpu, cuda or cuda:N", True, None),
     "precision": ("fp32, bf16 (CPU with AMX or CUDA) or fp16 (CUDA)", True, None),
+    "network_threads": (
+        "CPU threads of the networks' forward passes; 0 = torch's choice (one per core)",
+        True,
+        (0, 256),
+    ),
     "input_topic": ("PointCloud2 topic to predict from (remappable)", True, None),
     "stamp_mode": (
         "future: step k at last stamp + k * scan_period; input: last stamp",

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import rclpy
+import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
@@ -91,6 +92,10 @@ __all__ = [
 
 OUTLIER_POINTS = 4 * SCRATCH_POINTS
 """After a cloud this large the freed heap is handed back to the system (next diagnostics tick)."""
+INFERENCE_NICE, LABELLING_NICE = 5, 10
+"""How much lower the inference and labelling stages (and their networks' threads) run than the
+rest of the node: on a CPU that cannot keep up, the intake (every scan, its odometry) and the
+DDS executor come first, then the clouds, and the labels get what is left."""
 ODOMETRY_SUBSCRIPTION_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 """Reliable, as odometry is published (nav_msgs convention, KISS-ICP's node): a best-effort
 subscription loses samples of a burst under Fast DDS's data sharing. A deep history keeps a
@@ -117,6 +122,8 @@ class PredictorNode(Node):
         # before any model loads: a name only the expansion shows invalid (/a//b) is one line
         resolve_input_topic(self, self.settings.input_topic)
 
+        if self.settings.network_threads:
+            torch.set_num_threads(self.settings.network_threads)
         path = self.settings.model_path or str(default_model_path())
         self.runtime = ModelRuntime(path, self.settings.device, self.settings.precision)
         metadata = self.runtime.metadata
@@ -211,13 +218,13 @@ class PredictorNode(Node):
         # builds step k + 1's messages while the worker publishes step k's
         self._builder = concurrent.futures.ThreadPoolExecutor(1, "pcpnet-outputs")
         self._worker: LatestWorker[tuple[Window, float]] = LatestWorker(
-            self._predict_and_publish, self._on_failure, "pcpnet-inference"
+            self._predict_and_publish, self._on_failure, "pcpnet-inference", nice=INFERENCE_NICE
         )
         self._worker.start()
         self._labelling: LatestWorker[_ToLabel] | None = None
         if self.labeller is not None:
             self._labelling = LatestWorker(
-                self._label_and_publish, self._on_failure, "pcpnet-labelling"
+                self._label_and_publish, self._on_failure, "pcpnet-labelling", nice=LABELLING_NICE
             )
             self._labelling.start()
         # one stage at a time writes and publishes semantic images (their messages are reused)
@@ -497,6 +504,7 @@ class PredictorNode(Node):
             "model": str(self.runtime.path),
             "device": self.runtime.device,
             "precision": self.runtime.precision,
+            "network_threads": torch.get_num_threads(),
             "odometry_source": self.ego_motion,
             **self.statistics(),
         }

@@ -5,7 +5,7 @@ own, clouds refused skipped in their turn, and every full window handed to the n
 The subscription callback only decodes (a view of the message's buffer) and queues, so the DDS
 reader is always taken from and no scan is lost because the node is busy. When the intake thread
 falls behind (a CPU shared with other processes), it sheds work instead of queueing it: a scan
-that arrived more than a scan period ago while newer ones wait is not registered, its pose
+that arrived more than two scan periods ago while newer ones wait is not registered, its pose
 extrapolated at constant velocity (`StreamOdometry.coast`), so windows stay within about one
 scan of the newest. KISS-ICP runs in a process of its own (`OdometryProcess`): in this one it
 held the GIL long enough to starve the DDS executor. The intake owns the window, its lock and
@@ -40,7 +40,7 @@ from pcpnet_ros.ros.node_settings import PredictorSettings
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.worker import LatestWorker
 
-__all__ = ["DEFAULT_PERIOD_S", "INTAKE_BACKLOG", "IntakeHooks", "ScanIntake"]
+__all__ = ["DEFAULT_PERIOD_S", "INTAKE_BACKLOG", "SHED_AFTER_PERIODS", "IntakeHooks", "ScanIntake"]
 
 INTAKE_BACKLOG = 50
 """Decoded scans waiting for the intake thread at most (5 s at 10 Hz). Shedding keeps the queue
@@ -49,6 +49,11 @@ as scans_dropped_busy, named as the cause of the gap it leaves)."""
 
 DEFAULT_PERIOD_S = 0.1
 """The scan period shedding assumes until the window has measured one (a 10 Hz LiDAR)."""
+
+SHED_AFTER_PERIODS = 2.0
+"""A scan that waited longer than this many scan periods, with newer ones behind it, is not
+registered (its pose coasts): the intake cannot keep up, and registering it would make every
+later window that much later. Below it a burst is caught up with every scan registered."""
 
 
 @dataclass(frozen=True)
@@ -256,12 +261,12 @@ class ScanIntake:
 
     def _behind(self, arrival: float) -> bool:
         """Whether the intake is behind the stream: newer scans wait, and this one arrived more
-        than a scan period ago (registering it would delay every later window)."""
+        than SHED_AFTER_PERIODS scan periods ago."""
         if not self._worker.waiting:
             return False
         period_ns = self.periods()[0]
         period_s = period_ns / 1e9 if period_ns else DEFAULT_PERIOD_S
-        return time.perf_counter() - arrival > period_s
+        return time.perf_counter() - arrival > SHED_AFTER_PERIODS * period_s
 
     def _register(self, projected: ProjectedScan, arrival: float) -> npt.NDArray[np.float64] | None:
         """KISS-ICP's pose of a scan (None for a duplicate, which the window drops unregistered),

@@ -184,16 +184,21 @@ def ego_motion_timings(
     plays: int = 2,
 ) -> list[str]:
     """Printable rows: KISS-ICP's time to register one scan as the node does (one StreamOdometry
-    over the stream, starting over at each of `plays` plays of `scans`), per voxel size, and the
+    over the stream on every POINT_STRIDE-th point, starting over at each of `plays` plays of
+    `scans`), per voxel size, and the
     rigid-world prior's time on the windows those poses give (the rest of the ego-motion budget:
     odometry plus prior per scan)."""
     from pcpnet_ros.odometry import StreamOdometry
+    from pcpnet_ros.odometry_process import POINT_STRIDE
     from pcpnet_ros.pipeline import ScanWindow, project_scan
     from pcpnet_ros.prior import rigid_prior
     from pcpnet_ros.range_image import KITTI_HDL64
     from pcpnet_ros.scan import Scan
 
-    rows = [f"KISS-ICP registration, {len(scans[0])}-point scans, {plays} x {len(scans)} scans"]
+    rows = [
+        f"KISS-ICP registration, {len(scans[0])}-point scans, 1 point in {POINT_STRIDE} (the "
+        f"node's kiss_icp_point_stride), {plays} x {len(scans)} scans, in this process"
+    ]
     prior_times: list[float] = []
     medians = []
     for voxel_size in voxel_sizes:
@@ -205,7 +210,7 @@ def ego_motion_timings(
             window.reset()
             for number, points in enumerate(scans):
                 start = time.perf_counter()
-                pose = odometry.register(points)
+                pose = odometry.register(points[::POINT_STRIDE])
                 times.append((time.perf_counter() - start) * 1e3)
                 if voxel_size != voxel_sizes[0]:
                     continue

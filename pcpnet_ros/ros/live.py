@@ -181,9 +181,19 @@ class LiveEvaluation:
         }
 
     def summary(self) -> str:
-        """Five lines: what the source offered, what the node did with it, the ego-motion it
-        used, what came back and what was scored."""
+        """Six lines: what the source offered, what the node did with it, how late, the
+        ego-motion it used, what came back and what was scored."""
         r, diagnostics = self.record(), self.live.diagnostics
+        steps = [int(key[len("lead_ms_t") :]) for key in diagnostics if key.startswith("lead_ms_t")]
+        latency = "no step published"
+        if steps:
+            first, last = min(steps), max(steps)
+            latency = (
+                f"scan arrival -> t+{first} published {diagnostics[f'latency_ms_t{first}']} ms "
+                f"(lead {diagnostics[f'lead_ms_t{first}']} ms), t+{last} "
+                f"{diagnostics[f'latency_ms_t{last}']} ms (lead {diagnostics[f'lead_ms_t{last}']}"
+                " ms); a negative lead: published after the moment it predicts (medians)"
+            )
         missed = f" (last scan stamps {self.missed[:10]})" if self.missed else ""
         faults = f", {len(r['repeated'])} twice" if r["repeated"] else ""
         faults += f"; {len(r['unmatched'])} outputs matched no scan" if r["unmatched"] else ""
@@ -198,6 +208,7 @@ class LiveEvaluation:
                 f"{diagnostics.get('overhead_ms', '?')} ms per window; a scan every "
                 f"{diagnostics.get('scan_period_s', '?')} s); {r['windows_failed']} failed, "
                 f"{r['windows_not_formed']} never formed (scans missing)",
+                f"live: its latency: {latency}",
                 f"live: its ego-motion: {diagnostics.get('odometry_source', '?')} "
                 f"({diagnostics.get('odometry_published', '0')} poses published on "
                 f"pcpnet/odometry, {diagnostics.get('odometry_failures', '0')} scans without; "

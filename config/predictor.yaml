@@ -3,8 +3,8 @@
 # Fixed once the node runs (nobody on the network can swap the model; setting one to its current
 # value succeeds, so `ros2 param load` of a `ros2 param dump` works): model_path,
 # semantics, semantic_model_path, device, precision, network_threads, input_topic, output_qos_depth,
-# diagnostics_period, ego_motion, kiss_icp_voxel_size, kiss_icp_point_stride, odometry_topic,
-# odometry_extrinsic, odometry_frame.
+# labelling, semantic_encoding, diagnostics_period, ego_motion, kiss_icp_voxel_size,
+# kiss_icp_point_stride, odometry_topic, odometry_extrinsic, odometry_frame.
 # Standard node parameters (use_sim_time, ...) are accepted as for any ROS 2 node.
 pcpnet_predictor:
   ros__parameters:
@@ -16,8 +16,8 @@ pcpnet_predictor:
     semantics: true
     # The segmentation network (a RangeNet++ written by `export_model --rangenet DIR --out FILE`
     # or `train_semantic`); empty = the one installed with the package (rangenet_default.pt, a
-    # range-only SqueezeSegV2 trained on simulated labels). Its range-image geometry must be the
-    # prediction model's.
+    # SqueezeSegV2 reading range, x, y, z, trained on simulated labels). Its range-image geometry
+    # must be the prediction model's.
     semantic_model_path: ""
     # cpu, cuda or cuda:N. A CUDA device on a machine without CUDA is an error at start-up.
     device: cpu

@@ -3,6 +3,7 @@ PredictorSettings, declaring and reading them on a node, and judging a `ros2 par
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,7 @@ __all__ = [
     "SettingsError",
     "declare_class_names",
     "declare_settings",
+    "parameter_table",
     "resolve_input_topic",
     "review",
 ]
@@ -237,6 +239,30 @@ _PARAMETERS: dict[str, tuple[str, bool, tuple[float, float] | None]] = {
 FIXED = frozenset(name for name, (_, fixed, _) in _PARAMETERS.items() if fixed)
 """Parameters fixed once the node runs: nobody on the network can make it load another file.
 Setting one to its current value succeeds, so `ros2 param load` of a dump round-trips."""
+
+
+def parameter_table() -> str:
+    """The node's parameters as a Markdown table (name, default, range, whether it can change at
+    run time, meaning): docs/node.md holds it, and a test keeps the two equal."""
+    defaults = PredictorSettings()
+    rows = [
+        "| parameter | default | range | at run time | meaning |",
+        "|---|---|---|---|---|",
+    ]
+    for name, (description, fixed, limits) in _PARAMETERS.items():
+        default = getattr(defaults, name)
+        shown = f"`{json.dumps(default)}`"  # as YAML reads it: true, "", [1, 2]
+        integer = isinstance(default, int) and not isinstance(default, bool)
+        span = (
+            ""
+            if limits is None
+            else "-".join(f"{int(limit)}" if integer else f"{limit:g}" for limit in limits)
+        )
+        rows.append(
+            f"| `{name}` | {shown} | {span} | {'fixed' if fixed else 'changeable'} | "
+            f"{description} |"
+        )
+    return "\n".join(rows) + "\n"
 
 
 def _descriptor(name: str, default: Any) -> ParameterDescriptor:

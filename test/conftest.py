@@ -7,6 +7,7 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -39,6 +40,15 @@ def shared_dir() -> Path:
     if not SHARED_DIR.is_dir():
         unavailable(f"{SHARED_DIR} (real KITTI scans, reference fixtures, models) is not present")
     return SHARED_DIR
+
+
+@pytest.fixture(scope="session")
+def kitti_xyz(shared_dir: Path) -> list[np.ndarray]:
+    """The ten real KITTI scans of ../shared, x, y, z as contiguous float32 [N, 3] arrays."""
+    from pcpnet_ros.sources.kitti import KittiSequence
+
+    sequence = KittiSequence(shared_dir / "data" / "kitti_sample", "91")
+    return [np.ascontiguousarray(scan.xyz) for scan in sequence]
 
 
 @pytest.fixture(scope="module")

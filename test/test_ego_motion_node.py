@@ -33,7 +33,6 @@ from pcpnet_ros.ros import messages
 from pcpnet_ros.ros.client import OUTPUT_QOS, ClientTimeoutError, PredictorClient
 from pcpnet_ros.ros.ego_motion import odometry_message, pose_matrix, pose_of
 from pcpnet_ros.ros.local_graph import spun_node
-from pcpnet_ros.sources.kitti import KittiSequence
 
 from ros_harness import wait_for
 
@@ -48,10 +47,9 @@ def _node_poses(scans: list[np.ndarray]) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def sample(shared_dir: Path) -> list[np.ndarray]:
+def sample(kitti_xyz: list[np.ndarray]) -> list[np.ndarray]:
     """The ten real scans, x, y, z (full: KISS-ICP needs their structure)."""
-    sequence = KittiSequence(shared_dir / "data" / "kitti_sample", "91")
-    return [np.ascontiguousarray(scan.xyz) for scan in sequence]
+    return kitti_xyz
 
 
 @pytest.fixture(scope="module")

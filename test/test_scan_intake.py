@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +19,6 @@ from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.node_settings import PredictorSettings
 from pcpnet_ros.ros.scan_intake import IntakeHooks, ScanIntake
 from pcpnet_ros.scan import Scan
-from pcpnet_ros.sources.kitti import KittiSequence
 
 PERIOD_NS = 100_000_000
 STAMP0_NS = 1_000_000_000_000
@@ -28,10 +26,9 @@ SCANS = 8
 
 
 @pytest.fixture(scope="module")
-def sample(shared_dir: Path) -> list[np.ndarray]:
+def sample(kitti_xyz: list[np.ndarray]) -> list[np.ndarray]:
     """The first SCANS real scans, x, y, z."""
-    sequence = KittiSequence(shared_dir / "data" / "kitti_sample", "91")
-    return [np.ascontiguousarray(scan.xyz) for scan in list(sequence)[:SCANS]]
+    return kitti_xyz[:SCANS]
 
 
 class _Recorder:

@@ -72,10 +72,17 @@ class LatestWorker(Generic[T]):
         """Start the thread."""
         self._thread.start()
 
-    def put(self, item: T) -> None:
+    def put(self, item: T, merge: Callable[[T, T], T | None] | None = None) -> None:
         """Hand `item` to the worker, dropping (and counting) the oldest waiting one when
-        `capacity` items wait already."""
+        `capacity` items wait already; with `merge`, into the newest waiting item instead when
+        merge(newest, item) gives one."""
         with self._condition:
+            if merge is not None and self._items:
+                merged = merge(self._items[-1], item)
+                if merged is not None:
+                    self._items[-1] = merged
+                    self._condition.notify()
+                    return
             if len(self._items) == self._items.maxlen:
                 self._replaced += 1
             self._items.append(item)

@@ -20,6 +20,7 @@ from std_msgs.msg import String
 
 from pcpnet_ros.model.runtime import ModelRuntime
 from pcpnet_ros.odometry import kiss_icp_poses
+from pcpnet_ros.odometry_process import POINT_STRIDE
 from pcpnet_ros.pipeline import Predictor, ScanWindow, observed_remission, project_scan
 from pcpnet_ros.pointcloud2 import read_fields
 from pcpnet_ros.range_image import (
@@ -94,7 +95,8 @@ def _offline(
     first: int = 0,
 ) -> Any:
     """What the core computes for the window of `scans` starting at scan `first`, with the
-    poses the node's KISS-ICP gives them (one odometry from scan 0): the prediction labelled as
+    poses the node's KISS-ICP gives them (one odometry from scan 0, on every POINT_STRIDE-th
+    point): the prediction labelled as
     `labelling` labels it."""
     runtime = ModelRuntime(visible_model)
     geometry = runtime.metadata.geometry
@@ -102,7 +104,7 @@ def _offline(
     mask_threshold = runtime.metadata.mask_threshold
     predictor = Predictor(runtime, geometry, mask_threshold, labeller, labelling=labelling)
     window = ScanWindow(runtime.metadata.past_steps)
-    poses = kiss_icp_poses([points[:, :3] for points in scans[: first + 5]])
+    poses = kiss_icp_poses([points[::POINT_STRIDE, :3] for points in scans[: first + 5]])
     for number in range(first, first + 5):
         points = np.ascontiguousarray(scans[number][:, :3])
         scan = Scan(STAMP0_NS + PERIOD_NS * number, "velodyne", points)
@@ -241,7 +243,8 @@ def test_the_packaged_network_labels_by_default_and_clouds_alone_do_not_label(
         _subscribe(graph, {"future_semantics": Image})
         graph.publish_and_wait(np.ascontiguousarray(sample[5][:, :3]), STAMP0 + 0.5)
         assert wait_for(lambda: graph.count("/pcpnet/future_semantics_t5") == 1, 60.0)
-        assert node.statistics()["windows_labelled"] == 1
+        # counted once the stage has published all it labelled (after the last image left)
+        assert wait_for(lambda: node.statistics()["windows_labelled"] == 1, 10.0)
         image = graph.messages("/pcpnet/future_semantics_t1")[0]
     assert image.encoding == "32FC20" and (image.height, image.width) == (H, W)
     probabilities = np.frombuffer(image.data, np.float32).reshape(H, W, 20)

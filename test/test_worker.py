@@ -93,3 +93,35 @@ def test_with_more_slots_a_busy_handler_gets_every_item_in_order_up_to_the_capac
     assert done.wait(30)
     worker.stop()
     assert handled == [0, 3, 4, 5]
+
+
+def test_merged_items_share_a_place_and_push_nothing_out():
+    """Negative items (refusals, say) merge into a waiting negative one; the positive ones behind
+    a busy handler all survive a flood of them."""
+    release, busy, done = threading.Event(), threading.Event(), threading.Event()
+    handled: list[tuple[int, ...]] = []
+
+    def handle(item: tuple[int, ...]) -> None:
+        handled.append(item)
+        if item == (0,):
+            busy.set()
+            release.wait()
+        if item == (9,):
+            done.set()
+
+    def merge(waiting: tuple[int, ...], item: tuple[int, ...]) -> tuple[int, ...] | None:
+        return waiting + item if waiting[0] < 0 and item[0] < 0 else None
+
+    worker: LatestWorker[tuple[int, ...]] = LatestWorker(handle, print, capacity=3)
+    worker.start()
+    worker.put((0,), merge)
+    assert busy.wait(30)
+    worker.put((1,), merge)
+    for refusal in range(-1, -101, -1):
+        worker.put((refusal,), merge)
+    worker.put((9,), merge)
+    assert worker.replaced == 0 and worker.waiting == 3
+    release.set()
+    assert done.wait(30)
+    worker.stop()
+    assert handled == [(0,), (1,), tuple(range(-1, -101, -1)), (9,)]

@@ -80,7 +80,21 @@ class _Waiting:
     arrival: float = 0.0
     scan: Scan | None = None
     projected: ProjectedScan | None = None
-    refused: str = ""
+    refused: tuple[tuple[int, str], ...] = ()
+
+
+MERGED_REFUSALS = 1000
+"""Refused clouds one queue place holds at most (a flood of bad clouds stays bounded)."""
+
+
+def _merge_refusals(waiting: _Waiting, refused: _Waiting) -> _Waiting | None:
+    """The newest waiting item with the refused cloud added when it holds refusals of the same
+    frame (and room), else None: each stamp is still skipped in turn and each reason counted."""
+    if waiting.scan is not None or waiting.projected is not None:
+        return None
+    if waiting.frame_id != refused.frame_id or len(waiting.refused) >= MERGED_REFUSALS:
+        return None
+    return replace(refused, refused=waiting.refused + refused.refused)
 
 
 class ScanIntake:
@@ -161,8 +175,10 @@ class ScanIntake:
     def refused(self, stamp_ns: int, frame_id: str, reason: str) -> None:
         """A cloud the node refused for `reason`: queued behind the scans before it, then
         skipped in the window when it is the stream's next scan (same frame, later stamp), so
-        the gap it leaves is not taken for lost scans, and counted as rejected."""
-        self._worker.put(_Waiting(frame_id, stamp_ns, refused=reason))
+        the gap it leaves is not taken for lost scans, and counted as rejected. Clouds refused
+        back to back share one place in the queue, so a flood of them never pushes out a scan."""
+        marker = _Waiting(frame_id, stamp_ns, refused=((stamp_ns, reason),))
+        self._worker.put(marker, _merge_refusals)
 
     def odometry_message(self, message: Odometry) -> None:
         """Keep one odometry message; push the waiting scans it releases."""
@@ -177,8 +193,9 @@ class ScanIntake:
         if not self.hooks.running():  # Ctrl-C: the scans still waiting are not handled
             return
         if waiting.scan is None:
-            self._refused_in_turn(waiting.stamp_ns, waiting.frame_id)
-            self.diagnostics.reject(waiting.refused)
+            for stamp_ns, reason in waiting.refused:
+                self._refused_in_turn(stamp_ns, waiting.frame_id)
+                self.diagnostics.reject(reason)
             return
         start = time.perf_counter()
         try:

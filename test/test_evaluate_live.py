@@ -47,16 +47,14 @@ def test_live_evaluation_equals_the_offline_model_on_the_sample(
     predicted, dropped, failed, not_formed = (int(n) for n in node_line.groups())
     assert predicted + dropped + failed + not_formed == 6 and failed == 0
     assert f"{predicted} of its windows came back complete, 0 incomplete\n" in output
-    latency = re.search(
-        r"its latency: scan arrival -> t\+1 published ([\d.]+) ms \(lead (-?[\d.]+) ms\), "
-        r"t\+5 ([\d.]+) ms \(lead (-?[\d.]+) ms\)", output
-    )  # fmt: skip
-    assert latency is not None, output
-    first, first_lead, last, last_lead = (float(n) for n in latency.groups())
-    assert 0 < first <= last  # t+1 goes out before t+5
-    # the lead is the predicted moment (k scan periods after the scan) minus the latency
-    assert first_lead == pytest.approx(100 - first, abs=0.02)
-    assert last_lead == pytest.approx(500 - last, abs=0.02)
+    line = next(line for line in output.splitlines() if "its latency: scan arrival" in line)
+    latencies = [float(v) for v in re.findall(r"(?:published|t\+5) ([\d.]+) ms", line)]
+    leads = [float(v) for v in re.findall(r"lead (-?[\d.]+) ms", line)]
+    assert len(latencies) == len(leads) == 2, line
+    assert 0 < latencies[0] <= latencies[1]  # t+1 goes out before t+5
+    for step, latency, lead in zip((1, 5), latencies, leads, strict=True):
+        # the lead is the predicted moment (k scan periods after the scan) minus the latency
+        assert lead == pytest.approx(100 * step - latency, abs=0.02), line
     assert "outputs matched no scan" not in output and "twice" not in output
     # the first window reaches an idle node: it is scored whatever the node dropped later
     assert "scored the node on the 1 of its windows" in output

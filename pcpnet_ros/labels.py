@@ -29,6 +29,7 @@ __all__ = [
     "LEARNING_MAP_INV",
     "MOVING_BICYCLIST",
     "MOVING_CAR",
+    "MOVING_IDS",
     "MOVING_PERSON",
     "PARKING",
     "PERSON",
@@ -45,6 +46,8 @@ __all__ = [
     "SemanticClass",
     "colour_table",
     "learning_map_table",
+    "moving_pixels",
+    "pixel_labels",
     "reflectance_table",
     "training_colours",
 ]
@@ -199,6 +202,29 @@ TRAINING_CLASSES: tuple[str, ...] = tuple(
 
 TABLE_SIZE = 260
 """Length of the lookup tables indexed by raw id (the largest id is 259)."""
+
+MOVING_IDS = tuple(sorted(i for i, name in LABEL_NAMES.items() if name.startswith("moving-")))
+"""SemanticKITTI's raw ids of moving classes (252-259)."""
+
+_MOVING = np.zeros(TABLE_SIZE, dtype=bool)
+_MOVING[list(MOVING_IDS)] = True
+
+
+def pixel_labels(
+    index: npt.NDArray[np.integer], labels: npt.NDArray[np.uint32]
+) -> npt.NDArray[np.uint32]:
+    """[H, W]: the raw SemanticKITTI id (lower 16 bits) of the point that won each pixel (`index`
+    of its Projection, -1 where none), 0 (unlabeled) where no point won and for ids SemanticKITTI
+    lacks."""
+    raw = np.asarray(labels, dtype=np.uint32) & np.uint32(0xFFFF)
+    known = np.where(raw < TABLE_SIZE, raw, np.uint32(0))
+    return np.take(np.append(known, np.uint32(0)), index)  # -1 picks the appended 0
+
+
+def moving_pixels(raw: npt.NDArray[np.integer]) -> npt.NDArray[np.bool_]:
+    """Whether each raw id of `pixel_labels` is a moving class."""
+    moving: npt.NDArray[np.bool_] = _MOVING[raw]
+    return moving
 
 
 @dataclass(frozen=True)

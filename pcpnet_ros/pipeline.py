@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from pcpnet_ros.baselines import repeat_last
-from pcpnet_ros.labels import TABLE_SIZE, learning_map_table
+from pcpnet_ros.labels import learning_map_table, moving_pixels, pixel_labels
 from pcpnet_ros.range_image import EMPTY, Projection, SensorGeometry, project, reproject
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.scan_period import PAUSE_PERIODS, TOO_SOON_FRACTION, PeriodTracker
@@ -585,9 +585,12 @@ def label_image(
     SemanticKITTI label (lower 16 bits) of the point that won each pixel (`index` of its
     Projection, -1 where none) through learning_map; 0 (unlabeled) where no point won and for
     raw ids SemanticKITTI lacks."""
-    raw = np.asarray(labels, dtype=np.uint32) & np.uint32(0xFFFF)
-    classes = _LEARNING_MAP[np.where(raw < TABLE_SIZE, raw, 0)].astype(np.uint8)
-    return np.take(np.append(classes, np.uint8(0)), index)  # -1 picks the appended 0
+    return _classes(pixel_labels(index, labels))
+
+
+def _classes(raw: npt.NDArray[np.uint32]) -> npt.NDArray[np.uint8]:
+    """Training classes of the raw ids of `labels.pixel_labels`."""
+    return _LEARNING_MAP[raw].astype(np.uint8)
 
 
 def scan_channels(
@@ -614,7 +617,8 @@ class EvaluationWindow:
     are the scans' poses in one frame when every one of them has one (the source's, or with
     `odometry` true the stream odometry's), else None; `past.poses` those of the P past scans.
     `future_labels` [F, H, W]
-    (label_image of each future scan) when every future scan has labels; `future_channels`
+    (label_image of each future scan) and `future_movers` [F, H, W] (its pixels whose winning
+    point has a moving class) when every future scan has labels; `future_channels`
     [F, 5, H, W] (scan_channels, for a labelling network) when asked for and some future scan
     has no labels.
     """
@@ -626,6 +630,7 @@ class EvaluationWindow:
     future_points: tuple[npt.NDArray[np.float32], ...]
     poses: npt.NDArray[np.float64] | None
     future_labels: npt.NDArray[np.uint8] | None = None
+    future_movers: npt.NDArray[np.bool_] | None = None
     future_channels: npt.NDArray[np.float32] | None = None
     odometry: bool = False
 
@@ -638,7 +643,8 @@ class EvaluationWindow:
 @dataclass(frozen=True)
 class _Entry:
     """One accepted scan of the current run, with the window that ended at it (None if not full),
-    its label image when it has labels and its channels when asked for and it has none; `frame`
+    its label image and mover pixels when it has labels and its channels when asked for and it
+    has none; `frame`
     numbers the odometry run its pose comes from (-1: the source's pose, or none)."""
 
     index: int
@@ -648,6 +654,7 @@ class _Entry:
     truth: npt.NDArray[np.float32]
     window: Window | None
     labels: npt.NDArray[np.uint8] | None
+    movers: npt.NDArray[np.bool_] | None
     channels: npt.NDArray[np.float32] | None
     frame: int = -1
 
@@ -700,7 +707,9 @@ def evaluation_windows(
             for _ in range(len(run) - len(scan_window) + 1):
                 run.popleft()
         truth = reproject(image, geometry)
-        labels = None if scan.labels is None else label_image(projection.index, scan.labels)
+        raw = None if scan.labels is None else pixel_labels(projection.index, scan.labels)
+        labels = None if raw is None else _classes(raw)
+        movers = None if raw is None else moving_pixels(raw)
         inputs = scan_channels(projection, remission) if channels and labels is None else None
         window = scan_window.window()
         pose, pose_frame = scan.pose, -1
@@ -713,7 +722,9 @@ def evaluation_windows(
                 pose, pose_frame = odometry.register(scan.points), frame
             except OdometryError:  # it reset itself: the next scan starts a new run
                 frame += 1
-        entry = _Entry(index, scan.points, pose, image, truth, window, labels, inputs, pose_frame)
+        entry = _Entry(
+            index, scan.points, pose, image, truth, window, labels, movers, inputs, pose_frame
+        )
         run.append(entry)
         if len(run) == run.maxlen:
             past, future = list(run)[:past_steps], list(run)[past_steps:]
@@ -729,6 +740,7 @@ def evaluation_windows(
                 future_points=tuple(entry.truth for entry in future),
                 poses=_poses(list(run)),
                 future_labels=_stacked([entry.labels for entry in future]),
+                future_movers=_stacked([entry.movers for entry in future]),
                 future_channels=_stacked([entry.channels for entry in future]),
                 odometry=from_odometry,
             )

@@ -22,12 +22,10 @@ from pcpnet_ros.evaluation.movers import (
     MOVER_METRICS,
     MOVER_RADIUS,
     RANGE_TOLERANCE,
-    MoverImages,
     mover_chamfer,
-    mover_image,
     mover_scores,
 )
-from pcpnet_ros.labels import CAR, MOVING_CAR, MOVING_PERSON, ROAD
+from pcpnet_ros.labels import CAR, MOVING_CAR, MOVING_PERSON, ROAD, moving_pixels, pixel_labels
 from pcpnet_ros.range_image import KITTI_HDL64, project
 from pcpnet_ros.sim.simulator import write_dataset
 from pcpnet_ros.sources import open_source
@@ -129,7 +127,7 @@ def test_a_mover_pixel_is_one_whose_winning_point_moves():
     instance = np.uint32(7 << 16)
     labels = np.array([CAR, MOVING_PERSON, MOVING_CAR | instance, ROAD], dtype=np.uint32)
     projection = project(points)
-    image = mover_image(projection.index, labels)
+    image = moving_pixels(pixel_labels(projection.index, labels))
     assert projection.index[image].tolist() == [2]
     assert 1 not in projection.index  # the person is hidden by the parked car
     assert np.count_nonzero(projection.index >= 0) == 3
@@ -193,7 +191,10 @@ def test_the_mover_scores_are_those_of_the_true_future_scans_labels(
         scans = list(source)
     projections = [project(scan.points, TINY.geometry) for scan in scans]
     movers = np.stack(
-        [mover_image(p.index, scan.labels) for p, scan in zip(projections, scans, strict=True)]
+        [
+            moving_pixels(pixel_labels(p.index, scan.labels))
+            for p, scan in zip(projections, scans, strict=True)
+        ]
     )[5:]
     truth = np.stack([p.range for p in projections[5:]])
     last = np.stack([projections[4].range] * STEPS)
@@ -237,16 +238,3 @@ def test_a_kitti_folder_scores_movers_with_its_labels_and_none_without(
         header = next(csv.reader(file))
     assert not set(MOVER_METRICS) & set(header)
     assert not (out / "window_0_movers.png").exists()
-
-
-def test_mover_images_keep_room_for_dropped_duplicates():
-    """The images are looked up by source index; a window's future scans older than the room
-    kept is an error naming them, not a silent shift."""
-    with open_source("sim:seed=1,scans=3") as source:
-        images = MoverImages(TINY.geometry, keep=2)
-        read = list(images.scans(source))
-    assert len(read) == 3
-    future = images.future([1, 2])
-    assert future is not None and future.shape == (2, 16, 128)
-    with pytest.raises(ValueError, match=r"scans \[0\] are no longer among the newest 2 read"):
-        images.future([0, 1])

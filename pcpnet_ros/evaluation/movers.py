@@ -2,7 +2,8 @@
 moving class (SemanticKITTI's moving-car, moving-person, ...), where the source has labels.
 
 Mover pixels of step k are the pixels of the true future range image k whose winning point
-(the nearest, as the range image keeps it) has a moving label. Per step:
+(the nearest, as the range image keeps it) has a moving label (`EvaluationWindow.future_movers`,
+`labels.moving_pixels`). Per step:
 
 - `mover_range_median`: the median of |predicted - true range| over the mover pixels the method
   keeps (predicts a point at); None when it keeps none;
@@ -16,26 +17,18 @@ Each is None at a step whose true scan has no mover pixel; the table counts such
 from __future__ import annotations
 
 import itertools
-from collections import deque
-from collections.abc import Iterable, Iterator, Sequence
 
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from pcpnet_ros.evaluation.errors import EvaluationError
-from pcpnet_ros.labels import LABEL_NAMES, TABLE_SIZE
-from pcpnet_ros.range_image import SensorGeometry, project, reproject
-from pcpnet_ros.scan import Scan
+from pcpnet_ros.range_image import SensorGeometry, reproject
 
 __all__ = [
     "MOVER_METRICS",
     "MOVER_RADIUS",
-    "MOVING_IDS",
     "RANGE_TOLERANCE",
-    "MoverImages",
     "mover_chamfer",
-    "mover_image",
     "mover_scores",
     "near_movers",
 ]
@@ -49,23 +42,6 @@ nearest distance counts at most R (a mover with nothing predicted near it costs 
 
 RANGE_TOLERANCE = 0.5
 """Range error (m) up to which a mover pixel counts as predicted (`mover_range_within`)."""
-
-MOVING_IDS = tuple(sorted(i for i, name in LABEL_NAMES.items() if name.startswith("moving-")))
-"""SemanticKITTI's raw ids of moving classes (252-259)."""
-
-_MOVING = np.zeros(TABLE_SIZE, dtype=bool)
-_MOVING[list(MOVING_IDS)] = True
-
-
-def mover_image(
-    index: npt.NDArray[np.integer], labels: npt.NDArray[np.uint32]
-) -> npt.NDArray[np.bool_]:
-    """[H, W]: whether each pixel's winning point (`index` of its Projection, -1 where none) has
-    a moving label (lower 16 bits of the raw SemanticKITTI label)."""
-    raw = np.asarray(labels, dtype=np.uint32) & np.uint32(0xFFFF)
-    moving = _MOVING[np.where(raw < TABLE_SIZE, raw, 0)]
-    return np.take(np.append(moving, False), index)  # -1 picks the appended False
-
 
 _NEIGHBOUR_CELLS = np.array(list(itertools.product((-1, 0, 1), repeat=3)), dtype=np.int64)
 """Offsets of a grid cell's 27 neighbours, itself included."""
@@ -162,36 +138,3 @@ def mover_scores(
             mover_chamfer(points, reproject(true_range, geometry), cloud)
         )
     return {name: tuple(value) for name, value in values.items()}
-
-
-class MoverImages:
-    """The mover images [H, W] of the newest scans a stream read (None for a scan without
-    labels), by source index, for the windows formed from them; `scans` passes the scans on
-    recording each. It keeps `keep` scans: a window's future scans are the newest it read, and
-    the room beyond them is for duplicates the window dropped."""
-
-    def __init__(self, geometry: SensorGeometry, keep: int) -> None:
-        self.geometry = geometry
-        self._images: deque[tuple[int, npt.NDArray[np.bool_] | None]] = deque(maxlen=keep)
-
-    def scans(self, source: Iterable[Scan]) -> Iterator[Scan]:
-        """`source`'s scans, each labelled one's mover image recorded (its own projection)."""
-        for index, scan in enumerate(source):
-            image = None
-            if scan.labels is not None:
-                image = mover_image(project(scan.points, self.geometry).index, scan.labels)
-            self._images.append((index, image))
-            yield scan
-
-    def future(self, indices: Sequence[int]) -> npt.NDArray[np.bool_] | None:
-        """The mover images [F, H, W] of the scans `indices`, None unless each has labels."""
-        images = dict(self._images)
-        missing = [index for index in indices if index not in images]
-        if missing:
-            raise EvaluationError(
-                f"scans {missing} are no longer among the newest {self._images.maxlen} read: "
-                "more duplicates in a window than it has scans"
-            )
-        chosen = [images[index] for index in indices]
-        present = [image for image in chosen if image is not None]
-        return np.stack(present) if len(present) == len(chosen) else None

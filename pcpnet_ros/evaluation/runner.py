@@ -6,7 +6,7 @@ results come back in window order and each computation is deterministic, so any 
 workers gives the same scores (workers keep torch's default thread count, which the last bits
 of torch's loss reductions depend on). At most two windows per worker are in flight (a window
 holds ten scans), so memory stays flat on long sequences. Where the source labels its scans,
-each window's true future images come with their mover pixels (`movers.MoverImages`).
+each window's true future images come with their mover pixels (`future_movers`).
 """
 
 from __future__ import annotations
@@ -15,18 +15,15 @@ import itertools
 import multiprocessing
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
-import numpy as np
-import numpy.typing as npt
 from tqdm import tqdm
 
 from pcpnet_ros.evaluation.errors import EvaluationError
 from pcpnet_ros.evaluation.methods import Method, needs_poses
-from pcpnet_ros.evaluation.movers import MoverImages
 from pcpnet_ros.evaluation.scoring import EvaluationConfig, Scorer, WindowImages, WindowScores
 from pcpnet_ros.evaluation.semantics import Semantics
 from pcpnet_ros.model.runtime import ModelMetadata
@@ -65,27 +62,13 @@ def _start_worker(config: EvaluationConfig) -> None:
     _scorer = Scorer(config)
 
 
-Movers = npt.NDArray[np.bool_] | None
-"""A window's true future mover pixels [F, H, W], None without labels."""
-
-
-def _score_in_worker(
-    number: int, window: EvaluationWindow, keep_images: bool, movers: Movers
-) -> WindowScores:
+def _score_in_worker(number: int, window: EvaluationWindow, keep_images: bool) -> WindowScores:
     assert _scorer is not None  # _start_worker ran first
-    return _scorer(number, window, keep_images, movers)
-
-
-def _with_movers(
-    windows: Iterable[EvaluationWindow], movers: MoverImages, past: int
-) -> Iterator[tuple[EvaluationWindow, Movers]]:
-    """Each window with its future scans' mover pixels, looked up as soon as it is formed."""
-    for window in windows:
-        yield window, movers.future(window.indices[past:])
+    return _scorer(number, window, keep_images)
 
 
 def _scored(
-    windows: Iterator[tuple[EvaluationWindow, Movers]],
+    windows: Iterator[EvaluationWindow],
     config: EvaluationConfig,
     workers: int,
     picture: int,
@@ -94,8 +77,8 @@ def _scored(
     """Scores of `windows` in order, with images for window number `picture`."""
     if workers == 1:
         scorer = Scorer(config, extra)
-        for number, (window, movers) in enumerate(windows):
-            yield scorer(number, window, number == picture, movers)
+        for number, window in enumerate(windows):
+            yield scorer(number, window, number == picture)
         return
     context = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(
@@ -103,9 +86,8 @@ def _scored(
     )
     pending: deque[Future[WindowScores]] = deque()
     try:
-        for number, (window, movers) in enumerate(windows):
-            keep = number == picture
-            pending.append(pool.submit(_score_in_worker, number, window, keep, movers))
+        for number, window in enumerate(windows):
+            pending.append(pool.submit(_score_in_worker, number, window, number == picture))
             if len(pending) >= IN_FLIGHT_PER_WORKER * workers:
                 yield pending.popleft().result()
         while pending:
@@ -147,11 +129,10 @@ def evaluate(
         Semantics(config.semantic_model_path, config.label_model_path, metadata.geometry)
     labelling = config.label_model_path is not None
     odometry = StreamOdometry() if needs_poses(config.methods, metadata) else None
-    movers = MoverImages(metadata.geometry, 2 * (past + future))
     scans = evaluation_windows(
-        movers.scans(source), past, future, metadata.geometry, channels=labelling, odometry=odometry
+        source, past, future, metadata.geometry, channels=labelling, odometry=odometry
     )
-    windows = _with_movers(filter(only, scans), movers, past)
+    windows = filter(only, scans)
     bound = max(0, len(source) - past - future + 1)
     start = time.perf_counter()
     with tqdm(

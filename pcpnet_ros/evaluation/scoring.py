@@ -270,15 +270,10 @@ class Scorer:
                 scores[CARRIED] = self._carried(window, output, truth, scores[name])
         return scores
 
-    def __call__(
-        self,
-        number: int,
-        window: EvaluationWindow,
-        keep_images: bool,
-        movers: npt.NDArray[np.bool_] | None = None,
-    ) -> WindowScores:
-        """Window `number`'s scores, with its images when `keep_images`; `movers` [F, H, W] are
-        its true future images' mover pixels (None: the source has no labels)."""
+    def __call__(self, number: int, window: EvaluationWindow, keep_images: bool) -> WindowScores:
+        """Window `number`'s scores, with its images when `keep_images`; the mover metrics on
+        its true future images' mover pixels (`future_movers`, None: the source has no labels)."""
+        movers = window.future_movers
         outputs = {name: method(window) for name, method in self.methods.items()}
         images = None
         if keep_images:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -21,6 +22,7 @@ __all__ = [
     "OdometryError",
     "StreamOdometry",
     "kiss_icp_poses",
+    "scan_xyz",
     "track_breaks",
 ]
 
@@ -105,11 +107,11 @@ class StreamOdometry:
 
     def register(self, points: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """The pose [4, 4] of the scan `points` [N, >=3] (x, y, z first) after the ones before."""
-        array = np.asarray(points)
-        if array.ndim != 2 or array.shape[1] < 3:
+        try:
+            xyz = scan_xyz(points).astype(np.float64)
+        except OdometryError:
             self.reset()
-            raise OdometryError(f"a scan must be an (N, >=3) array, got shape {array.shape}")
-        xyz = array[:, :3].astype(np.float64)
+            raise
         distance = np.linalg.norm(xyz, axis=1)
         kept = np.count_nonzero((distance > self.min_range) & (distance < self.max_range))
         if kept < 100:
@@ -145,6 +147,15 @@ class StreamOdometry:
         self._odometry.last_pose = pose
         self.scans += 1
         return np.array(pose, dtype=np.float64)
+
+
+def scan_xyz(points: npt.ArrayLike) -> npt.NDArray[Any]:
+    """The x, y, z columns (a view) of a scan's points [N, >=3]; OdometryError for another
+    shape."""
+    array = np.asarray(points)
+    if array.ndim != 2 or array.shape[1] < 3:
+        raise OdometryError(f"a scan must be an (N, >=3) array, got shape {array.shape}")
+    return array[:, :3]
 
 
 def track_breaks(

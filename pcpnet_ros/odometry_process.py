@@ -22,7 +22,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from pcpnet_ros.odometry import MAX_RANGE, MIN_RANGE, VOXEL_SIZE, OdometryError, StreamOdometry
+from pcpnet_ros.odometry import (
+    MAX_RANGE,
+    MIN_RANGE,
+    VOXEL_SIZE,
+    OdometryError,
+    StreamOdometry,
+    scan_xyz,
+)
 
 __all__ = ["POINT_STRIDE", "OdometryProcess"]
 
@@ -68,11 +75,12 @@ class OdometryProcess:
 
     def register(self, points: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """The pose [4, 4] of the scan `points` [N, >=3] after the ones before."""
-        array = np.asarray(points)
-        if array.ndim != 2 or array.shape[1] < 3:
+        try:
+            xyz = scan_xyz(points)
+        except OdometryError:
             self.reset()
-            raise OdometryError(f"a scan must be an (N, >=3) array, got shape {array.shape}")
-        xyz = np.ascontiguousarray(array[:: self.point_stride, :3], dtype=np.float32)
+            raise
+        xyz = np.ascontiguousarray(xyz[:: self.point_stride], dtype=np.float32)
         return self._pose(self._call("register", xyz))
 
     def coast(self) -> npt.NDArray[np.float64]:

@@ -185,9 +185,8 @@ def ego_motion_timings(
 ) -> list[str]:
     """Printable rows: KISS-ICP's time to register one scan as the node does (one StreamOdometry
     over the stream on every POINT_STRIDE-th point, starting over at each of `plays` plays of
-    `scans`), per voxel size, and the
-    rigid-world prior's time on the windows those poses give (the rest of the ego-motion budget:
-    odometry plus prior per scan)."""
+    `scans`), per voxel size, and the rigid-world prior's time on the windows those poses give
+    (the rest of the ego-motion budget: odometry plus prior per scan)."""
     from pcpnet_ros.odometry import StreamOdometry
     from pcpnet_ros.odometry_process import POINT_STRIDE
     from pcpnet_ros.pipeline import ScanWindow, project_scan

@@ -397,7 +397,7 @@ class PredictorNode(Node):
             moment it predicts (k scan periods after the scan) it was out, for a scan that
             arrives at its stamp (a clock-free measure: replayed stamps are not the node's time)."""
             latency_ms = (time.perf_counter() - arrival) * 1e3
-            ahead_ms = step * window.scan_period_ns / 1e6
+            ahead_ms = (window.future_stamp_ns(step) - window.stamp_ns) / 1e6
             self.diagnostics.timings.add(f"latency_ms_t{step}", latency_ms)
             self.diagnostics.timings.add(f"lead_ms_t{step}", ahead_ms - latency_ms)
 

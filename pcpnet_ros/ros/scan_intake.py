@@ -90,9 +90,9 @@ MERGED_REFUSALS = 1000
 def _merge_refusals(waiting: _Waiting, refused: _Waiting) -> _Waiting | None:
     """The newest waiting item with the refused cloud added when it holds refusals of the same
     frame (and room), else None: each stamp is still skipped in turn and each reason counted."""
-    if waiting.scan is not None or waiting.projected is not None:
+    if not waiting.refused or waiting.frame_id != refused.frame_id:
         return None
-    if waiting.frame_id != refused.frame_id or len(waiting.refused) >= MERGED_REFUSALS:
+    if len(waiting.refused) >= MERGED_REFUSALS:
         return None
     return replace(refused, refused=waiting.refused + refused.refused)
 
@@ -276,12 +276,11 @@ class ScanIntake:
             return
         self._accept(projected, pose, arrival, self.settings.odometry_frame)
 
-    def _behind(self, arrival: float) -> bool:
+    def _behind(self, arrival: float, period_ns: int | None) -> bool:
         """Whether the intake is behind the stream: newer scans wait, and this one arrived more
-        than SHED_AFTER_PERIODS scan periods ago."""
+        than SHED_AFTER_PERIODS scan periods (`period_ns`, None: DEFAULT_PERIOD_S) ago."""
         if not self._worker.waiting:
             return False
-        period_ns = self.periods()[0]
         period_s = period_ns / 1e9 if period_ns else DEFAULT_PERIOD_S
         return time.perf_counter() - arrival > SHED_AFTER_PERIODS * period_s
 
@@ -300,7 +299,7 @@ class ScanIntake:
             if self.odometry.scans:
                 self.diagnostics.count("odometry_restarts")
             self.odometry.reset()
-        elif self.odometry.can_coast and self._behind(arrival):
+        elif self.odometry.can_coast and self._behind(arrival, period_ns):
             self.diagnostics.count("odometry_shed")
             return self.odometry.coast()
         start = time.perf_counter()

@@ -14,13 +14,15 @@ The kernel is Cephes' atan (S. L. Moshier): reduction to |s| <= tan(pi/8) (via p
 from __future__ import annotations
 
 import math
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 import numpy.typing as npt
-import torch
 
-__all__ = ["atan2", "atan2_torch"]
+if TYPE_CHECKING:
+    import torch
+
+__all__ = ["PI_4", "PI_4_LOW", "atan2", "atan_small"]
 
 _P = (
     -8.750608600031904122785e-1,
@@ -36,15 +38,16 @@ _Q = (
     4.853903996359136964868e2,
     1.945506571482613964425e2,
 )
-_PI_4 = math.pi / 4
-_PI_4_LOW = 0.5 * 6.123233995736765886130e-17
+PI_4 = math.pi / 4
+PI_4_LOW = 0.5 * 6.123233995736765886130e-17
 """Half the low part of pi/2 (pi/2 - float64(pi/2)): pi/4 to more than float64 precision."""
 
-_Array = TypeVar("_Array", npt.NDArray[np.float64], torch.Tensor)
+_Array = TypeVar("_Array", "npt.NDArray[np.float64]", "torch.Tensor")
 
 
-def _atan_small(s: _Array) -> _Array:
-    """atan(s) for |s| <= tan(pi/8) (a little beyond is fine), Horner's scheme."""
+def atan_small(s: _Array) -> _Array:
+    """atan(s) for |s| <= tan(pi/8) (a little beyond is fine), Horner's scheme: the kernel both
+    `atan2` and batch_projection's torch version reduce to."""
     z = s * s
     p = (((_P[0] * z + _P[1]) * z + _P[2]) * z + _P[3]) * z + _P[4]
     q = ((((z + _Q[0]) * z + _Q[1]) * z + _Q[2]) * z + _Q[3]) * z + _Q[4]
@@ -60,23 +63,9 @@ def atan2(y: npt.ArrayLike, x: npt.ArrayLike) -> npt.NDArray[np.float64]:
     high, low = np.maximum(ax, ay), np.minimum(ax, ay)
     ratio = low / np.where(high > 0, high, 1.0)  # in [0, 1]; 0 at the origin
     above = ratio > 0.66
-    angle = _atan_small(np.where(above, (ratio - 1.0) / (ratio + 1.0), ratio))
-    angle = np.where(above, (angle + _PI_4_LOW) + _PI_4, angle)
+    angle = atan_small(np.where(above, (ratio - 1.0) / (ratio + 1.0), ratio))
+    angle = np.where(above, (angle + PI_4_LOW) + PI_4, angle)
     angle = np.where(ay > ax, math.pi / 2 - angle, angle)
     angle = np.where(np.signbit(x), math.pi - angle, angle)
     result: npt.NDArray[np.float64] = np.where(np.signbit(y), -angle, angle)
     return result
-
-
-def atan2_torch(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """`atan2` for tensors, in float64 on their device, with the same bits."""
-    y, x = y.to(torch.float64), x.to(torch.float64)
-    ax, ay = x.abs(), y.abs()
-    high, low = torch.maximum(ax, ay), torch.minimum(ax, ay)
-    ratio = low / torch.where(high > 0, high, torch.ones_like(high))
-    above = ratio > 0.66
-    angle = _atan_small(torch.where(above, (ratio - 1.0) / (ratio + 1.0), ratio))
-    angle = torch.where(above, (angle + _PI_4_LOW) + _PI_4, angle)
-    angle = torch.where(ay > ax, math.pi / 2 - angle, angle)
-    angle = torch.where(torch.signbit(x), math.pi - angle, angle)
-    return torch.where(torch.signbit(y), -angle, angle)

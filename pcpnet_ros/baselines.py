@@ -1,7 +1,7 @@
 """The hand-made predictors PCPNet must beat: repeat the last scan, move it at constant velocity,
 and the rigid world, the strongest (the newest two scans moved at constant velocity, holes
 filled from their neighbours and the newest range image). Each returns range images [F, H, W]
-(-1 empty), the form of `pipeline.Prediction.range`, so re-projection and metrics are shared
+(-1 empty), the form of `predictor.Prediction.range`, so re-projection and metrics are shared
 with the model path."""
 
 from __future__ import annotations

@@ -45,6 +45,8 @@ __all__ = [
     "VEGETATION",
     "SemanticClass",
     "colour_table",
+    "label_classes",
+    "label_image",
     "learning_map_table",
     "moving_pixels",
     "pixel_labels",
@@ -312,3 +314,22 @@ def training_colours() -> npt.NDArray[np.uint8]:
         [COLOURS_RGB[LEARNING_MAP_INV[index]] for index in range(len(LEARNING_MAP_INV))],
         dtype=np.uint8,
     )
+
+
+_LEARNING_MAP = learning_map_table()
+"""learning_map as a lookup table by raw id."""
+
+
+def label_image(
+    index: npt.NDArray[np.int32], labels: npt.NDArray[np.uint32]
+) -> npt.NDArray[np.uint8]:
+    """Training-class image [H, W] of one scan, as the reference builds its target labels: the
+    SemanticKITTI label (lower 16 bits) of the point that won each pixel (`index` of its
+    Projection, -1 where none) through learning_map; 0 (unlabeled) where no point won and for
+    raw ids SemanticKITTI lacks."""
+    return label_classes(pixel_labels(index, labels))
+
+
+def label_classes(raw: npt.NDArray[np.uint32]) -> npt.NDArray[np.uint8]:
+    """Training classes of the raw ids of `labels.pixel_labels`."""
+    return _LEARNING_MAP[raw].astype(np.uint8)

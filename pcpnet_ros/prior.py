@@ -20,8 +20,8 @@ import torch
 
 from pcpnet_ros.baselines import fill_holes, last_motion
 from pcpnet_ros.errors import PcpnetError
-from pcpnet_ros.pipeline import Window
 from pcpnet_ros.range_image import EMPTY, SensorGeometry
+from pcpnet_ros.window import Window
 
 __all__ = [
     "PRIORS",

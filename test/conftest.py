@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
+from pcpnet_ros.evaluation.windows import EvaluationWindow, evaluation_windows
 from pcpnet_ros.odometry import kiss_icp_poses
-from pcpnet_ros.pipeline import EvaluationWindow, evaluation_windows
 from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.ros.transport import use_large_data_profile
 from pcpnet_ros.sources.kitti import KittiSequence

@@ -18,7 +18,8 @@ from sensor_msgs.msg import Image, PointCloud2
 from pcpnet_ros.ros import messages
 from pcpnet_ros.ros.client import OUTPUT_QOS, wait_for
 from pcpnet_ros.ros.local_graph import local_graph
-from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC, PredictorNode
+from pcpnet_ros.ros.predictor_node import PredictorNode
+from pcpnet_ros.ros.topics import DEFAULT_TOPIC
 
 __all__ = ["Graph", "ros_graph", "wait_for"]
 

@@ -19,9 +19,9 @@ from pcpnet_ros.baselines import (
     repeat_last,
     rigid_world,
 )
+from pcpnet_ros.evaluation.windows import evaluation_windows
 from pcpnet_ros.metrics import chamfer_distance
 from pcpnet_ros.odometry import OdometryError, StreamOdometry, kiss_icp_poses
-from pcpnet_ros.pipeline import evaluation_windows
 from pcpnet_ros.range_image import KITTI_HDL64, project, reproject
 from pcpnet_ros.sources.kitti import KittiSequence
 

@@ -23,19 +23,12 @@ from pcpnet_ros.evaluation.scoring import CARRIED
 from pcpnet_ros.evaluation.semantics import SEMANTIC_METRICS
 from pcpnet_ros.model.runtime import ModelRuntime
 from pcpnet_ros.odometry import kiss_icp_poses
-from pcpnet_ros.pipeline import (
-    LABELLINGS,
-    Prediction,
-    Predictor,
-    ScanWindow,
-    Window,
-    project_scan,
-    scan_channels,
-)
-from pcpnet_ros.range_image import KITTI_HDL64, project
+from pcpnet_ros.predictor import LABELLINGS, Prediction, Predictor
+from pcpnet_ros.range_image import KITTI_HDL64, project, scan_channels
 from pcpnet_ros.semantics.carry import carry_window, source_pixels, step_motions
 from pcpnet_ros.semantics.labelling import Labeller, Labelling, open_labeller
 from pcpnet_ros.sources.kitti import KittiSequence
+from pcpnet_ros.window import ScanWindow, Window, project_scan
 
 PAST = FUTURE = 5
 H, W = KITTI_HDL64.shape

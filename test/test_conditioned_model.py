@@ -11,17 +11,19 @@ import pytest
 import torch
 
 from pcpnet_ros.baselines import repeat_last, rigid_world
+from pcpnet_ros.evaluation.windows import EvaluationWindow, evaluation_windows
 from pcpnet_ros.model.config import SMALL
 from pcpnet_ros.model.errors import ConfigError, ModelError
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime, read_metadata
 from pcpnet_ros.odometry import StreamOdometry
-from pcpnet_ros.pipeline import EvaluationWindow, Predictor, Window, evaluation_windows
+from pcpnet_ros.predictor import Predictor
 from pcpnet_ros.prior import PriorError, rigid_prior
 from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.training import TrainingConfig
 from pcpnet_ros.training.data import WindowSet, cached_source, network_input
 from pcpnet_ros.training.errors import TrainingError
+from pcpnet_ros.window import Window
 
 PAST = FUTURE = 5
 

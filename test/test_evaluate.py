@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pcpnet_ros.bags.kitti import kitti_to_bag
 from pcpnet_ros.baselines import rigid_world
 from pcpnet_ros.cli.evaluate import main
 from pcpnet_ros.evaluation import METHODS, METRICS
+from pcpnet_ros.kitti_to_bag import kitti_to_bag
 from pcpnet_ros.metrics import PAPER_SAMPLED_POINTS, chamfer_distance
 from pcpnet_ros.odometry import kiss_icp_poses
 from pcpnet_ros.range_image import project, reproject
@@ -230,6 +230,3 @@ def test_the_command_line_does_not_load_ros():
         check=True,
     )
     assert loaded.stdout == "[]\n"
-    from pcpnet_ros.ros import predictor_node, topics
-
-    assert topics.DEFAULT_TOPIC == predictor_node.DEFAULT_TOPIC

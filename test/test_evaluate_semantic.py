@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from pcpnet_ros.cli.evaluate_semantic import main
-from pcpnet_ros.pipeline import label_image
+from pcpnet_ros.labels import label_image
 from pcpnet_ros.range_image import KITTI_HDL64, project
 from pcpnet_ros.semantics.runtime import load_semantic_model
 from pcpnet_ros.sources import open_source

@@ -30,8 +30,8 @@ from pcpnet_ros.evaluation.semantics import (
     Semantics,
     WindowTruth,
 )
-from pcpnet_ros.labels import CAR, LEARNING_MAP, ROAD
-from pcpnet_ros.pipeline import evaluation_windows, label_image
+from pcpnet_ros.evaluation.windows import evaluation_windows
+from pcpnet_ros.labels import CAR, LEARNING_MAP, ROAD, label_image
 from pcpnet_ros.range_image import KITTI_HDL64, OUSTER_OS1_64
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.labelling import open_labeller

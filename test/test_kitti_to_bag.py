@@ -15,8 +15,8 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from pcpnet_ros.bags import BagError, messages
-from pcpnet_ros.bags.kitti import CLOUD_TOPIC, ODOMETRY_TOPIC, TF_TOPIC, kitti_to_bag, qos
 from pcpnet_ros.cli import kitti_to_bag as cli
+from pcpnet_ros.kitti_to_bag import CLOUD_TOPIC, ODOMETRY_TOPIC, TF_TOPIC, kitti_to_bag, qos
 from pcpnet_ros.sim.writer import CALIBRATION_TR, camera_poses
 from pcpnet_ros.sources.bag import BagSource
 from pcpnet_ros.sources.kitti import KittiSequence

@@ -123,7 +123,7 @@ def test_launch_arguments_win_over_the_params_file_in_the_real_node(
 
 
 def test_parameter_file_names_the_node_and_only_declared_parameters():
-    from pcpnet_ros.ros.predictor_node import PredictorSettings
+    from pcpnet_ros.ros.node_settings import PredictorSettings
 
     settings = yaml.safe_load((REPO / "config" / "predictor.yaml").read_text())
     parameters = settings["pcpnet_predictor"]["ros__parameters"]

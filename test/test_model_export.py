@@ -19,6 +19,7 @@ import torch
 
 from pcpnet_ros import precision
 from pcpnet_ros.cli import export_model as export_cli
+from pcpnet_ros.evaluation.windows import EvaluationWindow
 from pcpnet_ros.model import export
 from pcpnet_ros.model.checkpoint import load_model
 from pcpnet_ros.model.config import DEFAULT, SMALL, PCPNetConfig
@@ -32,8 +33,8 @@ from pcpnet_ros.model.runtime import (
     read_metadata,
     verdict_refusal,
 )
-from pcpnet_ros.pipeline import EvaluationWindow, Predictor
 from pcpnet_ros.precision import cpu_bf16_supported
+from pcpnet_ros.predictor import Predictor
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
 
 from model_presets import TINY

@@ -13,13 +13,14 @@ import pytest
 import torch
 
 from pcpnet_ros.cli import train as train_cli
+from pcpnet_ros.evaluation.windows import EvaluationWindow, evaluation_windows
 from pcpnet_ros.model.checkpoint import MOTION_INPUT_WEIGHT, read_checkpoint, with_motion_input
 from pcpnet_ros.model.config import SMALL
 from pcpnet_ros.model.errors import ConfigError, ModelError
 from pcpnet_ros.model.export import build_inference_module, export_model, npz_input, sample_input
 from pcpnet_ros.model.pcpnet import MOTION_CENTRE, MOTION_CHANNEL, MOTION_SCALE, PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime
-from pcpnet_ros.pipeline import EvaluationWindow, Predictor, evaluation_windows
+from pcpnet_ros.predictor import Predictor
 from pcpnet_ros.prior import PriorError, rigid_prior, step_motion
 from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.sources import open_source

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pcpnet_ros.pipeline import evaluation_windows
+from pcpnet_ros.evaluation.windows import evaluation_windows
 from pcpnet_ros.range_image import KITTI_HDL64, project, reproject
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.sources.kitti import KittiSequence

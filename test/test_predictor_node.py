@@ -13,11 +13,12 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
 
 from pcpnet_ros.model.runtime import ModelRuntime
-from pcpnet_ros.pipeline import Predictor, ScanWindow
 from pcpnet_ros.pointcloud2 import read_xyz
+from pcpnet_ros.predictor import Predictor
 from pcpnet_ros.range_image import EMPTY, project
 from pcpnet_ros.ros import messages
 from pcpnet_ros.sources.kitti import KittiSequence
+from pcpnet_ros.window import ScanWindow
 
 from ros_harness import ros_graph, wait_for
 

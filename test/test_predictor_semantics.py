@@ -21,8 +21,8 @@ from std_msgs.msg import String
 from pcpnet_ros.model.runtime import ModelRuntime
 from pcpnet_ros.odometry import kiss_icp_poses
 from pcpnet_ros.odometry_process import POINT_STRIDE
-from pcpnet_ros.pipeline import Predictor, ScanWindow, observed_remission, project_scan
 from pcpnet_ros.pointcloud2 import read_fields
+from pcpnet_ros.predictor import Predictor
 from pcpnet_ros.range_image import (
     EMPTY,
     KITTI_HDL64,
@@ -32,7 +32,7 @@ from pcpnet_ros.range_image import (
     reprojection_factors,
 )
 from pcpnet_ros.ros import messages
-from pcpnet_ros.ros.predictor_node import CLASSES_QOS
+from pcpnet_ros.ros.outputs import CLASSES_QOS
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.labelling import Labeller, most_likely
@@ -42,6 +42,7 @@ from pcpnet_ros.semantics.runtime import (
     read_semantic_metadata,
 )
 from pcpnet_ros.sources.kitti import KittiSequence
+from pcpnet_ros.window import ScanWindow, observed_remission, project_scan
 
 from ros_harness import Graph, ros_graph, wait_for
 

@@ -13,6 +13,7 @@ import torch
 from numpy._core import _multiarray_umath as numpy_core
 from projection_edges import edge_points, exact_coordinates
 
+from pcpnet_ros.batch_projection import project_batch
 from pcpnet_ros.range_image import (
     EMPTY,
     KITTI_HDL64,
@@ -21,7 +22,6 @@ from pcpnet_ros.range_image import (
     RangeImageError,
     SensorGeometry,
     project,
-    project_batch,
     reproject,
     reprojection_factors,
 )
@@ -142,7 +142,8 @@ _PROJECT_SAMPLE = """
 import sys
 import numpy as np
 import torch
-from pcpnet_ros.range_image import project, project_batch
+from pcpnet_ros.batch_projection import project_batch
+from pcpnet_ros.range_image import project
 from pcpnet_ros.sources.kitti import KittiSequence
 scans = [scan.points for scan in KittiSequence(sys.argv[1], "91")]
 images = {f"index_{i}": project(points).index for i, points in enumerate(scans)}

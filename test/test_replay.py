@@ -29,7 +29,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header, String
 
 from pcpnet_ros.bags import messages
-from pcpnet_ros.bags.kitti import CLOUD_TOPIC, kitti_to_bag, qos
+from pcpnet_ros.kitti_to_bag import CLOUD_TOPIC, kitti_to_bag, qos
 from pcpnet_ros.ros import replay
 from pcpnet_ros.ros.client import wait_for
 from pcpnet_ros.ros.local_graph import spun_node

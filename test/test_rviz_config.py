@@ -6,7 +6,7 @@ from pathlib import Path
 
 import yaml
 
-from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC, OUTPUT_NAMESPACE
+from pcpnet_ros.ros.topics import DEFAULT_TOPIC, OUTPUT_NAMESPACE
 
 RVIZ = Path(__file__).resolve().parents[1] / "rviz" / "pcpnet.rviz"
 STEPS = range(1, 6)

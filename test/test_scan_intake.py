@@ -12,13 +12,13 @@ import pytest
 
 from pcpnet_ros.odometry import OdometryError, kiss_icp_poses
 from pcpnet_ros.odometry_process import POINT_STRIDE, OdometryProcess
-from pcpnet_ros.pipeline import ScanWindow, Window
 from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.ros.diagnostics import Diagnostics
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.node_settings import PredictorSettings
 from pcpnet_ros.ros.scan_intake import IntakeHooks, ScanIntake
 from pcpnet_ros.scan import Scan
+from pcpnet_ros.window import ScanWindow, Window
 
 PERIOD_NS = 100_000_000
 STAMP0_NS = 1_000_000_000_000

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pcpnet_ros.pipeline import ResetReason, ScanWindow
 from pcpnet_ros.scan_period import RIVAL_SPACINGS, PeriodTracker
+from pcpnet_ros.window import ResetReason, ScanWindow
 
 PERIOD = 100_000_000
 IMAGE = np.zeros((2, 4), np.float32)

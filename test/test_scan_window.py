@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pcpnet_ros.pipeline import ResetReason, ScanWindow
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.scan_period import estimate_period_ns
+from pcpnet_ros.window import ResetReason, ScanWindow
 
 PERIOD = 100_000_000
 IMAGE = np.zeros((2, 4), np.float32)

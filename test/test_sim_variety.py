@@ -11,7 +11,7 @@ import pytest
 
 from pcpnet_ros import labels as semantic
 from pcpnet_ros.cli import simulate
-from pcpnet_ros.sim import realism
+from pcpnet_ros.evaluation import realism
 from pcpnet_ros.sim.scenes import KNOBS, SCENES, VARY_RANGES, Scene, SceneChoice, varied
 from pcpnet_ros.sim.simulator import SequenceSimulator, SimulationConfig, drive_config
 from pcpnet_ros.sim.streets import SceneConfig

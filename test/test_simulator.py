@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 
 from pcpnet_ros import labels as semantic
 from pcpnet_ros.cli import simulate
-from pcpnet_ros.sim import realism
+from pcpnet_ros.evaluation import realism
 from pcpnet_ros.sim.primitives import Kind
 from pcpnet_ros.sim.sensor import BEAMS, SensorConfig
 from pcpnet_ros.sim.simulator import SequenceSimulator, SimulationConfig, write_dataset

@@ -11,9 +11,9 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from pcpnet_ros import pointcloud2
 from pcpnet_ros.bags import BagError, messages
-from pcpnet_ros.bags.kitti import kitti_to_bag
 from pcpnet_ros.benchmarks.core import read_points
-from pcpnet_ros.sim import realism
+from pcpnet_ros.evaluation import realism
+from pcpnet_ros.kitti_to_bag import kitti_to_bag
 from pcpnet_ros.sim.simulator import SequenceSimulator, SimulationConfig, write_dataset
 from pcpnet_ros.sources import ScanSource, SourceError, open_source
 from pcpnet_ros.sources.bag import BagSource

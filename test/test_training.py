@@ -20,10 +20,10 @@ from torch.nn.utils import get_total_norm
 from pcpnet_ros.cli import export_model, train_semantic
 from pcpnet_ros.cli import train as train_cli
 from pcpnet_ros.cli.train import main
+from pcpnet_ros.evaluation.windows import evaluation_windows
 from pcpnet_ros.model.checkpoint import read_checkpoint
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime
-from pcpnet_ros.pipeline import evaluation_windows
 from pcpnet_ros.range_image import project
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.training import TrainingConfig, train

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from pcpnet_ros.sources.base import SourceError
+from pcpnet_ros.errors import PcpnetError
 
 __all__ = ["BagError"]
 
 
-class BagError(SourceError):
+class BagError(PcpnetError, ValueError):
     """A bag that cannot be read or written, or an input to it that is malformed; the message
-    names the file at fault. A SourceError (hence a ValueError), so that whoever opens a source
-    catches a bag's faults as those of any other source."""
+    names the file at fault (a ValueError). Reading a bag as a source raises
+    sources.bag.BagSourceError, both a BagError and a SourceError."""

@@ -189,10 +189,10 @@ def ego_motion_timings(
     (the rest of the ego-motion budget: odometry plus prior per scan)."""
     from pcpnet_ros.odometry import StreamOdometry
     from pcpnet_ros.odometry_process import POINT_STRIDE
-    from pcpnet_ros.pipeline import ScanWindow, project_scan
     from pcpnet_ros.prior import rigid_prior
     from pcpnet_ros.range_image import KITTI_HDL64
     from pcpnet_ros.scan import Scan
+    from pcpnet_ros.window import ScanWindow, project_scan
 
     rows = [
         f"KISS-ICP registration, {len(scans[0])}-point scans, 1 point in {POINT_STRIDE} (the "

@@ -21,10 +21,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from pcpnet_ros.bags.kitti import CLOUD_TOPIC, kitti_to_bag
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.evaluation import EvaluationConfig, markdown, write_report
 from pcpnet_ros.evaluation.methods import BASELINES
+from pcpnet_ros.kitti_to_bag import CLOUD_TOPIC, kitti_to_bag
 from pcpnet_ros.model.runtime import default_model_path, read_metadata
 from pcpnet_ros.ros.transport import large_data_profile, profile_environment
 from pcpnet_ros.sources import open_source

@@ -28,7 +28,7 @@ from pcpnet_ros.evaluation import (
 from pcpnet_ros.evaluation.methods import BASELINES
 from pcpnet_ros.evaluation.scoring import LABELLING_CHOICES
 from pcpnet_ros.model.runtime import default_model_path
-from pcpnet_ros.pipeline import STANDING_STEP
+from pcpnet_ros.predictor import STANDING_STEP
 from pcpnet_ros.ros.topics import DEFAULT_TOPIC
 from pcpnet_ros.sources import ScanSource, open_source
 

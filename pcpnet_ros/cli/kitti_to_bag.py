@@ -14,8 +14,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from pcpnet_ros.bags.kitti import CLOUD_TOPIC, STORAGES, kitti_to_bag
 from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.kitti_to_bag import CLOUD_TOPIC, STORAGES, kitti_to_bag
 
 __all__ = ["main"]
 

@@ -19,8 +19,8 @@ from pathlib import Path
 from tqdm import tqdm
 
 from pcpnet_ros.errors import PcpnetError
+from pcpnet_ros.evaluation import realism
 from pcpnet_ros.range_image import PRESETS
-from pcpnet_ros.sim import realism
 from pcpnet_ros.sim.scenes import KNOBS, SCENES, Knob, SceneChoice
 from pcpnet_ros.sim.sensor import SENSORS
 from pcpnet_ros.sim.simulator import SimulationConfig, write_dataset

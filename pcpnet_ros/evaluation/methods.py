@@ -1,5 +1,5 @@
 """The predictors an evaluation compares, each turning an EvaluationWindow into F range images:
-the model (through `pipeline.Predictor`) and the three baselines of `pcpnet_ros.baselines`, of
+the model (through `predictor.Predictor`) and the three baselines of `pcpnet_ros.baselines`, of
 which `rigid_world` is the strongest hand-made one (STRONGEST_BASELINE)."""
 
 from __future__ import annotations
@@ -13,14 +13,14 @@ import numpy.typing as npt
 
 from pcpnet_ros.baselines import constant_velocity, last_motion, repeat_last, rigid_world
 from pcpnet_ros.evaluation.errors import EvaluationError
+from pcpnet_ros.evaluation.windows import EvaluationWindow
 from pcpnet_ros.model.runtime import ModelMetadata, ModelRuntime
-from pcpnet_ros.pipeline import (
+from pcpnet_ros.predictor import (
     CERTAIN_MASK_LOGIT,
     STANDING_STEP,
-    EvaluationWindow,
     Prediction,
-    Predictor,
     certain_logits,
+    model_predictor,
 )
 from pcpnet_ros.range_image import SensorGeometry
 
@@ -77,17 +77,7 @@ Method = Callable[[EvaluationWindow], MethodOutput]
 
 
 def _model(runtime: ModelRuntime, standing_step: float) -> Method:
-    metadata = runtime.metadata
-    prior_steps = metadata.future_steps if metadata.ego_motion else 0
-    predictor = Predictor(
-        runtime,
-        metadata.geometry,
-        metadata.mask_threshold,
-        None,
-        prior_steps,
-        motion_input=metadata.motion_input,
-        standing_step=standing_step,
-    )
+    predictor = model_predictor(runtime, standing_step=standing_step)
 
     def predict(window: EvaluationWindow) -> MethodOutput:
         start = time.perf_counter()  # a conditioned model's prior is part of its prediction

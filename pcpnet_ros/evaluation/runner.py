@@ -26,9 +26,9 @@ from pcpnet_ros.evaluation.errors import EvaluationError
 from pcpnet_ros.evaluation.methods import Method, needs_poses
 from pcpnet_ros.evaluation.scoring import EvaluationConfig, Scorer, WindowImages, WindowScores
 from pcpnet_ros.evaluation.semantics import Semantics
+from pcpnet_ros.evaluation.windows import EvaluationWindow, evaluation_windows
 from pcpnet_ros.model.runtime import ModelMetadata
 from pcpnet_ros.odometry import StreamOdometry
-from pcpnet_ros.pipeline import EvaluationWindow, evaluation_windows
 from pcpnet_ros.sources import ScanSource
 
 __all__ = ["Evaluation", "evaluate"]
@@ -112,7 +112,7 @@ def evaluate(
     only: Callable[[EvaluationWindow], bool] | None = None,
 ) -> Evaluation:
     """Score the first `max_windows` (default all) complete windows of `source` (see
-    pipeline.evaluation_windows), or those of them `only` keeps, with the `extra` methods and
+    windows.evaluation_windows), or those of them `only` keeps, with the `extra` methods and
     every method of `config`, keeping the images of window number `picture`. Raises
     EvaluationError naming the argument or source at fault."""
     if workers < 1:

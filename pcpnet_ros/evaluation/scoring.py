@@ -32,9 +32,10 @@ from pcpnet_ros.evaluation.methods import (
 )
 from pcpnet_ros.evaluation.movers import MOVER_METRICS, mover_scores
 from pcpnet_ros.evaluation.semantics import SEMANTIC_METRICS, Semantics, Values, WindowTruth
+from pcpnet_ros.evaluation.windows import EvaluationWindow
 from pcpnet_ros.metrics import PAPER_SAMPLED_POINTS, chamfer_distance, mask_loss, range_loss
 from pcpnet_ros.model.runtime import ModelMetadata, read_metadata
-from pcpnet_ros.pipeline import LABELLINGS, STANDING_STEP, EvaluationWindow, Prediction
+from pcpnet_ros.predictor import LABELLINGS, STANDING_STEP, Prediction
 
 __all__ = [
     "CARRIED",
@@ -51,7 +52,7 @@ METRICS = ("chamfer", "chamfer_sampled", "range_loss", "mask_loss")
 """Names of the per-step metrics, in the order tables list them."""
 
 LABELLING_CHOICES = (*LABELLINGS, "both")
-"""How the model's predictions are labelled for the semantic metrics (pipeline.LABELLINGS, or
+"""How the model's predictions are labelled for the semantic metrics (predictor.LABELLINGS, or
 both side by side)."""
 
 CARRIED = "model_carried"

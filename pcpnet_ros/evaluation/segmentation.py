@@ -3,7 +3,7 @@ accuracy of its labels against the scans' own labels or, for a source without la
 another network's labels (agreement, e.g. a simulated-label network against the real RangeNet++
 weights on real scans: the sim-to-real gap).
 
-Each scan is projected as lidar-bonnetal projects it (pipeline.scan_channels: range, the winning
+Each scan is projected as lidar-bonnetal projects it (range_image.scan_channels: range, the winning
 point's x, y, z and remission); each network takes the channels it was trained on. Targets are
 label_image of the scan's labels (0 where empty or unlabeled), or the reference network's
 arg-max at the scan's valid pixels; unlabeled target pixels are not scored.
@@ -23,13 +23,13 @@ import torch
 
 from pcpnet_ros.evaluation.errors import EvaluationError
 from pcpnet_ros.evaluation.semantics import open_network
-from pcpnet_ros.labels import TRAINING_CLASSES
+from pcpnet_ros.labels import TRAINING_CLASSES, label_image
 from pcpnet_ros.metrics import SegmentationScores, confusion_matrix, segmentation_scores
-from pcpnet_ros.pipeline import label_image, observed_remission, scan_channels
-from pcpnet_ros.range_image import project
+from pcpnet_ros.range_image import project, scan_channels
 from pcpnet_ros.semantics.runtime import SemanticModel
 from pcpnet_ros.sources import ScanSource
 from pcpnet_ros.visualize import colorize_indexed, colorize_range, save_panels
+from pcpnet_ros.window import observed_remission
 
 __all__ = [
     "SegmentationEvaluation",

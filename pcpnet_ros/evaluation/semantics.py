@@ -11,7 +11,7 @@ remission, as a node labelling that way publishes them. The true range images go
 same Labeller as a prediction, so the
 upper bound is a perfect range prediction labelled as a prediction is; their L_S is 0 by
 definition (the true images are L_S's reference). Target labels for the similarity: the future
-scans' own labels (pipeline.label_image: winners through learning_map, 0 where empty), else the
+scans' own labels (labels.label_image: winners through learning_map, 0 where empty), else the
 label model's arg-max on the true scans as lidar-bonnetal projects them (own x, y, z and
 remission; 0 where empty), else none (similarity undefined).
 """
@@ -26,8 +26,8 @@ import numpy.typing as npt
 import torch
 
 from pcpnet_ros.evaluation.errors import EvaluationError
+from pcpnet_ros.evaluation.windows import EvaluationWindow
 from pcpnet_ros.metrics import semantic_loss, semantic_similarity
-from pcpnet_ros.pipeline import EvaluationWindow
 from pcpnet_ros.range_image import SensorGeometry
 from pcpnet_ros.semantics.carry import carry_window
 from pcpnet_ros.semantics.errors import SemanticModelError

@@ -23,7 +23,7 @@ from sensor_msgs.msg import Image, PointCloud2
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.pointcloud2 import read_xyz
 from pcpnet_ros.ros import messages
-from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC, OUTPUT_NAMESPACE
+from pcpnet_ros.ros.topics import DEFAULT_TOPIC, OUTPUT_NAMESPACE
 
 __all__ = ["OUTPUT_QOS", "ClientTimeoutError", "Output", "PredictorClient", "wait_for"]
 

@@ -13,7 +13,7 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
-from pcpnet_ros.pipeline import Arrival
+from pcpnet_ros.window import Arrival
 
 __all__ = [
     "HIGH_LOSS_FRACTION",

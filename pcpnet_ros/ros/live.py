@@ -23,13 +23,14 @@ import numpy.typing as npt
 
 from pcpnet_ros.evaluation import Evaluation, EvaluationConfig, evaluate
 from pcpnet_ros.evaluation.methods import NODE, recorded
-from pcpnet_ros.pipeline import EvaluationWindow, ScanWindow
+from pcpnet_ros.evaluation.windows import EvaluationWindow
 from pcpnet_ros.range_image import EMPTY
 from pcpnet_ros.ros.client import Output, PredictorClient
 from pcpnet_ros.ros.local_graph import spun_node
-from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
+from pcpnet_ros.ros.topics import DEFAULT_TOPIC
 from pcpnet_ros.ros.transport import use_large_data_profile
 from pcpnet_ros.sources import ScanSource
+from pcpnet_ros.window import ScanWindow
 
 __all__ = [
     "LiveEvaluation",

@@ -22,8 +22,8 @@ from rclpy.validate_topic_name import validate_topic_name
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.odometry import VOXEL_SIZE
 from pcpnet_ros.odometry_process import POINT_STRIDE
-from pcpnet_ros.pipeline import LABELLINGS, STANDING_STEP
 from pcpnet_ros.precision import PRECISIONS
+from pcpnet_ros.predictor import LABELLINGS, STANDING_STEP
 from pcpnet_ros.ros.ego_motion import EGO_MOTION_SOURCES, IDENTITY_EXTRINSIC, extrinsic_matrix
 from pcpnet_ros.ros.topics import DEFAULT_TOPIC
 

@@ -16,8 +16,9 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, PointCloud2
 from std_msgs.msg import String
 
-from pcpnet_ros.pipeline import Prediction
+from pcpnet_ros.predictor import Prediction
 from pcpnet_ros.ros import messages
+from pcpnet_ros.ros.topics import OUTPUT_NAMESPACE
 from pcpnet_ros.semantics.labelling import Labeller, Labelling, classes_json
 
 __all__ = [
@@ -25,7 +26,6 @@ __all__ = [
     "CLOUD",
     "LABELS",
     "ODOMETRY_QOS",
-    "OUTPUT_NAMESPACE",
     "RANGE",
     "SEMANTICS",
     "Output",
@@ -33,9 +33,6 @@ __all__ = [
     "Toggles",
 ]
 
-OUTPUT_NAMESPACE = "pcpnet"
-"""Outputs are relative names (pcpnet/future_cloud_t<k>): a node started in a namespace keeps its
-outputs apart from another predictor's."""
 CLASSES_QOS = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )

@@ -47,8 +47,8 @@ from sensor_msgs.msg import PointCloud2
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.memory import release_freed_memory
 from pcpnet_ros.model.runtime import ModelRuntime, default_model_path
-from pcpnet_ros.pipeline import Prediction, Predictor, ScanWindow, Window
 from pcpnet_ros.pointcloud2 import PointCloudError, to_scan
+from pcpnet_ros.predictor import Prediction, model_predictor
 from pcpnet_ros.range_image import SCRATCH_POINTS
 from pcpnet_ros.ros import diagnostics, messages
 from pcpnet_ros.ros.diagnostics import Diagnostics
@@ -79,6 +79,7 @@ from pcpnet_ros.ros.transport import use_large_data_profile
 from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.labelling import Labeller, Labelling, open_labeller
 from pcpnet_ros.semantics.runtime import default_semantic_model_path
+from pcpnet_ros.window import ScanWindow, Window
 from pcpnet_ros.worker import LatestWorker
 
 __all__ = [
@@ -137,14 +138,10 @@ class PredictorNode(Node):
         self.future_steps = metadata.future_steps
         self.settings.check(self.future_steps)
         self.labeller = self._load_labeller()
-        self.predictor = Predictor(
+        self.predictor = model_predictor(
             self.runtime,
-            self.geometry,
-            metadata.mask_threshold,
             self.labeller,
-            prior_steps=self.future_steps if metadata.ego_motion else 0,
             labelling=self._labelling_mode(),
-            motion_input=metadata.motion_input,
             standing_step=self.settings.standing_step,
         )
         self.window = ScanWindow(

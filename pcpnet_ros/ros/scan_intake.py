@@ -24,20 +24,13 @@ from nav_msgs.msg import Odometry
 
 from pcpnet_ros.odometry import OdometryError, track_breaks
 from pcpnet_ros.odometry_process import OdometryProcess
-from pcpnet_ros.pipeline import (
-    Arrival,
-    ProjectedScan,
-    ResetReason,
-    ScanWindow,
-    Window,
-    project_scan,
-)
 from pcpnet_ros.range_image import RangeImageError, SensorGeometry
 from pcpnet_ros.ros.diagnostics import ODOMETRY_FAILED, ODOMETRY_MISSING, Diagnostics, loss_cause
 from pcpnet_ros.ros.ego_motion import OdometryMatcher, Released, extrinsic_matrix
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.node_settings import PredictorSettings
 from pcpnet_ros.scan import Scan
+from pcpnet_ros.window import Arrival, ProjectedScan, ResetReason, ScanWindow, Window, project_scan
 from pcpnet_ros.worker import LatestWorker
 
 __all__ = ["DEFAULT_PERIOD_S", "INTAKE_BACKLOG", "SHED_AFTER_PERIODS", "IntakeHooks", "ScanIntake"]

@@ -23,7 +23,7 @@ from sensor_msgs.msg import PointCloud2
 
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.ros import messages
-from pcpnet_ros.ros.predictor_node import DEFAULT_TOPIC
+from pcpnet_ros.ros.topics import DEFAULT_TOPIC
 from pcpnet_ros.ros.transport import use_large_data_profile
 from pcpnet_ros.sources.kitti import KittiSequence
 

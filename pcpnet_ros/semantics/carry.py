@@ -34,7 +34,7 @@ from pcpnet_ros.range_image import SensorGeometry
 from pcpnet_ros.semantics.labelling import Labeller, Labelling, chosen_steps, most_likely
 
 if TYPE_CHECKING:
-    from pcpnet_ros.pipeline import Window
+    from pcpnet_ros.window import Window
 
 __all__ = ["NEIGHBOURS", "carry_labels", "carry_window", "source_pixels", "step_motions"]
 

@@ -208,7 +208,7 @@ class Labeller:
         remission: npt.NDArray[np.float32] | None = None,
     ) -> npt.NDArray[np.float32]:
         """The network's raw input [1, 1 or 5, H, W] for one observed scan, as lidar-bonnetal
-        projects it (pipeline.scan_channels): its range image [H, W] (-1 empty), its pixels'
+        projects it (range_image.scan_channels): its range image [H, W] (-1 empty), its pixels'
         own points [H, W, 3] (None: range times the pixel's direction, as for a prediction)
         and remission [H, W] (None: 0), -1 in every channel where it is empty."""
         channels = self.inputs(np.asarray(range_image, dtype=np.float32)[None], remission)

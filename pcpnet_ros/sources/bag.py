@@ -26,9 +26,14 @@ from pcpnet_ros import pointcloud2
 from pcpnet_ros.bags import messages
 from pcpnet_ros.bags.errors import BagError
 from pcpnet_ros.scan import Scan
-from pcpnet_ros.sources.base import ScanSource
+from pcpnet_ros.sources.base import ScanSource, SourceError
 
-__all__ = ["POSE_TOLERANCE_NS", "BagSource"]
+__all__ = ["POSE_TOLERANCE_NS", "BagSource", "BagSourceError"]
+
+
+class BagSourceError(SourceError, BagError):
+    """A bag that cannot be read as scans: a source's fault and a bag's, caught as either."""
+
 
 POSE_TOLERANCE_NS = 1_000_000
 """Largest stamp difference (ns) between a scan and the odometry message that gives its pose."""
@@ -38,14 +43,14 @@ _READ_ERRORS = (AnyReaderError, ReaderError, SerdeError, OSError, ValueError, Ke
 
 def _topic(path: Path, connections: list[Connection], msgtype: str, name: str | None) -> str | None:
     """The topic of `msgtype` named `name`, else the only one (None when there is none and no
-    name was asked for); BagError listing the candidates otherwise."""
+    name was asked for); BagSourceError listing the candidates otherwise."""
     candidates = sorted({c.topic for c in connections if c.msgtype == msgtype})
     if name is not None:
         if name not in candidates:
-            raise BagError(f"{path}: no {msgtype} topic {name!r} (topics: {candidates})")
+            raise BagSourceError(f"{path}: no {msgtype} topic {name!r} (topics: {candidates})")
         return name
     if len(candidates) > 1:
-        raise BagError(f"{path}: several {msgtype} topics {candidates}; name one")
+        raise BagSourceError(f"{path}: several {msgtype} topics {candidates}; name one")
     return candidates[0] if candidates else None
 
 
@@ -64,7 +69,7 @@ class BagSource(ScanSource):
             self._reader = AnyReader([self.path], default_typestore=messages.TYPESTORE)
             self._reader.open()
         except _READ_ERRORS as error:
-            raise BagError(f"{self.path}: cannot open as a rosbag2 bag ({error})") from None
+            raise BagSourceError(f"{self.path}: cannot open as a rosbag2 bag ({error})") from None
         try:
             self._index(topic, odometry_topic, pose_tolerance_ns)
         except BaseException:
@@ -75,7 +80,7 @@ class BagSource(ScanSource):
         connections = self._reader.connections
         cloud_topic = _topic(self.path, connections, messages.CLOUD, topic)
         if cloud_topic is None:
-            raise BagError(f"{self.path}: no {messages.CLOUD} topic")
+            raise BagSourceError(f"{self.path}: no {messages.CLOUD} topic")
         self.topic = cloud_topic
         """The cloud topic read."""
         self._clouds = [c for c in connections if c.topic == cloud_topic]
@@ -87,9 +92,9 @@ class BagSource(ScanSource):
                 stamps.append(stamp)
                 frames.append(frame_id)
         except _READ_ERRORS as error:
-            raise BagError(f"{self.path}: cannot read {cloud_topic} ({error})") from None
+            raise BagSourceError(f"{self.path}: cannot read {cloud_topic} ({error})") from None
         if not log:
-            raise BagError(f"{self.path}: {cloud_topic} holds no messages")
+            raise BagSourceError(f"{self.path}: {cloud_topic} holds no messages")
         self._log_ns = np.array(log, dtype=np.int64)
         self.stamps_ns = np.array(stamps, dtype=np.int64)
         """Header stamps of the scans (int64 ns [N])."""
@@ -111,7 +116,9 @@ class BagSource(ScanSource):
                     (messages.stamp_ns(message.header), messages.matrix(message.pose.pose))
                 )
         except _READ_ERRORS as error:
-            raise BagError(f"{self.path}: cannot read {self.odometry_topic} ({error})") from None
+            raise BagSourceError(
+                f"{self.path}: cannot read {self.odometry_topic} ({error})"
+            ) from None
         result = {}
         for frame, entries in by_frame.items():
             entries.sort(key=lambda entry: entry[0])
@@ -156,13 +163,13 @@ class BagSource(ScanSource):
             connection, _, raw = next(itertools.islice(found, ordinal, None))
             cloud: Any = self._reader.deserialize(raw, connection.msgtype)
         except (*_READ_ERRORS, StopIteration) as error:
-            raise BagError(
+            raise BagSourceError(
                 f"{self.path}: cannot read scan {index} of {self.topic} ({error})"
             ) from None
         try:
             scan = pointcloud2.to_scan(cloud, pose=self.poses[index])
         except pointcloud2.PointCloudError as error:
-            raise BagError(f"{self.path}: scan {index} of {self.topic}: {error}") from None
+            raise BagSourceError(f"{self.path}: scan {index} of {self.topic}: {error}") from None
         return scan
 
     def close(self) -> None:

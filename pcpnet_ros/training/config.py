@@ -45,7 +45,7 @@ class TrainingConfig(RunControl):
     """A PCPNet training run: the run control, the network, loss, Adam's step and mixed
     precision. A step is one optimiser step of batch_size x accumulate x processes windows;
     with min_step, training and validation leave out the windows whose last step moved less
-    (those the pipeline predicts without the network: pipeline.STANDING_STEP)."""
+    (those the pipeline predicts without the network: predictor.STANDING_STEP)."""
 
     SOURCES: ClassVar[str] = "training scans"
 

@@ -3,7 +3,7 @@ a memory-mapped cache, concatenated, sampled and augmented (flip and azimuth rol
 
 A source's cache folder, named by a hash of its spec, the geometry and P, F, holds ranges.npy
 [scans, H, W] float32 (rows of scans in no window stay zero) and windows.npy [windows, P + F],
-the source indices of each window of pipeline.evaluation_windows (so its resets hold); for a
+the source indices of each window of evaluation_windows (so its resets hold); for a
 network with a prior also priors.npy [windows, F, H, W], each window's prior images, and
 motions.npy [windows], the distance its last step moved (metres), from the source's poses (one
 KISS-ICP over a source without them, or over every source with prior_poses "kiss_icp": the
@@ -29,8 +29,8 @@ from torch.utils.data import Dataset
 from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
+from pcpnet_ros.evaluation.windows import evaluation_windows
 from pcpnet_ros.odometry import ODOMETRY_VERSION, StreamOdometry
-from pcpnet_ros.pipeline import evaluation_windows
 from pcpnet_ros.prior import PRIOR_VERSION, PriorError, rigid_prior, step_motion
 from pcpnet_ros.range_image import SensorGeometry
 from pcpnet_ros.scan import Scan

@@ -23,12 +23,13 @@ import torch
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from pcpnet_ros.pipeline import label_image, observed_remission, scan_channels
-from pcpnet_ros.range_image import EMPTY, SensorGeometry, project
+from pcpnet_ros.labels import label_image
+from pcpnet_ros.range_image import EMPTY, SensorGeometry, project, scan_channels
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.training.data import building
 from pcpnet_ros.training.errors import TrainingError
+from pcpnet_ros.window import observed_remission
 
 __all__ = [
     "CACHE_VERSION",

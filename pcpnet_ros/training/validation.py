@@ -18,10 +18,11 @@ import torch
 from torch import nn
 
 from pcpnet_ros.evaluation.methods import BASELINES, build_methods
+from pcpnet_ros.evaluation.windows import evaluation_windows
 from pcpnet_ros.metrics import chamfer_distance, mask_loss, range_loss
 from pcpnet_ros.model.config import PCPNetConfig
 from pcpnet_ros.model.runtime import ModelMetadata, stack_input
-from pcpnet_ros.pipeline import Predictor, evaluation_windows
+from pcpnet_ros.predictor import Predictor
 from pcpnet_ros.range_image import SensorGeometry, reproject
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.training.data import CachedSource, moving_windows, network_input

@@ -1,0 +1,287 @@
+"""A window's prediction: `Predictor` turns a full Window into a `Prediction`, F masked range
+images and the points re-projected from them, and, given a semantic Labeller, their labels (the
+network on each predicted image, or once on the newest scan and carried: LABELLINGS).
+`model_predictor` is the predictor of a model file as its metadata asks (its prior, its motion
+input); the node, `evaluate` and the benchmarks use it."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from pcpnet_ros.baselines import repeat_last
+from pcpnet_ros.prior import rigid_prior, step_motion
+from pcpnet_ros.range_image import EMPTY, SensorGeometry, reproject
+from pcpnet_ros.semantics.carry import carry_window
+from pcpnet_ros.window import Window
+
+if TYPE_CHECKING:
+    from pcpnet_ros.model.runtime import ModelRuntime
+    from pcpnet_ros.semantics.labelling import Labeller, Labelling
+
+__all__ = [
+    "CERTAIN_MASK_LOGIT",
+    "LABELLINGS",
+    "STANDING_STEP",
+    "ModelOutput",
+    "Prediction",
+    "Predictor",
+    "RangeModel",
+    "certain_logits",
+    "model_predictor",
+]
+
+
+LABELLINGS = ("predicted", "carried")
+"""How a Predictor labels a prediction: the segmentation network on each predicted range image
+(the paper's way), or once on the newest observed scan, its labels carried to the predicted
+pixels that come from it (semantics.carry)."""
+
+STANDING_STEP = 0.1
+"""Metres (1 m/s at 10 Hz): a conditioned model's window whose last step moved the sensor less
+is a standing (or creeping) sensor's, predicted as its newest scan repeated without the network:
+below it repeat-last beat the default network on the validation drive with a stop (README,
+"A standing sensor")."""
+
+CERTAIN_MASK_LOGIT = 100.0
+"""The mask logit of a pixel a hand-made prediction is certain of (+ hit, - empty); torch's
+binary cross-entropy clamps log p at -100 the same way."""
+
+
+def certain_logits(images: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    """The mask logits of a hand-made prediction's range images (-1 empty): certain
+    (+-CERTAIN_MASK_LOGIT) of every pixel, hit where it has a range."""
+    return np.where(images > 0, np.float32(CERTAIN_MASK_LOGIT), np.float32(-CERTAIN_MASK_LOGIT))
+
+
+class RangeModel(Protocol):
+    """What the predictor needs of a model runtime (pcpnet_ros.model.runtime.ModelRuntime)."""
+
+    def predict(
+        self,
+        past_range: npt.NDArray[np.float32],
+        prior: npt.NDArray[np.float32] | None = None,
+        motion: float | None = None,
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """[P, H, W] raw ranges (and a model with a prior: its images [F, H, W]; with
+        motion_input: the step's motion, metres) -> (range [F, H, W], mask_logits [F, H, W])."""
+        ...
+
+
+@dataclass(frozen=True)
+class ModelOutput:
+    """A window's F steps before masking: range and mask logits [F, H, W], the seconds the
+    network and the prior took, and whether the window was a standing sensor's (the newest scan
+    repeated with certain logits, no network call: STANDING_STEP)."""
+
+    range: npt.NDArray[np.float32]
+    mask_logits: npt.NDArray[np.float32]
+    model_seconds: float = 0.0
+    prior_seconds: float = 0.0
+    standing: bool = False
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """F future steps: range images with rejected pixels set to -1 and the mask; points are
+    re-projected on demand, so steps nobody uses cost nothing. `model_seconds` is the forward pass
+    alone, `prior_seconds` the rendering of a conditioned model's prior; `semantics` the labelled
+    steps when the Predictor has a labeller; `standing` when the sensor stood (STANDING_STEP)."""
+
+    range: npt.NDArray[np.float32]
+    mask: npt.NDArray[np.bool_]
+    geometry: SensorGeometry
+    model_seconds: float = 0.0
+    semantics: Labelling | None = None
+    prior_seconds: float = 0.0
+    standing: bool = False
+
+    @property
+    def future_steps(self) -> int:
+        """F."""
+        return len(self.range)
+
+    def cloud(self, step: int) -> npt.NDArray[np.float32]:
+        """x, y, z [N, 3] of the kept pixels of step `step` (0-based)."""
+        return reproject(self.range[step], self.geometry)
+
+    @property
+    def points(self) -> list[npt.NDArray[np.float32]]:
+        """The clouds of all F steps."""
+        return [self.cloud(step) for step in range(self.future_steps)]
+
+
+class Predictor:
+    """A model plus the geometry and mask threshold that turn its output into clouds, and
+    optionally a semantic labeller of its predictions. `prior_steps` is F for a model
+    conditioned on ego-motion (each window's rigid-world prior is rendered for it), else 0;
+    `motion_input` gives such a model the step's motion too; `standing_step` (metres, 0: never)
+    is the step below which such a model's window is a standing sensor's (STANDING_STEP);
+    `labelling` (of LABELLINGS) is how `label_window` labels."""
+
+    def __init__(
+        self,
+        model: RangeModel,
+        geometry: SensorGeometry,
+        mask_threshold: float,
+        labeller: Labeller | None = None,
+        prior_steps: int = 0,
+        labelling: str = "predicted",
+        motion_input: bool = False,
+        standing_step: float = STANDING_STEP,
+    ) -> None:
+        if not 0.0 < mask_threshold < 1.0:
+            raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
+        if labelling not in LABELLINGS:
+            raise ValueError(f"labelling must be one of {', '.join(LABELLINGS)}, got {labelling!r}")
+        if not standing_step >= 0.0:
+            raise ValueError(f"standing_step must be >= 0 metres, got {standing_step}")
+        self.model = model
+        self.geometry = geometry
+        self.mask_threshold = mask_threshold
+        self.labeller = labeller
+        self.prior_steps = prior_steps
+        self.motion_input = motion_input
+        self.standing_step = standing_step
+        self.labelling = labelling
+        # sigmoid(logit) >= threshold  <=>  logit >= log(threshold / (1 - threshold))
+        self._logit_threshold = math.log(mask_threshold / (1.0 - mask_threshold))
+
+    def predict(
+        self,
+        past_range: npt.NDArray[np.float32],
+        remission: npt.NDArray[np.float32] | None = None,
+        label_steps: Sequence[int] | None = None,
+        prior: npt.NDArray[np.float32] | None = None,
+        motion: float | None = None,
+    ) -> Prediction:
+        """Run the model on a window [P, H, W] (with a prior's images [F, H, W] and the step's
+        motion for a model that takes them) and mask its output; with a labeller, label
+        `label_steps` (0-based; default all, empty: none) given the newest scan's remission."""
+        start = time.perf_counter()
+        ranges, logits = self.model.predict(past_range, prior, motion)
+        prediction = self.from_output(ranges, logits, time.perf_counter() - start)
+        return self.label(prediction, remission, label_steps)
+
+    def label(
+        self,
+        prediction: Prediction,
+        remission: npt.NDArray[np.float32] | None = None,
+        steps: Sequence[int] | None = None,
+    ) -> Prediction:
+        """The prediction with `steps` (0-based; default all, empty: none) labelled by the
+        labeller, given the newest scan's remission; unchanged without a labeller. A stage of
+        its own: the node publishes the clouds first and labels the newest prediction later."""
+        if self.labeller is None or (steps is not None and not steps):
+            return prediction
+        semantics = self.labeller.label(prediction.range, steps, remission)
+        return replace(prediction, semantics=semantics)
+
+    def label_window(
+        self, prediction: Prediction, window: Window, steps: Sequence[int] | None = None
+    ) -> Prediction:
+        """The prediction made from `window` with `steps` labelled the Predictor's way:
+        `label` (its newest scan's remission) or `carry_labels`."""
+        if self.labelling == "carried":
+            return self.carry_labels(prediction, window, steps)
+        return self.label(prediction, window.remission, steps)
+
+    def carry_labels(
+        self, prediction: Prediction, window: Window, steps: Sequence[int] | None = None
+    ) -> Prediction:
+        """The prediction made from `window` with `steps` (0-based; default all, empty: none)
+        labelled in one network call: the newest scan labelled with its own points and
+        remission, its labels carried along the window's last motion (identity without poses);
+        unchanged without a labeller."""
+        if self.labeller is None or (steps is not None and not steps):
+            return prediction
+        semantics = carry_window(self.labeller, window, prediction.range, steps)
+        return replace(prediction, semantics=semantics)
+
+    def prior(self, window: Window) -> npt.NDArray[np.float32] | None:
+        """The window's rigid-world prior [F, H, W] when the model has one, else None;
+        prior.PriorError when the window has no ego-motion."""
+        if not self.prior_steps:
+            return None
+        return rigid_prior(window, self.prior_steps, self.geometry)
+
+    def motion(self, window: Window) -> float | None:
+        """The window's step motion (metres) when the model takes it, else None;
+        prior.PriorError when the window has no ego-motion."""
+        if not self.motion_input:
+            return None
+        return step_motion(window)
+
+    def standing(self, window: Window) -> bool:
+        """Whether the window is a standing sensor's: a model conditioned on ego-motion, and a
+        last step shorter than standing_step; prior.PriorError when the window has no poses."""
+        if not self.prior_steps or not self.standing_step:
+            return False
+        return step_motion(window) < self.standing_step
+
+    def output_window(self, window: Window) -> ModelOutput:
+        """A full window's F steps before masking: for a standing sensor its newest range image
+        repeated with certain logits; else the model on its ranges and, for a model with a prior,
+        the prior rendered from its poses and pixel points (and with motion_input, the step's
+        motion)."""
+        if self.standing(window):
+            newest = repeat_last(window.ranges, self.prior_steps)
+            return ModelOutput(newest, certain_logits(newest), standing=True)
+        start = time.perf_counter()
+        prior = self.prior(window)
+        rendered = time.perf_counter() - start
+        motion = self.motion(window)
+        start = time.perf_counter()
+        ranges, logits = self.model.predict(window.ranges, prior, motion)
+        return ModelOutput(ranges, logits, time.perf_counter() - start, rendered)
+
+    def predict_window(
+        self, window: Window, label_steps: Sequence[int] | None = None
+    ) -> Prediction:
+        """`predict` on a full window (`output_window`: a standing sensor's newest scan, else the
+        model with the window's prior and step motion as it needs them), masked and labelled."""
+        output = self.output_window(window)
+        prediction = replace(
+            self.from_output(output.range, output.mask_logits, output.model_seconds),
+            prior_seconds=output.prior_seconds,
+            standing=output.standing,
+        )
+        return self.label(prediction, window.remission, label_steps)
+
+    def from_output(
+        self,
+        ranges: npt.NDArray[np.float32],
+        logits: npt.NDArray[np.float32],
+        model_seconds: float = 0.0,
+    ) -> Prediction:
+        """Mask raw model output (range, mask_logits), each [F, H, W]."""
+        mask = logits >= self._logit_threshold
+        masked = np.where(mask, ranges, np.float32(EMPTY)).astype(np.float32, copy=False)
+        return Prediction(masked, mask, self.geometry, model_seconds)
+
+
+def model_predictor(
+    runtime: ModelRuntime,
+    labeller: Labeller | None = None,
+    labelling: str = "predicted",
+    standing_step: float = STANDING_STEP,
+) -> Predictor:
+    """The Predictor of a loaded model file as its metadata asks: its geometry and mask threshold,
+    a conditioned model's prior (F steps) and step motion, with `labeller` labelling its way."""
+    metadata = runtime.metadata
+    return Predictor(
+        runtime,
+        metadata.geometry,
+        metadata.mask_threshold,
+        labeller,
+        prior_steps=metadata.future_steps if metadata.ego_motion else 0,
+        labelling=labelling,
+        motion_input=metadata.motion_input,
+        standing_step=standing_step,
+    )

@@ -24,17 +24,17 @@ from pcpnet_ros.semantics.export import export_semantic_model
 from pcpnet_ros.semantics.rangenet import RangeNet, RangeNetConfig
 from pcpnet_ros.semantics.runtime import load_semantic_model
 from pcpnet_ros.training import TrainingConfig, train
-from pcpnet_ros.training.data import WindowSet, cached_source, load_batch
-from pcpnet_ros.training.loss import load_semantic_term, semantic_term_loss
-from pcpnet_ros.training.semantic import InputScaling
-from pcpnet_ros.training.semantic_data import (
+from pcpnet_ros.training.pcpnet.data import WindowSet, cached_source, load_batch
+from pcpnet_ros.training.pcpnet.loss import load_semantic_term, semantic_term_loss
+from pcpnet_ros.training.rangenet.data import (
     ScanSet,
     augment_scan,
     class_frequencies,
     labelled_source,
     load_scans,
 )
-from pcpnet_ros.training.semantic_loss import class_weights, segmentation_loss
+from pcpnet_ros.training.rangenet.loss import class_weights, segmentation_loss
+from pcpnet_ros.training.rangenet.task import InputScaling
 
 from model_presets import TINY
 

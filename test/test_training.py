@@ -27,15 +27,14 @@ from pcpnet_ros.model.runtime import ModelRuntime
 from pcpnet_ros.range_image import project
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.training import TrainingConfig, train
-from pcpnet_ros.training.data import augment, cached_source
 from pcpnet_ros.training.distributed import start
-from pcpnet_ros.training.loss import training_loss
-from pcpnet_ros.training.options import run_options
+from pcpnet_ros.training.options import config_from
+from pcpnet_ros.training.pcpnet.data import augment, cached_source
+from pcpnet_ros.training.pcpnet.loss import training_loss
+from pcpnet_ros.training.pcpnet.task import TRAINING_KEY, PCPNetTask
+from pcpnet_ros.training.pcpnet.validation import BASELINES
+from pcpnet_ros.training.rangenet.config import SemanticTrainingConfig
 from pcpnet_ros.training.run_control import RunControl
-from pcpnet_ros.training.semantic_config import SemanticTrainingConfig
-from pcpnet_ros.training.state import TRAINING_KEY
-from pcpnet_ros.training.trainer import PCPNetTask
-from pcpnet_ros.training.validation import BASELINES
 
 from model_presets import TINY
 
@@ -288,16 +287,20 @@ def test_bad_source_and_bad_resume_one_line_exit_2(
         str(cache),
     )
     assert status == 2
-    assert "trained with other val, model, lr, max_grad_norm;" in stderr
+    assert "trained with other val, lr, model, max_grad_norm;" in stderr
     assert stderr.count("\n") == 1
 
 
 @pytest.mark.parametrize(
     ("cli", "config"), [(train_cli, TrainingConfig), (train_semantic, SemanticTrainingConfig)]
 )
-def test_run_options_default_to_the_tools_config(cli: object, config: type[RunControl]) -> None:
-    """Both tools declare the run-control options once (training/options.py), each defaulting
-    to its config class: PCPNet's 50 epochs at 1e-3, RangeNet++'s 150 at 0.002."""
-    args = cli._parser().parse_args(["--train", TRAIN, "--out", "o"])  # type: ignore[attr-defined]
-    assert config(**run_options(args)) == config(train=(TRAIN,), out=Path("o"))
+def test_options_default_to_the_tools_config(cli: object, config: type[RunControl]) -> None:
+    """Both tools declare their options once, as their config's fields (training/options.py),
+    each defaulting to its config class: PCPNet's 50 epochs at 1e-3, RangeNet++'s 150 at
+    0.002; the run-control fields a resumed run must share are the same for both."""
+    command = cli.COMMAND  # type: ignore[attr-defined]
+    args = command.parser().parse_args(["--train", TRAIN, "--out", "o"])
+    assert config_from(config, args) == config(train=(TRAIN,), out=Path("o"))
     assert (args.epochs, args.lr) == ((50, 1e-3) if config is TrainingConfig else (150, 0.002))
+    shared = ("train", "val", "batch_size", "lr", "gamma", "flip", "roll", "seed")
+    assert config.exact_fields()[: len(shared)] == shared

@@ -1,6 +1,6 @@
 """A run's CSV log (one row per step, validation columns filled where it validated) and the
-pictures of its curves against samples seen: train's training loss and validation Chamfer
-distance (the baselines as horizontal lines), train_semantic's loss and validation mean IoU."""
+picture of its curves against samples seen: the training loss beside what the task draws of
+its validation (pcpnet/validation.py, rangenet/validation.py)."""
 
 from __future__ import annotations
 
@@ -13,11 +13,10 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-from pcpnet_ros.training.validation import Scores
-
-__all__ = ["CsvLog", "plot_curves", "plot_semantic_curves", "save_figure", "series"]
+__all__ = ["CsvLog", "loss_figure", "save_figure", "series"]
 
 
 def _cell(value: float | int | None) -> str:
@@ -56,37 +55,16 @@ def series(rows: list[dict[str, str]], name: str) -> tuple[list[float], list[flo
     return [x for x, _ in pairs], [y for _, y in pairs]
 
 
-def plot_curves(log: Path, out: Path, baselines: dict[str, Scores]) -> None:
-    """Draw training loss and validation Chamfer distance of the CSV `log` into `out` (PNG)."""
+def loss_figure(log: Path, label: str) -> tuple[list[dict[str, str]], Figure, Axes]:
+    """The rows of the CSV `log` and a figure of two panels against samples seen: the training
+    loss (`label`) drawn on the left, the right one (returned) left for the validation."""
     with log.open(newline="") as stream:
         rows = list(csv.DictReader(stream))
     figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
-    left.plot(*series(rows, "loss"), label="L = L_R + L_M + alpha_S L_S + alpha_C L_C")
+    left.plot(*series(rows, "loss"), label=label)
     left.set(xlabel="samples seen", ylabel="training loss", title="training loss")
     left.legend()
-    samples, chamfer = series(rows, "val_chamfer")
-    right.plot(samples, chamfer, marker="o", label="PCPNet")
-    for (name, scores), style in zip(baselines.items(), ("--", ":", "-."), strict=False):
-        value = scores.mean("chamfer")
-        if value is not None:
-            right.axhline(value, linestyle=style, color="grey", label=f"{name} {value:.3g}")
-    right.set(xlabel="samples seen", ylabel="Chamfer distance (m^2)", title="validation")
-    right.legend()
-    save_figure(figure, out)
-
-
-def plot_semantic_curves(log: Path, out: Path) -> None:
-    """Training loss and validation mean IoU of the CSV `log` against samples seen, as PNG."""
-    with log.open(newline="") as stream:
-        rows = list(csv.DictReader(stream))
-    figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
-    left.plot(*series(rows, "loss"), label="weighted cross-entropy")
-    left.set(xlabel="samples seen", ylabel="training loss", title="training loss")
-    left.legend()
-    right.plot(*series(rows, "val_miou"), marker="o", label="RangeNet++")
-    right.set(xlabel="samples seen", ylabel="mean IoU", title="validation")
-    right.legend()
-    save_figure(figure, out)
+    return rows, figure, right
 
 
 def save_figure(figure: Figure, out: Path) -> None:

@@ -26,7 +26,6 @@ from torch import nn
 from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
-from pcpnet_ros.training.data import StepOrder
 from pcpnet_ros.training.distributed import Processes, start
 from pcpnet_ros.training.errors import TrainingError
 from pcpnet_ros.training.log import CsvLog
@@ -44,6 +43,7 @@ __all__ = [
     "CHECKPOINT",
     "LOOP_COLUMNS",
     "Finished",
+    "StepOrder",
     "Task",
     "TrainingSet",
     "deterministic",
@@ -88,8 +88,6 @@ class Task(Protocol[ScoresT, ExportT_co]):
     """What a sample is called (windows, scans)."""
     log_name: str
     curves_name: str
-    exact_fields: tuple[str, ...]
-    """Config fields a resumed run must share with its checkpoint."""
 
     @property
     def config(self) -> RunControl: ...
@@ -177,6 +175,25 @@ class Finished(Generic[ScoresT, ExportT]):
     position: Position
     scores: ScoresT | None
     exported: ExportT | None
+
+
+class StepOrder:
+    """Which dataset indices optimiser step `step` takes: the sampler's order of the step's epoch
+    (drawn once per epoch), `per_step` indices at a time. Depends only on the step, so a resumed
+    run takes the same windows as an uninterrupted one."""
+
+    def __init__(self, sampler: DistributedSampler[int], steps_per_epoch: int, per_step: int):
+        self.sampler, self.steps_per_epoch, self.per_step = sampler, steps_per_epoch, per_step
+        self._epoch = -1
+        self._order: list[int] = []
+
+    def __call__(self, step: int) -> tuple[int, int, list[int]]:
+        """(epoch, step within the epoch, the indices) of `step`."""
+        epoch, index = divmod(step, self.steps_per_epoch)
+        if epoch != self._epoch:
+            self.sampler.set_epoch(epoch)
+            self._order, self._epoch = list(self.sampler), epoch
+        return epoch, index, self._order[index * self.per_step : (index + 1) * self.per_step]
 
 
 @contextlib.contextmanager
@@ -380,13 +397,13 @@ def _resume(
     """Load checkpoint `path` into the run; its position and best validation headline;
     TrainingError if it cannot continue it exactly."""
     content = read_training_checkpoint(path, task.key, task.tool)
-    stored = content[task.key]
+    stored, config = content[task.key], task.config
     mine = task.stored_config
     # a field added after the checkpoint was written stands at its default there
-    defaults = {f.name: f.default for f in fields(task.config) if f.default is not MISSING}
+    defaults = {f.name: f.default for f in fields(config) if f.default is not MISSING}
     different = [
         name
-        for name in task.exact_fields
+        for name in config.exact_fields()
         if stored["config"].get(name, defaults.get(name)) != mine[name]
     ]
     if different:

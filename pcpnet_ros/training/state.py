@@ -4,7 +4,7 @@ A checkpoint holds Lightning's epoch, global_step, optimizer_states and lr_sched
 task's weights (train: what model/checkpoint.py reads, state_dict with PCPNet's names and
 hyper_parameters with MODEL and DATA_CONFIG as in config/parameters.yaml, the authors'
 Lightning layout; train_semantic: lidar-bonnetal's three state dicts), and under the task's
-key ("pcpnet_ros_training" for train) the rest of the run: its config, the data position, every
+key (the task's) the rest of the run: its config, the data position, every
 process's random states (python, numpy, torch) and the task's states (train's GradScaler).
 Everything is tensors and plain containers, so torch.load(weights_only=True) reads it. Files
 are written to a temporary name, synced and renamed over the old one.
@@ -21,12 +21,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from pcpnet_ros.model.config import PCPNetConfig
 from pcpnet_ros.training.errors import TrainingError
+from pcpnet_ros.training.pcpnet.lightning import (
+    hyper_parameters,  # its former home, for old imports
+)
 
 __all__ = [
     "LIGHTNING_VERSION",
-    "TRAINING_KEY",
     "Position",
     "hyper_parameters",
     "random_state",
@@ -38,9 +39,6 @@ __all__ = [
 LIGHTNING_VERSION = "1.5.10"
 """The Lightning release whose checkpoint layout these files follow (the authors')."""
 
-TRAINING_KEY = "pcpnet_ros_training"
-"""Entry holding what a resumed run needs beyond Lightning's keys."""
-
 
 @dataclass(frozen=True)
 class Position:
@@ -49,51 +47,6 @@ class Position:
     step: int = 0
     samples: int = 0
     seconds: float = 0.0
-
-
-def hyper_parameters(config: PCPNetConfig, training: dict[str, Any]) -> dict[str, Any]:
-    """The YAML config of the reference implementation for `config` (MODEL, DATA_CONFIG, TRAIN),
-    with the heads, feed-forward width and dropout it hard-codes recorded too."""
-    geometry = config.geometry
-    model = {
-        "N_PAST_STEPS": config.past_steps,
-        "N_FUTURE_STEPS": config.future_steps,
-        "MASK_THRESHOLD": config.mask_threshold,
-        "USE": {"XYZ": False, "INTENSITY": False},
-        "CHANNELS": list(config.channels),
-        "SKIP_IF_CHANNEL_SIZE": list(config.skip_if_channel_size),
-        "TRANSFORMER_H_LAYERS": config.transformer_h_layers,
-        "TRANSFORMER_W_LAYERS": config.transformer_w_layers,
-        "CIRCULAR_PADDING": config.circular_padding,
-        "NORM": "batch",
-        "N_HEADS": config.heads,
-        "FEEDFORWARD": config.feedforward,
-        "DROPOUT": config.dropout,
-        "RESIDUAL": config.residual,
-        "PRIOR": config.prior,
-        "MOTION_INPUT": config.motion_input,
-    }
-    data = {
-        "HEIGHT": geometry.height,
-        "WIDTH": geometry.width,
-        "FOV_UP": geometry.fov_up_deg,
-        "FOV_DOWN": geometry.fov_down_deg,
-        "MIN_RANGE": geometry.min_range,
-        "MAX_RANGE": geometry.max_range,
-        "MEAN": list(config.mean),
-        "STD": list(config.std),
-    }
-    train = {
-        "LR": training["lr"],
-        "LR_EPOCH": 1,
-        "LR_DECAY": training["gamma"],
-        "MAX_EPOCH": training["epochs"],
-        "BATCH_SIZE": training["batch_size"],
-        "ACC_BATCHES": training["accumulate"],
-        "LOSS_WEIGHT_CHAMFER_DISTANCE": training["chamfer_weight"],
-        "LOSS_WEIGHT_SEMANTIC": training.get("semantic_weight") or 0.0,
-    }
-    return {"MODEL": model, "DATA_CONFIG": data, "TRAIN": train}
 
 
 def random_state() -> dict[str, Any]:
@@ -146,11 +99,9 @@ def save_atomically(content: dict[str, Any], path: Path) -> None:
     temporary.replace(path)
 
 
-def read_training_checkpoint(
-    path: Path, key: str = TRAINING_KEY, tool: str = "train"
-) -> dict[str, Any]:
-    """A checkpoint written by write_checkpoint (or by `tool`, holding `key`; weights-only
-    unpickling), or TrainingError."""
+def read_training_checkpoint(path: Path, key: str, tool: str) -> dict[str, Any]:
+    """A checkpoint written by `tool`, holding its run's entry `key` (weights-only unpickling),
+    or TrainingError."""
     if not path.is_file():
         raise TrainingError(f"--resume {path}: no such checkpoint file")
     try:
@@ -161,6 +112,8 @@ def read_training_checkpoint(
             f"--resume {path}: not a readable checkpoint: {first[0] if first else error}"
         ) from None
     if not isinstance(content, dict) or key not in content:
-        hint = "; to start from other weights use --init" if tool == "train" else ""
-        raise TrainingError(f"--resume {path}: not a checkpoint of `{tool}` (no {key!r}){hint}")
+        raise TrainingError(
+            f"--resume {path}: not a checkpoint of `{tool}` (no {key!r}); to start from other "
+            "weights use --init"
+        )
     return content

@@ -16,7 +16,7 @@ import yaml
 from pcpnet_ros.labels import COLOURS_BGR, LABEL_NAMES, LEARNING_MAP, LEARNING_MAP_INV
 from pcpnet_ros.semantics.bonnetal import ARCH_CFG, DATA_CFG
 from pcpnet_ros.semantics.rangenet import RangeNet
-from pcpnet_ros.training.semantic_config import (
+from pcpnet_ros.training.rangenet.config import (
     CLASSES,
     IMG_MEANS,
     IMG_STDS,

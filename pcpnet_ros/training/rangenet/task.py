@@ -23,28 +23,27 @@ from pcpnet_ros.metrics import SegmentationScores
 from pcpnet_ros.semantics.bonnetal import CHANNELS, read_bonnetal
 from pcpnet_ros.semantics.export import export_semantic_model
 from pcpnet_ros.semantics.rangenet import RangeNet
-from pcpnet_ros.training.bonnetal_writer import write_bonnetal
 from pcpnet_ros.training.distributed import Processes, data_parallel
 from pcpnet_ros.training.errors import TrainingError
-from pcpnet_ros.training.log import plot_semantic_curves
 from pcpnet_ros.training.loop import LOOP_COLUMNS, run
-from pcpnet_ros.training.semantic_config import (
+from pcpnet_ros.training.rangenet.bonnetal_writer import write_bonnetal
+from pcpnet_ros.training.rangenet.config import (
     CLASSES,
-    EXACT_FIELDS,
     IMG_MEANS,
     IMG_STDS,
     SemanticTrainingConfig,
 )
-from pcpnet_ros.training.semantic_data import (
+from pcpnet_ros.training.rangenet.data import (
     ScanSet,
     class_frequencies,
     labelled_source,
     load_scans,
 )
-from pcpnet_ros.training.semantic_loss import class_weights, segmentation_loss
-from pcpnet_ros.training.semantic_validation import (
+from pcpnet_ros.training.rangenet.loss import class_weights, segmentation_loss
+from pcpnet_ros.training.rangenet.validation import (
     SCORE_COLUMNS,
     SemanticValidation,
+    plot_semantic_curves,
     score_cells,
 )
 from pcpnet_ros.training.state import Position
@@ -77,6 +76,20 @@ class SemanticTrainingResult:
     curves: Path
     position: Position
     scores: SegmentationScores | None
+
+    @property
+    def validation(self) -> str | None:
+        """The last validation's mean IoU, as train_semantic reports it."""
+        if self.scores is None:
+            return None
+        miou = self.scores.miou
+        return f"[val] mean IoU {'undefined' if miou is None else f'{miou:.4f}'}"
+
+    @property
+    def written(self) -> list[Path]:
+        """The checkpoint, log, curves, rangenet/ and semantic.pt (without an export: none)."""
+        paths = (self.checkpoint, self.log, self.curves, self.model_dir, self.model_file)
+        return [path for path in paths if path]
 
 
 class InputScaling(nn.Module):
@@ -127,7 +140,6 @@ class SemanticTask:
     state dicts."""
 
     tool, key, unit, log_name, curves_name = "train_semantic", SEMANTIC_KEY, "scans", LOG, CURVES
-    exact_fields: tuple[str, ...] = EXACT_FIELDS
     columns = (*LOOP_COLUMNS[:3], "loss", *LOOP_COLUMNS[3:], *SCORE_COLUMNS)
 
     def __init__(self, config: SemanticTrainingConfig) -> None:

@@ -11,7 +11,6 @@ LEARNING_MAP, 0 at empty pixels). It is built in a temporary folder and renamed 
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,7 +26,8 @@ from pcpnet_ros.labels import label_image
 from pcpnet_ros.range_image import EMPTY, SensorGeometry, project, scan_channels
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.sources import open_source
-from pcpnet_ros.training.data import building
+from pcpnet_ros.training.augment import Turn, sample_rng
+from pcpnet_ros.training.cache import building, canonical_spec, entry_name
 from pcpnet_ros.training.errors import TrainingError
 from pcpnet_ros.window import observed_remission
 
@@ -47,16 +47,15 @@ CACHE_VERSION = 2
 
 def cache_key(spec: str, scans: int, geometry: SensorGeometry, channels: int) -> str:
     """Folder name of a labelled source's cache entry."""
-    canonical = spec if spec.partition(":")[0] == "sim" else str(Path(spec).resolve())
-    identity = {
+    identity: dict[str, object] = {
         "kind": "labelled_scans",
         "version": CACHE_VERSION,
-        "spec": canonical,
+        "spec": canonical_spec(spec),
         "scans": scans,
         "geometry": geometry.to_dict(),
         "channels": channels,
     }
-    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:20]
+    return entry_name(identity)
 
 
 @dataclass(frozen=True, eq=False)
@@ -163,23 +162,18 @@ def augment_scan(
     crop: int | None = None,
     pixel_drop: float = 0.0,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint8]]:
-    """A scan mirrored (columns reversed, y -> -y) with probability 1/2, rolled by a random
-    whole number of columns (a rotation about z, x and y turned with it), with `crop` cut to
-    that many consecutive columns from a random azimuth (wrapping around) and, with
-    `pixel_drop`, a fraction drawn from [0, pixel_drop) of its points emptied (label 0)."""
-    mirror, shift = rng.random() < 0.5, int(rng.integers(channels.shape[-1]))
-    channels, labels = np.array(channels), np.array(labels)
-    valid = channels[0] > 0
-    if flip and mirror:
-        channels, labels = channels[..., ::-1].copy(), labels[..., ::-1].copy()
-        valid = valid[..., ::-1]
-        if len(channels) > 1:
+    """A scan turned as augment.Turn draws it (x and y turned with it: y -> -y where it is
+    mirrored, rotated about z by its roll), with `crop` cut to that many consecutive columns
+    from a random azimuth (wrapping around) and, with `pixel_drop`, a fraction drawn from
+    [0, pixel_drop) of its points emptied (label 0)."""
+    turn = Turn.draw(rng, channels.shape[-1], flip, roll)
+    channels, labels = turn(np.array(channels)), turn(np.array(labels))  # own copies
+    if len(channels) > 1:  # x and y turned with the columns, where a point is
+        valid = channels[0] > 0
+        if turn.mirror:
             channels[2] = np.where(valid, -channels[2], channels[2])
-    if roll:
-        channels, labels = np.roll(channels, shift, axis=-1), np.roll(labels, shift, axis=-1)
-        valid = np.roll(valid, shift, axis=-1)
-        if len(channels) > 1:
-            angle = -2.0 * np.pi * shift / channels.shape[-1]
+        if turn.shift is not None:
+            angle = -2.0 * np.pi * turn.shift / channels.shape[-1]
             cos, sin = np.float32(np.cos(angle)), np.float32(np.sin(angle))
             x, y = channels[1].copy(), channels[2].copy()
             channels[1] = np.where(valid, x * cos - y * sin, x)
@@ -208,7 +202,7 @@ def load_scans(
     scan index)."""
     channels, labels = [], []
     for index in indices:
-        rng = np.random.default_rng((seed, epoch, index))
+        rng = sample_rng(seed, epoch, index)
         image, classes = augment_scan(*scans[index], rng, flip, roll, crop, pixel_drop)
         channels.append(image)
         labels.append(classes)

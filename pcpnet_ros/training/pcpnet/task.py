@@ -25,23 +25,41 @@ from pcpnet_ros.model.export import export_model
 from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.precision import DTYPES
-from pcpnet_ros.training.config import EXACT_FIELDS, TrainingConfig
-from pcpnet_ros.training.data import WindowSet, cached_source, load_batch, network_input
 from pcpnet_ros.training.distributed import Processes, data_parallel
 from pcpnet_ros.training.errors import TrainingError
-from pcpnet_ros.training.log import plot_curves
 from pcpnet_ros.training.loop import CHECKPOINT, LOOP_COLUMNS, run
-from pcpnet_ros.training.loss import SemanticTerm, load_semantic_term, training_loss
-from pcpnet_ros.training.state import LIGHTNING_VERSION, TRAINING_KEY, Position, hyper_parameters
-from pcpnet_ros.training.validation import Scores, Validation, score_cells, score_columns
+from pcpnet_ros.training.pcpnet.config import TrainingConfig
+from pcpnet_ros.training.pcpnet.data import WindowSet, cached_source, load_batch, network_input
+from pcpnet_ros.training.pcpnet.lightning import hyper_parameters
+from pcpnet_ros.training.pcpnet.loss import SemanticTerm, load_semantic_term, training_loss
+from pcpnet_ros.training.pcpnet.validation import (
+    Scores,
+    Validation,
+    plot_curves,
+    score_cells,
+    score_columns,
+)
+from pcpnet_ros.training.state import LIGHTNING_VERSION, Position
 
-__all__ = ["CHECKPOINT", "CURVES", "LOG", "MODEL_FILE", "PCPNetTask", "TrainingResult", "train"]
+__all__ = [
+    "CHECKPOINT",
+    "CURVES",
+    "LOG",
+    "MODEL_FILE",
+    "TRAINING_KEY",
+    "PCPNetTask",
+    "TrainingResult",
+    "train",
+]
 
 MODEL_FILE, LOG, CURVES = "model.pt", "training.csv", "curves.png"
 """File names in the output folder (besides the loop's CHECKPOINT)."""
 
 LOSSES = ("loss", "range_loss", "mask_loss", "chamfer_loss", "semantic_loss")
 """The step's loss columns: L, L_R, L_M, L_C, L_S (the last two empty when not computed)."""
+
+TRAINING_KEY = "pcpnet_ros_training"
+"""Checkpoint entry holding what a resumed run needs beyond Lightning's keys."""
 
 
 @dataclass(frozen=True)
@@ -56,12 +74,25 @@ class TrainingResult:
     scores: Scores | None
     baselines: dict[str, Scores]
 
+    @property
+    def validation(self) -> str | None:
+        """The last validation's mean Chamfer distance, as train reports it."""
+        if self.scores is None:
+            return None
+        chamfer = self.scores.mean("chamfer")
+        shown = "undefined" if chamfer is None else f"{chamfer:.4f} m^2"
+        return f"[val] Chamfer distance {shown} (mean over steps)"
+
+    @property
+    def written(self) -> list[Path]:
+        """The checkpoint, log, curves and model file (without an export: none)."""
+        return [p for p in (self.checkpoint, self.log, self.curves, self.model_file) if p]
+
 
 class PCPNetTask:
     """PCPNet trained self-supervised on windows of P past and F future scans."""
 
     tool, key, unit, log_name, curves_name = "train", TRAINING_KEY, "windows", LOG, CURVES
-    exact_fields: tuple[str, ...] = EXACT_FIELDS
     summary = ""
 
     def __init__(self, config: TrainingConfig) -> None:

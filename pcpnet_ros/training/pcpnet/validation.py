@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -25,9 +26,18 @@ from pcpnet_ros.model.runtime import ModelMetadata, stack_input
 from pcpnet_ros.predictor import Predictor
 from pcpnet_ros.range_image import SensorGeometry, reproject
 from pcpnet_ros.sources import open_source
-from pcpnet_ros.training.data import CachedSource, moving_windows, network_input
+from pcpnet_ros.training.log import loss_figure, save_figure, series
+from pcpnet_ros.training.pcpnet.data import CachedSource, moving_windows, network_input
 
-__all__ = ["BASELINES", "METRICS", "Scores", "Validation", "score_cells", "score_columns"]
+__all__ = [
+    "BASELINES",
+    "METRICS",
+    "Scores",
+    "Validation",
+    "plot_curves",
+    "score_cells",
+    "score_columns",
+]
 
 METRICS = ("chamfer", "range_loss", "mask_loss")
 """Per-step validation metrics, as evaluate names them."""
@@ -216,3 +226,18 @@ def score_cells(scores: Scores) -> dict[str, float | None]:
         for step, value in enumerate(scores.steps[name], start=1):
             cells[f"val_{name}_{step}"] = value
     return cells
+
+
+def plot_curves(log: Path, out: Path, baselines: dict[str, Scores]) -> None:
+    """Draw training loss and validation Chamfer distance of the CSV `log` into `out` (PNG),
+    the baselines as horizontal lines."""
+    rows, figure, right = loss_figure(log, "L = L_R + L_M + alpha_S L_S + alpha_C L_C")
+    samples, chamfer = series(rows, "val_chamfer")
+    right.plot(samples, chamfer, marker="o", label="PCPNet")
+    for (name, scores), style in zip(baselines.items(), ("--", ":", "-."), strict=False):
+        value = scores.mean("chamfer")
+        if value is not None:
+            right.axhline(value, linestyle=style, color="grey", label=f"{name} {value:.3g}")
+    right.set(xlabel="samples seen", ylabel="Chamfer distance (m^2)", title="validation")
+    right.legend()
+    save_figure(figure, out)

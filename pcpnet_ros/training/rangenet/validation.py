@@ -4,16 +4,19 @@ and the CSV cells its scores fill."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 from torch import nn
 
 from pcpnet_ros.labels import TRAINING_CLASSES
 from pcpnet_ros.metrics import SegmentationScores, confusion_matrix, segmentation_scores
-from pcpnet_ros.training.semantic_config import CLASSES
-from pcpnet_ros.training.semantic_data import ScanSet
+from pcpnet_ros.training.log import loss_figure, save_figure, series
+from pcpnet_ros.training.rangenet.config import CLASSES
+from pcpnet_ros.training.rangenet.data import ScanSet
 
-__all__ = ["SCORE_COLUMNS", "SemanticValidation", "score_cells"]
+__all__ = ["SCORE_COLUMNS", "SemanticValidation", "plot_semantic_curves", "score_cells"]
 
 SCORE_COLUMNS = (
     "val_miou",
@@ -53,3 +56,12 @@ def score_cells(scores: SegmentationScores) -> dict[str, float | None]:
         "val_accuracy": scores.accuracy,
         **{f"val_iou_{name}": value for name, value in per_class},
     }
+
+
+def plot_semantic_curves(log: Path, out: Path) -> None:
+    """Training loss and validation mean IoU of the CSV `log` against samples seen, as PNG."""
+    rows, figure, right = loss_figure(log, "weighted cross-entropy")
+    right.plot(*series(rows, "val_miou"), marker="o", label="RangeNet++")
+    right.set(xlabel="samples seen", ylabel="mean IoU", title="validation")
+    right.legend()
+    save_figure(figure, out)

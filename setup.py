@@ -13,7 +13,7 @@ EXECUTABLES = {
     "simulate": "pcpnet_ros.cli.simulate:main",
     "demo": "pcpnet_ros.cli.demo:main",
     "kitti_to_bag": "pcpnet_ros.cli.kitti_to_bag:main",
-    "replay": "pcpnet_ros.ros.replay:main",
+    "replay": "pcpnet_ros.cli.replay:main",
     "evaluate": "pcpnet_ros.cli.evaluate:main",
     "evaluate_semantic": "pcpnet_ros.cli.evaluate_semantic:main",
     "train": "pcpnet_ros.cli.train:main",

@@ -45,8 +45,8 @@ class Graph:
 
     def subscribe_outputs(self, clouds: bool = True, ranges: bool = False) -> None:
         """Subscribe to the F cloud (and range image) topics and wait until the node sees us."""
-        cloud_publishers = self.predictor.cloud_publishers if clouds else []
-        range_publishers = self.predictor.range_publishers if ranges else []
+        cloud_publishers = self.predictor.outputs.clouds if clouds else []
+        range_publishers = self.predictor.outputs.ranges if ranges else []
         for publisher in cloud_publishers:
             self.subscribe(PointCloud2, publisher.topic_name)
         for publisher in range_publishers:

@@ -63,9 +63,9 @@ def _subscribe(graph: Graph, kinds: dict[str, type]) -> None:
     """Subscribe to pcpnet/<name>_t<k> of every step for each name, and wait until matched."""
     node = graph.predictor
     publishers = {
-        "future_cloud": node.cloud_publishers,
-        "future_semantics": node.semantics_publishers,
-        "future_labels": node.labels_publishers,
+        "future_cloud": node.outputs.clouds,
+        "future_semantics": node.outputs.semantics,
+        "future_labels": node.outputs.labels,
     }
     chosen = [p for name in kinds for p in publishers[name]]
     for name, kind in kinds.items():
@@ -257,7 +257,7 @@ def test_semantics_off_loads_no_network_and_publishes_no_semantic_topics(visible
     with ros_graph(visible_model, {"semantics": False}) as graph:
         node = graph.predictor
         assert node.labeller is None
-        assert not node.semantics_publishers and not node.labels_publishers
+        assert not node.outputs.semantics and not node.outputs.labels
         topics = {name for name, _ in node.get_topic_names_and_types()}
         assert not any("semantic" in topic or "future_labels" in topic for topic in topics)
 
@@ -343,7 +343,7 @@ def test_semantics_of_scans_published_from_another_process(
     with ros_graph(visible_model, parameters) as graph:
         for topic in ("/pcpnet/future_semantics_t1", "/pcpnet/future_labels_t1"):
             graph.subscribe(Image, topic)
-        publishers = (graph.predictor.semantics_publishers[0], graph.predictor.labels_publishers[0])
+        publishers = (graph.predictor.outputs.semantics[0], graph.predictor.outputs.labels[0])
         assert wait_for(lambda: all(p.get_subscription_count() for p in publishers), 10.0)
         sequence = shared_dir / "data" / "kitti_sample" / "sequences" / "91"
         player = [sys.executable, "-m", "pcpnet_ros.ros.scan_player", str(sequence),
@@ -466,8 +466,7 @@ def test_a_slow_labeller_never_delays_a_cloud_and_labels_the_newest_prediction(
         graph.subscribe(Image, labels)
         assert wait_for(
             lambda: all(
-                p.get_subscription_count()
-                for p in (node.cloud_publishers[0], node.labels_publishers[0])
+                p.get_subscription_count() for p in (node.outputs.clouds[0], node.outputs.labels[0])
             ),
             10.0,
         )

@@ -29,6 +29,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header, String
 
 from pcpnet_ros.bags import messages
+from pcpnet_ros.cli import replay as replay_cli
 from pcpnet_ros.kitti_to_bag import CLOUD_TOPIC, kitti_to_bag, qos
 from pcpnet_ros.ros import replay
 from pcpnet_ros.ros.client import wait_for
@@ -146,7 +147,7 @@ def listening(subscriptions: Mapping[str, tuple[type, QoSProfile]]) -> Iterator[
 def replaying(bag: Path, *arguments: str) -> Iterator[subprocess.Popen[str]]:
     """`replay BAG ...` in a process of its own, playing once every topic has our subscriber;
     killed if still running afterwards."""
-    command = [sys.executable, "-m", "pcpnet_ros.ros.replay", str(bag), "--wait-subscribers", "1"]
+    command = [sys.executable, "-m", "pcpnet_ros.cli.replay", str(bag), "--wait-subscribers", "1"]
     with subprocess.Popen(
         [*command, *arguments], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     ) as process:
@@ -302,7 +303,7 @@ def test_bad_bags_and_selections_give_one_line_and_exit_2(
 ) -> None:
     (tmp_path / "junk.mcap").write_bytes(b"not a bag")
     names = {"tmp": tmp_path, "bag": synthetic_bag, "ros1": _ros1_bag(tmp_path)}
-    assert replay.main([a.format(**names) for a in arguments]) == 2
+    assert replay_cli.main([a.format(**names) for a in arguments]) == 2
     out, err = capsys.readouterr()
     assert out == "" and err.count("\n") == 1 and err.startswith("replay: error: "), err
     assert culprit.format(**names) in err and message in err, err
@@ -313,6 +314,6 @@ def test_bad_arguments_exit_2(
     synthetic_bag: Path, capsys: pytest.CaptureFixture[str], arguments: list[str]
 ) -> None:
     with pytest.raises(SystemExit) as exit_info:
-        replay.main([str(synthetic_bag), *arguments])
+        replay_cli.main([str(synthetic_bag), *arguments])
     assert exit_info.value.code == 2
     assert arguments[0] in capsys.readouterr().err

@@ -75,7 +75,7 @@ def _predictor(model: Path, out: Path) -> Iterator[subprocess.Popen[bytes]]:
 
 def _replay(bag: Path) -> None:
     """`replay BAG` in a process of its own, once the node listens."""
-    command = [sys.executable, "-m", "pcpnet_ros.ros.replay", str(bag), "--topics", CLOUD_TOPIC,
+    command = [sys.executable, "-m", "pcpnet_ros.cli.replay", str(bag), "--topics", CLOUD_TOPIC,
                "--wait-subscribers", "1", "--wait", "60"]  # fmt: skip
     result = subprocess.run(command, capture_output=True, text=True, check=False)
     if result.returncode != 0:

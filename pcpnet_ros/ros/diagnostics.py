@@ -9,11 +9,15 @@ import collections
 import statistics
 import threading
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
-from pcpnet_ros.window import Arrival
+from pcpnet_ros.predictor import Prediction
+from pcpnet_ros.window import Arrival, Window
+
+if TYPE_CHECKING:
+    from pcpnet_ros.semantics.labelling import Labelling
 
 __all__ = [
     "HIGH_LOSS_FRACTION",
@@ -135,20 +139,56 @@ class Diagnostics:
         self._recent.add("buffered", int(kept and not pushed.duplicate))
         self._recent.add("lost", pushed.lost)
 
-    def window_done(
-        self, published: collections.Counter[str], labelled: bool, standing: bool = False
+    def record_step(self, window: Window, step: int, arrival: float) -> None:
+        """Step `step` (1..F) of `window` is out: its latency from the scan's arrival (at
+        `arrival`, perf_counter) and its lead, how long before the moment it predicts (k scan
+        periods after the scan) it was out for a scan that arrives at its stamp (clock-free:
+        a replayed bag's stamps are not the node's time)."""
+        latency_ms = (time.perf_counter() - arrival) * 1e3
+        ahead_ms = (window.future_stamp_ns(step) - window.stamp_ns) / 1e6
+        self.timings.add(f"latency_ms_t{step}", latency_ms)
+        self.timings.add(f"lead_ms_t{step}", ahead_ms - latency_ms)
+
+    def record_window(
+        self,
+        prediction: Prediction,
+        published: collections.Counter[str],
+        arrival: float,
+        prior: bool,
     ) -> None:
-        """Count one predicted window (`standing`: a standing sensor's, no network call) and the
-        outputs of each kind it published."""
+        """Count one published window (a standing sensor's: no network call) and the outputs of
+        each kind it published, and time it: the network (`prior`: and the prior's rendering),
+        its labelling when it was labelled with it, its latency and what was not the networks."""
+        latency = time.perf_counter() - arrival
+        semantics = prediction.semantics
         with self._lock:
             self._counters["predicted"] += 1
-            self._counters["standing"] += standing
-            self._count_published(published, labelled)
+            self._counters["standing"] += prediction.standing
+            self._count_published(published, labelled=semantics is not None)
+        model_ms = prediction.model_seconds * 1e3
+        networks_ms = model_ms + (semantics.network_seconds * 1e3 if semantics else 0.0)
+        if not prediction.standing:  # a standing window runs neither
+            self.timings.add("inference_ms", model_ms)
+            if prior:
+                self.timings.add("prior_ms", prediction.prior_seconds * 1e3)
+        if semantics is not None:
+            self._time_labelling(semantics, latency)
+        self.timings.add("end_to_end_ms", latency * 1e3)
+        self.timings.add("overhead_ms", latency * 1e3 - networks_ms)
 
-    def labels_done(self, published: collections.Counter[str]) -> None:
-        """Count one window labelled by the labelling stage and the images it published."""
+    def record_labels(
+        self, semantics: Labelling, published: collections.Counter[str], arrival: float
+    ) -> None:
+        """Count one window labelled by the labelling stage and the images it published, and
+        time its labelling."""
         with self._lock:
             self._count_published(published, labelled=True)
+        self._time_labelling(semantics, time.perf_counter() - arrival)
+
+    def _time_labelling(self, semantics: Labelling, latency: float) -> None:
+        self.timings.add("labelling_ms", semantics.seconds * 1e3)
+        self.timings.add("semantic_inference_ms", semantics.network_seconds * 1e3)
+        self.timings.add("label_latency_ms", latency * 1e3)
 
     def _count_published(self, published: collections.Counter[str], labelled: bool) -> None:
         for kind, count in published.items():

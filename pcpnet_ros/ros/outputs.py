@@ -1,13 +1,20 @@
-"""The predictor's outputs: publishers and QoS, which outputs a window needs, and their messages
+"""The predictor's outputs: publishers and QoS, which outputs a window needs, their messages
 (clouds with optional label fields, range images, probability and label images written into the
-message each topic published last time)."""
+message each topic published last time), and a window published step after step (step k + 1's
+messages built while step k's are published)."""
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
+import contextlib
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
@@ -18,8 +25,11 @@ from std_msgs.msg import String
 
 from pcpnet_ros.predictor import Prediction
 from pcpnet_ros.ros import messages
+from pcpnet_ros.ros.ego_motion import odometry_message
+from pcpnet_ros.ros.node_settings import PredictorSettings
 from pcpnet_ros.ros.topics import OUTPUT_NAMESPACE
 from pcpnet_ros.semantics.labelling import Labeller, Labelling, classes_json
+from pcpnet_ros.window import Window
 
 __all__ = [
     "CLASSES_QOS",
@@ -61,6 +71,17 @@ class Toggles:
     semantics: bool
     labels: bool
     cloud_labels: bool
+
+    @classmethod
+    def of(cls, settings: PredictorSettings) -> Toggles:
+        """The toggles of the node's settings."""
+        return cls(
+            settings.publish_clouds,
+            settings.publish_range_images,
+            settings.publish_semantics,
+            settings.publish_labels,
+            settings.cloud_labels,
+        )
 
 
 class Outputs:
@@ -107,6 +128,64 @@ class Outputs:
             if odometry
             else None
         )
+        self.future_steps = future_steps
+        self._builder = concurrent.futures.ThreadPoolExecutor(1, "pcpnet-outputs")
+        # one stage at a time writes and publishes semantic images (their messages are reused)
+        self._semantic_lock = threading.Lock()
+
+    def publish_pose(
+        self, stamp_ns: int, frame_id: str, child_frame_id: str, pose: npt.NDArray[np.float64]
+    ) -> bool:
+        """Publish a scan's pose on pcpnet/odometry; False when the node has no ego-motion."""
+        if self.odometry is None:
+            return False
+        stamp = messages.stamp_ns(stamp_ns)
+        self.odometry.publish(odometry_message(stamp, frame_id, child_frame_id, pose))
+        return True
+
+    def publish_window(
+        self,
+        window: Window,
+        prediction: Prediction,
+        kinds: tuple[str, ...],
+        settings: PredictorSettings,
+        cancelled: Callable[[], bool],
+        step_published: Callable[[int], None] | None = None,
+    ) -> collections.Counter[str] | None:
+        """Build and publish the outputs among `kinds` someone receives, step after step (step
+        k + 1 built while step k is published, `step_published(k)` told once step k is out),
+        stamped as `settings` say; the count per kind, None once `cancelled()` (checked between
+        steps)."""
+        toggles = Toggles.of(settings)
+        future = settings.stamp_mode == "future"
+
+        def build(step: int) -> concurrent.futures.Future[list[tuple[Output, Any]]]:
+            stamp_ns = window.future_stamp_ns(step + 1) if future else window.stamp_ns
+            outputs = self.chosen(step, toggles, prediction.semantics, kinds)
+            return self._builder.submit(
+                self.build, step, stamp_ns, window.frame_id, prediction, outputs, toggles
+            )
+
+        published: collections.Counter[str] = collections.Counter()
+        semantic = SEMANTICS in kinds or LABELS in kinds
+        with self._semantic_lock if semantic else contextlib.nullcontext():
+            pending = build(0)
+            for step in range(self.future_steps):
+                built = pending.result()
+                if step + 1 < self.future_steps:
+                    pending = build(step + 1)  # built while this step is published
+                if cancelled():
+                    return None
+                for output, message in built:
+                    output.publisher.publish(message)
+                    published[output.kind] += 1
+                if built and step_published is not None:
+                    step_published(step + 1)
+        return published
+
+    def close(self) -> None:
+        """Stop the message builder (a step being built is finished first)."""
+        self._builder.shutdown(wait=True, cancel_futures=True)
 
     def label_steps(
         self, toggles: Toggles, semantic_steps: list[int], clouds_only: bool = False
@@ -156,14 +235,14 @@ class Outputs:
         frame_id: str,
         prediction: Prediction,
         outputs: list[Output],
-        cloud_labels: bool,
+        toggles: Toggles,
     ) -> list[tuple[Output, Any]]:
         """The messages of `outputs` for step `step`, not yet published."""
         step_header = messages.header_ns(frame_id, stamp_ns)
         built: list[tuple[Output, Any]] = []
         for output in outputs:
             if output.kind == CLOUD:
-                message = _cloud(step, step_header, prediction, cloud_labels)
+                message = _cloud(step, step_header, prediction, toggles.cloud_labels)
             elif output.kind == RANGE:
                 message = messages.range_image(
                     step_header, prediction.range[step], prediction.mask[step]

@@ -1,15 +1,8 @@
-"""The predictor's way in: decoded scans into the ScanWindow in arrival order, each projected and
-given its pose (KISS-ICP, or a nav_msgs/Odometry message matched by stamp) in a thread of its
-own, clouds refused skipped in their turn, and every full window handed to the node.
-
-The subscription callback only decodes (a view of the message's buffer) and queues, so the DDS
-reader is always taken from and no scan is lost because the node is busy. When the intake thread
-falls behind (a CPU shared with other processes), it sheds work instead of queueing it: a scan
-that arrived more than two scan periods ago while newer ones wait is not registered, its pose
-extrapolated at constant velocity (`StreamOdometry.coast`), so windows stay within about one
-scan of the newest. KISS-ICP runs in a process of its own (`OdometryProcess`): in this one it
-held the GIL long enough to starve the DDS executor. The intake owns the window, its lock and
-the odometry, and reports through IntakeHooks, so it holds no publisher of its own."""
+"""The predictor's way in: clouds decoded in the subscription callback (a view, queued: the DDS
+reader never waits), then in a thread of their own and in order projected, given a pose (KISS-ICP
+in a process of its own, or nav_msgs/Odometry matched by stamp) and pushed into the ScanWindow,
+refused clouds skipped in their turn, full windows handed to the node. Behind the stream it sheds:
+a scan that waited over SHED_AFTER_PERIODS with newer ones behind it coasts unregistered."""
 
 from __future__ import annotations
 
@@ -21,10 +14,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 import numpy.typing as npt
 from nav_msgs.msg import Odometry
+from sensor_msgs.msg import PointCloud2
 
 from pcpnet_ros.odometry import OdometryError, track_breaks
 from pcpnet_ros.odometry_process import OdometryProcess
 from pcpnet_ros.range_image import RangeImageError, SensorGeometry
+from pcpnet_ros.ros import messages
+from pcpnet_ros.ros.decoding import Refusal, Waiting, decode, merge_refusals
 from pcpnet_ros.ros.diagnostics import ODOMETRY_FAILED, ODOMETRY_MISSING, Diagnostics, loss_cause
 from pcpnet_ros.ros.ego_motion import OdometryMatcher, Released, extrinsic_matrix
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
@@ -36,17 +32,15 @@ from pcpnet_ros.worker import LatestWorker
 __all__ = ["DEFAULT_PERIOD_S", "INTAKE_BACKLOG", "SHED_AFTER_PERIODS", "IntakeHooks", "ScanIntake"]
 
 INTAKE_BACKLOG = 50
-"""Decoded scans waiting for the intake thread at most (5 s at 10 Hz). Shedding keeps the queue
-short; only a node starved for seconds fills it, and then the oldest waiting is dropped (counted
-as scans_dropped_busy, named as the cause of the gap it leaves)."""
+"""Decoded scans waiting for the intake thread at most (5 s at 10 Hz): only a node starved for
+seconds fills it; then the oldest is dropped (counted as scans_dropped_busy, named as a cause)."""
 
 DEFAULT_PERIOD_S = 0.1
 """The scan period shedding assumes until the window has measured one (a 10 Hz LiDAR)."""
 
 SHED_AFTER_PERIODS = 2.0
-"""A scan that waited longer than this many scan periods, with newer ones behind it, is not
-registered (its pose coasts): the intake cannot keep up, and registering it would make every
-later window that much later. Below it a burst is caught up with every scan registered."""
+"""A scan that waited longer than this many scan periods, newer ones behind it, is not registered
+(its pose coasts: registering it would delay every later window); a shorter burst is caught up."""
 
 
 @dataclass(frozen=True)
@@ -63,37 +57,9 @@ class IntakeHooks:
     running: Callable[[], bool]
 
 
-@dataclass(frozen=True)
-class _Waiting:
-    """A scan waiting in the intake's queue (decoded, with its arrival time) or in the odometry
-    matcher's (projected), or a cloud refused, skipped in the window in its turn."""
-
-    frame_id: str
-    stamp_ns: int
-    arrival: float = 0.0
-    scan: Scan | None = None
-    projected: ProjectedScan | None = None
-    refused: tuple[tuple[int, str], ...] = ()
-
-
-MERGED_REFUSALS = 1000
-"""Refused clouds one queue place holds at most (a flood of bad clouds stays bounded)."""
-
-
-def _merge_refusals(waiting: _Waiting, refused: _Waiting) -> _Waiting | None:
-    """The newest waiting item with the refused cloud added when it holds refusals of the same
-    frame (and room), else None: each stamp is still skipped in turn and each reason counted."""
-    if not waiting.refused or waiting.frame_id != refused.frame_id:
-        return None
-    if len(waiting.refused) >= MERGED_REFUSALS:
-        return None
-    return replace(refused, refused=waiting.refused + refused.refused)
-
-
 class ScanIntake:
-    """The window and the ego-motion of the node with `settings`, projecting onto `geometry`
-    (`odometry_topic`: the resolved name the node subscribed, for messages); `start` before the
-    first scan, `close` at the end."""
+    """The window and ego-motion of the node with `settings` onto `geometry`, decoding intensity
+    for a five-channel labeller; `odometry_topic` the name the node subscribed. `start`, `close`."""
 
     def __init__(
         self,
@@ -103,8 +69,10 @@ class ScanIntake:
         diagnostics: Diagnostics,
         throttle: ReasonThrottle,
         hooks: IntakeHooks,
+        intensity: bool = False,
     ) -> None:
         self.window = window
+        self.intensity = intensity
         self.geometry = geometry
         self.settings = settings
         self.diagnostics = diagnostics
@@ -115,7 +83,7 @@ class ScanIntake:
         self._last_scan: tuple[str, int] | None = None
         self._loss_marks = (0, 0)  # busy drops and transport losses at the last loss reported
         self.odometry: OdometryProcess | None = None
-        self.matcher: OdometryMatcher[_Waiting] | None = None
+        self.matcher: OdometryMatcher[Waiting] | None = None
         self._matcher_lock = threading.Lock()  # the matcher; scans leave it in order
         if settings.ego_motion == "kiss_icp":
             self.odometry = OdometryProcess(
@@ -127,7 +95,7 @@ class ScanIntake:
                 extrinsic_matrix(settings.odometry_extrinsic),
                 round(settings.odometry_stamp_tolerance * 1e9),
             )
-        self._worker: LatestWorker[_Waiting] = LatestWorker(
+        self._worker: LatestWorker[Waiting] = LatestWorker(
             self._take, hooks.failure, "pcpnet-intake", INTAKE_BACKLOG
         )
 
@@ -161,17 +129,33 @@ class ScanIntake:
             with self._matcher_lock:
                 self.matcher.tolerance_ns = round(settings.odometry_stamp_tolerance * 1e9)
 
+    def cloud(self, message: PointCloud2, arrival: float) -> int:
+        """A cloud from the subscription (received at `arrival`), decoded and queued, or refused
+        (logged, throttled per cause) and queued to be skipped in its turn; never waits. Returns
+        its number of points."""
+        self.diagnostics.count("received")
+        decoded = decode(message, self.settings.max_points, self.intensity)
+        if isinstance(decoded, Refusal):
+            stamp_ns = messages.nanoseconds(message.header.stamp)
+            self.refused(stamp_ns, message.header.frame_id, decoded.reason)
+            warning = f"rejected a cloud ({decoded.reason}): {decoded.detail}"
+            self.throttle(f"rejected_{decoded.reason}:{decoded.cause}", self.hooks.warn, warning)
+        else:
+            self.diagnostics.timings.add("decode_ms", (time.perf_counter() - arrival) * 1e3)
+            self.scan(decoded, arrival)
+        return int(message.height) * int(message.width)
+
     def scan(self, scan: Scan, arrival: float) -> None:
         """A decoded scan: queued for the intake thread (never waits)."""
-        self._worker.put(_Waiting(scan.frame_id, scan.stamp_ns, arrival, scan))
+        self._worker.put(Waiting(scan.frame_id, scan.stamp_ns, arrival, scan))
 
     def refused(self, stamp_ns: int, frame_id: str, reason: str) -> None:
         """A cloud the node refused for `reason`: queued behind the scans before it, then
         skipped in the window when it is the stream's next scan (same frame, later stamp), so
         the gap it leaves is not taken for lost scans, and counted as rejected. Clouds refused
         back to back share one place in the queue, so a flood of them never pushes out a scan."""
-        marker = _Waiting(frame_id, stamp_ns, refused=((stamp_ns, reason),))
-        self._worker.put(marker, _merge_refusals)
+        marker = Waiting(frame_id, stamp_ns, refused=((stamp_ns, reason),))
+        self._worker.put(marker, merge_refusals)
 
     def odometry_message(self, message: Odometry) -> None:
         """Keep one odometry message; push the waiting scans it releases."""
@@ -180,7 +164,7 @@ class ScanIntake:
             assert self.matcher is not None
             self._handle_released(self.matcher.add_odometry(message))
 
-    def _take(self, waiting: _Waiting) -> None:
+    def _take(self, waiting: Waiting) -> None:
         """The intake thread's step: project one scan (refused when it cannot be), then give it
         its ego-motion and push it; a refused cloud is skipped in its turn."""
         if not self.hooks.running():  # Ctrl-C: the scans still waiting are not handled
@@ -209,7 +193,7 @@ class ScanIntake:
         else:
             self._accept(projected, None, waiting.arrival, self.settings.odometry_frame)
 
-    def _reject(self, waiting: _Waiting, reason: str, detail: str) -> None:
+    def _reject(self, waiting: Waiting, reason: str, detail: str) -> None:
         """Skip in turn, count and log (throttled per reason) a scan the intake cannot use."""
         self._refused_in_turn(waiting.stamp_ns, waiting.frame_id)
         self.diagnostics.reject(reason)
@@ -221,7 +205,7 @@ class ScanIntake:
         if self.matcher is not None:
             with self._matcher_lock:
                 if self.matcher.waiting:
-                    queued = _Waiting(frame_id, stamp_ns)
+                    queued = Waiting(frame_id, stamp_ns)
                     self._handle_released(self.matcher.add_scan(stamp_ns, queued))
                     return
         self._skip_refused(stamp_ns, frame_id)
@@ -300,7 +284,7 @@ class ScanIntake:
         self.diagnostics.timings.add("odometry_ms", (time.perf_counter() - start) * 1e3)
         return pose
 
-    def _handle_released(self, released: list[Released[_Waiting]]) -> None:
+    def _handle_released(self, released: list[Released[Waiting]]) -> None:
         """Scans leaving the odometry matcher, in order (the matcher lock held): pushed with
         their pose, skipped without one, or skipped as refused."""
         assert self.matcher is not None

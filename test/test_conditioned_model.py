@@ -21,8 +21,8 @@ from pcpnet_ros.predictor import Predictor
 from pcpnet_ros.prior import PriorError, rigid_prior
 from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.training import TrainingConfig
-from pcpnet_ros.training.data import WindowSet, cached_source, network_input
 from pcpnet_ros.training.errors import TrainingError
+from pcpnet_ros.training.pcpnet.data import WindowSet, cached_source, network_input
 from pcpnet_ros.window import Window
 
 PAST = FUTURE = 5

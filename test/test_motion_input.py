@@ -25,7 +25,7 @@ from pcpnet_ros.prior import PriorError, rigid_prior, step_motion
 from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.training import TrainingConfig, train
-from pcpnet_ros.training.data import cached_source, network_input
+from pcpnet_ros.training.pcpnet.data import cached_source, network_input
 
 from model_presets import TINY
 

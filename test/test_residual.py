@@ -16,7 +16,7 @@ from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import MASK_PRIOR, PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime, read_metadata
 from pcpnet_ros.range_image import EMPTY
-from pcpnet_ros.training.state import hyper_parameters
+from pcpnet_ros.training.pcpnet.lightning import hyper_parameters
 
 from model_presets import TINY
 

@@ -22,14 +22,10 @@ import numpy as np
 import torch
 
 from pcpnet_ros.training.errors import TrainingError
-from pcpnet_ros.training.pcpnet.lightning import (
-    hyper_parameters,  # its former home, for old imports
-)
 
 __all__ = [
     "LIGHTNING_VERSION",
     "Position",
-    "hyper_parameters",
     "random_state",
     "read_training_checkpoint",
     "restore_random_state",

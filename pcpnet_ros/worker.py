@@ -47,6 +47,7 @@ class LatestWorker(Generic[T]):
         self._condition = threading.Condition()
         self._items: deque[T] = deque(maxlen=capacity)
         self._replaced = 0
+        self._handling = False
         self._cancelled = threading.Event()
         # not a daemon: whatever happens, the interpreter's exit waits for the handler
         self._thread = threading.Thread(target=self._run, name=name)
@@ -62,6 +63,12 @@ class LatestWorker(Generic[T]):
         """Items put and not yet taken by the handler."""
         with self._condition:
             return len(self._items)
+
+    @property
+    def pending(self) -> int:
+        """Items put and not yet handled: those waiting and the one being handled."""
+        with self._condition:
+            return len(self._items) + self._handling
 
     @property
     def cancelled(self) -> bool:
@@ -94,6 +101,7 @@ class LatestWorker(Generic[T]):
                 self._condition.wait()
             if self._cancelled.is_set():
                 return None
+            self._handling = True
             return self._items.popleft()
 
     def _run(self) -> None:
@@ -108,6 +116,9 @@ class LatestWorker(Generic[T]):
             except Exception as error:  # a failed item must not end the worker
                 if not self.cancelled:
                     self._on_error(error)
+            finally:
+                with self._condition:
+                    self._handling = False
 
     def stop(self) -> None:
         """Cancel, wake the thread and wait for it: a running handler finishes (or returns at

@@ -125,3 +125,22 @@ def test_merged_items_share_a_place_and_push_nothing_out():
     assert done.wait(30)
     worker.stop()
     assert handled == [(0,), (1,), tuple(range(-1, -101, -1)), (9,)]
+
+
+def test_pending_counts_the_item_being_handled_until_it_is_done():
+    release, busy = threading.Event(), threading.Event()
+
+    def handle(item: int) -> None:
+        busy.set()
+        release.wait()
+
+    worker: LatestWorker[int] = LatestWorker(handle, print, capacity=2)
+    assert worker.pending == 0
+    worker.start()
+    worker.put(0)
+    assert busy.wait(30)
+    worker.put(1)
+    assert worker.pending == 2 and worker.waiting == 1  # one handled, one waiting
+    release.set()
+    assert wait_for(lambda: worker.pending == 0, 30)
+    worker.stop()

@@ -222,8 +222,9 @@ class PredictorClient:
         return self.by_window(period_ns, kind)[last_ns]
 
     def wait_settled(self, timeout: float, quiet: float = 1.0) -> dict[str, str]:
-        """Wait until the predictor's counters stop moving for `quiet` s and every window it
-        predicted has arrived (needs its /diagnostics) and, subscribed to semantics, every
+        """Wait until the predictor's counters stop moving for `quiet` s, it holds no work
+        (work_pending: every scan it received handled), every window it predicted has arrived
+        (needs its /diagnostics) and, subscribed to semantics, every
         prediction was labelled (its label images arrived) or skipped by the labelling stage;
         returns its last diagnostics."""
 
@@ -234,6 +235,7 @@ class PredictorClient:
             predicted = int(diagnostics.get("windows_predicted", "-1"))
             arrived = len(self.clouds(self.steps[-1]) or self.ranges(self.steps[-1]))
             steady = before is not None and diagnostics.get("scans_received") == before
+            steady = steady and diagnostics.get("work_pending", "0") == "0"
             if not self.semantics:
                 return steady and predicted == arrived
             labelled = int(diagnostics.get("windows_labelled", "-1"))

@@ -209,11 +209,13 @@ class Diagnostics:
         doubted_period_ns: int | None = None,
         labelling_skipped: int = 0,
         dropped_busy: int = 0,
+        pending: int = 0,
     ) -> dict[str, Any]:
         """Counters and latency medians, as reported on /diagnostics; `doubted_period_ns` is
         ScanWindow.doubted_period_ns (0 s in the values when there is none);
         `labelling_skipped` the predictions the labelling stage skipped for a newer one;
-        `dropped_busy` the scans the intake dropped from its full queue."""
+        `dropped_busy` the scans the intake dropped from its full queue; `pending` the scans
+        and windows its stages hold (work_pending: 0 once everything received is handled)."""
         lost_per_s, lost_fraction = self.recent_loss()
         with self._lock:
             counters = self._counters
@@ -233,6 +235,7 @@ class Diagnostics:
                 "windows_standing": counters["standing"],
                 "windows_dropped": windows_dropped,
                 "windows_failed": counters["failed"],
+                "work_pending": pending,
                 "model_trained": model_trained,
                 "buffer_resets": sum(self._resets.values()),
                 "memory_trims": counters["memory_trims"],

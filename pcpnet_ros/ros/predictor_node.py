@@ -271,8 +271,17 @@ class PredictorNode(Node):
         period_ns, doubted_ns = self.intake.periods()
         trained = not self.runtime.metadata.is_placeholder
         skipped = 0 if self._labelling is None else self._labelling.replaced
+        # read in the order work flows, so that an item handed on between two reads is seen
+        pending = self.intake.pending + self._worker.pending
+        pending += 0 if self._labelling is None else self._labelling.pending
         return self.diagnostics.statistics(
-            period_ns, self._worker.replaced, trained, doubted_ns, skipped, self.intake.dropped
+            period_ns,
+            self._worker.replaced,
+            trained,
+            doubted_ns,
+            skipped,
+            self.intake.dropped,
+            pending,
         )
 
     def _publish_diagnostics(self) -> None:

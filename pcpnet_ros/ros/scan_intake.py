@@ -110,6 +110,11 @@ class ScanIntake:
             self.odometry.close()
 
     @property
+    def pending(self) -> int:
+        """Scans and refusals queued or being handled by the intake thread."""
+        return self._worker.pending
+
+    @property
     def dropped(self) -> int:
         """Scans dropped from the intake's full queue (the node starved for seconds)."""
         return self._worker.replaced
@@ -297,9 +302,8 @@ class ScanIntake:
                     f"no odometry on {self.odometry_topic} within "
                     f"{self.matcher.tolerance_ns / 1e6:g} ms of its stamp {item.stamp_ns} ns"
                 )
-                self._skip_without_odometry(
-                    item.stamp_ns, waiting.frame_id, ODOMETRY_MISSING, detail
-                )
+                frame_id, missing = waiting.frame_id, ODOMETRY_MISSING
+                self._skip_without_odometry(item.stamp_ns, frame_id, missing, detail)
             else:
                 self._accept(waiting.projected, item.pose, waiting.arrival, item.frame_id)
 
@@ -320,11 +324,8 @@ class ScanIntake:
                 self._last_scan = (scan.frame_id, scan.stamp_ns)
         self.diagnostics.arrival(pushed)
         if pushed.duplicate:
-            self.throttle(
-                "duplicate",
-                self.hooks.warn,
-                f"dropped a duplicate scan: stamp {scan.stamp_ns} ns again (sent twice?)",
-            )
+            warning = f"dropped a duplicate scan: stamp {scan.stamp_ns} ns again (sent twice?)"
+            self.throttle("duplicate", self.hooks.warn, warning)
             return
         if pushed.reset is not None:
             self._log_reset(pushed)

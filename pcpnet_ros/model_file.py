@@ -5,13 +5,15 @@ atomically. Each kind passes its own error type, so that messages and exceptions
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
 import re
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 
@@ -22,12 +24,15 @@ __all__ = [
     "load_module",
     "parse_metadata",
     "read_entry",
+    "read_metadata_entry",
     "save_checked",
     "save_module",
+    "sha256_of",
     "write_atomically",
 ]
 
 ErrorType = type[PcpnetError]
+T = TypeVar("T")
 
 
 def check_device(device: str, error: ErrorType) -> torch.device:
@@ -47,6 +52,15 @@ def check_device(device: str, error: ErrorType) -> torch.device:
     return torch.device("cuda", index)
 
 
+def sha256_of(path: Path) -> str:
+    """The SHA-256 of a file's bytes (hex), read in 1 MiB blocks: provenance in model metadata."""
+    digest = hashlib.sha256()
+    with path.open("rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def read_entry(path: Path, name: str, kind: str, error: ErrorType) -> bytes:
     """The `_extra_files` entry `name` of the model file at `path`, read from the zip archive
     without loading any weights; `error` naming the file when it is missing or not `kind`."""
@@ -62,6 +76,18 @@ def read_entry(path: Path, name: str, kind: str, error: ErrorType) -> bytes:
         raise error(
             f"{path}: not a TorchScript model file (corrupt or truncated?): {failure}"
         ) from None
+
+
+def read_metadata_entry(
+    path: Path, name: str, kind: str, error: ErrorType, parse: Callable[[bytes], T]
+) -> T:
+    """`parse` of the metadata entry `name` of the model file at `path` (`read_entry`), its
+    `error` prefixed with the file."""
+    text = read_entry(path, name, kind, error)
+    try:
+        return parse(text)
+    except error as failure:
+        raise error(f"{path}: {failure}") from None
 
 
 def parse_metadata(

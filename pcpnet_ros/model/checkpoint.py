@@ -9,7 +9,6 @@ pickle cannot execute code.
 
 from __future__ import annotations
 
-import hashlib
 import pickle
 import re
 import zipfile
@@ -23,6 +22,7 @@ import torch
 from pcpnet_ros.model.config import PCPNetConfig
 from pcpnet_ros.model.errors import CheckpointError, ConfigError
 from pcpnet_ros.model.pcpnet import PCPNet
+from pcpnet_ros.model_file import sha256_of
 
 __all__ = [
     "LIGHTNING_ATTRIBUTE_DICT",
@@ -65,14 +65,6 @@ class Checkpoint:
             "lightning_version": self.lightning_version,
             "trained": True,
         }
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as stream:
-        for block in iter(lambda: stream.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _unreadable(path: Path, error: BaseException) -> CheckpointError:
@@ -192,7 +184,7 @@ def read_checkpoint(path: str | Path, config: PCPNetConfig | None = None) -> Che
         epoch=_int("epoch"),
         global_step=_int("global_step"),
         lightning_version=version if isinstance(version, str) else None,
-        sha256=_sha256(path),
+        sha256=sha256_of(path),
     )
 
 

@@ -20,7 +20,7 @@ import torch
 
 from pcpnet_ros.memory import keep_freed_memory
 from pcpnet_ros.model.errors import ModelError
-from pcpnet_ros.model_file import check_device, load_module, parse_metadata, read_entry
+from pcpnet_ros.model_file import check_device, load_module, parse_metadata, read_metadata_entry
 from pcpnet_ros.precision import DTYPES, PRECISIONS, has_onednn, unavailable_reason
 from pcpnet_ros.range_image import RangeImageError, SensorGeometry
 
@@ -158,12 +158,9 @@ class ModelMetadata:
 
 def read_metadata(path: str | Path) -> ModelMetadata:
     """The metadata of a model file, read from the archive without loading the weights."""
-    path = Path(path)
-    text = read_entry(path, METADATA_NAME, "model", ModelError)
-    try:
-        return ModelMetadata.from_json(text)
-    except ModelError as error:
-        raise ModelError(f"{path}: {error}") from None
+    return read_metadata_entry(
+        Path(path), METADATA_NAME, "model", ModelError, ModelMetadata.from_json
+    )
 
 
 def stack_input(

@@ -11,7 +11,6 @@ read with yaml.safe_load.
 
 from __future__ import annotations
 
-import hashlib
 import pickle
 import zipfile
 from collections.abc import Mapping
@@ -22,6 +21,7 @@ from typing import Any
 import torch
 import yaml
 
+from pcpnet_ros.model_file import sha256_of
 from pcpnet_ros.semantics.errors import BonnetalError
 from pcpnet_ros.semantics.rangenet import BACKBONES, RangeNet, RangeNetConfig
 
@@ -82,14 +82,6 @@ class BonnetalModel:
             "directory": self.path.name,
             "sha256": dict(self.sha256),
         }
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as stream:
-        for block in iter(lambda: stream.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _read_yaml(path: Path) -> dict[str, Any]:
@@ -295,7 +287,7 @@ def read_bonnetal(directory: str | Path) -> BonnetalModel:
         learning_map_inv=learning_map_inv,
         colours_rgb=rgb,
         parts=parts,
-        sha256={name: _sha256(directory / name) for name in WEIGHT_FILES},
+        sha256={name: sha256_of(directory / name) for name in WEIGHT_FILES},
     )
 
 

@@ -20,7 +20,7 @@ import torch
 
 from pcpnet_ros.labels import LEARNING_MAP_INV
 from pcpnet_ros.memory import keep_freed_memory
-from pcpnet_ros.model_file import load_module, parse_metadata, read_entry
+from pcpnet_ros.model_file import load_module, parse_metadata, read_metadata_entry
 from pcpnet_ros.range_image import EMPTY
 from pcpnet_ros.semantics.bonnetal import CHANNELS
 from pcpnet_ros.semantics.errors import SemanticModelError
@@ -165,12 +165,9 @@ def require_semantic_kitti_classes(metadata: SemanticMetadata) -> None:
 
 def read_semantic_metadata(path: str | Path) -> SemanticMetadata:
     """The metadata of a semantic model file, validated, without building the module."""
-    path = Path(path)
-    text = read_entry(path, METADATA_NAME, "semantic model", SemanticModelError)
-    try:
-        return SemanticMetadata.from_json(text)
-    except SemanticModelError as error:
-        raise SemanticModelError(f"{path}: {error}") from None
+    return read_metadata_entry(
+        Path(path), METADATA_NAME, "semantic model", SemanticModelError, SemanticMetadata.from_json
+    )
 
 
 @dataclass

@@ -71,6 +71,7 @@ def test_stop_waits_for_the_handler_and_errors_go_to_on_error():
 
 
 def test_with_more_slots_a_busy_handler_gets_every_item_in_order_up_to_the_capacity():
+    """`pending` counts the items waiting and the one being handled, until it returns."""
     release, busy, done = threading.Event(), threading.Event(), threading.Event()
     handled: list[int] = []
 
@@ -89,8 +90,10 @@ def test_with_more_slots_a_busy_handler_gets_every_item_in_order_up_to_the_capac
     for item in range(1, 6):  # 1 and 2 are dropped for 4 and 5: three wait at most
         worker.put(item)
     assert worker.replaced == 2
+    assert worker.pending == 4 and worker.waiting == 3  # the item being handled counts
     release.set()
     assert done.wait(30)
+    assert wait_for(lambda: worker.pending == 0, 30)  # pending until the handler returns
     worker.stop()
     assert handled == [0, 3, 4, 5]
 
@@ -125,22 +128,3 @@ def test_merged_items_share_a_place_and_push_nothing_out():
     assert done.wait(30)
     worker.stop()
     assert handled == [(0,), (1,), tuple(range(-1, -101, -1)), (9,)]
-
-
-def test_pending_counts_the_item_being_handled_until_it_is_done():
-    release, busy = threading.Event(), threading.Event()
-
-    def handle(item: int) -> None:
-        busy.set()
-        release.wait()
-
-    worker: LatestWorker[int] = LatestWorker(handle, print, capacity=2)
-    assert worker.pending == 0
-    worker.start()
-    worker.put(0)
-    assert busy.wait(30)
-    worker.put(1)
-    assert worker.pending == 2 and worker.waiting == 1  # one handled, one waiting
-    release.set()
-    assert wait_for(lambda: worker.pending == 0, 30)
-    worker.stop()

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tool_output import tool_stdout
 
 from pcpnet_ros.evaluation.windows import EvaluationWindow, evaluation_windows
 from pcpnet_ros.odometry import kiss_icp_poses
@@ -43,20 +44,37 @@ def shared_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
-def kitti_xyz(shared_dir: Path) -> list[np.ndarray]:
-    """The ten real KITTI scans of ../shared, x, y, z as contiguous float32 [N, 3] arrays."""
-    from pcpnet_ros.sources.kitti import KittiSequence
+def kitti_sample_dir(shared_dir: Path) -> Path:
+    """The real KITTI sample's sequence folder (../shared/data/kitti_sample/sequences/91): ten
+    scans at 10 Hz, without labels or poses."""
+    return shared_dir / "data" / "kitti_sample" / "sequences" / "91"
 
-    sequence = KittiSequence(shared_dir / "data" / "kitti_sample", "91")
-    return [np.ascontiguousarray(scan.xyz) for scan in sequence]
+
+@pytest.fixture(scope="session")
+def kitti_sample_sequence(kitti_sample_dir: Path) -> KittiSequence:
+    """The real KITTI sample as a source (KittiSequence keeps no state between reads)."""
+    return KittiSequence(kitti_sample_dir)
+
+
+@pytest.fixture(scope="session")
+def kitti_sample_points(kitti_sample_sequence: KittiSequence) -> list[np.ndarray]:
+    """The sample's ten scans as read, x, y, z and intensity, float32 [N, 4] (shared by every
+    test of the session: copy before changing one)."""
+    return [scan.points for scan in kitti_sample_sequence]
+
+
+@pytest.fixture(scope="session")
+def kitti_sample_xyz(kitti_sample_points: list[np.ndarray]) -> list[np.ndarray]:
+    """The sample's ten scans, x, y, z as contiguous float32 [N, 3] arrays (as a driver
+    publishes them; shared like kitti_sample_points)."""
+    return [np.ascontiguousarray(points[:, :3]) for points in kitti_sample_points]
 
 
 @pytest.fixture(scope="module")
-def real_window(shared_dir: Path) -> EvaluationWindow:
+def real_window(kitti_sample_sequence: KittiSequence) -> EvaluationWindow:
     """The real sample's first window of 5 past and 5 future scans, its past poses from
     KISS-ICP (the ego-motion a conditioned model gets from the node)."""
-    with KittiSequence(shared_dir / "data/kitti_sample/sequences/91") as source:
-        window = next(iter(evaluation_windows(source, 5, 5, KITTI_HDL64)))
+    window = next(iter(evaluation_windows(kitti_sample_sequence, 5, 5, KITTI_HDL64)))
     poses = kiss_icp_poses(window.past_points)
     return dataclasses.replace(window, past=dataclasses.replace(window.past, poses=poses))
 
@@ -96,15 +114,9 @@ def conditioned_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _export_rangenet(shared_dir: Path, directory: str, out: Path) -> Path:
     """`export_model --rangenet ../shared/DIRECTORY --out OUT`, its output swallowed."""
-    import contextlib
-    import io
-
     from pcpnet_ros.cli import export_model
 
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert (
-            export_model.main(["--rangenet", str(shared_dir / directory), "--out", str(out)]) == 0
-        )
+    tool_stdout(export_model.main, "--rangenet", str(shared_dir / directory), "--out", str(out))
     return out
 
 
@@ -159,3 +171,14 @@ def fast_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from pcpnet_ros.model.config import REALTIME
 
     return dense_model(tmp_path_factory.mktemp("models"), REALTIME, name="fast")
+
+
+@pytest.fixture(scope="session")
+def tiny_dense_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Like visible_model at the TINY 16 x 128 geometry (model_presets): predictions with points,
+    scored in a fraction of a second per window."""
+    from pcpnet_ros.benchmarks.node import dense_model
+
+    from model_presets import TINY
+
+    return dense_model(tmp_path_factory.mktemp("models"), TINY, name="tiny_dense")

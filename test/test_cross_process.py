@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from predictor_command import ROS2_RUN, SLOW_NETWORK, predictor_command
 from slow_predictor import SLOW_S
 
 from pcpnet_ros.benchmarks.processes import FUTURE_STEPS, StreamRun, run_stream
@@ -19,20 +20,10 @@ from pcpnet_ros.ros.scan_player import dropped
 from pcpnet_ros.ros.transport import large_data_profile, profile_environment
 from pcpnet_ros.sim.simulator import write_dataset
 
-from ros2_cli import ROS2, ros2, start
+from ros2_cli import ros2, start
 
 SCANS = 60
 PAST = 5
-
-
-def _predictor(model: Path, *extra: str) -> list[str]:
-    return [str(ROS2), "run", "pcpnet_ros", "predictor", "--ros-args",
-            "-p", f"model_path:={model}", "-p", "diagnostics_period:=0.5", *extra]  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def sequence(shared_dir: Path) -> Path:
-    return shared_dir / "data" / "kitti_sample" / "sequences" / "91"
 
 
 STEPS = (1, FUTURE_STEPS)
@@ -40,10 +31,15 @@ STEPS = (1, FUTURE_STEPS)
 test leaves CPU for the three processes on two cores."""
 
 
-def _stream(fast_model, ros2_environment, sequence, drop_every: int = 0) -> StreamRun:
+def _stream(fast_model, ros2_environment, kitti_sample_dir, drop_every: int = 0) -> StreamRun:
     environment = profile_environment(large_data_profile(), ros2_environment)
     return run_stream(
-        _predictor(fast_model), environment, sequence, SCANS, drop_every=drop_every, steps=STEPS
+        predictor_command(fast_model, "diagnostics_period:=0.5", launcher=ROS2_RUN),
+        environment,
+        kitti_sample_dir,
+        SCANS,
+        drop_every=drop_every,
+        steps=STEPS,
     )
 
 
@@ -99,11 +95,11 @@ def _assert_windows_add_up(run: StreamRun, windows: int) -> None:
 
 
 def test_the_sample_at_10_hz_from_another_process_gives_windows_of_consecutive_scans(
-    fast_model, ros2_environment, sequence
+    fast_model, ros2_environment, kitti_sample_dir
 ):
     """What holds however busy the machine is; how many windows are predicted at 10 Hz across
     processes, and how late, is `benchmark node --processes`'s."""
-    run = _stream(fast_model, ros2_environment, sequence)
+    run = _stream(fast_model, ros2_environment, kitti_sample_dir)
     assert len(run.sent) == SCANS
     assert run.windows(), run.log  # the first window reaches an idle node
     assert all(o.size > 100_000 for k in STEPS for o in run.clouds[k])  # predictions, not empty
@@ -116,9 +112,9 @@ def test_the_sample_at_10_hz_from_another_process_gives_windows_of_consecutive_s
 
 @pytest.mark.parametrize("drop_every", [3, 7])
 def test_a_lossy_stream_never_yields_a_window_of_non_consecutive_scans(
-    fast_model, ros2_environment, sequence, drop_every
+    fast_model, ros2_environment, kitti_sample_dir, drop_every
 ):
-    run = _stream(fast_model, ros2_environment, sequence, drop_every)
+    run = _stream(fast_model, ros2_environment, kitti_sample_dir, drop_every)
     missing = sum(dropped(i, drop_every) for i in range(SCANS))
     assert len(run.sent) == SCANS - missing
     assert set(run.sent) == {
@@ -140,7 +136,7 @@ def test_a_lossy_stream_never_yields_a_window_of_non_consecutive_scans(
     assert "the publisher did not send them" in run.log  # the cause the node can see
 
 
-def test_ros2_topic_echo_and_hz_see_the_predictions(fast_model, ros2_environment, sequence):
+def test_ros2_topic_echo_and_hz_see_the_predictions(fast_model, ros2_environment, kitti_sample_dir):
     """What a user types to check the node: `ros2 topic echo` and `ros2 topic hz`."""
     node = start(
         ["run", "pcpnet_ros", "predictor", "--ros-args", "-p", f"model_path:={fast_model}"],
@@ -150,7 +146,8 @@ def test_ros2_topic_echo_and_hz_see_the_predictions(fast_model, ros2_environment
     try:
         assert node.wait_for_line("listening on", 60), node.output()
         player = subprocess.Popen(
-            [sys.executable, "-m", "pcpnet_ros.ros.scan_player", str(sequence), "--scans", "300"],
+            [sys.executable, "-m", "pcpnet_ros.ros.scan_player", str(kitti_sample_dir),
+             "--scans", "300"],
             env=ros2_environment, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
         echo = ros2(["topic", "echo", "--once", "--no-arr", "/pcpnet/future_cloud_t1",
@@ -188,9 +185,9 @@ def test_a_model_slower_than_the_stream_drops_windows_never_scans(
     restart), and the windows the network could not take are dropped, each window published
     once, of consecutive scans."""
     environment = profile_environment(large_data_profile(), ros2_environment)
-    slow = str(Path(__file__).with_name("slow_predictor.py"))
-    predictor = [sys.executable, slow, "--ros-args", "-p", f"model_path:={fast_model}",
-                 "-p", "diagnostics_period:=0.5", "-p", "semantics:=false"]  # fmt: skip
+    predictor = predictor_command(
+        fast_model, "diagnostics_period:=0.5", "semantics:=false", launcher=SLOW_NETWORK
+    )
     run = run_stream(predictor, environment, drive, DRIVE_SCANS, steps=STEPS)
     assert len(run.sent) == DRIVE_SCANS
     assert run.value("scans_received") == DRIVE_SCANS, run.log

@@ -86,9 +86,12 @@ def test_demo_scores_the_node_on_a_simulated_drive(
 
 
 def test_demo_takes_a_kitti_folder_and_says_when_the_model_is_a_placeholder(
-    shared_dir: Path, placeholder_model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    kitti_sample_dir: Path,
+    placeholder_model: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
 ):
-    sample = shared_dir / "data" / "kitti_sample" / "sequences" / "91"
+    sample = kitti_sample_dir
     arguments = [str(sample), "--out", str(tmp_path), "--model", str(placeholder_model)]
     assert demo.main(arguments) == 0
     output = capsys.readouterr().out

@@ -6,12 +6,9 @@ its newest scan, refusing `none`."""
 
 from __future__ import annotations
 
-import contextlib
-import io
 import math
 import os
 import subprocess
-import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -20,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from nav_msgs.msg import Odometry
+from predictor_command import predictor_command
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
@@ -44,25 +42,6 @@ ODOMETRY = "/pcpnet/odometry"
 def _node_poses(scans: list[np.ndarray]) -> np.ndarray:
     """kiss_icp_poses of the points the node registers (every POINT_STRIDE-th of each scan)."""
     return kiss_icp_poses([scan[::POINT_STRIDE] for scan in scans])
-
-
-@pytest.fixture(scope="module")
-def sample(kitti_xyz: list[np.ndarray]) -> list[np.ndarray]:
-    """The ten real scans, x, y, z (full: KISS-ICP needs their structure)."""
-    return kitti_xyz
-
-
-@pytest.fixture(scope="module")
-def conditioned_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """`export_model --random small --seed 0 --prior rigid_world`: a network conditioned on
-    ego-motion (untrained: it predicts its prior)."""
-    from pcpnet_ros.cli import export_model
-
-    out = tmp_path_factory.mktemp("conditioned") / "rigid_world.pt"
-    arguments = ["--random", "small", "--seed", "0", "--prior", "rigid_world", "--out", str(out)]
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert export_model.main(arguments) == 0
-    return out
 
 
 class _Collector:
@@ -100,11 +79,7 @@ class _Collector:
 @contextmanager
 def _predictor(model: Path, folder: Path, *parameters: str) -> Iterator[_Collector]:
     """The node as `ros2 run` starts it, in its own process, with `parameters` (name:=value)."""
-    command = [sys.executable, "-m", "pcpnet_ros.ros.predictor_node", "--ros-args",
-               "-p", f"model_path:={model}", "-p", "semantics:=false",
-               "-p", "diagnostics_period:=0.2"]  # fmt: skip
-    for parameter in parameters:
-        command += ["-p", parameter]
+    command = predictor_command(model, "semantics:=false", "diagnostics_period:=0.2", *parameters)
     log = folder / "predictor.log"
     with predictor_process(command, os.environ, log), spun_node("pcpnet_test_ego") as node:
         collector = _Collector(node, log)
@@ -120,16 +95,16 @@ def _poses(messages_: list[Odometry]) -> np.ndarray:
 
 
 def test_kiss_icp_poses_on_pcpnet_odometry_restart_after_a_failure_and_a_bag_loop(
-    visible_model, sample, tmp_path
+    visible_model, kitti_sample_xyz, tmp_path
 ):
     """The poses published are kiss_icp_poses of the same scans (same code, one thread); a
     degenerate scan (every point within 3 m) is skipped and restarts window and odometry; a
     bag that loops (stamps back to the start) restarts them too, at the identity."""
-    degenerate = sample[0][::10] * np.float32(0.02)
+    degenerate = kitti_sample_xyz[0][::10] * np.float32(0.02)
     # (scan, stamp number): the drive, a degenerate scan, the drive goes on, the bag loops
-    plan = [(points, n) for n, points in enumerate(sample)]
-    plan += [(degenerate, 10)] + [(sample[n], 10 + n) for n in range(1, 5)]
-    plan += [(sample[n], n) for n in range(5)]
+    plan = [(points, n) for n, points in enumerate(kitti_sample_xyz)]
+    plan += [(degenerate, 10)] + [(kitti_sample_xyz[n], 10 + n) for n in range(1, 5)]
+    plan += [(kitti_sample_xyz[n], n) for n in range(5)]
     with _predictor(visible_model, tmp_path) as node:
         published = 0
         for points, number in plan:
@@ -156,8 +131,8 @@ def test_kiss_icp_poses_on_pcpnet_odometry_restart_after_a_failure_and_a_bag_loo
     }
     assert all(m.pose.covariance[0] == -1.0 and m.twist.covariance[0] == -1.0 for m in odometry)
     poses = _poses(odometry)
-    np.testing.assert_allclose(poses[:10], _node_poses(sample), rtol=0, atol=1e-9)
-    np.testing.assert_allclose(poses[10:14], _node_poses(sample[1:5]), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(poses[:10], _node_poses(kitti_sample_xyz), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(poses[10:14], _node_poses(kitti_sample_xyz[1:5]), rtol=0, atol=1e-9)
     np.testing.assert_allclose(poses[14:], poses[:5], rtol=0, atol=1e-9)
     for restart in (10, 14):
         np.testing.assert_allclose(poses[restart], np.eye(4), rtol=0, atol=1e-12)
@@ -168,7 +143,7 @@ def _yawed(x: float, y: float, yaw: float) -> np.ndarray:
 
 
 def test_odometry_from_a_topic_is_matched_by_stamp_with_the_extrinsic(
-    visible_model, sample, tmp_path
+    visible_model, kitti_sample_xyz, tmp_path
 ):
     """Odometry near each scan's stamp (within the tolerance) and a decoy between scans; some
     scans come before their odometry, some after; scan 5 has none and is skipped once the
@@ -176,7 +151,7 @@ def test_odometry_from_a_topic_is_matched_by_stamp_with_the_extrinsic(
     extrinsic = [0.8, -0.1, 1.7, 0.0, 0.0, math.sin(0.05), math.cos(0.05)]
     parameters = ("ego_motion:=odometry_topic", "odometry_topic:=/test/odom",
                   f"odometry_extrinsic:={extrinsic}")  # fmt: skip
-    scans = [points[::10] for points in sample[:8]]
+    scans = [points[::10] for points in kitti_sample_xyz[:8]]
     with _predictor(visible_model, tmp_path, *parameters) as node:
         publisher = node.node.create_publisher(Odometry, "/test/odom", 100)
         node.wait(lambda: publisher.get_subscription_count() > 0, "odometry subscription")
@@ -224,9 +199,9 @@ def test_odometry_from_a_topic_is_matched_by_stamp_with_the_extrinsic(
     np.testing.assert_allclose(_poses(published), expected, rtol=0, atol=1e-9)
 
 
-def test_no_ego_motion_publishes_no_odometry(visible_model, sample, tmp_path):
+def test_no_ego_motion_publishes_no_odometry(visible_model, kitti_sample_xyz, tmp_path):
     with _predictor(visible_model, tmp_path, "ego_motion:=none") as node:
-        for number, points in enumerate(sample[:5]):
+        for number, points in enumerate(kitti_sample_xyz[:5]):
             node.send(points[::10], number)
         node.client.wait_window(STAMP0_NS + 4 * PERIOD_NS, PERIOD_NS, 60.0)
         assert node.node.count_publishers(ODOMETRY) == 0
@@ -235,10 +210,10 @@ def test_no_ego_motion_publishes_no_odometry(visible_model, sample, tmp_path):
 
 
 def test_a_model_that_needs_ego_motion_predicts_from_kiss_icp_poses(
-    conditioned_model, sample, tmp_path
+    conditioned_model, kitti_sample_xyz, tmp_path
 ):
     with _predictor(conditioned_model, tmp_path) as node:
-        for number, points in enumerate(sample[:5]):
+        for number, points in enumerate(kitti_sample_xyz[:5]):
             node.send(points, number)
         window = node.client.wait_window(STAMP0_NS + 4 * PERIOD_NS, PERIOD_NS, 120.0)
         node.wait(lambda: node.diagnostic("prior_ms") is not None, "the prior's timing")
@@ -249,7 +224,7 @@ def test_a_model_that_needs_ego_motion_predicts_from_kiss_icp_poses(
 
 
 def test_a_standing_sensor_s_window_is_predicted_as_its_newest_scan(
-    conditioned_model, sample, tmp_path
+    conditioned_model, kitti_sample_xyz, tmp_path
 ):
     """One real scan five times (a sensor standing still: KISS-ICP's steps are 0 m): the
     window is counted standing and its t+1 cloud is that scan's pixels, not the network's.
@@ -258,7 +233,7 @@ def test_a_standing_sensor_s_window_is_predicted_as_its_newest_scan(
     with _predictor(conditioned_model, tmp_path) as node:
         node.client.keep = True
         for number in range(5):
-            node.send(sample[0], number)
+            node.send(kitti_sample_xyz[0], number)
         window = node.client.wait_window(STAMP0_NS + 4 * PERIOD_NS, PERIOD_NS, 120.0)
         node.wait(lambda: node.diagnostic("windows_standing") == "1", "the standing window")
         diagnostics = node.client.diagnostics()
@@ -269,11 +244,11 @@ def test_a_standing_sensor_s_window_is_predicted_as_its_newest_scan(
             future = parameters.set_parameters([Parameter("standing_step", value=value)])
             node.wait(future.done, f"setting standing_step to {value}")
             results[value] = future.result().results[0].successful
-        node.send(sample[0], 5)
+        node.send(kitti_sample_xyz[0], 5)
         node.wait(lambda: node.diagnostic("windows_predicted") == "2", "the second window")
         node.wait(lambda: node.diagnostic("inference_ms") is not None, "the network's time")
         after = node.client.diagnostics()
-    newest = reproject(project(sample[0], KITTI_HDL64).range, KITTI_HDL64)
+    newest = reproject(project(kitti_sample_xyz[0], KITTI_HDL64).range, KITTI_HDL64)
     cloud = window[1].kept()
     assert len(cloud) == len(newest) > 10_000
     np.testing.assert_allclose(np.sort(cloud, axis=0), np.sort(newest, axis=0), atol=1e-5)
@@ -309,12 +284,12 @@ def _first_window(
 
 
 def test_odometry_from_a_topic_and_from_kiss_icp_give_the_same_windows(
-    conditioned_model, sample, tmp_path
+    conditioned_model, kitti_sample_xyz, tmp_path
 ):
     """The node fed KISS-ICP's poses of the scans on a topic predicts what it predicts with
     KISS-ICP inside: the same poses published, the same prior (the untrained conditioned
     model predicts its prior), the same cloud."""
-    scans = sample[:5]
+    scans = kitti_sample_xyz[:5]
     poses = _node_poses(scans)
     clouds, published = [], []
     for parameters in [(), ("ego_motion:=odometry_topic", "odometry_topic:=/test/odom")]:
@@ -331,9 +306,7 @@ def test_odometry_from_a_topic_and_from_kiss_icp_give_the_same_windows(
 
 
 def test_a_model_that_needs_ego_motion_refuses_none_at_start(conditioned_model):
-    command = [sys.executable, "-m", "pcpnet_ros.ros.predictor_node", "--ros-args",
-               "-p", f"model_path:={conditioned_model}", "-p", "semantics:=false",
-               "-p", "ego_motion:=none"]  # fmt: skip
+    command = predictor_command(conditioned_model, "semantics:=false", "ego_motion:=none")
     result = subprocess.run(command, capture_output=True, text=True, timeout=120, check=False)
     assert result.returncode == 2, result.stdout + result.stderr
     lines = result.stderr.strip().splitlines()

@@ -7,28 +7,28 @@ from __future__ import annotations
 import json
 import re
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from predictor_command import predictor_command
 
 from pcpnet_ros.cli import evaluate
 from pcpnet_ros.ros.transport import large_data_profile, profile_environment
 
 
 def _predictor(model: Path) -> subprocess.Popen[bytes]:
-    command = [sys.executable, "-m", "pcpnet_ros.ros.predictor_node", "--ros-args",
-               "-p", f"model_path:={model}", "-p", "diagnostics_period:=0.2"]  # fmt: skip
     return subprocess.Popen(
-        command, env=profile_environment(large_data_profile()), stdout=subprocess.DEVNULL,
+        predictor_command(model, "diagnostics_period:=0.2"),
+        env=profile_environment(large_data_profile()),
+        stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+    )
 
 
 def test_live_evaluation_equals_the_offline_model_on_the_sample(
-    fast_model, shared_dir, tmp_path, capsys: pytest.CaptureFixture[str]
+    fast_model, kitti_sample_dir, tmp_path, capsys: pytest.CaptureFixture[str]
 ):
-    sequence = shared_dir / "data" / "kitti_sample" / "sequences" / "91"
+    sequence = kitti_sample_dir
     node = _predictor(fast_model)
     try:
         arguments = [str(sequence), "--out", str(tmp_path), "--live", "--model", str(fast_model),

@@ -26,12 +26,6 @@ BASE_EPOCH_NS = 1_317_000_000_123_456_789
 STORAGES = ["mcap", "sqlite3"]
 
 
-@pytest.fixture(scope="module")
-def sample(shared_dir: Path) -> Path:
-    """The real ten-scan sample (velodyne only)."""
-    return shared_dir / "data" / "kitti_sample" / "sequences" / "91"
-
-
 def _lidar_poses(count: int) -> np.ndarray:
     """A smooth drive: yaw turning, moving forward and slightly up (exactly orthonormal)."""
     poses = np.tile(np.eye(4), (count, 1, 1))
@@ -69,8 +63,8 @@ def write_labelled_copy(sample: Path, folder: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def labelled(sample: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_labelled_copy(sample, tmp_path_factory.mktemp("kitti"))
+def labelled(kitti_sample_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_labelled_copy(kitti_sample_dir, tmp_path_factory.mktemp("kitti"))
 
 
 def _assert_same_scans(bag: BagSource, kitti: KittiSequence, first: int, base_ns: int) -> None:
@@ -96,11 +90,11 @@ def _assert_same_scans(bag: BagSource, kitti: KittiSequence, first: int, base_ns
 
 
 @pytest.mark.parametrize("storage", STORAGES)
-def test_real_sample_round_trip(sample: Path, tmp_path: Path, storage: str) -> None:
-    summary = kitti_to_bag(sample, tmp_path / "bag", storage=storage)
+def test_real_sample_round_trip(kitti_sample_dir: Path, tmp_path: Path, storage: str) -> None:
+    summary = kitti_to_bag(kitti_sample_dir, tmp_path / "bag", storage=storage)
     assert (summary.scans, summary.points) == (10, 1_235_429)
     assert summary.size > 16 * summary.points  # x, y, z, intensity per point at least
-    kitti = KittiSequence(sample, frame_id="velo_link")
+    kitti = KittiSequence(kitti_sample_dir, frame_id="velo_link")
     with BagSource(tmp_path / "bag") as bag:
         assert len(bag) == 10 and bag.topic == CLOUD_TOPIC and bag.odometry_topic is None
         np.testing.assert_array_equal(bag.stamps_ns, np.arange(10) * 100_000_000)
@@ -155,17 +149,17 @@ def test_frames_select_a_range(labelled: Path, tmp_path: Path) -> None:
 
 
 def test_force_replaces_and_nothing_is_overwritten_without_it(
-    sample: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    kitti_sample_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     output = tmp_path / "bag"
-    assert cli.main([str(sample), str(output), "--frames", ":2"]) == 0
+    assert cli.main([str(kitti_sample_dir), str(output), "--frames", ":2"]) == 0
     capsys.readouterr()
-    assert cli.main([str(sample), str(output), "--frames", "5:"]) == 2
+    assert cli.main([str(kitti_sample_dir), str(output), "--frames", "5:"]) == 2
     error = capsys.readouterr().err
     assert error.count("\n") == 1 and str(output) in error and "--force" in error
     with BagSource(output) as bag:
         assert len(bag) == 2
-    assert cli.main([str(sample), str(output), "--frames", "5:", "--force"]) == 0
+    assert cli.main([str(kitti_sample_dir), str(output), "--frames", "5:", "--force"]) == 0
     with BagSource(output) as bag:
         assert len(bag) == 5 and bag[0].stamp_ns == 500_000_000
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]
@@ -238,30 +232,30 @@ def test_failures_name_the_file_and_leave_nothing(
 
 
 def test_missing_sequence_and_bad_arguments(
-    tmp_path: Path, sample: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, kitti_sample_dir: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     assert cli.main([str(tmp_path / "nowhere"), str(tmp_path / "bag")]) == 2
     assert str(tmp_path / "nowhere" / "velodyne") in capsys.readouterr().err
-    assert cli.main([str(sample), str(tmp_path / "missing" / "bag")]) == 2
+    assert cli.main([str(kitti_sample_dir), str(tmp_path / "missing" / "bag")]) == 2
     assert str(tmp_path / "missing") in capsys.readouterr().err
-    assert cli.main([str(sample), str(tmp_path / "bag"), "--frames", "20:30"]) == 2
+    assert cli.main([str(kitti_sample_dir), str(tmp_path / "bag"), "--frames", "20:30"]) == 2
     assert "selects none of its 10 scans" in capsys.readouterr().err
     for argv in (["--frames", "3"], ["--base-epoch", "1.0000000001"], ["--storage", "zip"]):
         with pytest.raises(SystemExit) as exit_info:
-            cli.main([str(sample), str(tmp_path / "bag"), *argv])
+            cli.main([str(kitti_sample_dir), str(tmp_path / "bag"), *argv])
         assert exit_info.value.code == 2
     capsys.readouterr()
     with pytest.raises(BagError, match="do not fit"):
-        kitti_to_bag(sample, tmp_path / "bag", base_epoch_ns=2**31 * 10**9)
+        kitti_to_bag(kitti_sample_dir, tmp_path / "bag", base_epoch_ns=2**31 * 10**9)
     assert list(tmp_path.iterdir()) == []
 
 
-def test_runs_as_a_module(sample: Path, tmp_path: Path) -> None:
+def test_runs_as_a_module(kitti_sample_dir: Path, tmp_path: Path) -> None:
     command = [
         sys.executable,
         "-m",
         "pcpnet_ros.cli.kitti_to_bag",
-        str(sample),
+        str(kitti_sample_dir),
         str(tmp_path / "b"),
     ]
     result = subprocess.run(

@@ -3,9 +3,7 @@ runtime devices and precisions, and the packaged placeholder."""
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import io
 import json
 import re
 import subprocess
@@ -16,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tool_output import tool_stdout
 
 from pcpnet_ros import precision
 from pcpnet_ros.cli import export_model as export_cli
@@ -71,11 +70,10 @@ def small_export(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> 
     out = tmp_path_factory.mktemp("export") / "small.pt"
     checkpoint = shared_dir / "fixtures/pcpnet_official_small.ckpt"
     check = shared_dir / "fixtures/pcpnet_official_small_io.npz"
-    printed = io.StringIO()
-    with contextlib.redirect_stdout(printed):
-        status = export_cli.main([str(checkpoint), "--out", str(out), "--check-input", str(check)])
-    assert status == 0
-    return out, printed.getvalue()
+    printed = tool_stdout(
+        export_cli.main, str(checkpoint), "--out", str(out), "--check-input", str(check)
+    )
+    return out, printed
 
 
 def test_export_prints_progress_and_parity(small_export: tuple[Path, str]) -> None:

@@ -18,7 +18,6 @@ from sensor_msgs.msg import Image, PointCloud2, PointField
 from pcpnet_ros.ros import messages
 from pcpnet_ros.ros.client import OUTPUT_QOS
 from pcpnet_ros.ros.local_graph import spun_node
-from pcpnet_ros.sources.kitti import KittiSequence
 
 from ros2_cli import Started, ros2, ros2_param, start, wait_for_node
 from ros_harness import wait_for
@@ -34,13 +33,6 @@ def _run_predictor(environment: dict[str, str], *arguments: str) -> Started:
         node.kill()
         pytest.fail(f"the predictor did not come up:\n{node.output()}")
     return node
-
-
-@pytest.fixture(scope="module")
-def sample(shared_dir: Path) -> list[np.ndarray]:
-    return [
-        np.ascontiguousarray(s.xyz) for s in KittiSequence(shared_dir / "data/kitti_sample", "91")
-    ]
 
 
 @pytest.mark.parametrize(
@@ -75,7 +67,7 @@ def test_bad_parameters_stop_the_node_with_one_line_naming_them(
 
 
 def test_params_file_applies_and_ctrl_c_while_the_network_labels_stops_cleanly(
-    visible_model, ros2_environment, sample, tmp_path
+    visible_model, ros2_environment, kitti_sample_xyz, tmp_path
 ):
     """The shipped parameter file (semantics on, the packaged segmentation network), a label
     subscriber so every window is labelled, scans coming faster than labelling: Ctrl-C lands
@@ -103,7 +95,7 @@ def test_params_file_applies_and_ctrl_c_while_the_network_labels_stops_cleanly(
             def send() -> None:
                 nonlocal number
                 header = messages.header("velodyne", 0.1 * number)
-                publisher.publish(messages.cloud(header, sample[number % 5]))
+                publisher.publish(messages.cloud(header, kitti_sample_xyz[number % 5]))
                 number += 1
 
             # until a labelled window arrives (the network runs), then keep windows coming
@@ -206,7 +198,9 @@ def _until_the_node_receives(
     assert received and received[-1] > 0, "the node never received a cloud"
 
 
-def test_every_rejection_reason_and_every_reset_is_logged(visible_model, ros2_environment, sample):
+def test_every_rejection_reason_and_every_reset_is_logged(
+    visible_model, ros2_environment, kitti_sample_xyz
+):
     """One warning per cause per period (here 1 s), repeats counted into a later line: a
     malformed cloud hides neither the empty one that follows nor a malformed one of another
     kind, a second frame change inside the period is reported by the timer."""
@@ -220,7 +214,7 @@ def test_every_rejection_reason_and_every_reset_is_logged(visible_model, ros2_en
             PointCloud2, "/kitti/velo/pointcloud", qos_profile_sensor_data
         )
         assert wait_for(lambda: publisher.get_subscription_count() > 0, 10.0)
-        _until_the_node_receives(client, publisher, sample[0], "a")
+        _until_the_node_receives(client, publisher, kitti_sample_xyz[0], "a")
         bad = [
             _cloud(xyz, b"", 0, 12),
             _cloud(xyz, nan, 100, 12),
@@ -232,7 +226,7 @@ def test_every_rejection_reason_and_every_reset_is_logged(visible_model, ros2_en
             time.sleep(0.1)
         stamps_and_frames = [(0.05, "a"), (0.1, "b"), (0.2, "c"), (0.3, "c"), (0.3, "c")]
         for stamp, frame in stamps_and_frames:
-            publisher.publish(messages.cloud(messages.header(frame, stamp), sample[0]))
+            publisher.publish(messages.cloud(messages.header(frame, stamp), kitti_sample_xyz[0]))
             time.sleep(0.1)
         for reason in ("empty", "no_valid_points", "malformed"):
             assert node.wait_for_line(f"rejected a cloud ({reason})", 10), node.output()
@@ -265,13 +259,13 @@ def test_a_second_predictor_in_a_namespace_does_not_collide(visible_model, ros2_
 
 
 def test_lost_halves_bursts_and_a_rejected_scan_leave_the_period_where_it_belongs(
-    visible_model, ros2_environment, sample
+    visible_model, ros2_environment, kitti_sample_xyz
 ):
     """The estimated period across processes: 10 Hz, then every other scan lost (the period is
     kept and the doubted spacing warned about), a burst 5 ms apart, 10 Hz again (predicting
     again, no scan counted lost but those the transport lost), and a rejected cloud (a reset of
     its own, not loss)."""
-    points = sample[0][::10]
+    points = kitti_sample_xyz[0][::10]
     arguments = ["-p", f"model_path:={visible_model}", "-p", "semantics:=false",
                  "-p", "diagnostics_period:=0.2", "-p", "warning_period:=0.5"]  # fmt: skip
     diagnostics: list[dict[str, str]] = []

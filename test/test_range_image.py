@@ -33,16 +33,11 @@ def official(shared_dir: Path) -> dict[str, np.ndarray]:
     return dict(np.load(shared_dir / "fixtures" / "projection_official.npz"))
 
 
-@pytest.fixture(scope="module")
-def sample(shared_dir: Path) -> KittiSequence:
-    return KittiSequence(shared_dir / "data" / "kitti_sample", "91")
-
-
 @pytest.mark.parametrize("scan_number", [0, 9])
-def test_projection_matches_reference(official, sample, scan_number):
+def test_projection_matches_reference(official, kitti_sample_sequence, scan_number):
     """Equal to the reference's pixels except where a point lies within float32 rounding of a
     pixel edge (there the reference's float32 atan2 / asin decided, on its CPU)."""
-    scan = sample.scan(scan_number)
+    scan = kitti_sample_sequence.scan(scan_number)
     projection = project(scan.points)
     reference_range = official[f"range_{scan_number}"]
     reference_index = official[f"index_{scan_number}"]
@@ -204,8 +199,8 @@ def test_reproject_gives_points_at_the_pixel_ranges(official):
     assert np.percentile(angle, 99) <= pixel_diagonal * 1.01
 
 
-def test_projection_drops_zero_and_non_finite_points(sample):
-    points = sample.scan(0).points.copy()
+def test_projection_drops_zero_and_non_finite_points(kitti_sample_sequence):
+    points = kitti_sample_sequence.scan(0).points.copy()
     reference = project(points)
     corrupted = np.concatenate(
         [
@@ -222,8 +217,8 @@ def test_projection_drops_zero_and_non_finite_points(sample):
     np.testing.assert_array_equal(projection.index, reference.index)
 
 
-def test_projection_keeps_indices_of_the_input_after_dropping_points(sample):
-    points = sample.scan(3).points
+def test_projection_keeps_indices_of_the_input_after_dropping_points(kitti_sample_sequence):
+    points = kitti_sample_sequence.scan(3).points
     shuffled_in = np.concatenate([np.full((5, 4), np.nan, np.float32), points])
     projection = project(shuffled_in)
     valid = projection.valid
@@ -237,8 +232,8 @@ def test_out_of_fov_points_are_clamped_into_the_border_rows():
     assert sorted(rows.tolist()) == [0, 6, 63]  # pitch 0 -> (3 / 28) * 64 = 6.86
 
 
-def test_batch_projection_equals_single_scan_projection(sample):
-    scans = [sample.scan(i).points for i in (0, 5)]
+def test_batch_projection_equals_single_scan_projection(kitti_sample_sequence):
+    scans = [kitti_sample_sequence.scan(i).points for i in (0, 5)]
     length = max(len(s) for s in scans)
     batch = torch.zeros((2, length, 4))
     for number, points in enumerate(scans):

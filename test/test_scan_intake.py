@@ -25,12 +25,6 @@ STAMP0_NS = 1_000_000_000_000
 SCANS = 8
 
 
-@pytest.fixture(scope="module")
-def sample(kitti_xyz: list[np.ndarray]) -> list[np.ndarray]:
-    """The first SCANS real scans, x, y, z."""
-    return kitti_xyz[:SCANS]
-
-
 class _Recorder:
     """The intake's hooks: the windows and poses it hands on, its warnings and failures."""
 
@@ -69,7 +63,7 @@ def _intake(recorder: _Recorder, diagnostics: Diagnostics) -> ScanIntake:
     )
 
 
-def test_an_intake_behind_the_stream_coasts_over_older_scans_and_keeps_every_scan(sample):
+def test_an_intake_behind_the_stream_coasts_over_older_scans_and_keeps_every_scan(kitti_sample_xyz):
     """Eight scans that arrived a second ago wait before the intake starts: the first two are
     registered (coasting needs a step), the next five, each with a newer one waiting, coast,
     and the newest is registered from the coasted track, near where KISS-ICP on every scan
@@ -77,7 +71,7 @@ def test_an_intake_behind_the_stream_coasts_over_older_scans_and_keeps_every_sca
     recorder, diagnostics = _Recorder(SCANS), Diagnostics(semantics=False)
     intake = _intake(recorder, diagnostics)
     arrived = time.perf_counter() - 1.0
-    for number, points in enumerate(sample):
+    for number, points in enumerate(kitti_sample_xyz[:SCANS]):
         intake.scan(Scan(STAMP0_NS + number * PERIOD_NS, "velodyne", points), arrived)
     intake.start()
     try:
@@ -94,21 +88,21 @@ def test_an_intake_behind_the_stream_coasts_over_older_scans_and_keeps_every_sca
     assert ends == [STAMP0_NS + number * PERIOD_NS for number in range(4, SCANS)]
     for window in recorder.windows:  # five consecutive scans, each with its pose
         assert window.poses is not None and len(window.poses) == 5
-    registered = kiss_icp_poses(sample)
+    registered = kiss_icp_poses(kitti_sample_xyz[:SCANS])
     newest = recorder.poses[-1][1]
     assert np.linalg.norm(newest[:3, 3] - registered[-1][:3, 3]) < 0.5
     moved = np.linalg.norm(registered[-1][:3, 3] - registered[0][:3, 3])
     assert moved > 2.0  # the sample moves: coasting had ground to cover
 
 
-def test_an_intake_that_keeps_up_registers_every_scan(sample):
+def test_an_intake_that_keeps_up_registers_every_scan(kitti_sample_xyz):
     """Scans handed one at a time, each after the last was pushed: nothing is shed, and the
     poses are KISS-ICP's on every scan (of the points the node registers)."""
     recorder, diagnostics = _Recorder(SCANS), Diagnostics(semantics=False)
     intake = _intake(recorder, diagnostics)
     intake.start()
     try:
-        for number, points in enumerate(sample):
+        for number, points in enumerate(kitti_sample_xyz[:SCANS]):
             intake.scan(
                 Scan(STAMP0_NS + number * PERIOD_NS, "velodyne", points), time.perf_counter()
             )
@@ -119,19 +113,19 @@ def test_an_intake_that_keeps_up_registers_every_scan(sample):
         intake.close()
     assert diagnostics.counter("odometry_shed") == 0
     assert len(recorder.poses) == SCANS
-    registered = kiss_icp_poses([points[::POINT_STRIDE] for points in sample])
+    registered = kiss_icp_poses([points[::POINT_STRIDE] for points in kitti_sample_xyz[:SCANS]])
     np.testing.assert_allclose(
         np.stack([pose for _, pose in recorder.poses]), registered, atol=1e-9
     )
 
 
-def test_clouds_refused_by_the_node_are_skipped_in_turn_and_counted(sample):
+def test_clouds_refused_by_the_node_are_skipped_in_turn_and_counted(kitti_sample_xyz):
     """A refused cloud queued between two scans is counted once handled, and the window restarts
     after it (a rejection, not a loss)."""
     recorder, diagnostics = _Recorder(SCANS - 1), Diagnostics(semantics=False)
     intake = _intake(recorder, diagnostics)
     now = time.perf_counter()
-    for number, points in enumerate(sample):
+    for number, points in enumerate(kitti_sample_xyz[:SCANS]):
         stamp = STAMP0_NS + number * PERIOD_NS
         if number == 3:
             intake.refused(stamp, "velodyne", "empty")
@@ -149,19 +143,19 @@ def test_clouds_refused_by_the_node_are_skipped_in_turn_and_counted(sample):
     assert recorder.windows == []  # four scans after the refused one: no full window yet
 
 
-def test_the_odometry_process_reports_kiss_icp_errors_and_its_own_end(sample):
+def test_the_odometry_process_reports_kiss_icp_errors_and_its_own_end(kitti_sample_xyz):
     """A degenerate scan is KISS-ICP's OdometryError through the socket (the track starts over);
     once closed, the child is gone and a registration says so instead of hanging."""
     odometry = OdometryProcess()
     try:
-        odometry.register(sample[0])
-        odometry.register(sample[1])
+        odometry.register(kitti_sample_xyz[0])
+        odometry.register(kitti_sample_xyz[1])
         assert odometry.can_coast
         with pytest.raises(OdometryError, match="odometry needs 100"):
             odometry.register(np.zeros((50, 3), np.float32))
         assert odometry.scans == 0 and not odometry.can_coast
-        np.testing.assert_allclose(odometry.register(sample[2]), np.eye(4))  # a new track
+        np.testing.assert_allclose(odometry.register(kitti_sample_xyz[2]), np.eye(4))  # a new track
     finally:
         odometry.close()
     with pytest.raises(OdometryError, match="odometry process ended"):
-        odometry.register(sample[3])
+        odometry.register(kitti_sample_xyz[3])

@@ -25,28 +25,23 @@ FIELD_TYPE = messages.TYPESTORE.types["sensor_msgs/msg/PointField"]
 
 
 @pytest.fixture(scope="module")
-def sample(shared_dir: Path) -> Path:
-    return shared_dir / "data" / "kitti_sample" / "sequences" / "91"
-
-
-@pytest.fixture(scope="module")
-def bags(sample: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def bags(kitti_sample_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """The sample's first three scans as an MCAP and a sqlite3 bag."""
     folder = tmp_path_factory.mktemp("bags")
     for storage in ("mcap", "sqlite3"):
-        kitti_to_bag(sample, folder / storage, storage=storage, frames=slice(0, 3))
+        kitti_to_bag(kitti_sample_dir, folder / storage, storage=storage, frames=slice(0, 3))
     return {"mcap": folder / "mcap", "sqlite3": folder / "sqlite3"}
 
 
-def test_open_source_picks_each_kind(sample: Path, bags: dict[str, Path]) -> None:
+def test_open_source_picks_each_kind(kitti_sample_dir: Path, bags: dict[str, Path]) -> None:
     kinds = {
         bags["mcap"]: (BagSource, 3),
         bags["mcap"] / "mcap.mcap": (BagSource, 3),
         bags["sqlite3"]: (BagSource, 3),
         bags["sqlite3"] / "sqlite3.db3": (BagSource, 3),
-        sample: (KittiSequence, 10),
-        sample.parent.parent: (KittiSequence, 10),
-        str(sample): (KittiSequence, 10),
+        kitti_sample_dir: (KittiSequence, 10),
+        kitti_sample_dir.parent.parent: (KittiSequence, 10),
+        str(kitti_sample_dir): (KittiSequence, 10),
         "sim:seed=1,scans=2,sequence=3": (SimulatedSource, 2),
         "sim": (SimulatedSource, 60),
     }
@@ -54,7 +49,10 @@ def test_open_source_picks_each_kind(sample: Path, bags: dict[str, Path]) -> Non
         with open_source(spec) as source:
             assert isinstance(source, kind) and isinstance(source, ScanSource), spec
             assert len(source) == length, spec
-    with open_source(bags["sqlite3"] / "sqlite3.db3") as bag, open_source(sample) as kitti:
+    with (
+        open_source(bags["sqlite3"] / "sqlite3.db3") as bag,
+        open_source(kitti_sample_dir) as kitti,
+    ):
         scan, expected = bag[2], kitti[2]
         assert scan.stamp_ns == expected.stamp_ns == 200_000_000
         np.testing.assert_array_equal(scan.points, expected.points)
@@ -83,9 +81,9 @@ def test_open_source_says_what_it_accepts(tmp_path: Path) -> None:
         open_source(tmp_path / "broken.mcap")
 
 
-def test_the_interface_on_kitti(sample: Path) -> None:
-    source = KittiSequence(sample)
-    assert len(source) == 10 and str(source) == str(sample)
+def test_the_interface_on_kitti(kitti_sample_dir: Path) -> None:
+    source = KittiSequence(kitti_sample_dir)
+    assert len(source) == 10 and str(source) == str(kitti_sample_dir)
     scans = list(source)
     assert [s.stamp_ns for s in scans] == [i * 100_000_000 for i in range(10)]
     assert scans[3].stamp == pytest.approx(0.3)
@@ -199,16 +197,18 @@ def test_bag_without_clouds(tmp_path: Path) -> None:
         BagSource(tmp_path / "bag")
 
 
-def test_realism_and_benchmarks_read_through_sources(sample: Path, bags: dict[str, Path]) -> None:
+def test_realism_and_benchmarks_read_through_sources(
+    kitti_sample_dir: Path, bags: dict[str, Path]
+) -> None:
     from_bag = realism.read_scans(bags["mcap"], limit=2)
-    from_kitti = realism.read_scans(sample.parent.parent, limit=2)
+    from_kitti = realism.read_scans(kitti_sample_dir.parent.parent, limit=2)
     assert len(from_bag) == len(from_kitti) == 2
     np.testing.assert_array_equal(from_bag[1], from_kitti[1])
-    spread = realism.read_scans(sample, limit=3, spread=True)
-    np.testing.assert_array_equal(spread[1], KittiSequence(sample)[3].points)
+    spread = realism.read_scans(kitti_sample_dir, limit=3, spread=True)
+    np.testing.assert_array_equal(spread[1], KittiSequence(kitti_sample_dir)[3].points)
     description, points = read_points(None, 2)
     assert description.startswith("simulated drive") and len(points) == 2
-    description, points = read_points(sample, 20)
-    assert description == str(sample) and len(points) == 10
+    description, points = read_points(kitti_sample_dir, 20)
+    assert description == str(kitti_sample_dir) and len(points) == 10
     with pytest.raises(KittiError):
-        KittiSequence(sample.parent)
+        KittiSequence(kitti_sample_dir.parent)

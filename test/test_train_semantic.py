@@ -4,17 +4,15 @@ Tiny 16 x 128 images throughout, one torch thread."""
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import io
 import math
-from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from tool_output import run_tool
 
 from pcpnet_ros.cli import train as train_cli
 from pcpnet_ros.cli import train_semantic as semantic_cli
@@ -57,14 +55,6 @@ def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def quiet(_: str) -> None:
     """A log that drops every line."""
-
-
-def run(main: Callable[[list[str]], int], *args: str) -> tuple[int, str, str]:
-    """A tool's exit status, stdout and stderr."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        status = main(list(args))
-    return status, out.getvalue(), err.getvalue()
 
 
 def rows(path: Path) -> list[dict[str, str]]:
@@ -178,15 +168,15 @@ def test_semantic_model_bad_inputs_one_line_exit_2(
     semantic_file: Path, shared_dir: Path, tmp_path: Path
 ) -> None:
     base = ["--train", TRAIN, "--out", str(tmp_path / "run")]
-    status, _, stderr = run(train_cli.main, *base, "--semantic-model", str(tmp_path / "no.pt"))
+    status, _, stderr = run_tool(train_cli.main, *base, "--semantic-model", str(tmp_path / "no.pt"))
     assert status == 2 and stderr.count("\n") == 1
     assert stderr.startswith("train: error: --semantic-model: ") and "no such" in stderr
-    status, _, stderr = run(train_cli.main, *base, "--semantic-weight", "2")
+    status, _, stderr = run_tool(train_cli.main, *base, "--semantic-weight", "2")
     assert (status, stderr) == (
         2,
         "train: error: --semantic-weight: give the network with --semantic-model\n",
     )
-    status, _, stderr = run(train_cli.main, *base, "--semantic-model", str(semantic_file))
+    status, _, stderr = run_tool(train_cli.main, *base, "--semantic-model", str(semantic_file))
     assert status == 2 and stderr.count("\n") == 1 and "made for 16 x 128" in stderr
     five = _fixture_model(shared_dir, 16, 128)
     config = RangeNetConfig(in_channels=len(CHANNELS))
@@ -199,7 +189,7 @@ def test_semantic_model_bad_inputs_one_line_exit_2(
         parts=RangeNet(config).part_state_dicts(),
     )
     five_file = export_semantic_model(five.build(), five, tmp_path / "five.pt", log=quiet).path
-    status, _, stderr = run(train_cli.main, *base, "--semantic-model", str(five_file))
+    status, _, stderr = run_tool(train_cli.main, *base, "--semantic-model", str(five_file))
     assert status == 2 and stderr.count("\n") == 1 and "needs remission" in stderr
 
 
@@ -215,7 +205,7 @@ def semantic_run(cache: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple
     """train_semantic for 4 steps (across the epoch boundary at 3), validating at 0, 2, 4."""
     out = tmp_path_factory.mktemp("semantic_run") / "run"
     args = _semantic_args(out, cache, "--max-steps", "4", "--val-every", "2")
-    status, stdout, stderr = run(semantic_cli.main, *args)
+    status, stdout, stderr = run_tool(semantic_cli.main, *args)
     assert status == 0, stderr
     return out, stdout
 
@@ -243,11 +233,11 @@ def test_train_semantic_resume_equals_uninterrupted(
     semantic_run: tuple[Path, str], cache: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "run"
-    status, _, stderr = run(
+    status, _, stderr = run_tool(
         semantic_cli.main, *_semantic_args(out, cache, "--max-steps", "2", "--val-every", "2")
     )
     assert status == 0, stderr
-    status, _, stderr = run(
+    status, _, stderr = run_tool(
         semantic_cli.main,
         *_semantic_args(out, cache, "--max-steps", "4", "--val-every", "2"),
         "--resume",
@@ -266,11 +256,11 @@ def test_train_semantic_resume_equals_uninterrupted(
 def test_adam_run_keeps_adam_state_and_resumes_only_with_adam(cache: Path, tmp_path: Path) -> None:
     out = tmp_path / "adam"
     args = _semantic_args(out, cache, "--max-steps", "2", "--optimizer", "adam", "--lr", "1e-3")
-    status, _, stderr = run(semantic_cli.main, *args, "--no-export")
+    status, _, stderr = run_tool(semantic_cli.main, *args, "--no-export")
     assert status == 0, stderr
     state = torch.load(out / "last.ckpt", weights_only=True)["optimizer_states"][0]["state"]
     assert state and all("exp_avg_sq" in entry for entry in state.values())
-    status, _, stderr = run(
+    status, _, stderr = run_tool(
         semantic_cli.main,
         *_semantic_args(out, cache, "--max-steps", "3", "--lr", "1e-3"),
         "--resume",
@@ -321,22 +311,24 @@ def test_train_semantic_bad_inputs_one_line_exit_2(
     semantic_run: tuple[Path, str], tmp_path: Path
 ) -> None:
     base = ["--train", LABELLED, "--out", str(tmp_path / "run")]
-    status, _, stderr = run(semantic_cli.main, *base, "--size", "16x100")
+    status, _, stderr = run_tool(semantic_cli.main, *base, "--size", "16x100")
     assert (status, stderr) == (
         2,
         "train_semantic: error: image width 100: RangeNet++ needs a multiple of 16\n",
     )
-    status, _, stderr = run(semantic_cli.main, "--train", str(tmp_path / "nowhere"), "--out", "o")
+    status, _, stderr = run_tool(
+        semantic_cli.main, "--train", str(tmp_path / "nowhere"), "--out", "o"
+    )
     assert status == 2 and stderr.startswith("train_semantic: error: ")
     assert stderr.count("\n") == 1 and "no such file or folder" in stderr
-    status, _, stderr = run(semantic_cli.main, *base, "--size", SIZE, "--crop-width", "40")
+    status, _, stderr = run_tool(semantic_cli.main, *base, "--size", SIZE, "--crop-width", "40")
     assert (status, stderr) == (
         2,
         "train_semantic: error: --crop-width 40: give a multiple of 16 up to the image width 128\n",
     )
-    status, _, stderr = run(semantic_cli.main, *base, "--size", "16")
+    status, _, stderr = run_tool(semantic_cli.main, *base, "--size", "16")
     assert status == 2 and "--size 16: give HxW" in stderr and stderr.count("\n") == 1
-    status, _, stderr = run(
+    status, _, stderr = run_tool(
         semantic_cli.main, *base, "--size", SIZE, "--resume", str(tmp_path / "none.ckpt")
     )
     assert status == 2 and "no such checkpoint file" in stderr and stderr.count("\n") == 1
@@ -367,7 +359,7 @@ def test_geometry_network_reads_range_and_xyz_and_ignores_remission(
 ) -> None:
     out = tmp_path / "geometry"
     args = _semantic_args(out, cache, "--max-steps", "1", "--channels", "geometry")
-    status, _, stderr = run(semantic_cli.main, *args, "--pixel-drop", "0.05")
+    status, _, stderr = run_tool(semantic_cli.main, *args, "--pixel-drop", "0.05")
     assert status == 0, stderr
     source = labelled_source(LABELLED, TINY.geometry, 4, cache)
     five = labelled_source(LABELLED, TINY.geometry, 5, cache)
@@ -385,7 +377,7 @@ def test_geometry_network_reads_range_and_xyz_and_ignores_remission(
     with torch.no_grad():
         assert torch.equal(model(inputs), model(changed))
         assert not torch.allclose(model(inputs), model(moved))  # it reads z
-    status, _, stderr = run(semantic_cli.main, *args, "--pixel-drop", "1")
+    status, _, stderr = run_tool(semantic_cli.main, *args, "--pixel-drop", "1")
     assert (status, stderr) == (
         2,
         "train_semantic: error: --pixel-drop 1.0: give a fraction in [0, 1)\n",
@@ -399,7 +391,7 @@ def test_init_starts_from_a_bonnetal_folder_and_refuses_another_network(
     out = tmp_path / "init"
     short = ("--max-steps", "1", "--no-export", "--val-every", "0")
     args = _semantic_args(out, cache, *short)
-    status, _, stderr = run(
+    status, _, stderr = run_tool(
         semantic_cli.main, *args, "--optimizer", "adam", "--lr", "1e-12", "--init", str(start)
     )
     assert status == 0, stderr
@@ -408,15 +400,15 @@ def test_init_starts_from_a_bonnetal_folder_and_refuses_another_network(
     weights = [key for key in initial if key.endswith("weight") and initial[key].dim() == 4]
     assert weights and all(torch.allclose(trained[k], initial[k], atol=1e-6) for k in weights)
     fresh_args = _semantic_args(tmp_path / "fresh", cache, *short, "--optimizer", "adam")
-    status, _, stderr = run(semantic_cli.main, *fresh_args, "--lr", "1e-12")
+    status, _, stderr = run_tool(semantic_cli.main, *fresh_args, "--lr", "1e-12")
     assert status == 0, stderr
     fresh = torch.load(tmp_path / "fresh" / "last.ckpt", weights_only=True)["backbone"]
     assert not all(torch.allclose(fresh[k], initial[k], atol=1e-6) for k in weights)
-    status, _, stderr = run(
+    status, _, stderr = run_tool(
         semantic_cli.main, *args, "--channels", "geometry", "--init", str(start)
     )
     assert status == 2 and stderr.count("\n") == 1
     assert "--init" in stderr and "its channels is ('range',)" in stderr
-    status, _, stderr = run(semantic_cli.main, *args, "--init", str(tmp_path / "nowhere"))
+    status, _, stderr = run_tool(semantic_cli.main, *args, "--init", str(tmp_path / "nowhere"))
     assert status == 2 and stderr.startswith("train_semantic: error: --init: ")
     assert stderr.count("\n") == 1

@@ -4,9 +4,7 @@ the cache, and the one-line refusals. One torch thread: bit-identical runs need 
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import io
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -15,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from tool_output import run_tool, tool_stdout
 from torch.nn.utils import get_total_norm
 
 from pcpnet_ros.cli import export_model, train_semantic
@@ -56,14 +55,6 @@ def quiet(_: str) -> None:
     """A log that drops every line."""
 
 
-def run(*args: str) -> tuple[int, str, str]:
-    """train's exit status, stdout and stderr."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        status = main(list(args))
-    return status, out.getvalue(), err.getvalue()
-
-
 @pytest.fixture(scope="module")
 def trained(cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Three steps of two windows with validation at steps 0, 2, 3: the output folder."""
@@ -71,7 +62,8 @@ def trained(cache: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     model_config = folder / "tiny.json"
     model_config.write_text(json.dumps(CONFIG.to_dict()))
     out = folder / "run"
-    status, stdout, stderr = run(
+    status, stdout, stderr = run_tool(
+        main,
         "--train",
         TRAIN,
         "--val",
@@ -123,9 +115,7 @@ def test_checkpoint_is_read_by_the_model_package_and_export_model(trained: Path)
     assert set(checkpoint.hyper_parameters) >= {"MODEL", "DATA_CONFIG"}
     model = PCPNet(checkpoint.config)
     model.load_state_dict(checkpoint.state_dict)
-    with contextlib.redirect_stdout(io.StringIO()):
-        status = export_model.main([str(trained / "last.ckpt"), "--out", str(trained / "e.pt")])
-    assert status == 0
+    tool_stdout(export_model.main, str(trained / "last.ckpt"), "--out", str(trained / "e.pt"))
     assert ModelRuntime(trained / "e.pt").metadata.weights["trained"] is True
 
 
@@ -262,7 +252,9 @@ def test_flip_and_roll_are_a_mirrored_and_rotated_scan() -> None:
 
 
 def test_missing_semantic_model_refused_in_one_line(tmp_path: Path) -> None:
-    status, _, stderr = run("--train", TRAIN, "--out", str(tmp_path), "--semantic-model", "m")
+    status, _, stderr = run_tool(
+        main, "--train", TRAIN, "--out", str(tmp_path), "--semantic-model", "m"
+    )
     assert status == 2
     assert stderr == "train: error: --semantic-model: m: no such semantic model file\n"
 
@@ -270,11 +262,12 @@ def test_missing_semantic_model_refused_in_one_line(tmp_path: Path) -> None:
 def test_bad_source_and_bad_resume_one_line_exit_2(
     tmp_path: Path, trained: Path, cache: Path
 ) -> None:
-    status, _, stderr = run("--train", str(tmp_path / "nowhere"), "--out", str(tmp_path))
+    status, _, stderr = run_tool(main, "--train", str(tmp_path / "nowhere"), "--out", str(tmp_path))
     assert status == 2
     assert stderr.startswith("train: error: ") and stderr.count("\n") == 1
     assert "no such file or folder" in stderr
-    status, _, stderr = run(
+    status, _, stderr = run_tool(
+        main,
         "--train",
         TRAIN,
         "--out",

@@ -6,9 +6,7 @@ range-only fixture and the real pretrained five-channel weights."""
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import io
 import json
 import math
 import re
@@ -20,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 from projection_edges import edge_points
+from tool_output import tool_stdout
 
 from pcpnet_ros.cli.evaluate import main
 from pcpnet_ros.evaluation.errors import EvaluationError
@@ -40,19 +39,6 @@ from pcpnet_ros.sources import open_source
 from pcpnet_ros.sources.kitti import KittiSequence
 
 FUTURE = 5
-
-
-@pytest.fixture(scope="module")
-def sample(shared_dir: Path) -> Path:
-    return shared_dir / "data" / "kitti_sample" / "sequences" / "91"
-
-
-def run(*args: str) -> str:
-    """evaluate's stdout; fails unless it exits 0."""
-    output = io.StringIO()
-    with contextlib.redirect_stdout(output):
-        assert main(list(args)) == 0
-    return output.getvalue()
 
 
 def metrics(folder: Path) -> dict[str, Any]:
@@ -99,15 +85,17 @@ def test_simulated_windows_carry_their_future_labels():
     assert (labels[window.future_range > 0] > 0).mean() > 0.5
 
 
-def test_future_channels_are_the_reference_projection(shared_dir: Path, sample: Path):
+def test_future_channels_are_the_reference_projection(shared_dir: Path, kitti_sample_dir: Path):
     """Scan 5 (the first future scan) as lidar-bonnetal projects it for the real network."""
     reference = np.load(shared_dir / "fixtures" / "rangenet_squeezeseg_semantickitti_io.npz")
-    (window,) = evaluation_windows(KittiSequence(sample), 5, 5, KITTI_HDL64, channels=True)
+    (window,) = evaluation_windows(
+        KittiSequence(kitti_sample_dir), 5, 5, KITTI_HDL64, channels=True
+    )
     assert window.future_labels is None
     assert window.future_channels is not None
     ours, theirs = window.future_channels[0], reference["channels"]
     # equal but where a point lies within float32 rounding of a pixel edge (test_range_image)
-    edges, unsettled = edge_points(KittiSequence(sample).scan(5).points, KITTI_HDL64)
+    edges, unsettled = edge_points(KittiSequence(kitti_sample_dir).scan(5).points, KITTI_HDL64)
     differs = (ours != theirs).any(axis=0)
     assert not (differs & ~unsettled).any()
     assert differs.sum() <= 2 * edges
@@ -115,10 +103,12 @@ def test_future_channels_are_the_reference_projection(shared_dir: Path, sample: 
 
 
 def test_the_label_model_labels_as_the_reference_network(
-    shared_dir: Path, sample: Path, five_channel_model: Path
+    shared_dir: Path, kitti_sample_dir: Path, five_channel_model: Path
 ):
     reference = np.load(shared_dir / "fixtures" / "rangenet_squeezeseg_semantickitti_io.npz")
-    (window,) = evaluation_windows(KittiSequence(sample), 5, 5, KITTI_HDL64, channels=True)
+    (window,) = evaluation_windows(
+        KittiSequence(kitti_sample_dir), 5, 5, KITTI_HDL64, channels=True
+    )
     truth = Semantics(five_channel_model, five_channel_model, KITTI_HDL64).truth(window)
     assert truth.labels_from == LABELS_FROM_MODEL and truth.targets is not None
     valid = reference["channels"][0] > 0
@@ -150,15 +140,15 @@ def test_one_way_to_open_a_segmentation_network(range_semantic_model: Path, tmp_
 
 @pytest.fixture(scope="module")
 def evaluated(
-    sample: Path,
+    kitti_sample_dir: Path,
     placeholder_model: Path,
     five_channel_model: Path,
     tmp_path_factory: pytest.TempPathFactory,
 ) -> tuple[Path, str]:
     """The sample with the real RangeNet++ as semantic and label model: folder and stdout."""
     out = tmp_path_factory.mktemp("evaluate_semantics") / "sample"
-    stdout = run(
-        str(sample), "--out", str(out), "--model", str(placeholder_model),
+    stdout = tool_stdout(main,
+        str(kitti_sample_dir), "--out", str(out), "--model", str(placeholder_model),
         "--methods", "model,repeat_last",
         "--semantic-model", str(five_channel_model), "--label-model", str(five_channel_model),
     )  # fmt: skip
@@ -205,7 +195,7 @@ def test_a_labelled_simulated_drive_needs_no_label_model(
     placeholder_model: Path, range_semantic_model: Path, tmp_path: Path
 ):
     out = tmp_path / "sim"
-    run(
+    tool_stdout(main,
         "sim:seed=1,scans=10", "--out", str(out), "--model", str(placeholder_model),
         "--methods", "repeat_last", "--semantic-model", str(range_semantic_model),
     )  # fmt: skip
@@ -219,11 +209,11 @@ def test_a_labelled_simulated_drive_needs_no_label_model(
 
 
 def test_without_labels_the_similarity_is_skipped_with_a_note(
-    sample: Path, placeholder_model: Path, range_semantic_model: Path, tmp_path: Path
+    kitti_sample_dir: Path, placeholder_model: Path, range_semantic_model: Path, tmp_path: Path
 ):
     out = tmp_path / "unlabelled"
-    stdout = run(
-        str(sample), "--out", str(out), "--model", str(placeholder_model),
+    stdout = tool_stdout(main,
+        str(kitti_sample_dir), "--out", str(out), "--model", str(placeholder_model),
         "--methods", "repeat_last", "--semantic-model", str(range_semantic_model),
     )  # fmt: skip
     (window,) = metrics(out)["windows"]
@@ -235,11 +225,14 @@ def test_without_labels_the_similarity_is_skipped_with_a_note(
 
 
 def test_a_label_model_needs_a_semantic_model(
-    sample: Path, placeholder_model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    kitti_sample_dir: Path,
+    placeholder_model: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
 ):
     label_model = tmp_path / "labels.pt"  # refused before it is read
     status = main(
-        [str(sample), "--out", str(tmp_path), "--model", str(placeholder_model),
+        [str(kitti_sample_dir), "--out", str(tmp_path), "--model", str(placeholder_model),
          "--label-model", str(label_model)]
     )  # fmt: skip
     assert status == 2

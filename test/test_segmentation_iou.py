@@ -5,14 +5,13 @@ the real pretrained five-channel SqueezeSeg."""
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from tool_output import run_tool
 
 from pcpnet_ros.cli.evaluate_semantic import main
 from pcpnet_ros.labels import label_image
@@ -23,23 +22,11 @@ from pcpnet_ros.sources import open_source
 DRIVE = "sim:seed=3,scans=2"
 
 
-@pytest.fixture(scope="module")
-def sample(shared_dir: Path) -> Path:
-    return shared_dir / "data" / "kitti_sample" / "sequences" / "91"
-
-
-def run(*args: str) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        status = main(list(args))
-    return status, out.getvalue(), err.getvalue()
-
-
 def test_scores_against_labels_match_a_direct_count(
     range_semantic_model: Path, tmp_path: Path
 ) -> None:
-    status, stdout, stderr = run(
-        DRIVE, "--model", str(range_semantic_model), "--out", str(tmp_path)
+    status, stdout, stderr = run_tool(
+        main, DRIVE, "--model", str(range_semantic_model), "--out", str(tmp_path)
     )
     assert status == 0, stderr
     assert "| **mean IoU** |" in stdout and "against the source's labels" in stdout
@@ -71,17 +58,18 @@ def test_scores_against_labels_match_a_direct_count(
 
 
 def test_agreement_with_a_reference_on_real_scans(
-    five_channel_model: Path, range_semantic_model: Path, sample: Path, tmp_path: Path
+    five_channel_model: Path, range_semantic_model: Path, kitti_sample_dir: Path, tmp_path: Path
 ) -> None:
-    status, _, stderr = run(
-        str(sample), "--model", str(five_channel_model), "--reference", str(five_channel_model),
-        "--max-scans", "2", "--out", str(tmp_path / "self"),
+    sample, reference = str(kitti_sample_dir), str(five_channel_model)
+    status, _, stderr = run_tool(
+        main, sample, "--model", reference, "--reference", reference, "--max-scans", "2",
+        "--out", str(tmp_path / "self"),
     )  # fmt: skip
     assert status == 0, stderr
     itself = json.loads((tmp_path / "self" / "segmentation.json").read_text())
     assert itself["miou"] == 1.0 and itself["accuracy"] == 1.0 and itself["scans"] == [0, 9]
-    status, _, stderr = run(
-        str(sample), "--model", str(range_semantic_model), "--reference", str(five_channel_model),
+    status, _, stderr = run_tool(
+        main, sample, "--model", str(range_semantic_model), "--reference", reference,
         "--max-scans", "1", "--out", str(tmp_path / "random"),
     )  # fmt: skip
     assert status == 0, stderr
@@ -91,15 +79,17 @@ def test_agreement_with_a_reference_on_real_scans(
 
 
 def test_bad_inputs_one_line_exit_2(
-    range_semantic_model: Path, sample: Path, tmp_path: Path
+    range_semantic_model: Path, kitti_sample_dir: Path, tmp_path: Path
 ) -> None:
-    status, _, stderr = run(
-        str(sample), "--model", str(range_semantic_model), "--out", str(tmp_path)
+    status, _, stderr = run_tool(
+        main, str(kitti_sample_dir), "--model", str(range_semantic_model), "--out", str(tmp_path)
     )
     assert status == 2 and stderr.count("\n") == 1
     assert "has no labels; give --reference MODEL" in stderr
-    status, _, stderr = run(DRIVE, "--model", str(tmp_path / "none.pt"), "--out", str(tmp_path))
+    status, _, stderr = run_tool(
+        main, DRIVE, "--model", str(tmp_path / "none.pt"), "--out", str(tmp_path)
+    )
     assert status == 2 and stderr.startswith("evaluate_semantic: error: ")
     assert stderr.count("\n") == 1
-    status, _, stderr = run(DRIVE, "--max-scans", "0", "--out", str(tmp_path))
+    status, _, stderr = run_tool(main, DRIVE, "--max-scans", "0", "--out", str(tmp_path))
     assert (status, stderr) == (2, "evaluate_semantic: error: --max-scans 0: give at least 1\n")

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import gc
-import time
+import threading
 from pathlib import Path
 
 import numpy as np
 import psutil
 import pytest
+import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
 
@@ -17,7 +18,6 @@ from pcpnet_ros.pointcloud2 import read_xyz
 from pcpnet_ros.predictor import Predictor
 from pcpnet_ros.range_image import EMPTY, project
 from pcpnet_ros.ros import messages
-from pcpnet_ros.sources.kitti import KittiSequence
 from pcpnet_ros.window import ScanWindow
 
 from ros_harness import ros_graph, wait_for
@@ -25,12 +25,6 @@ from ros_harness import ros_graph, wait_for
 STAMP0 = 1000.0
 STAMP0_NS = 1_000_000_000_000
 PERIOD_NS = 100_000_000
-
-
-@pytest.fixture(scope="module")
-def sample(shared_dir: Path) -> list[np.ndarray]:
-    sequence = KittiSequence(shared_dir / "data" / "kitti_sample", "91")
-    return [scan.points[:, :3] for scan in sequence]
 
 
 def _offline_points(model_path: Path, scans: list[np.ndarray]) -> list[list[np.ndarray]]:
@@ -47,20 +41,20 @@ def _offline_points(model_path: Path, scans: list[np.ndarray]) -> list[list[np.n
     return expected
 
 
-def test_predicts_f_clouds_per_window_equal_to_the_offline_core(visible_model, sample):
+def test_predicts_f_clouds_per_window_equal_to_the_offline_core(visible_model, kitti_sample_xyz):
     with ros_graph(visible_model) as graph:
         graph.subscribe_outputs(clouds=True, ranges=True)
-        for number, points in enumerate(sample):
+        for number, points in enumerate(kitti_sample_xyz):
             graph.publish_and_wait(points, STAMP0 + 0.1 * number)
         future = graph.predictor.future_steps
-        windows = len(sample) - graph.predictor.window.past_steps + 1
+        windows = len(kitti_sample_xyz) - graph.predictor.window.past_steps + 1
         topics = [f"/pcpnet/future_cloud_t{k}" for k in range(1, future + 1)]
         assert wait_for(lambda: all(graph.count(t) == windows for t in topics), 10.0)
         statistics = graph.predictor.statistics()
         assert statistics["windows_predicted"] == windows
         assert statistics["windows_dropped"] == 0
         assert statistics["scans_rejected"] == 0
-        expected = _offline_points(visible_model, sample)
+        expected = _offline_points(visible_model, kitti_sample_xyz)
         for k, topic in enumerate(topics, start=1):
             for window, message in enumerate(graph.messages(topic)):
                 last_stamp = STAMP0_NS + PERIOD_NS * (window + future - 1)
@@ -81,10 +75,10 @@ def test_predicts_f_clouds_per_window_equal_to_the_offline_core(visible_model, s
         np.testing.assert_array_equal(decoded[image > 0], image[image > 0])
 
 
-def test_input_stamp_mode_stamps_every_step_with_the_last_scan(visible_model, sample):
+def test_input_stamp_mode_stamps_every_step_with_the_last_scan(visible_model, kitti_sample_xyz):
     with ros_graph(visible_model, {"stamp_mode": "input"}) as graph:
         graph.subscribe_outputs()
-        for number, points in enumerate(sample[:5]):
+        for number, points in enumerate(kitti_sample_xyz[:5]):
             graph.publish_and_wait(points, STAMP0 + 0.1 * number)
         assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t5") == 1, 10.0)
         for k in range(1, 6):
@@ -101,10 +95,12 @@ def test_input_stamp_mode_stamps_every_step_with_the_last_scan(visible_model, sa
         (["velodyne"] * 6, [0.0, 0.1, 0.2, 0.3, 0.4, 5.4], "reset_paused"),
     ],
 )
-def test_window_resets_when_the_stream_breaks(visible_model, sample, frame_ids, stamps, reason):
+def test_window_resets_when_the_stream_breaks(
+    visible_model, kitti_sample_xyz, frame_ids, stamps, reason
+):
     with ros_graph(visible_model) as graph:
         graph.subscribe_outputs()
-        for points, frame_id, stamp in zip(sample[:6], frame_ids, stamps, strict=True):
+        for points, frame_id, stamp in zip(kitti_sample_xyz[:6], frame_ids, stamps, strict=True):
             graph.publish_and_wait(points, STAMP0 + stamp, frame_id)
         statistics = graph.predictor.statistics()
         assert statistics[reason] == 1
@@ -112,15 +108,15 @@ def test_window_resets_when_the_stream_breaks(visible_model, sample, frame_ids, 
         # the scan that broke the stream starts a new window: only the first full window predicted
         assert statistics["windows_predicted"] == 1
         assert len(graph.predictor.window) == 1
-        for number, points in enumerate(sample[6:10]):
+        for number, points in enumerate(kitti_sample_xyz[6:10]):
             graph.publish_and_wait(points, STAMP0 + stamps[-1] + 0.1 * (number + 1), frame_ids[-1])
         assert graph.predictor.statistics()["windows_predicted"] == 2
 
 
-def test_unsubscribed_outputs_are_not_built(visible_model, sample):
+def test_unsubscribed_outputs_are_not_built(visible_model, kitti_sample_xyz):
     with ros_graph(visible_model) as graph:
         graph.subscribe_outputs(clouds=True, ranges=False)
-        for number, points in enumerate(sample[:5]):
+        for number, points in enumerate(kitti_sample_xyz[:5]):
             graph.publish_and_wait(points, STAMP0 + 0.1 * number)
         assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t5") == 1, 10.0)
         published = graph.predictor.statistics()
@@ -128,11 +124,11 @@ def test_unsubscribed_outputs_are_not_built(visible_model, sample):
         assert published["range_images_published"] == 0
 
 
-def test_diagnostics_report_model_and_counters(visible_model, sample):
+def test_diagnostics_report_model_and_counters(visible_model, kitti_sample_xyz):
     with ros_graph(visible_model, {"diagnostics_period": 0.2}) as graph:
         graph.subscribe(DiagnosticArray, "/diagnostics")
         graph.subscribe_outputs()
-        for number, points in enumerate(sample[:6]):
+        for number, points in enumerate(kitti_sample_xyz[:6]):
             graph.publish_and_wait(points, STAMP0 + 0.1 * number)
         graph.publish(np.zeros((0, 3), np.float32), STAMP0 + 0.6)
         assert wait_for(lambda: graph.last_diagnostics().get("scans_rejected") == "1", 5.0)
@@ -173,49 +169,63 @@ def test_model_and_device_are_fixed_but_accept_their_own_value(visible_model, na
         assert graph.predictor.set_parameters([Parameter(name, value=current)])[0].successful
 
 
-def test_a_slow_model_skips_to_the_newest_window_and_never_repeats_one(visible_model, sample):
-    # the sample played 3 times over: no ego-motion, which would see the drive jump back
+def test_a_slow_model_skips_to_the_newest_window_and_never_repeats_one(
+    visible_model, kitti_sample_xyz
+):
+    """The network held on the first window (its forward pass waits for the test: the one test
+    double here; the node, its workers and DDS are real) while the stream goes on: every window
+    formed meanwhile but the newest is dropped, the newest is predicted next, none twice."""
+    # the sample played on past its end: no ego-motion, which would see the drive jump back
     with ros_graph(visible_model, {"stamp_mode": "input", "ego_motion": "none"}) as graph:
         graph.subscribe_outputs()
-        scans = 30
-        for number in range(scans):  # 20 ms apart: the model usually cannot keep up
-            received = graph.predictor.statistics()["scans_received"]
-            graph.publish(sample[number % len(sample)], STAMP0 + 0.1 * number)
+        runtime, past = graph.predictor.runtime, graph.predictor.window.past_steps
+        busy, release = threading.Event(), threading.Event()
+        forward = runtime.forward
+
+        def held_forward(past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            busy.set()
+            release.wait(60.0)
+            return forward(past_range)
+
+        runtime.forward = held_forward  # type: ignore[method-assign]
+        scans = 12
+        windows = scans - past + 1
+        try:
+            for number in range(scans):
+                received = graph.predictor.statistics()["scans_received"]
+                points = kitti_sample_xyz[number % len(kitti_sample_xyz)]
+                graph.publish(points, STAMP0 + 0.1 * number)
+                assert wait_for(
+                    lambda r=received: graph.predictor.statistics()["scans_received"] > r, 10.0
+                )
+                if number == past - 1:
+                    assert busy.wait(30.0), "the first window never reached the network"
+            # windows 2 .. N reached the busy worker: each replaced by the next but the newest
             assert wait_for(
-                lambda r=received: graph.predictor.statistics()["scans_received"] > r, 10.0
-            )
-            time.sleep(0.02)
-        windows = scans - graph.predictor.window.past_steps + 1
-        assert wait_for(
-            lambda: (
-                (s := graph.predictor.statistics())["windows_predicted"] + s["windows_dropped"]
-                == windows
-            ),
-            30.0,
-        )
-        statistics = graph.predictor.statistics()  # how many were dropped depends on the machine
-        last = STAMP0 + 0.1 * (scans - 1)
-        assert wait_for(
-            lambda: graph.count("/pcpnet/future_cloud_t5") == statistics["windows_predicted"], 10.0
-        )
+                lambda: graph.predictor.statistics()["windows_dropped"] == windows - 2, 30.0
+            ), graph.predictor.statistics()
+        finally:
+            release.set()
+        assert wait_for(lambda: graph.predictor.statistics()["windows_predicted"] == 2, 30.0)
+        assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t5") == 2, 10.0)
+        statistics = graph.predictor.statistics()
+        assert statistics["windows_dropped"] == windows - 2
+        first, last = STAMP0 + 0.1 * (past - 1), STAMP0 + 0.1 * (scans - 1)
         for k in range(1, 6):
             stamps = [
                 m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
                 for m in graph.messages(f"/pcpnet/future_cloud_t{k}")
             ]
-            assert len(stamps) == statistics["windows_predicted"]
-            assert len(set(stamps)) == len(stamps), "a window was published twice"
-            assert stamps == sorted(stamps)
-            assert stamps[-1] == pytest.approx(last, abs=1e-6), (
-                "the newest window was not predicted"
+            assert stamps == pytest.approx([first, last], abs=1e-6), (
+                "not the first window, then the newest, each once"
             )
 
 
-def test_a_duplicated_scan_is_dropped_not_a_reset(visible_model, sample):
+def test_a_duplicated_scan_is_dropped_not_a_reset(visible_model, kitti_sample_xyz):
     with ros_graph(visible_model) as graph:
         graph.subscribe_outputs()
         for number, stamp in enumerate([0.0, 0.1, 0.2, 0.2, 0.3, 0.4]):
-            graph.publish_and_wait(sample[number], STAMP0 + stamp)
+            graph.publish_and_wait(kitti_sample_xyz[number], STAMP0 + stamp)
         statistics = graph.predictor.statistics()
         assert statistics["scans_duplicate"] == 1
         assert statistics["buffer_resets"] == 0
@@ -223,17 +233,19 @@ def test_a_duplicated_scan_is_dropped_not_a_reset(visible_model, sample):
         assert statistics["windows_predicted"] == 1
 
 
-def test_a_rejected_cloud_is_not_counted_as_lost(visible_model, sample):
+def test_a_rejected_cloud_is_not_counted_as_lost(visible_model, kitti_sample_xyz):
     """A cloud refused in the middle of the stream leaves a gap that is no transport loss: the
     window restarts after it without a 'scans lost' reset or a loss count. No ego-motion: the
     stream ends on the sample's first scan again."""
     with ros_graph(visible_model, {"ego_motion": "none"}) as graph:
         graph.subscribe_outputs()
         for number in range(5):
-            graph.publish_and_wait(sample[number], STAMP0 + 0.1 * number)
+            graph.publish_and_wait(kitti_sample_xyz[number], STAMP0 + 0.1 * number)
         graph.publish_and_wait(np.zeros((0, 3), np.float32), STAMP0 + 0.5)  # rejected: empty
         for number in range(6, 11):
-            graph.publish_and_wait(sample[number % len(sample)], STAMP0 + 0.1 * number)
+            graph.publish_and_wait(
+                kitti_sample_xyz[number % len(kitti_sample_xyz)], STAMP0 + 0.1 * number
+            )
         statistics = graph.predictor.statistics()
         assert statistics["rejected_empty"] == 1
         assert statistics["scans_lost"] == 0
@@ -247,7 +259,7 @@ def _five_million_points() -> np.ndarray:
     return rng.uniform(-60.0, 60.0, (5_000_000, 3)).astype(np.float32)
 
 
-def test_an_oversized_cloud_is_refused_with_its_own_reason(visible_model, sample):
+def test_an_oversized_cloud_is_refused_with_its_own_reason(visible_model, kitti_sample_xyz):
     with ros_graph(visible_model) as graph:
         graph.subscribe_outputs()
         graph.publish_and_wait(_five_million_points(), STAMP0)
@@ -256,7 +268,7 @@ def test_an_oversized_cloud_is_refused_with_its_own_reason(visible_model, sample
         assert statistics["scans_buffered"] == 0
 
 
-def test_memory_returns_after_a_5_million_point_cloud(visible_model, sample):
+def test_memory_returns_after_a_5_million_point_cloud(visible_model, kitti_sample_xyz):
     """Scratch buffers shrink back and freed heap pages go back to the system: RSS ends within
     50 MB of the steady state (before: about 130 MB more for the rest of the process's life)."""
     process = psutil.Process()
@@ -269,7 +281,7 @@ def test_memory_returns_after_a_5_million_point_cloud(visible_model, sample):
         def feed(count: int) -> None:
             nonlocal stamp
             for number in range(count):
-                graph.publish_and_wait(sample[number % len(sample)], stamp)
+                graph.publish_and_wait(kitti_sample_xyz[number % len(kitti_sample_xyz)], stamp)
                 stamp += 0.1
 
         feed(15)

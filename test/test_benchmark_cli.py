@@ -9,10 +9,15 @@ from pathlib import Path
 
 import pytest
 import torch
+from tool_output import tool_stdout
 
 from pcpnet_ros import precision
-from pcpnet_ros.cli import benchmark, export_model
+from pcpnet_ros.cli import benchmark
+from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.precision import cpu_bf16_supported
+from pcpnet_ros.training.pcpnet.lightning import hyper_parameters
+
+from model_presets import TINY
 
 NUMBER = r"(\d+\.\d+) ms"
 
@@ -32,17 +37,23 @@ def test_core_section_prints_projection_decode_and_chamfer(
     assert "scan: 124668 points" in output
     assert _figure(output, "projection, reference argsort (baseline)") > 0
     assert _figure(output, "projection, pcpnet_ros.range_image.project") > 0
-    assert "faster than baseline" in output
-    assert _figure(output, "decode PointCloud2 x,y,z, read_xyz (view)") >= 0
+    assert _figure(output, "decode PointCloud2 x,y,z, per-field copies (baseline)") > 0
+    # the zero-copy view may take under 0.01 ms: its row must carry its ratio to the copies
+    view = re.escape("decode PointCloud2 x,y,z, read_xyz (view)")
+    assert re.search(view + r" .*\d+\.\d+ ms .*\d+\.\d+x faster than baseline", output), output
     assert _figure(output, "chamfer_distance exact") > 0
 
 
-def test_node_section_prints_latency_minus_model(
-    shared_dir: Path, capsys: pytest.CaptureFixture[str]
-):
-    kitti = shared_dir / "data" / "kitti_sample"
-    assert benchmark.main(["node", "--kitti", str(kitti), "--windows", "2"]) == 0
-    output = capsys.readouterr().out
+@pytest.fixture(scope="module")
+def node_section(kitti_sample_dir: Path, range_semantic_model: Path) -> str:
+    """`benchmark node --semantic-model` on one window: every row of the node section (both
+    cloud runs, both semantic encodings, KISS-ICP and the prior) from one benchmark."""
+    arguments = ["node", "--source", str(kitti_sample_dir), "--windows", "1"]
+    return tool_stdout(benchmark.main, *arguments, "--semantic-model", str(range_semantic_model))
+
+
+def test_node_section_prints_latency_minus_model(node_section: str):
+    output = node_section
     assert _figure(output, "clouds                   end-to-end minus model") > 0
     assert _figure(output, "clouds + range images    end-to-end minus model") > 0
     assert "node in its own process" in output
@@ -51,16 +62,9 @@ def test_node_section_prints_latency_minus_model(
     assert _figure(output, "odometry + prior, voxel 1.5 m:") > 0
 
 
-def test_node_section_with_a_semantic_model_times_every_output(
-    shared_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-):
-    fixture = shared_dir / "fixtures" / "rangenet_squeezesegV2_range_random"
-    semantic = tmp_path / "semantic.pt"
-    assert export_model.main(["--rangenet", str(fixture), "--out", str(semantic)]) == 0
-    kitti = shared_dir / "data" / "kitti_sample"
-    arguments = ["node", "--kitti", str(kitti), "--windows", "1", "--semantic-model", str(semantic)]
-    assert benchmark.main(arguments) == 0
-    output = capsys.readouterr().out
+def test_node_section_with_a_semantic_model_times_every_output(node_section: str):
+    output = node_section
+    assert "semantic outputs: not measured" not in output
     for encoding in ("32FC", "8UC"):  # the probability images as float32 and as 8-bit
         label = f"every output + semantics ({encoding}<C>) end-to-end minus both networks"
         assert _figure(output, label) > 0
@@ -68,21 +72,22 @@ def test_node_section_with_a_semantic_model_times_every_output(
 
 
 def test_node_section_across_processes_compares_fast_dds_defaults_with_the_profile(
-    shared_dir: Path, capsys: pytest.CaptureFixture[str]
+    kitti_sample_dir: Path,
 ):
-    sequence = shared_dir / "data" / "kitti_sample" / "sequences" / "91"
-    arguments = ["node", "--processes", "--source", str(sequence), "--scans", "20"]
-    assert benchmark.main(arguments) == 0
-    output = capsys.readouterr().out
+    # 10 scans: 6 windows, the first of which reaches an idle node in every run
+    arguments = ["node", "--processes", "--source", str(kitti_sample_dir), "--scans", "10"]
+    output = tool_stdout(benchmark.main, *arguments)
     rows = {label: re.search(label + r"\s+scans received\s+(\d+)/(\d+)", output)
             for label in ("Fast DDS defaults", "shipped profile")}  # fmt: skip
     assert all(rows.values()), output
     received, sent = map(int, rows["shipped profile"].groups())
-    assert sent == 20 and received <= sent, output  # how many arrive depends on the machine
-    assert re.search(r"windows predicted\s+\d+/16 dropped\s+\d+", output), output
+    # how many arrive depends on the machine; with the profile, the first window's do
+    assert sent == 10 and 5 <= received <= sent, output
+    predicted = re.findall(r"windows predicted\s+(\d+)/6 dropped\s+\d+", output)
+    assert len(predicted) == 4 and int(predicted[1]) >= 1, output  # the profile's run
     assert "CPU " in output and "t+5" in output
     # the packaged models (semantics on), every output subscribed: clouds and label images
-    packaged = re.search(r"packaged models\s+scans received\s+(\d+)/20", output)
+    packaged = re.search(r"packaged models\s+scans received\s+(\d+)/10", output)
     assert packaged, output
     labelled = re.search(r"label images t\+1\s+(\d+) .*skipped by the labeller\s+(\d+)", output)
     assert labelled, output
@@ -90,6 +95,20 @@ def test_node_section_across_processes_compares_fast_dds_defaults_with_the_profi
 
 
 MODEL = ["model", "--repeats", "1", "--eager-repeats", "1"]
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A checkpoint of the seeded random TINY network (16 x 128 pixels), as train writes one:
+    the model section's rows for a network that runs in milliseconds."""
+    torch.manual_seed(0)
+    training = {"lr": 1e-3, "gamma": 0.99, "epochs": 1, "batch_size": 1, "accumulate": 1,
+                "chamfer_weight": 0.0}  # fmt: skip
+    content = {"state_dict": PCPNet(TINY).state_dict(),
+               "hyper_parameters": hyper_parameters(TINY, training)}  # fmt: skip
+    path = tmp_path_factory.mktemp("checkpoint") / "tiny.ckpt"
+    torch.save(content, path)
+    return path
 
 
 def _timed(output: str, label: str) -> bool:
@@ -110,27 +129,25 @@ def test_model_section_times_bf16_where_the_cpu_runs_it(capsys: pytest.CaptureFi
 
 
 def test_model_section_prints_the_bf16_refusal_where_the_cpu_lacks_it(
-    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+    tiny_checkpoint: Path, monkeypatch: pytest.MonkeyPatch
 ):
     """An AVX2-only CPU (simulated through the capability check the runtime asks): the fp32
     timings, and the refusal instead of bf16's."""
     monkeypatch.setattr(precision, "cpu_bf16_supported", lambda: False)
-    assert benchmark.main([*MODEL, "--config", "realtime"]) == 0
-    output = capsys.readouterr().out
+    output = tool_stdout(benchmark.main, *MODEL, "--checkpoint", str(tiny_checkpoint))
+    assert "PCPNet [4], batch 1, 5 x 16 x 128" in output  # the checkpoint's network
     assert _timed(output, "eager (reference-style) fp32") and _timed(output, "exported fp32")
     assert re.search(r"speed-up exported fp32 vs eager: \d+\.\d+x", output)
     assert "reduced precision not run: precision 'bf16' needs a CPU with AVX-512" in output
     assert not _timed(output, "exported bf16") and "mask agreement" not in output
 
 
-def test_model_section_prints_the_fp16_refusal_on_cpu(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-):
+def test_model_section_prints_the_fp16_refusal_on_cpu(tiny_checkpoint: Path, tmp_path: Path):
     report = tmp_path / "model.json"
-    arguments = [*MODEL, "--config", "realtime", "--precision", "fp16", "--json", str(report)]
-    assert benchmark.main(arguments) == 0
+    arguments = [*MODEL, "--checkpoint", str(tiny_checkpoint), "--precision", "fp16"]
+    output = tool_stdout(benchmark.main, *arguments, "--json", str(report))
     refusal = "precision 'fp16' needs a CUDA device; use 'bf16' on CPU"
-    assert f"reduced precision not run: {refusal}" in capsys.readouterr().out
+    assert f"reduced precision not run: {refusal}" in output
     written = json.loads(report.read_text())["model"]
     assert written["reduced_refusal"] == refusal and written["reduced_mask_agreement"] is None
 
@@ -142,12 +159,10 @@ def test_model_section_times_fp16_on_cuda(capsys: pytest.CaptureFixture[str]):
     assert _timed(output, "exported fp16") and "mask agreement" in output, output
 
 
-def test_evaluate_section_prints_time_per_window_per_method(
-    visible_model: Path, capsys: pytest.CaptureFixture[str]
-):
-    arguments = ["evaluate", "--model", str(visible_model), "--windows", "1"]
-    assert benchmark.main(arguments) == 0
-    output = capsys.readouterr().out
+def test_evaluate_section_prints_time_per_window_per_method(tiny_dense_model: Path):
+    # one window of a ten-scan drive at the tiny model's 16 x 128 pixels
+    arguments = ["evaluate", "--source", "sim:seed=0,scans=10", "--windows", "1"]
+    output = tool_stdout(benchmark.main, *arguments, "--model", str(tiny_dense_model))
     assert re.search(r"time per window .*model \d+\.\d+ \+ \d+\.\d+ s", output), output
     assert "repeat_last" in output and "constant_velocity" in output
 

@@ -8,9 +8,7 @@ here runs it; the others use the placeholder, whose empty masks leave the Chamfe
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import io
 import json
 import subprocess
 import sys
@@ -20,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 from PIL import Image
+from tool_output import tool_stdout
 
 from pcpnet_ros.baselines import rigid_world
 from pcpnet_ros.cli.evaluate import main
@@ -36,34 +35,23 @@ FUTURE = 5
 PICTURES = ("chamfer_per_step.png", "window_0_birds_eye.png", "window_0_range_images.png")
 
 
-@pytest.fixture(scope="module")
-def sample(shared_dir: Path) -> Path:
-    return shared_dir / "data" / "kitti_sample" / "sequences" / "91"
-
-
-def run(*args: str) -> str:
-    """evaluate's stdout; fails unless it exits 0."""
-    output = io.StringIO()
-    with contextlib.redirect_stdout(output):
-        assert main(list(args)) == 0
-    return output.getvalue()
-
-
 def metrics(folder: Path) -> dict[str, Any]:
     return json.loads((folder / "metrics.json").read_text())
 
 
 @pytest.fixture(scope="module")
 def evaluated(
-    sample: Path, visible_model: Path, tmp_path_factory: pytest.TempPathFactory
+    kitti_sample_dir: Path, visible_model: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> tuple[Path, str]:
     """The sample evaluated with every method in one process: output folder and stdout."""
     out = tmp_path_factory.mktemp("evaluate") / "sample"
-    return out, run(str(sample), "--out", str(out), "--model", str(visible_model))
+    return out, tool_stdout(
+        main, str(kitti_sample_dir), "--out", str(out), "--model", str(visible_model)
+    )
 
 
-def test_repeat_last_scores_are_scan_4_against_the_next_five(sample: Path, evaluated):
-    images = [project(scan.points).range for scan in KittiSequence(sample)]
+def test_repeat_last_scores_are_scan_4_against_the_next_five(kitti_sample_dir: Path, evaluated):
+    images = [project(scan.points).range for scan in KittiSequence(kitti_sample_dir)]
     last, truth = reproject(images[4]), [reproject(image) for image in images[5:]]
     (window,) = metrics(evaluated[0])["windows"]
     assert window["scans"] == list(range(10))
@@ -85,10 +73,10 @@ def test_constant_velocity_beats_repeat_last(evaluated):
     assert window["posed"] is False and window["odometry"] is True  # the stream's KISS-ICP
 
 
-def test_the_rigid_world_column_is_rigid_world_on_the_window(sample: Path, evaluated):
+def test_the_rigid_world_column_is_rigid_world_on_the_window(kitti_sample_dir: Path, evaluated):
     """The strongest hand-made predictor: its scores are those of baselines.rigid_world on the
     window's scans with KISS-ICP's poses, and it beats constant velocity on the sample."""
-    scans = [scan.points for scan in KittiSequence(sample)]
+    scans = [scan.points for scan in KittiSequence(kitti_sample_dir)]
     images = rigid_world(
         scans[:5], kiss_icp_poses(scans[:5]), FUTURE, newest_range=project(scans[4]).range
     )
@@ -141,12 +129,22 @@ def test_tables_and_pictures(evaluated):
 
 @pytest.fixture(scope="module")
 def placeholder(
-    sample: Path, placeholder_model: Path, tmp_path_factory: pytest.TempPathFactory
+    kitti_sample_dir: Path, placeholder_model: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> Path:
-    """The sample evaluated with the untrained placeholder model, one process."""
+    """The sample evaluated with the untrained placeholder model, one process: the model and the
+    rigid world, whose KISS-ICP poses over the stream a second worker or a bag must reproduce
+    (repeat last and constant velocity, which add most of an evaluation's time, are scored in
+    `evaluated`)."""
     out = tmp_path_factory.mktemp("evaluate") / "placeholder"
-    run(str(sample), "--out", str(out), "--model", str(placeholder_model))
+    tool_stdout(
+        main, str(kitti_sample_dir), "--out", str(out), *placeholder_options(placeholder_model)
+    )
     return out
+
+
+def placeholder_options(placeholder_model: Path) -> list[str]:
+    """The options of `placeholder`'s evaluation, which the other sources repeat."""
+    return ["--model", str(placeholder_model), "--methods", "model,rigid_world"]
 
 
 def test_the_placeholder_predicts_nothing_to_compare(placeholder: Path):
@@ -161,31 +159,34 @@ def test_the_placeholder_predicts_nothing_to_compare(placeholder: Path):
 
 
 def test_two_workers_write_the_same_metrics(
-    sample: Path, placeholder: Path, placeholder_model: Path
+    kitti_sample_dir: Path, placeholder: Path, placeholder_model: Path
 ):
     out = placeholder.parent / "two_workers"
-    run(str(sample), "--out", str(out), "--workers", "2", "--model", str(placeholder_model))
+    options = placeholder_options(placeholder_model)
+    tool_stdout(main, str(kitti_sample_dir), "--out", str(out), "--workers", "2", *options)
     assert (out / "metrics.json").read_bytes() == (placeholder / "metrics.json").read_bytes()
 
 
 def test_a_bag_of_the_sample_scores_as_the_folder(
-    sample: Path, placeholder: Path, placeholder_model: Path
+    kitti_sample_dir: Path, placeholder: Path, placeholder_model: Path
 ):
     bag = placeholder.parent / "bag"
-    kitti_to_bag(sample, bag)
+    kitti_to_bag(kitti_sample_dir, bag)
     out = placeholder.parent / "from_bag"
-    run(str(bag), "--out", str(out), "--model", str(placeholder_model))
+    tool_stdout(main, str(bag), "--out", str(out), *placeholder_options(placeholder_model))
     from_bag, from_folder = metrics(out), metrics(placeholder)
     assert from_bag["source"] != from_folder["source"]
     assert from_bag["summary"] == from_folder["summary"]
     assert from_bag["windows"] == from_folder["windows"]
 
 
-def test_windows_across_a_pause_are_not_evaluated(sample: Path, tmp_path: Path, evaluated):
+def test_windows_across_a_pause_are_not_evaluated(
+    kitti_sample_dir: Path, tmp_path: Path, evaluated
+):
     """The sample twice, 4 s apart: the two runs are windows, none of the nine spanning both."""
-    copy = paused_sample(sample, tmp_path / "paused")
+    copy = paused_sample(kitti_sample_dir, tmp_path / "paused")
     out = tmp_path / "out"
-    run(str(copy), "--out", str(out), "--methods", "repeat_last", "--workers", "2")
+    tool_stdout(main, str(copy), "--out", str(out), "--methods", "repeat_last", "--workers", "2")
     windows = metrics(out)["windows"]
     assert [w["scans"] for w in windows] == [list(range(10)), list(range(10, 20))]
     expected = metrics(evaluated[0])["windows"][0]["methods"]["repeat_last"]

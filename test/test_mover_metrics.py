@@ -5,9 +5,7 @@ and from a KITTI folder), and leaving them out, with one note, where the source 
 
 from __future__ import annotations
 
-import contextlib
 import csv
-import io
 import json
 import shutil
 from pathlib import Path
@@ -15,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from tool_output import tool_stdout
 
 from pcpnet_ros.cli.evaluate import main
 from pcpnet_ros.evaluation import METHODS
@@ -133,22 +132,6 @@ def test_a_mover_pixel_is_one_whose_winning_point_moves():
     assert np.count_nonzero(projection.index >= 0) == 3
 
 
-def run(*args: str) -> str:
-    output = io.StringIO()
-    with contextlib.redirect_stdout(output):
-        assert main(list(args)) == 0
-    return output.getvalue()
-
-
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A seeded random PCPNet at 16 x 128 pixels whose mask keeps every pixel: predictions with
-    points, scored in a fraction of a second per window."""
-    from pcpnet_ros.benchmarks.node import dense_model
-
-    return dense_model(tmp_path_factory.mktemp("models"), TINY, name="tiny_dense")
-
-
 def table_rows(text: str, section: str) -> list[str]:
     """The markdown table rows after the heading `section`."""
     after = text.split(section, 1)[1]
@@ -162,9 +145,9 @@ def table_rows(text: str, section: str) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def labelled(tiny_model: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+def labelled(tiny_dense_model: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     out = tmp_path_factory.mktemp("movers") / "sim"
-    return out, run(LABELLED, "--out", str(out), "--model", str(tiny_model))
+    return out, tool_stdout(main, LABELLED, "--out", str(out), "--model", str(tiny_dense_model))
 
 
 def test_evaluate_prints_the_mover_metrics_of_every_method(labelled: tuple[Path, str]):
@@ -182,7 +165,7 @@ def test_evaluate_prints_the_mover_metrics_of_every_method(labelled: tuple[Path,
 
 
 def test_the_mover_scores_are_those_of_the_true_future_scans_labels(
-    labelled: tuple[Path, str], tiny_model: Path
+    labelled: tuple[Path, str], tiny_dense_model: Path
 ):
     """Recomputed from the drive's own scans: mover pixels of scans 5-9 at the model's geometry,
     repeat last's error on them from scan 4's image, in metrics.json and metrics.csv."""
@@ -215,23 +198,28 @@ def test_the_mover_scores_are_those_of_the_true_future_scans_labels(
 
 
 def test_a_kitti_folder_scores_movers_with_its_labels_and_none_without(
-    tiny_model: Path, tmp_path: Path
+    tiny_dense_model: Path, tmp_path: Path
 ):
     """A simulated drive written as a KITTI folder: with labels/ it has the mover table; with
-    labels/ removed, no mover column anywhere, one note saying why, and no error."""
+    labels/ removed, no mover column anywhere, one note saying why, and no error. Two methods
+    (the network and a baseline) without ego-motion: the labels come from the source, the
+    same for every method (all four are `labelled`'s)."""
     write_dataset(tmp_path / "drive", 1, 10, 302)
     sequence = tmp_path / "drive" / "sequences" / "00"
-    with_labels = run(str(sequence), "--out", str(tmp_path / "a"), "--model", str(tiny_model))
+    options = ["--model", str(tiny_dense_model), "--methods", "model,repeat_last"]
+    with_labels = tool_stdout(main, str(sequence), "--out", str(tmp_path / "a"), *options)
     assert "## Moving objects" in with_labels
+    assert (tmp_path / "a" / "window_0_movers.png").is_file()
     shutil.rmtree(sequence / "labels")
     out = tmp_path / "b"
-    stdout = run(str(sequence), "--out", str(out), "--model", str(tiny_model))
+    stdout = tool_stdout(main, str(sequence), "--out", str(out), *options)
     assert "## Moving objects" not in stdout and "Mover" not in stdout
     assert stdout.count("Moving objects: not scored, the source has no labels") == 1
     document = json.loads((out / "metrics.json").read_text())
     assert document["mover_radius"] is None
     assert document["windows"][0]["mover_pixels"] is None
-    for method in METHODS:
+    assert document["methods"] == ["model", "repeat_last"]
+    for method in document["methods"]:
         assert not set(MOVER_METRICS) & set(document["summary"][method])
         assert not set(MOVER_METRICS) & set(document["windows"][0]["methods"][method])
     with (out / "metrics.csv").open() as file:

@@ -3,6 +3,7 @@ on the real KITTI sample, and the labeller's five-channel input built from a pre
 
 from __future__ import annotations
 
+import functools
 import json
 import subprocess
 import sys
@@ -14,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
+from predictor_command import predictor_command
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image, PointCloud2
 from std_msgs.msg import String
@@ -41,7 +43,6 @@ from pcpnet_ros.semantics.runtime import (
     load_semantic_model,
     read_semantic_metadata,
 )
-from pcpnet_ros.sources.kitti import KittiSequence
 from pcpnet_ros.window import ScanWindow, observed_remission, project_scan
 
 from ros_harness import Graph, ros_graph, wait_for
@@ -51,12 +52,6 @@ STAMP0_NS = 1_000_000_000_000
 PERIOD_NS = 100_000_000
 H, W = KITTI_HDL64.shape
 UINT16, FLOAT32 = 4, 7  # sensor_msgs/PointField datatypes
-
-
-@pytest.fixture(scope="module")
-def sample(shared_dir: Path) -> list[np.ndarray]:
-    """The real scans, x, y, z and intensity."""
-    return [scan.points for scan in KittiSequence(shared_dir / "data" / "kitti_sample", "91")]
 
 
 def _subscribe(graph: Graph, kinds: dict[str, type]) -> None:
@@ -88,6 +83,14 @@ def _one_window(graph: Graph, scans: list[np.ndarray]) -> None:
         graph.publish_and_wait(np.ascontiguousarray(points[:, :3]), STAMP0 + 0.1 * number)
 
 
+@functools.cache
+def _offline_networks(visible_model: Path, semantic_model: Path) -> tuple[ModelRuntime, Labeller]:
+    """The networks `_offline` runs, loaded once for every test here (neither keeps state
+    between windows)."""
+    runtime = ModelRuntime(visible_model)
+    return runtime, Labeller(load_semantic_model(semantic_model), runtime.metadata.geometry)
+
+
 def _offline(
     visible_model: Path,
     semantic_model: Path,
@@ -99,9 +102,8 @@ def _offline(
     poses the node's KISS-ICP gives them (one odometry from scan 0, on every POINT_STRIDE-th
     point): the prediction labelled as
     `labelling` labels it."""
-    runtime = ModelRuntime(visible_model)
+    runtime, labeller = _offline_networks(visible_model, semantic_model)
     geometry = runtime.metadata.geometry
-    labeller = Labeller(load_semantic_model(semantic_model), geometry)
     mask_threshold = runtime.metadata.mask_threshold
     predictor = Predictor(runtime, geometry, mask_threshold, labeller, labelling=labelling)
     window = ScanWindow(runtime.metadata.past_steps)
@@ -117,7 +119,7 @@ def _offline(
 
 @pytest.mark.parametrize("labelling", ["carried", "predicted"])
 def test_every_step_gets_probabilities_labels_and_labelled_clouds(
-    visible_model, range_semantic_model, sample, labelling
+    visible_model, range_semantic_model, kitti_sample_points, labelling
 ):
     """Both labelling modes: the same topics, classes, stamps and frames; the images are what
     the core computes in that mode."""
@@ -132,7 +134,7 @@ def test_every_step_gets_probabilities_labels_and_labelled_clouds(
         future = node.future_steps
         graph.subscribe(DiagnosticArray, "/diagnostics")
         _subscribe(graph, ALL_OUTPUTS)
-        _one_window(graph, sample)
+        _one_window(graph, kitti_sample_points)
         topics = [f"/pcpnet/{name}_t{k}" for name in ALL_OUTPUTS for k in range(1, future + 1)]
         assert wait_for(lambda: all(graph.count(t) == 1 for t in topics), 30.0)
 
@@ -161,7 +163,7 @@ def test_every_step_gets_probabilities_labels_and_labelled_clouds(
         assert diagnostics["label_images_published"] == str(future)
         received = {t: graph.messages(t)[0] for t in topics}
 
-    expected = _offline(visible_model, range_semantic_model, sample, labelling)
+    expected = _offline(visible_model, range_semantic_model, kitti_sample_points, labelling)
     semantics = expected.semantics
     assert semantics.steps == tuple(range(future))
     palette = np.asarray(listed["colours_rgb"], dtype=np.uint8)
@@ -202,7 +204,9 @@ def test_every_step_gets_probabilities_labels_and_labelled_clouds(
         assert ((fields["probability"] > 0) & (fields["probability"] <= 1)).all()
 
 
-def test_semantic_steps_label_only_those_steps(visible_model, range_semantic_model, sample):
+def test_semantic_steps_label_only_those_steps(
+    visible_model, range_semantic_model, kitti_sample_points
+):
     parameters = {
         "semantic_model_path": str(range_semantic_model),
         "semantic_steps": [2, 4],
@@ -211,7 +215,7 @@ def test_semantic_steps_label_only_those_steps(visible_model, range_semantic_mod
     with ros_graph(visible_model, parameters) as graph:
         node = graph.predictor
         _subscribe(graph, ALL_OUTPUTS)
-        _one_window(graph, sample)
+        _one_window(graph, kitti_sample_points)
         assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t5") == 1, 30.0)
         assert wait_for(lambda: graph.count("/pcpnet/future_labels_t4") == 1, 10.0)
         for k in range(1, 6):
@@ -228,7 +232,7 @@ def test_semantic_steps_label_only_those_steps(visible_model, range_semantic_mod
 
 
 def test_the_packaged_network_labels_by_default_and_clouds_alone_do_not_label(
-    visible_model, sample
+    visible_model, kitti_sample_points
 ):
     with ros_graph(visible_model, {"diagnostics_period": 0.2}) as graph:
         node = graph.predictor
@@ -236,13 +240,13 @@ def test_the_packaged_network_labels_by_default_and_clouds_alone_do_not_label(
         assert node.labeller.model.path == default_semantic_model_path()
         assert node.settings.semantics and not node.settings.cloud_labels
         _subscribe(graph, {"future_cloud": PointCloud2})
-        _one_window(graph, sample)
+        _one_window(graph, kitti_sample_points)
         assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t5") == 1, 30.0)
         cloud = graph.messages("/pcpnet/future_cloud_t1")[0]
         assert [f.name for f in cloud.fields] == ["x", "y", "z"] and cloud.width > 1000
         assert node.statistics()["windows_labelled"] == 0  # nobody receives a labelled output
         _subscribe(graph, {"future_semantics": Image})
-        graph.publish_and_wait(np.ascontiguousarray(sample[5][:, :3]), STAMP0 + 0.5)
+        graph.publish_and_wait(np.ascontiguousarray(kitti_sample_points[5][:, :3]), STAMP0 + 0.5)
         assert wait_for(lambda: graph.count("/pcpnet/future_semantics_t5") == 1, 60.0)
         # counted once the stage has published all it labelled (after the last image left)
         assert wait_for(lambda: node.statistics()["windows_labelled"] == 1, 10.0)
@@ -272,8 +276,7 @@ def test_semantics_off_loads_no_network_and_publishes_no_semantic_topics(visible
 def test_a_bad_semantic_model_stops_the_node_with_one_line(visible_model, bad, says):
     path = visible_model if bad is None else bad
     result = subprocess.run(
-        [sys.executable, "-m", "pcpnet_ros.ros.predictor_node", "--ros-args",
-         "-p", f"model_path:={visible_model}", "-p", f"semantic_model_path:={path}"],
+        predictor_command(visible_model, f"semantic_model_path:={path}"),
         capture_output=True, text=True, timeout=120, check=False,
     )  # fmt: skip
     assert result.returncode == 2, result.stdout + result.stderr
@@ -284,7 +287,7 @@ def test_a_bad_semantic_model_stops_the_node_with_one_line(visible_model, bad, s
 
 
 def test_the_next_window_is_written_into_the_messages_published_before(
-    visible_model, range_semantic_model, sample
+    visible_model, range_semantic_model, kitti_sample_points
 ):
     parameters = {
         "semantic_model_path": str(range_semantic_model),
@@ -294,14 +297,14 @@ def test_the_next_window_is_written_into_the_messages_published_before(
     topics = {"future_semantics": Image, "future_labels": Image, "future_cloud": PointCloud2}
     with ros_graph(visible_model, parameters) as graph:
         _subscribe(graph, topics)
-        for number, points in enumerate(sample[:6]):
+        for number, points in enumerate(kitti_sample_points[:6]):
             graph.publish_and_wait(np.ascontiguousarray(points[:, :3]), STAMP0 + 0.1 * number)
         names = [f"/pcpnet/{name}_t1" for name in topics]
         assert wait_for(lambda: all(graph.count(t) == 2 for t in names), 30.0)
         received = {name: graph.messages(t) for name, t in zip(topics, names, strict=True)}
     palette = np.asarray(read_semantic_metadata(range_semantic_model).colours_rgb, np.uint8)
     for window, (semantics, labels, cloud) in enumerate(zip(*received.values(), strict=True)):
-        expected = _offline(visible_model, range_semantic_model, sample, first=window)
+        expected = _offline(visible_model, range_semantic_model, kitti_sample_points, first=window)
         labelling = expected.semantics
         for message in (semantics, labels, cloud):
             stamp_ns = STAMP0_NS + (5 + window) * PERIOD_NS
@@ -358,36 +361,38 @@ def test_semantics_of_scans_published_from_another_process(
 
 
 def test_a_five_channel_model_keeps_the_newest_scans_intensity_per_pixel(
-    visible_model, five_channel_model, sample
+    visible_model, five_channel_model, kitti_sample_points
 ):
     parameters = {"semantic_model_path": str(five_channel_model)}
     with ros_graph(visible_model, parameters) as graph:
-        for number, points in enumerate(sample[:5]):
+        for number, points in enumerate(kitti_sample_points[:5]):
             header = messages.header("velodyne", STAMP0 + 0.1 * number)
             fields = {"intensity": points[:, 3]}
             graph.publisher.publish(messages.cloud(header, points[:, :3].copy(), fields))
             assert wait_for(lambda n=number: graph.predictor.statistics()["scans_buffered"] > n, 10)
         window = graph.predictor.window.window()
         assert window is not None and window.remission is not None
-        newest = project(sample[4])
-        expected = observed_remission(newest.index, sample[4][:, 3])
+        newest = project(kitti_sample_points[4])
+        expected = observed_remission(newest.index, kitti_sample_points[4][:, 3])
         np.testing.assert_array_equal(window.remission, expected)
-        graph.publish_and_wait(np.ascontiguousarray(sample[5][:, :3]), STAMP0 + 0.5)
+        graph.publish_and_wait(np.ascontiguousarray(kitti_sample_points[5][:, :3]), STAMP0 + 0.5)
         window = graph.predictor.window.window()
         assert window is not None and window.remission is None  # no intensity: remission 0
 
 
 def test_five_channel_input_is_the_reprojected_prediction_and_the_newest_remission(
-    five_channel_model, sample
+    five_channel_model, kitti_sample_points
 ):
     labeller = Labeller(load_semantic_model(five_channel_model), KITTI_HDL64)
     assert labeller.five_channel
-    projections = [project(points) for points in sample[:3]]
+    projections = [project(points) for points in kitti_sample_points[:3]]
     predicted = np.stack([p.range for p in projections[:2]])  # stand-ins for predicted steps
     newest = projections[2]
-    remission = observed_remission(newest.index, sample[2][:, 3])
+    remission = observed_remission(newest.index, kitti_sample_points[2][:, 3])
     observed = newest.index >= 0
-    np.testing.assert_array_equal(remission[observed], sample[2][newest.index[observed], 3])
+    np.testing.assert_array_equal(
+        remission[observed], kitti_sample_points[2][newest.index[observed], 3]
+    )
     assert (remission[~observed] == 0).all()
 
     channels = labeller.inputs(predicted, remission)
@@ -450,7 +455,7 @@ class _HeldLabeller:
 
 
 def test_a_slow_labeller_never_delays_a_cloud_and_labels_the_newest_prediction(
-    visible_model, range_semantic_model, sample
+    visible_model, range_semantic_model, kitti_sample_points
 ):
     """Label images subscribed, the labeller held inside its first labelling: the clouds of
     the next three windows are published all the same; once released it labels the window it
@@ -470,11 +475,11 @@ def test_a_slow_labeller_never_delays_a_cloud_and_labels_the_newest_prediction(
             ),
             10.0,
         )
-        _one_window(graph, sample)
+        _one_window(graph, kitti_sample_points)
         assert held.entered.wait(60.0)
         for number in range(5, 8):  # three more windows while the labeller is held
             graph.publish_and_wait(
-                np.ascontiguousarray(sample[number][:, :3]), STAMP0 + 0.1 * number
+                np.ascontiguousarray(kitti_sample_points[number][:, :3]), STAMP0 + 0.1 * number
             )
             assert wait_for(lambda n=number: graph.count(clouds) == n - 3, 60.0)
         assert graph.count(labels) == 0 and held.calls == 1
@@ -495,17 +500,17 @@ def test_a_slow_labeller_never_delays_a_cloud_and_labels_the_newest_prediction(
 
 
 def test_compact_probabilities_are_the_network_s_in_one_byte(
-    visible_model, range_semantic_model, sample
+    visible_model, range_semantic_model, kitti_sample_points
 ):
     """semantic_encoding 8UC: each probability times 255, rounded, in an 8UC20 image a quarter
     the size of 32FC20's, within half a step (1/510) of the network's."""
     parameters = {"semantic_model_path": str(range_semantic_model), "semantic_encoding": "8UC"}
     with ros_graph(visible_model, parameters) as graph:
         _subscribe(graph, {"future_semantics": Image})
-        _one_window(graph, sample)
+        _one_window(graph, kitti_sample_points)
         assert wait_for(lambda: graph.count("/pcpnet/future_semantics_t5") == 1, 60.0)
         images = [graph.messages(f"/pcpnet/future_semantics_t{k}")[0] for k in range(1, 6)]
-    semantics = _offline(visible_model, range_semantic_model, sample).semantics
+    semantics = _offline(visible_model, range_semantic_model, kitti_sample_points).semantics
     for k, image in enumerate(images):
         assert (image.encoding, image.height, image.width, image.step) == ("8UC20", H, W, W * 20)
         pixels = np.frombuffer(image.data, np.uint8).reshape(H, W, 20)

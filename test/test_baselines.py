@@ -31,14 +31,8 @@ PAST = FUTURE = 5
 
 
 @pytest.fixture(scope="module")
-def scans(shared_dir: Path) -> list[np.ndarray]:
-    """The ten real scans [N, 4] of the sample: one window of 5 past and 5 future."""
-    return [scan.points for scan in KittiSequence(shared_dir / "data" / "kitti_sample", "91")]
-
-
-@pytest.fixture(scope="module")
-def poses(scans: list[np.ndarray]) -> np.ndarray:
-    return kiss_icp_poses(scans)
+def poses(kitti_sample_points: list[np.ndarray]) -> np.ndarray:
+    return kiss_icp_poses(kitti_sample_points)
 
 
 def test_kiss_icp_sees_steady_forward_driving(poses: np.ndarray):
@@ -55,9 +49,9 @@ def test_kiss_icp_sees_steady_forward_driving(poses: np.ndarray):
     assert np.all(np.sign(yaw) == np.sign(np.median(yaw)))
 
 
-def test_constant_velocity_beats_repeat_last_on_real_scans(scans: list[np.ndarray]):
-    past = scans[:PAST]
-    truth = [reproject(project(scan).range) for scan in scans[PAST:]]
+def test_constant_velocity_beats_repeat_last_on_real_scans(kitti_sample_points: list[np.ndarray]):
+    past = kitti_sample_points[:PAST]
+    truth = [reproject(project(scan).range) for scan in kitti_sample_points[PAST:]]
     last = repeat_last(np.stack([project(scan).range for scan in past]), FUTURE)
     moved = predict_constant_velocity(past, FUTURE)
     repeated = [chamfer_distance(reproject(image), t) for image, t in zip(last, truth, strict=True)]
@@ -68,8 +62,8 @@ def test_constant_velocity_beats_repeat_last_on_real_scans(scans: list[np.ndarra
     assert np.all(np.diff(repeated) > 0)  # the scene drifts away from a frozen scan
 
 
-def test_constant_velocity_reproduces_an_exactly_moved_scan(scans: list[np.ndarray]):
-    points = scans[4]
+def test_constant_velocity_reproduces_an_exactly_moved_scan(kitti_sample_points: list[np.ndarray]):
+    points = kitti_sample_points[4]
     step = np.array([0.8, 0.1, 0.0])
     poses = np.tile(np.eye(4), (3, 1, 1))
     poses[1:, :3, 3] = [step, 2 * step]  # the sensor moves by `step` each scan
@@ -111,8 +105,10 @@ def test_baselines_reject_bad_inputs():
         kiss_icp_poses([np.ones((5, 3))])
 
 
-def test_rigid_world_is_constant_velocity_for_one_scan_and_fills_only_holes(scans, poses):
-    past, motion_poses = scans[:PAST], poses[:PAST]
+def test_rigid_world_is_constant_velocity_for_one_scan_and_fills_only_holes(
+    kitti_sample_points, poses
+):
+    past, motion_poses = kitti_sample_points[:PAST], poses[:PAST]
     constant = predict_constant_velocity(past, FUTURE, poses=motion_poses)
     one = rigid_world(past, motion_poses, FUTURE, scans=1)
     np.testing.assert_array_equal(one, constant)
@@ -163,13 +159,12 @@ def test_fill_holes_fills_strided_images_in_place():
 
 
 def test_one_odometry_over_the_stream_gives_every_window_its_poses(
-    shared_dir: Path, tmp_path: Path, poses: np.ndarray
+    kitti_sample_dir: Path, tmp_path: Path, poses: np.ndarray
 ):
     """The sample twice, 5 s apart, in windows of 2 + 2: each scan is registered once, windows
     that overlap share their scans' poses, and the odometry restarts with the window after the
     pause, so the second run's poses are the first's."""
-    sample = shared_dir / "data" / "kitti_sample" / "sequences" / "91"
-    copy = paused_sample(sample, tmp_path / "paused")
+    copy = paused_sample(kitti_sample_dir, tmp_path / "paused")
     odometry = StreamOdometry()
     windows = list(evaluation_windows(KittiSequence(copy), 2, 2, KITTI_HDL64, odometry=odometry))
     assert [w.indices[0] for w in windows] == [*range(7), *range(10, 17)]
@@ -187,11 +182,13 @@ def test_one_odometry_over_the_stream_gives_every_window_its_poses(
     assert without.poses is None and without.past_poses is None and not without.odometry
 
 
-def test_a_lost_scan_restarts_the_window_but_not_the_odometry(shared_dir: Path, tmp_path: Path):
+def test_a_lost_scan_restarts_the_window_but_not_the_odometry(
+    kitti_sample_dir: Path, tmp_path: Path
+):
     """Scan 4 of the sample lost (its slot in the stamps empty): no window spans the gap, but
     the track goes on (odometry.track_breaks, as in the node), so every pose is that of one
     odometry over the nine scans that came."""
-    sample = shared_dir / "data" / "kitti_sample" / "sequences" / "91"
+    sample = kitti_sample_dir
     folder = tmp_path / "lost"
     (folder / "velodyne").mkdir(parents=True)
     kept = [n for n in range(10) if n != 4]
@@ -211,10 +208,15 @@ def test_a_lost_scan_restarts_the_window_but_not_the_odometry(shared_dir: Path, 
         np.testing.assert_allclose(window.poses, one_run[list(window.indices)], rtol=0, atol=1e-9)
 
 
-def test_rigid_world_of_two_scans_beats_constant_velocity_on_the_real_window(scans, poses):
+def test_rigid_world_of_two_scans_beats_constant_velocity_on_the_real_window(
+    kitti_sample_points, poses
+):
     """The newest two scans moved together, holes filled: below constant velocity on the mean
     over the sample's window (KISS-ICP poses)."""
-    past, truth = scans[:PAST], [reproject(project(scan).range) for scan in scans[PAST:]]
+    past, truth = (
+        kitti_sample_points[:PAST],
+        [reproject(project(scan).range) for scan in kitti_sample_points[PAST:]],
+    )
     constant = predict_constant_velocity(past, FUTURE, poses=poses[:PAST])
     rigid = rigid_world(past, poses[:PAST], FUTURE, newest_range=project(past[-1]).range)
 
@@ -225,12 +227,12 @@ def test_rigid_world_of_two_scans_beats_constant_velocity_on_the_real_window(sca
     assert scores(rigid).mean() < scores(constant).mean()
 
 
-def test_rigid_world_rejects_bad_inputs(scans, poses):
+def test_rigid_world_rejects_bad_inputs(kitti_sample_points, poses):
     with pytest.raises(BaselineError, match="pose each"):
-        rigid_world(scans[:3], poses[:2], FUTURE)
+        rigid_world(kitti_sample_points[:3], poses[:2], FUTURE)
     with pytest.raises(BaselineError, match="scans must be"):
-        rigid_world(scans[:3], poses[:3], FUTURE, scans=4)
+        rigid_world(kitti_sample_points[:3], poses[:3], FUTURE, scans=4)
     with pytest.raises(BaselineError, match="newest_range"):
-        rigid_world(scans[:3], poses[:3], FUTURE, newest_range=np.zeros((2, 2)))
+        rigid_world(kitti_sample_points[:3], poses[:3], FUTURE, newest_range=np.zeros((2, 2)))
     with pytest.raises(BaselineError, match="neighbours"):
-        rigid_world(scans[:3], poses[:3], FUTURE, neighbours=(-1, 0))
+        rigid_world(kitti_sample_points[:3], poses[:3], FUTURE, neighbours=(-1, 0))

@@ -5,9 +5,7 @@ known motion, one network call per window, and evaluate's comparison of the two 
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import io
 import json
 from pathlib import Path
 from typing import Any
@@ -16,6 +14,7 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 import torch
+from tool_output import tool_stdout
 
 from pcpnet_ros.baselines import repeat_last
 from pcpnet_ros.cli.evaluate import main
@@ -35,16 +34,15 @@ H, W = KITTI_HDL64.shape
 
 
 @pytest.fixture(scope="module")
-def window(shared_dir: Path) -> Window:
+def window(kitti_sample_sequence: KittiSequence) -> Window:
     """The real sample's first window (scans 0-4, pixel points and remission), its poses from
     KISS-ICP."""
     scans = ScanWindow(PAST)
-    with KittiSequence(shared_dir / "data/kitti_sample/sequences/91") as source:
-        points = []
-        for index in range(PAST):
-            scan = source[index]
-            points.append(scan.points)
-            scans.push_scan(project_scan(scan, KITTI_HDL64))
+    points = []
+    for index in range(PAST):
+        scan = kitti_sample_sequence[index]
+        points.append(scan.points)
+        scans.push_scan(project_scan(scan, KITTI_HDL64))
     window = scans.window()
     assert window is not None and window.xyz is not None and window.remission is not None
     return dataclasses.replace(window, poses=kiss_icp_poses(points))
@@ -168,10 +166,9 @@ def test_a_prediction_that_is_the_newest_scan_carries_its_labels(
 
 
 def test_the_newest_scan_is_labelled_as_lidar_bonnetal_projects_it(
-    labeller: Labeller, window: Window, newest: Labelling, shared_dir: Path
+    labeller: Labeller, window: Window, newest: Labelling, kitti_sample_sequence: KittiSequence
 ) -> None:
-    with KittiSequence(shared_dir / "data/kitti_sample/sequences/91") as source:
-        scan = source[PAST - 1]
+    scan = kitti_sample_sequence[PAST - 1]
     projected = project_scan(scan, KITTI_HDL64)
     channels = scan_channels(projected.projection, projected.remission)
     assert window.xyz is not None
@@ -240,19 +237,11 @@ def test_carried_labelling_makes_one_network_call_per_window(
     assert calls == {"predicted": FUTURE, "carried": 1}
 
 
-def _evaluate(*args: str) -> str:
-    """evaluate's stdout; fails unless it exits 0."""
-    output = io.StringIO()
-    with contextlib.redirect_stdout(output):
-        assert main(list(args)) == 0
-    return output.getvalue()
-
-
 def test_evaluate_reports_both_labellings_side_by_side(
     placeholder_model: Path, range_semantic_model: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "both"
-    stdout = _evaluate(
+    stdout = tool_stdout(main,
         "sim:seed=1,scans=10", "--out", str(out), "--model", str(placeholder_model),
         "--methods", "model,repeat_last", "--semantic-model", str(range_semantic_model),
         "--labelling", "both",
@@ -285,7 +274,7 @@ def test_evaluate_with_carried_labels_alone(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     out = tmp_path / "carried"
-    _evaluate(
+    tool_stdout(main,
         "sim:seed=1,scans=10", "--out", str(out), "--model", str(placeholder_model),
         "--methods", "model", "--semantic-model", str(range_semantic_model),
         "--labelling", "carried",

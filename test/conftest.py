@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from tool_output import tool_stdout
 
 from pcpnet_ros.evaluation.windows import EvaluationWindow, evaluation_windows
 from pcpnet_ros.odometry import kiss_icp_poses
@@ -19,6 +18,7 @@ from pcpnet_ros.ros.transport import use_large_data_profile
 from pcpnet_ros.sources.kitti import KittiSequence
 
 from ros2_cli import unavailable
+from tool_output import tool_stdout
 
 # DDS traffic of the tests stays on this machine and in a domain of its own, so parallel test
 # runs (and other ROS 2 users of the machine) do not see each other's topics; each pytest-xdist

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from tool_output import tool_stdout
 
 from pcpnet_ros import precision
 from pcpnet_ros.cli import benchmark
@@ -18,6 +17,7 @@ from pcpnet_ros.precision import cpu_bf16_supported
 from pcpnet_ros.training.pcpnet.lightning import hyper_parameters
 
 from model_presets import TINY
+from tool_output import tool_stdout
 
 NUMBER = r"(\d+\.\d+) ms"
 

@@ -14,7 +14,6 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 import torch
-from tool_output import tool_stdout
 
 from pcpnet_ros.baselines import repeat_last
 from pcpnet_ros.cli.evaluate import main
@@ -28,6 +27,8 @@ from pcpnet_ros.semantics.carry import carry_window, source_pixels, step_motions
 from pcpnet_ros.semantics.labelling import Labeller, Labelling, open_labeller
 from pcpnet_ros.sources.kitti import KittiSequence
 from pcpnet_ros.window import ScanWindow, Window, project_scan
+
+from tool_output import tool_stdout
 
 PAST = FUTURE = 5
 H, W = KITTI_HDL64.shape

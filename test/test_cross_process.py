@@ -12,15 +12,15 @@ import sys
 from pathlib import Path
 
 import pytest
-from predictor_command import ROS2_RUN, SLOW_NETWORK, predictor_command
-from slow_predictor import SLOW_S
 
 from pcpnet_ros.benchmarks.processes import FUTURE_STEPS, StreamRun, run_stream
 from pcpnet_ros.ros.scan_player import dropped
 from pcpnet_ros.ros.transport import large_data_profile, profile_environment
 from pcpnet_ros.sim.simulator import write_dataset
 
+from predictor_command import ROS2_RUN, SLOW_NETWORK, predictor_command
 from ros2_cli import ros2, start
+from slow_predictor import SLOW_S
 
 SCANS = 60
 PAST = 5

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from nav_msgs.msg import Odometry
-from predictor_command import predictor_command
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
@@ -32,6 +31,7 @@ from pcpnet_ros.ros.client import OUTPUT_QOS, ClientTimeoutError, PredictorClien
 from pcpnet_ros.ros.ego_motion import odometry_message, pose_matrix, pose_of
 from pcpnet_ros.ros.local_graph import spun_node
 
+from predictor_command import predictor_command
 from ros_harness import wait_for
 
 PERIOD_NS = 100_000_000

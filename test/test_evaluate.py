@@ -18,7 +18,6 @@ from typing import Any
 import numpy as np
 import pytest
 from PIL import Image
-from tool_output import tool_stdout
 
 from pcpnet_ros.baselines import rigid_world
 from pcpnet_ros.cli.evaluate import main
@@ -30,6 +29,7 @@ from pcpnet_ros.range_image import project, reproject
 from pcpnet_ros.sources.kitti import KittiSequence
 
 from paused_sample import paused_sample
+from tool_output import tool_stdout
 
 FUTURE = 5
 PICTURES = ("chamfer_per_step.png", "window_0_birds_eye.png", "window_0_range_images.png")

@@ -10,10 +10,11 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from predictor_command import predictor_command
 
 from pcpnet_ros.cli import evaluate
 from pcpnet_ros.ros.transport import large_data_profile, profile_environment
+
+from predictor_command import predictor_command
 
 
 def _predictor(model: Path) -> subprocess.Popen[bytes]:

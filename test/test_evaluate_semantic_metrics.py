@@ -17,8 +17,6 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from projection_edges import edge_points
-from tool_output import tool_stdout
 
 from pcpnet_ros.cli.evaluate import main
 from pcpnet_ros.evaluation.errors import EvaluationError
@@ -37,6 +35,9 @@ from pcpnet_ros.semantics.labelling import open_labeller
 from pcpnet_ros.semantics.runtime import require_semantic_kitti_classes
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.sources.kitti import KittiSequence
+
+from projection_edges import edge_points
+from tool_output import tool_stdout
 
 FUTURE = 5
 

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from tool_output import tool_stdout
 
 from pcpnet_ros import precision
 from pcpnet_ros.cli import export_model as export_cli
@@ -37,6 +36,7 @@ from pcpnet_ros.predictor import Predictor
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
 
 from model_presets import TINY
+from tool_output import tool_stdout
 
 TOLERANCE = 1e-4
 

@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from tool_output import tool_stdout
 
 from pcpnet_ros.cli.evaluate import main
 from pcpnet_ros.evaluation import METHODS
@@ -30,6 +29,7 @@ from pcpnet_ros.sim.simulator import write_dataset
 from pcpnet_ros.sources import open_source
 
 from model_presets import TINY
+from tool_output import tool_stdout
 
 SCAN_PERIOD = 0.1
 STEPS = 5

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
-from predictor_command import predictor_command
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image, PointCloud2
 from std_msgs.msg import String
@@ -45,6 +44,7 @@ from pcpnet_ros.semantics.runtime import (
 )
 from pcpnet_ros.window import ScanWindow, observed_remission, project_scan
 
+from predictor_command import predictor_command
 from ros_harness import Graph, ros_graph, wait_for
 
 STAMP0 = 1000.0

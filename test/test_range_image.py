@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import torch
 from numpy._core import _multiarray_umath as numpy_core
-from projection_edges import edge_points, exact_coordinates
 
 from pcpnet_ros.batch_projection import project_batch
 from pcpnet_ros.range_image import (
@@ -26,6 +25,8 @@ from pcpnet_ros.range_image import (
     reprojection_factors,
 )
 from pcpnet_ros.sources.kitti import KittiSequence
+
+from projection_edges import edge_points, exact_coordinates
 
 
 @pytest.fixture(scope="module")

@@ -11,13 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from tool_output import run_tool
 
 from pcpnet_ros.cli.evaluate_semantic import main
 from pcpnet_ros.labels import label_image
 from pcpnet_ros.range_image import KITTI_HDL64, project
 from pcpnet_ros.semantics.runtime import load_semantic_model
 from pcpnet_ros.sources import open_source
+
+from tool_output import run_tool
 
 DRIVE = "sim:seed=3,scans=2"
 

@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from tool_output import run_tool
 
 from pcpnet_ros.cli import train as train_cli
 from pcpnet_ros.cli import train_semantic as semantic_cli
@@ -35,6 +34,7 @@ from pcpnet_ros.training.rangenet.loss import class_weights, segmentation_loss
 from pcpnet_ros.training.rangenet.task import InputScaling
 
 from model_presets import TINY
+from tool_output import run_tool
 
 TRAIN, VAL = "sim:seed=0,scans=12", "sim:seed=1,scans=4"
 """Labelled simulated drives: 12 scans give PCPNet 3 windows of 5 + 5."""

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
-from tool_output import run_tool, tool_stdout
 from torch.nn.utils import get_total_norm
 
 from pcpnet_ros.cli import export_model, train_semantic
@@ -36,6 +35,7 @@ from pcpnet_ros.training.rangenet.config import SemanticTrainingConfig
 from pcpnet_ros.training.run_control import RunControl
 
 from model_presets import TINY
+from tool_output import run_tool, tool_stdout
 
 TRAIN, VAL = "sim:seed=0,scans=14", "sim:seed=1,scans=11"
 CONFIG = replace(TINY, feedforward=1024)

@@ -42,7 +42,9 @@ def local_graph(
     finally:
         executor.shutdown(timeout_sec=1.0)
         if spinner.is_alive():
-            spinner.join(2.0)  # before the context goes: a last spin would use it
+            # before the nodes go: a spin still in a callback would use them (a loaded CPU
+            # took over 2 s once, and the spin after it met a destroyed node)
+            spinner.join(10.0)
         if predictor is not None:
             predictor.close()
         if client is not None:
@@ -65,6 +67,6 @@ def spun_node(name: str) -> Iterator[Node]:
         yield node
     finally:
         executor.shutdown(timeout_sec=1.0)
-        spinner.join(2.0)
+        spinner.join(10.0)  # before the node goes (see local_graph)
         node.destroy_node()
         rclpy.shutdown(context=context)

@@ -23,7 +23,6 @@ __all__ = [
     "check_device",
     "load_module",
     "parse_metadata",
-    "read_entry",
     "read_metadata_entry",
     "save_checked",
     "save_module",
@@ -61,9 +60,12 @@ def sha256_of(path: Path) -> str:
     return digest.hexdigest()
 
 
-def read_entry(path: Path, name: str, kind: str, error: ErrorType) -> bytes:
-    """The `_extra_files` entry `name` of the model file at `path`, read from the zip archive
-    without loading any weights; `error` naming the file when it is missing or not `kind`."""
+def read_metadata_entry(
+    path: Path, name: str, kind: str, error: ErrorType, parse: Callable[[bytes], T]
+) -> T:
+    """`parse` of the `_extra_files` entry `name` of the model file at `path`, read from the zip
+    archive without loading any weights; `error` naming the file when it is missing, not `kind`
+    or its entry does not parse."""
     if not path.is_file():
         raise error(f"{path}: no such {kind} file")
     try:
@@ -71,19 +73,11 @@ def read_entry(path: Path, name: str, kind: str, error: ErrorType) -> bytes:
             names = [n for n in archive.namelist() if n.endswith(f"/extra/{name}")]
             if not names:
                 raise error(f"{path}: has no {name} metadata: not a pcpnet_ros {kind} export")
-            return archive.read(names[0])
+            text = archive.read(names[0])
     except (zipfile.BadZipFile, OSError, EOFError) as failure:
         raise error(
             f"{path}: not a TorchScript model file (corrupt or truncated?): {failure}"
         ) from None
-
-
-def read_metadata_entry(
-    path: Path, name: str, kind: str, error: ErrorType, parse: Callable[[bytes], T]
-) -> T:
-    """`parse` of the metadata entry `name` of the model file at `path` (`read_entry`), its
-    `error` prefixed with the file."""
-    text = read_entry(path, name, kind, error)
     try:
         return parse(text)
     except error as failure:

@@ -14,7 +14,7 @@ import torch
 
 from pcpnet_ros.cli import train as train_cli
 from pcpnet_ros.evaluation.windows import EvaluationWindow, evaluation_windows
-from pcpnet_ros.model.checkpoint import MOTION_INPUT_WEIGHT, read_checkpoint, with_motion_input
+from pcpnet_ros.model.checkpoint import INPUT_LAYER_WEIGHT, read_checkpoint, with_motion_input
 from pcpnet_ros.model.config import SMALL
 from pcpnet_ros.model.errors import ConfigError, ModelError
 from pcpnet_ros.model.export import build_inference_module, export_model, npz_input, sample_input
@@ -156,7 +156,7 @@ def test_train_init_with_motion_input_grows_the_network(tmp_path: Path) -> None:
     assert train_cli.main(arguments) == 0
     grown = read_checkpoint(tmp_path / "grown" / "last.ckpt")
     assert grown.config.motion_input and grown.config.channels == config.channels
-    weight = grown.state_dict[MOTION_INPUT_WEIGHT]
+    weight = grown.state_dict[INPUT_LAYER_WEIGHT]
     assert weight.shape[1] == 3
     assert bool((weight[:, MOTION_CHANNEL] != 0).any())  # one step taught it something
     refused = ["--train", spec, "--preset", "small", "--motion-input", "--out", str(tmp_path)]

@@ -59,6 +59,13 @@ def _add_model_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentPa
         help="with --config: a network conditioned on ego-motion around this prior",
     )
     parser.add_argument(
+        "--column-group",
+        type=int,
+        default=1,
+        metavar="N",
+        help="with --config: layers at 1/N of the width, N adjacent columns as channels",
+    )
+    parser.add_argument(
         "--calibrate",
         action="store_true",
         help="set batch-norm statistics from the input, so that random-weight outputs vary as a "
@@ -95,7 +102,10 @@ def _run_model(args: argparse.Namespace) -> int:
         weights = checkpoint.provenance()
     else:
         torch.manual_seed(args.seed)
-        model = PCPNet(replace(PRESETS[args.config], prior=args.prior or "")).eval()
+        config = replace(
+            PRESETS[args.config], prior=args.prior or "", column_group=args.column_group
+        )
+        model = PCPNet(config).eval()
         weights = {"source": "random", "preset": args.config, "seed": args.seed, "trained": False}
     past = _past_range(args, model)
     if args.calibrate:

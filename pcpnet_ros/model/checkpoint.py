@@ -25,12 +25,13 @@ from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.model_file import sha256_of
 
 __all__ = [
+    "INPUT_LAYER_WEIGHT",
     "LIGHTNING_ATTRIBUTE_DICT",
-    "MOTION_INPUT_WEIGHT",
     "Checkpoint",
     "CheckpointError",
     "load_model",
     "read_checkpoint",
+    "with_column_group",
     "with_motion_input",
 ]
 
@@ -131,8 +132,8 @@ def _torch_load(path: Path) -> Any:
         raise _unreadable(path, error) from None
 
 
-MOTION_INPUT_WEIGHT = "input_layer.conv.weight"
-"""The state_dict entry that motion_input grows (one input channel more)."""
+INPUT_LAYER_WEIGHT = "input_layer.conv.weight"
+"""The input layer's weights: the state_dict entry motion_input and column_group grow."""
 
 
 def read_checkpoint(path: str | Path, config: PCPNetConfig | None = None) -> Checkpoint:
@@ -214,13 +215,47 @@ def _check_state_dict(
         )
 
 
-def with_motion_input(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The weights of a network with a prior, grown by the motion_input channel: its input
-    layer's weights for that channel are zero, so the grown network computes what it did."""
+def with_motion_input(
+    state_dict: Mapping[str, torch.Tensor], column_group: int = 1
+) -> dict[str, torch.Tensor]:
+    """The weights of a network with a prior, grown by the motion_input channel (its
+    column_group input channels): the input layer's weights for it are zero, so the grown
+    network computes what it did."""
     grown = dict(state_dict)
-    weight = grown[MOTION_INPUT_WEIGHT]
-    zeros = weight.new_zeros((weight.size(0), 1, *weight.shape[2:]))
-    grown[MOTION_INPUT_WEIGHT] = torch.cat((weight, zeros), dim=1)
+    weight = grown[INPUT_LAYER_WEIGHT]
+    zeros = weight.new_zeros((weight.size(0), column_group, *weight.shape[2:]))
+    grown[INPUT_LAYER_WEIGHT] = torch.cat((weight, zeros), dim=1)
+    return grown
+
+
+def with_column_group(
+    state_dict: Mapping[str, torch.Tensor], config: PCPNetConfig
+) -> dict[str, torch.Tensor]:
+    """The weights of an ungrouped network (column_group 1) as a starting point for `config`,
+    the same network with its columns in groups: the input layer reads each group's mean, the
+    output layer writes its outputs to every column of the group, and the strided (1, 1, sW)
+    kernels of the H branch, which collapse fewer columns now, sum (convolutions) or average
+    (transposed convolutions) runs of their taps. Not the same function: a start to fine-tune."""
+    group = config.column_group
+    expected = {key: value.shape for key, value in PCPNet(config).state_dict().items()}
+    grown: dict[str, torch.Tensor] = {}
+    for key, weight in state_dict.items():
+        shape = expected.get(key)
+        if shape is None or weight.shape == shape:
+            grown[key] = weight
+        elif key == INPUT_LAYER_WEIGHT:
+            grown[key] = weight.repeat_interleave(group, dim=1) / group
+        elif key.startswith("output_layer."):
+            grown[key] = weight.repeat_interleave(group, dim=0)
+        elif weight.shape[:-1] == shape[:-1] and weight.shape[-1] % shape[-1] == 0:
+            runs = weight.reshape(*shape, weight.shape[-1] // shape[-1])
+            transposed = key.endswith("_up.conv0.weight")
+            grown[key] = runs.mean(dim=-1) if transposed else runs.sum(dim=-1)
+        else:
+            raise CheckpointError(
+                f"weights {key} {tuple(weight.shape)} do not map onto {tuple(shape)} "
+                f"(column_group {group})"
+            )
     return grown
 
 

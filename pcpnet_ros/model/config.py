@@ -63,6 +63,12 @@ class PCPNetConfig:
     the network tells a standing sensor from a moving one without inferring the speed from the
     images (a standing car's future is its newest scan; a moving one's is distorted and lies
     beyond the merged prior). It starts with zero weights: the network without it.
+
+    `column_group` (not in the authors' network, 1 by default): the network's layers run at
+    1 / column_group of the image width, each group of that many adjacent columns entering the
+    input layer as channels and leaving the output layer as channels (space-to-depth along the
+    azimuth), so that no layer runs at full resolution and no pixel's own input or output is
+    lost; the input scaling and the outputs around the prior stay per pixel.
     """
 
     channels: tuple[int, ...] = (16, 32, 64)
@@ -79,6 +85,7 @@ class PCPNetConfig:
     residual: bool = False
     prior: str = ""
     motion_input: bool = False
+    column_group: int = 1
     geometry: SensorGeometry = KITTI_HDL64
     mean: tuple[float, ...] = field(default=KITTI_MEAN)
     std: tuple[float, ...] = field(default=KITTI_STD)
@@ -119,14 +126,19 @@ class PCPNetConfig:
             raise ConfigError(f"mask_threshold must be in (0, 1), got {self.mask_threshold}")
         if not self.mean or len(self.mean) != len(self.std) or min(self.std) <= 0:
             raise ConfigError("mean and std need the same number of entries and std > 0")
+        if self.column_group < 1:
+            raise ConfigError(f"column_group must be at least 1, got {self.column_group}")
         downs = self.downsamplings
         stride_h, stride_w = (stride**downs for stride in ENCODER_STRIDE)
+        stride_w *= self.column_group
         height, width = self.geometry.shape
         if height % stride_h or width % stride_w:
+            grouped = f" after column groups of {self.column_group}"
+            grouped = grouped if self.column_group > 1 else ""
             raise ConfigError(
                 f"range image {height} x {width} (H x W) does not fit the network: its "
-                f"{downs} encoder DownBlock(s) of stride {ENCODER_STRIDE[0]} x {ENCODER_STRIDE[1]} "
-                f"need H a multiple of {stride_h} and W a multiple of {stride_w}"
+                f"{downs} encoder DownBlock(s) of stride {ENCODER_STRIDE[0]} x {ENCODER_STRIDE[1]}"
+                f"{grouped} need H a multiple of {stride_h} and W a multiple of {stride_w}"
             )
 
     @property
@@ -134,6 +146,11 @@ class PCPNetConfig:
         """Input channels: the past ranges, the prior's images when there is a prior, and the
         step's motion when motion_input."""
         return self.range_channels + self.motion_input
+
+    @property
+    def layer_width(self) -> int:
+        """The width the network's layers run at: the image width over column_group."""
+        return self.geometry.width // self.column_group
 
     @property
     def range_channels(self) -> int:
@@ -149,11 +166,11 @@ class PCPNetConfig:
     @property
     def bottleneck_shape(self) -> tuple[int, int]:
         """(H, W) of the encoder output, which the transformer branches collapse (16 x 128 for
-        the published 64 x 2048 geometry)."""
+        the published 64 x 2048 geometry, 16 x 128 / column_group)."""
         downs = self.downsamplings
         return (
             self.geometry.height // ENCODER_STRIDE[0] ** downs,
-            self.geometry.width // ENCODER_STRIDE[1] ** downs,
+            self.layer_width // ENCODER_STRIDE[1] ** downs,
         )
 
     @property
@@ -239,6 +256,7 @@ class PCPNetConfig:
                 residual=bool(model.get("RESIDUAL", False)),
                 prior=str(model.get("PRIOR", "")),
                 motion_input=bool(model.get("MOTION_INPUT", False)),
+                column_group=int(model.get("COLUMN_GROUP", 1)),
                 **sensor,
             )
         except KeyError as error:

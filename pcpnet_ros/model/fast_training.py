@@ -26,7 +26,7 @@ from torch import nn
 
 from pcpnet_ros.model.axial_transformer import AxialTransformer
 from pcpnet_ros.model.layers import ECA, NEGATIVE_SLOPE, DownBlock, Norm3d, PaddedConv3d, UpBlock
-from pcpnet_ros.model.pcpnet import PCPNet, check_input
+from pcpnet_ros.model.pcpnet import PCPNet, check_input, group_columns, ungroup_columns
 
 __all__ = ["FastTrainingPCPNet", "fast_training_module"]
 
@@ -236,7 +236,9 @@ class FastTrainingPCPNet(PCPNet):
     def forward(self, past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(range in metres, mask logits), each [B, F, H, W], from raw ranges [B, C, P, H, W]."""
         check_input(past_range, self.config.input_channels)
-        x = _conv(self.normalize(past_range).transpose(1, 2), self.input_layer)
+        group = self.config.column_group
+        grouped = group_columns(self.normalize(past_range), group)
+        x = _conv(grouped.transpose(1, 2), self.input_layer)
         skips = []
         for layer, keep in zip(self.DownLayers, self.skip_flags, strict=True):
             x = _down(x, cast(DownBlock, layer))
@@ -247,8 +249,8 @@ class FastTrainingPCPNet(PCPNet):
         for layer in self.UpLayers:
             up = cast(UpBlock, layer)
             x = _up(x, up, skips.pop() if up.skip else None)
-        x = _conv(x, self.output_layer)
-        return self.outputs(x[:, :, 0], x[:, :, 1], past_range)
+        x = ungroup_columns(_conv(x, self.output_layer).transpose(1, 2), group)
+        return self.outputs(x[:, 0], x[:, 1], past_range)
 
 
 def fast_training_module(model: PCPNet) -> FastTrainingPCPNet:

@@ -28,7 +28,13 @@ from torch import nn
 
 from pcpnet_ros.model.axial_transformer import AxialTransformer
 from pcpnet_ros.model.layers import ECA, NEGATIVE_SLOPE, DownBlock, Norm3d, PaddedConv3d, UpBlock
-from pcpnet_ros.model.pcpnet import PCPNet, normalize_input, prior_outputs, residual_outputs
+from pcpnet_ros.model.pcpnet import (
+    PCPNet,
+    group_columns,
+    normalize_input,
+    prior_outputs,
+    residual_outputs,
+)
 from pcpnet_ros.range_image import EMPTY
 
 __all__ = [
@@ -449,18 +455,26 @@ class InferencePCPNet(nn.Module):
         self.conditioned = bool(config.prior)
         self.input_channels = config.input_channels
         self.range_channels = config.range_channels
+        self.column_group = config.column_group
         self.register_buffer("range_mean", model.mean[0].detach().clone())
         self.register_buffer("range_std", model.std[0].detach().clone())
         conv = model.input_layer.conv
         assert conv.bias is not None
-        # [C_in, C_out]: the 1x1x1 input conv's weight of each input channel
+        # [C_in * group, C_out]: the 1x1x1 input conv's weight of each (grouped) input channel
         self.register_buffer("input_weight", conv.weight.detach().flatten(1).t().clone())
         self.register_buffer("input_bias", conv.bias.detach().clone())
         self.body = InferenceBody(model)
         conv = model.output_layer.conv
         assert conv.bias is not None
-        self.register_buffer("output_weight", conv.weight.detach()[:, :, 0, 0, 0].t().clone())
-        self.register_buffer("output_bias", conv.bias.detach().clone())
+        # output channel k * group + j (k: range change, mask logit; j: column in the group)
+        # reordered to j * 2 + k, so that the output viewed [.., W / group, group * 2] is
+        # [.., W, 2] without a copy
+        group = self.column_group
+        weight = conv.weight.detach()[:, :, 0, 0, 0]
+        weight = weight.view(2, group, -1).transpose(0, 1).reshape(2 * group, -1)
+        self.register_buffer("output_weight", weight.t().clone())
+        bias = conv.bias.detach().view(2, group).t().reshape(-1)
+        self.register_buffer("output_bias", bias.clone())
 
     def forward(self, past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if past_range.dim() != 5 or past_range.size(1) != self.input_channels:
@@ -481,6 +495,8 @@ class InferencePCPNet(nn.Module):
             self.range_channels,
             self.empty,
         )
+        x = group_columns(x, self.column_group)
+        w = w // self.column_group
         pad = self.pad
         if pad > 0:
             x = torch.cat((x[..., -pad:], x, x[..., :pad]), dim=-1)
@@ -492,16 +508,16 @@ class InferencePCPNet(nn.Module):
             device=x.device,
         )
         torch.addcmul(self.input_bias, x[:, 0, ..., None], self.input_weight[0], out=padded)
-        for channel in range(1, self.input_channels):
+        for channel in range(1, self.input_weight.size(0)):
             padded.addcmul_(x[:, channel, ..., None], self.input_weight[channel])
         y, gate = self.body(padded)
         c = y.size(4)
         y = y.to(torch.float32).reshape(b * t, h * w, c)
         if gate is None:
-            weight = self.output_weight.expand(b * t, c, 2)
+            weight = self.output_weight.expand(b * t, c, self.output_weight.size(1))
         else:  # the last ECA gate folded into the output layer's weights, per (batch, step)
             weight = self.output_weight[None] * gate.to(torch.float32).reshape(b * t, c, 1)
-        out = torch.baddbmm(self.output_bias, y, weight).view(b, t, h, w, 2)
+        out = torch.baddbmm(self.output_bias, y, weight).view(b, t, h, w * self.column_group, 2)
         if self.conditioned:
             return prior_outputs(
                 out[..., 0],

@@ -25,9 +25,11 @@ __all__ = [
     "PRIOR_OUTPUT_SCALE",
     "PCPNet",
     "check_input",
+    "group_columns",
     "normalize_input",
     "prior_outputs",
     "residual_outputs",
+    "ungroup_columns",
 ]
 
 MOTION_CHANNEL = 2
@@ -101,6 +103,25 @@ def normalize_input(
     return torch.cat((scaled, (x[:, ranges:] - motion_centre) / motion_scale), dim=1)
 
 
+def group_columns(x: torch.Tensor, group: int) -> torch.Tensor:
+    """[B, C, T, H, W] -> [B, C * group, T, H, W / group]: each run of `group` adjacent columns
+    as channels, channel c * group + j holding column j of each run (space-to-depth along W)."""
+    if group == 1:
+        return x
+    b, c, t, h, w = x.shape
+    grouped = x.reshape(b, c, t, h, w // group, group).permute(0, 1, 5, 2, 3, 4)
+    return grouped.reshape(b, c * group, t, h, w // group)
+
+
+def ungroup_columns(x: torch.Tensor, group: int) -> torch.Tensor:
+    """Inverse of group_columns: [B, C * group, T, H, W] -> [B, C, T, H, W * group]."""
+    if group == 1:
+        return x
+    b, cg, t, h, w = x.shape
+    spread = x.reshape(b, cg // group, group, t, h, w).permute(0, 1, 3, 4, 5, 2)
+    return spread.reshape(b, cg // group, t, h, w * group)
+
+
 def check_input(past_range: torch.Tensor, channels: int) -> None:
     """ValueError unless past_range is [B, channels, P, H, W]."""
     if past_range.dim() != 5 or past_range.shape[1] != channels:
@@ -115,7 +136,8 @@ def check_input(past_range: torch.Tensor, channels: int) -> None:
 class PCPNet(nn.Module):
     """Range-image sequence predictor: [B, C, P, H, W] metres -> (range, mask_logits), each
     [B, F, H, W]; C is 1 (the past ranges) or, with a prior, 2 (then the prior's F images) and
-    with motion_input 3 (then the step's motion)."""
+    with motion_input 3 (then the step's motion). Its layers see the columns in groups of
+    config.column_group (group_columns)."""
 
     def __init__(self, config: PCPNetConfig) -> None:
         super().__init__()
@@ -125,9 +147,9 @@ class PCPNet(nn.Module):
         self.register_buffer("std", torch.tensor(config.std, dtype=torch.float32))
         self.mean: torch.Tensor
         self.std: torch.Tensor
-        channels, circular = config.channels, config.circular_padding
+        channels, circular, group = config.channels, config.circular_padding, config.column_group
         self.input_layer = PaddedConv3d(
-            config.input_channels, channels[0], 1, bias=True, circular=circular
+            config.input_channels * group, channels[0], 1, bias=True, circular=circular
         )
         self.DownLayers = nn.ModuleList(
             DownBlock(cin, cout, ENCODER_STRIDE, circular)
@@ -150,14 +172,15 @@ class PCPNet(nn.Module):
             UpBlock(channels[i + 1], channels[i], ENCODER_STRIDE, self.skip_flags[i], circular)
             for i in reversed(range(config.downsamplings))
         )
-        self.output_layer = PaddedConv3d(channels[0], 2, 1, bias=True, circular=circular)
+        self.output_layer = PaddedConv3d(channels[0], 2 * group, 1, bias=True, circular=circular)
         if config.prior:
             with torch.no_grad():
                 self.output_layer.conv.weight.mul_(PRIOR_OUTPUT_SCALE)
                 assert self.output_layer.conv.bias is not None
                 self.output_layer.conv.bias.zero_()
                 if config.motion_input:  # the network without it, until it learns to use it
-                    self.input_layer.conv.weight[:, MOTION_CHANNEL].zero_()
+                    motion = slice(MOTION_CHANNEL * group, (MOTION_CHANNEL + 1) * group)
+                    self.input_layer.conv.weight[:, motion].zero_()
 
     def normalize(self, past_range: torch.Tensor) -> torch.Tensor:
         """Standardised input (`normalize_input`): ranges 0 where the pixel is empty (EMPTY)."""
@@ -167,7 +190,8 @@ class PCPNet(nn.Module):
     def forward(self, past_range: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(range in metres, mask logits), each [B, F, H, W], from raw ranges [B, C, P, H, W]."""
         check_input(past_range, self.config.input_channels)
-        x = self.input_layer(self.normalize(past_range))
+        group = self.config.column_group
+        x = self.input_layer(group_columns(self.normalize(past_range), group))
         skips = []
         for layer, keep in zip(self.DownLayers, self.skip_flags, strict=True):
             x = layer(x)
@@ -177,7 +201,7 @@ class PCPNet(nn.Module):
         x = self.mid_layer(self.channel_attention(x))
         for layer in self.UpLayers:
             x = layer(x, skips.pop() if layer.skip else None)
-        x = self.output_layer(x)
+        x = ungroup_columns(self.output_layer(x), group)
         return self.outputs(x[:, 0], x[:, 1], past_range)
 
     def outputs(

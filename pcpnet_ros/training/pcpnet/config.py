@@ -14,7 +14,7 @@ from pcpnet_ros.model.config import DEFAULT, PRESETS, PCPNetConfig
 from pcpnet_ros.precision import PRECISIONS
 from pcpnet_ros.prior import PRIORS
 from pcpnet_ros.training.errors import TrainingError
-from pcpnet_ros.training.options import flag, option
+from pcpnet_ros.training.options import flag, flag_name, option
 from pcpnet_ros.training.run_control import RunControl
 
 __all__ = ["NETWORK_FLAGS", "PRECISIONS", "PRIOR_POSES", "TrainingConfig", "network"]
@@ -49,6 +49,13 @@ NETWORK_FLAGS = (
         help="give the network with a prior the step's motion as an input (with --prior, or "
         "with --init: its network gains the input with zero weights)",
     ),
+    flag(
+        "--column-group",
+        type=int,
+        metavar="N",
+        help="run the network's layers at 1/N of the width, N adjacent columns as channels "
+        "(with --preset, or with --init: its ungrouped network's weights as the start)",
+    ),
 )
 """The flags the trained network is made of (with --init, the checkpoint's)."""
 
@@ -60,20 +67,31 @@ def network(args: argparse.Namespace) -> PCPNetConfig:
         raise TrainingError(
             f"--{chosen[0]} goes with --preset (--init keeps its checkpoint's network)"
         )
-    if args.init is not None and args.motion_input:  # the checkpoint's network, grown by it
-        initial = read_checkpoint(args.init).config
-        if not initial.prior:
+    if args.init is not None and (args.motion_input or args.column_group):
+        initial = read_checkpoint(args.init).config  # the checkpoint's network, grown
+        if args.motion_input and not initial.prior:
             raise TrainingError(f"--motion-input: {args.init} has no prior to go with it")
-        return replace(initial, motion_input=True)
+        group = args.column_group or initial.column_group
+        if initial.column_group not in (group, 1):
+            raise TrainingError(
+                f"--column-group: {args.init} already groups its columns by "
+                f"{initial.column_group}; only an ungrouped network's weights regroup"
+            )
+        motion_input = initial.motion_input or args.motion_input
+        return replace(initial, motion_input=motion_input, column_group=group)
     if args.model_config is None:
         return replace(
             PRESETS[args.preset],
             residual=args.residual,
             prior=args.prior or "",
             motion_input=args.motion_input,
+            column_group=args.column_group or 1,
         )
-    if args.motion_input:
-        raise TrainingError("--motion-input goes with --preset; set motion_input in --model-config")
+    for name in ("motion_input", "column_group"):
+        if getattr(args, name):
+            raise TrainingError(
+                f"{flag_name(name)} goes with --preset; set {name} in --model-config"
+            )
     if chosen:
         raise TrainingError(f"--{chosen[0]} goes with --preset; set {chosen[0]} in --model-config")
     try:

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
-from pcpnet_ros.model.checkpoint import read_checkpoint, with_motion_input
+from pcpnet_ros.model.checkpoint import read_checkpoint, with_column_group, with_motion_input
 from pcpnet_ros.model.export import export_model
 from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import PCPNet
@@ -137,8 +137,11 @@ class PCPNetTask:
         if config.init is not None:
             initial = read_checkpoint(config.init)
             state = initial.state_dict
+            if config.model.column_group != initial.config.column_group:
+                regrouped = replace(config.model, motion_input=initial.config.motion_input)
+                state = with_column_group(state, regrouped)
             if config.model.motion_input and not initial.config.motion_input:
-                state = with_motion_input(state)
+                state = with_motion_input(state, config.model.column_group)
             self.model.load_state_dict(state)
         self.model.to(processes.device)
         # the fast forward shares model's modules, so the synchronised batch norms reach both
@@ -269,14 +272,24 @@ class PCPNetTask:
 
 def train(config: TrainingConfig, log: Callable[[str], None] = print) -> TrainingResult:
     """Run `config` (continuing config.resume; from config.init's network and weights when
-    given, gaining the step-motion input when config.model has it) in every process of a
-    torchrun or initialised process group, rank 0 writing. Raises TrainingError (or a source's
-    error) on a bad input."""
+    given, gaining the step-motion input or the column groups when config.model has them) in
+    every process of a torchrun or initialised process group, rank 0 writing. Raises
+    TrainingError (or a source's error) on a bad input."""
     if config.init is not None:
         initial = read_checkpoint(config.init).config
         if config.model.motion_input and not initial.prior:
             raise TrainingError(f"{config.init}: the step's motion needs a network with a prior")
-        grown = replace(initial, motion_input=initial.motion_input or config.model.motion_input)
+        group = config.model.column_group
+        if group not in (1, initial.column_group) and initial.column_group != 1:
+            raise TrainingError(
+                f"{config.init} groups its columns by {initial.column_group}; only an ungrouped "
+                "network's weights regroup"
+            )
+        grown = replace(
+            initial,
+            motion_input=initial.motion_input or config.model.motion_input,
+            column_group=initial.column_group if group == 1 else group,
+        )
         config = replace(config, model=grown)
     task = PCPNetTask(config)
     end = run(task, log)

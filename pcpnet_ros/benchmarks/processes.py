@@ -216,11 +216,13 @@ def cpu_load(processes: int) -> Iterator[None]:
             process.wait()
 
 
-def stream_timings(sequence: Path, model: Path, scans: int = 100, load: int = 0) -> list[str]:
+def stream_timings(
+    sequence: Path, model: Path, scans: int = 100, load: int = 0, pcpnet: Path | None = None
+) -> list[str]:
     """Printable rows: delivery, windows and latency at 10 Hz, Fast DDS defaults vs the profile
-    (the dense `model`, clouds only), then the packaged PCPNet with its clouds and the packaged
-    models with every output subscribed, on this machine's CPU, with `load` CPU-bound processes
-    running beside them."""
+    (the dense `model`, clouds only), then the packaged PCPNet (or the `pcpnet` file) with its
+    clouds and with the packaged segmentation every output subscribed, on this machine's CPU,
+    with `load` CPU-bound processes running beside them."""
     from pcpnet_ros.benchmarks.core import cpu_description
     from pcpnet_ros.ros.transport import (
         large_data_profile,
@@ -237,6 +239,9 @@ def stream_timings(sequence: Path, model: Path, scans: int = 100, load: int = 0)
         f"model {model.name}; {cpu_description()}; {load} CPU-bound process(es) beside"
     ]
     packaged = [*predictor[:4], "-p", "diagnostics_period:=0.5"]  # no model_path: the defaults
+    if pcpnet is not None:
+        packaged += ["-p", f"model_path:={pcpnet}"]
+        rows.append(f"PCPNet model {pcpnet}")
     environment = profile_environment(large_data_profile())
     with tempfile.TemporaryDirectory() as folder, cpu_load(load):
         profiles = {

@@ -1,11 +1,12 @@
 """benchmark: timings of pcpnet_ros, one section per subcommand.
 
-benchmark [model] [--config default] [--checkpoint CKPT] [--input NPZ] [--threads 2] ...
+benchmark [model] [--config default] [--prior rigid_world] [--column-group 4] [--checkpoint CKPT]
+                  [--input NPZ] [--threads 2] ...
 benchmark core [--source SOURCE]  projection, PointCloud2 decoding/encoding, Chamfer distance
 benchmark node [--source SOURCE] [--semantic-model FILE]
                                   the predictor's scan-to-last-output latency minus model time
                                   (and with semantics, minus both networks; labelling latency)
-benchmark node --processes [--source SEQUENCE_DIR] [--scans 100] [--load 2]
+benchmark node --processes [--source SEQUENCE_DIR] [--scans 100] [--load 2] [--model FILE]
                                   across processes at 10 Hz: scans lost, windows predicted and
                                   dropped, latency and lead medians, on the CPU named, with
                                   --load CPU-bound processes beside
@@ -168,7 +169,7 @@ def _run_node_processes(args: argparse.Namespace) -> int:
             write_dataset(Path(folder) / "drive", 1, 10, 0)
             sequence = Path(folder) / "drive" / "sequences" / "00"
         model = dense_model(Path(folder), REALTIME, name="realtime")
-        print("\n".join(stream_timings(sequence, model, args.scans, args.load)))
+        print("\n".join(stream_timings(sequence, model, args.scans, args.load, args.model)))
     return 0
 
 
@@ -287,6 +288,12 @@ def _add_core_and_node_parsers(
         action="store_true",
         help="predictor, 10 Hz publisher and consumer in three processes (SOURCE: a KITTI "
         "sequence folder); Fast DDS defaults against the shipped profile",
+    )
+    node.add_argument(
+        "--model",
+        type=Path,
+        help="with --processes: the PCPNet model file of the last two runs (default: the "
+        "packaged one)",
     )
     node.add_argument("--scans", type=int, default=100, help="scans to send with --processes")
     node.add_argument(

@@ -397,10 +397,15 @@ def test_default_model_predicts_a_standing_car_standing() -> None:
 
 @needs_cpu_bf16
 def test_default_model_runs_bf16_as_its_export_verdict_says() -> None:
-    """The default's bf16 verdict was measured at export (on a bf16 CPU, on the real sample's
-    window and prior); the runtime runs bf16 where it was accepted and refuses it where not."""
+    """The default's bf16 verdict, where its export measured one (on a bf16 CPU, on the real
+    sample's window and prior): the runtime runs bf16 where it was accepted and refuses it where
+    not; a default exported on a CPU without bf16 has none, and runs it."""
     verdict = read_metadata(default_model_path()).export["reduced_precision"]["bf16"]
-    assert verdict["measured"] and verdict["device"] == "cpu"
+    if not verdict["measured"]:  # exported on a CPU without bf16: run, without a verdict
+        assert "AVX-512" in verdict["reason"]
+        assert ModelRuntime(default_model_path(), precision="bf16").precision == "bf16"
+        return
+    assert verdict["device"] == "cpu"
     if verdict["accepted"]:
         assert ModelRuntime(default_model_path(), precision="bf16").precision == "bf16"
     else:

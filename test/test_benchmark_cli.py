@@ -76,7 +76,7 @@ def test_node_section_across_processes_compares_fast_dds_defaults_with_the_profi
 ):
     # 10 scans: 6 windows, the first of which reaches an idle node in every run
     arguments = ["node", "--processes", "--source", str(kitti_sample_dir), "--scans", "10"]
-    output = tool_stdout(benchmark.main, *arguments)
+    output = tool_stdout(benchmark.main, *arguments, "--runs", "defaults,profile,packaged")
     rows = {label: re.search(label + r"\s+scans received\s+(\d+)/(\d+)", output)
             for label in ("Fast DDS defaults", "shipped profile")}  # fmt: skip
     assert all(rows.values()), output
@@ -84,7 +84,8 @@ def test_node_section_across_processes_compares_fast_dds_defaults_with_the_profi
     # how many arrive depends on the machine; with the profile, the first window's do
     assert sent == 10 and 5 <= received <= sent, output
     predicted = re.findall(r"windows predicted\s+(\d+)/6 dropped\s+\d+", output)
-    assert len(predicted) == 4 and int(predicted[1]) >= 1, output  # the profile's run
+    assert len(predicted) == 3 and int(predicted[1]) >= 1, output  # the profile's run
+    assert "default PCPNet" not in output  # the run left out
     assert "CPU " in output and "t+5" in output
     # the packaged models (semantics on), every output subscribed: clouds and label images
     packaged = re.search(r"packaged models\s+scans received\s+(\d+)/10", output)
@@ -171,9 +172,10 @@ def test_semantics_section_prints_eager_and_exported(
     shared_dir: Path, capsys: pytest.CaptureFixture[str]
 ):
     directory = shared_dir / "fixtures" / "rangenet_squeezesegV2_range_random"
-    arguments = ["semantics", str(directory), "--batch", "2", "--repeats", "1"]
+    arguments = ["semantics", str(directory), "--batch", "2", "--repeats", "1", "--warmups", "0"]
     assert benchmark.main(arguments) == 0
     output = capsys.readouterr().out
+    assert "median of 1 after 0 warm-up runs" in output
     for label in ("eager, batch 1", "eager, batch 2", "exported, batch 2"):
         assert re.search(re.escape(label) + r".*?\d+\.\d+ s", output), output
 

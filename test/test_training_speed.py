@@ -16,6 +16,11 @@ from pcpnet_ros.benchmarks.train import train_step, train_timings
 from pcpnet_ros.model.config import REALTIME, SMALL, PCPNetConfig
 from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import PCPNet
+from pcpnet_ros.range_image import KITTI_HDL64
+
+NARROW = dataclasses.replace(KITTI_HDL64, width=512)
+"""A quarter of the scans' columns: the same layers and kernels at a quarter of the cost (the H
+branch collapses 32 columns instead of 128, through the same strided paths)."""
 
 
 @pytest.fixture(scope="module")
@@ -23,6 +28,12 @@ def past_range(shared_dir: Path) -> torch.Tensor:
     """The five real scans of the fixture, [1, 1, 5, 64, 2048] metres (-1 empty)."""
     data = np.load(shared_dir / "fixtures" / "pcpnet_official_small_io.npz")
     return torch.from_numpy(data["past_range"])[None, None]
+
+
+@pytest.fixture(scope="module")
+def narrow_range(past_range: torch.Tensor) -> torch.Tensor:
+    """Their first NARROW.width columns, [1, 1, 5, 64, 512]."""
+    return past_range[..., : NARROW.width].contiguous()
 
 
 def _backward(model: PCPNet, past_range: torch.Tensor, precision: str = "fp32") -> Any:
@@ -60,11 +71,11 @@ def test_fast_module_shares_parameters_buffers_and_state_dict_keys() -> None:
 
 
 @pytest.fixture(scope="module")
-def float64_runs(past_range: torch.Tensor) -> dict[str, Any]:
+def float64_runs(narrow_range: torch.Tensor) -> dict[str, Any]:
     """Both modules in float64, training mode with dropout, batch 2: outputs, gradients, then
     the batch-norm buffers and the weights after one Adam step."""
-    eager, fast = _pair(REALTIME)
-    inputs = torch.cat((past_range, past_range.flip(-1))).double()
+    eager, fast = _pair(dataclasses.replace(REALTIME, geometry=NARROW))
+    inputs = torch.cat((narrow_range, narrow_range.flip(-1))).double()
     runs: dict[str, Any] = {}
     for name, model in (("eager", eager.double()), ("fast", fast.double())):
         outputs, grads = _backward(model, inputs)
@@ -93,15 +104,16 @@ def test_adam_step_gives_equal_weights_and_batch_norm_statistics(
 
 
 @pytest.fixture(scope="module")
-def small_runs(past_range: torch.Tensor) -> dict[str, Any]:
+def small_runs(narrow_range: torch.Tensor) -> dict[str, Any]:
     """SMALL without dropout: gradients of eager fp32, fast fp32 and fast bf16 autocast, and
     of eager float64 as the truth."""
-    eager, fast = _pair(dataclasses.replace(SMALL, dropout=0.0))
+    eager, fast = _pair(dataclasses.replace(SMALL, dropout=0.0, geometry=NARROW))
+    inputs = narrow_range
     return {
-        "float64": _backward(copy.deepcopy(eager).double(), past_range.double()),
-        "eager": _backward(eager, past_range),
-        "fast": _backward(fast, past_range),
-        "fast_bf16": _backward(fast_training_module(copy.deepcopy(eager)), past_range, "bf16"),
+        "float64": _backward(copy.deepcopy(eager).double(), inputs.double()),
+        "eager": _backward(eager, inputs),
+        "fast": _backward(fast, inputs),
+        "fast_bf16": _backward(fast_training_module(copy.deepcopy(eager)), inputs, "bf16"),
     }
 
 
@@ -137,8 +149,10 @@ def test_train_step_runs_the_fast_module(past_range: torch.Tensor) -> None:
     assert any(not torch.equal(a, p) for a, p in zip(before, model.parameters(), strict=True))
 
 
-def test_train_timings_prints_rows(past_range: torch.Tensor) -> None:
-    lines = train_timings(("realtime",), (1,), ("fp32", "bf16"), repeats=1, past_range=past_range)
+def test_train_timings_prints_rows(narrow_range: torch.Tensor) -> None:
+    lines = train_timings(
+        ("realtime",), (1,), ("fp32", "bf16"), 1, past_range=narrow_range, geometry=NARROW
+    )
     print("\n".join(lines))
     rows = [line.split() for line in lines[2:-1]]
     assert [row[:4] for row in rows] == [

@@ -216,13 +216,23 @@ def cpu_load(processes: int) -> Iterator[None]:
             process.wait()
 
 
+STREAM_RUNS = ("defaults", "profile", "pcpnet", "packaged")
+"""The runs of stream_timings, in order: Fast DDS defaults and the shipped profile (the dense
+model), the PCPNet with its clouds, the packaged models with every output."""
+
+
 def stream_timings(
-    sequence: Path, model: Path, scans: int = 100, load: int = 0, pcpnet: Path | None = None
+    sequence: Path,
+    model: Path,
+    scans: int = 100,
+    load: int = 0,
+    pcpnet: Path | None = None,
+    runs: Sequence[str] = STREAM_RUNS,
 ) -> list[str]:
-    """Printable rows: delivery, windows and latency at 10 Hz, Fast DDS defaults vs the profile
-    (the dense `model`, clouds only), then the packaged PCPNet (or the `pcpnet` file) with its
-    clouds and with the packaged segmentation every output subscribed, on this machine's CPU,
-    with `load` CPU-bound processes running beside them."""
+    """Printable rows of the chosen `runs` (STREAM_RUNS): delivery, windows and latency at 10
+    Hz, Fast DDS defaults vs the profile (the dense `model`, clouds only), then the packaged
+    PCPNet (or the `pcpnet` file) with its clouds and with the packaged segmentation every
+    output subscribed, on this machine's CPU, with `load` CPU-bound processes beside them."""
     from pcpnet_ros.benchmarks.core import cpu_description
     from pcpnet_ros.ros.transport import (
         large_data_profile,
@@ -244,16 +254,20 @@ def stream_timings(
         rows.append(f"PCPNet model {pcpnet}")
     environment = profile_environment(large_data_profile())
     with tempfile.TemporaryDirectory() as folder, cpu_load(load):
+        defaults = write_defaults_profile(Path(folder) / "defaults.xml")
         profiles = {
-            "Fast DDS defaults": write_defaults_profile(Path(folder) / "defaults.xml"),
-            "shipped profile": large_data_profile(),
+            "defaults": ("Fast DDS defaults", defaults),
+            "profile": ("shipped profile", large_data_profile()),
         }
-        for label, profile in profiles.items():
-            run = run_stream(predictor, profile_environment(profile), sequence, scans)
-            rows.append(stream_row(label, run))
-        clouds = [*packaged, "-p", "semantics:=false"]
-        run = run_stream(clouds, environment, sequence, scans)
-        rows.append(stream_row("default PCPNet", run))
-        run = run_stream(packaged, environment, sequence, scans, every_output=True)
-        rows.append(labelled_stream_row("packaged models", run))
+        for name, (label, profile) in profiles.items():
+            if name in runs:
+                run = run_stream(predictor, profile_environment(profile), sequence, scans)
+                rows.append(stream_row(label, run))
+        if "pcpnet" in runs:
+            clouds = [*packaged, "-p", "semantics:=false"]
+            run = run_stream(clouds, environment, sequence, scans)
+            rows.append(stream_row("default PCPNet", run))
+        if "packaged" in runs:
+            run = run_stream(packaged, environment, sequence, scans, every_output=True)
+            rows.append(labelled_stream_row("packaged models", run))
     return rows

@@ -21,7 +21,7 @@ import subprocess
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -33,6 +33,7 @@ from pcpnet_ros.model.export import sample_input
 from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.precision import CPU_PRECISIONS
+from pcpnet_ros.range_image import SensorGeometry
 
 __all__ = ["StepResult", "peak_step_memory", "train_step", "train_timings"]
 
@@ -138,15 +139,20 @@ def _measure(
 
 
 def _child_results(
-    config_name: str, batches: Sequence[int], repeats: int, past_range: torch.Tensor
+    config_name: str,
+    config: PCPNetConfig,
+    batches: Sequence[int],
+    repeats: int,
+    past_range: torch.Tensor,
 ) -> list[StepResult]:
     """Eager bf16 autocast steps in a child process; a crash is reported with runs = 0."""
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "past_range.pt"
         torch.save(past_range, path)
         command = [sys.executable, "-m", "pcpnet_ros.benchmarks.train", config_name]
-        command += [",".join(map(str, batches)), str(repeats), str(torch.get_num_threads())]
-        done = subprocess.run([*command, str(path)], capture_output=True, text=True, check=False)
+        command += [json.dumps(config.to_dict()), ",".join(map(str, batches)), str(repeats)]
+        command += [str(torch.get_num_threads()), str(path)]
+        done = subprocess.run(command, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         return [
             StepResult(config_name, "eager", "bf16", b, float(done.returncode), 0, None)
@@ -176,10 +182,12 @@ def train_timings(
     repeats: int = 3,
     threads: int = 2,
     past_range: torch.Tensor | None = None,
+    geometry: SensorGeometry | None = None,
 ) -> list[str]:
     """Report lines: per config, batch and precision, eager and fast s/step, samples/s, speed-up
     over eager fp32 at its best batch size (always measured) and peak MB per sample.
-    `past_range` [1, 1, P, H, W] defaults to a random sample_input of each config."""
+    `past_range` [1, 1, P, H, W] defaults to a random sample_input of each config; `geometry`
+    (default the presets' own) sizes the networks, and must be past_range's."""
     unknown = sorted(set(precisions) - set(PRECISIONS))
     if unknown:
         raise ValueError(f"unknown precisions {unknown}; known: {list(PRECISIONS)}")
@@ -192,12 +200,12 @@ def train_timings(
         f"  {'vs eager':>7}  {'MB/samp':>8}",
     ]
     for name in configs:
-        config = PRESETS[name]
+        config = PRESETS[name] if geometry is None else replace(PRESETS[name], geometry=geometry)
         inputs = sample_input(config) if past_range is None else past_range
         variants = [("eager", "fp32")] + [("fast", p) for p in precisions]
         results = _measure(name, config, variants, batches, inputs, repeats)
         if "bf16" in precisions:
-            results += _child_results(name, batches, repeats, inputs)
+            results += _child_results(name, config, batches, repeats, inputs)
         eager = [r for r in results if r.variant == "eager" and r.precision == "fp32"]
         best = max(r.samples_per_second for r in eager)
         results.sort(key=lambda r: (r.variant, PRECISIONS.index(r.precision), r.batch))
@@ -208,11 +216,12 @@ def train_timings(
 
 def _child_main(arguments: Sequence[str]) -> None:
     """Eager bf16 timings of one config (the rows as JSON on the last stdout line)."""
-    name, batches, repeats, threads, path = arguments
+    name, config, batches, repeats, threads, path = arguments
     torch.set_num_threads(int(threads))
     past_range = torch.load(path)
     sizes = [int(b) for b in batches.split(",")]
-    results = _measure(name, PRESETS[name], [("eager", "bf16")], sizes, past_range, int(repeats))
+    network = PCPNetConfig.from_dict(json.loads(config))
+    results = _measure(name, network, [("eager", "bf16")], sizes, past_range, int(repeats))
     print(json.dumps([r.__dict__ for r in results]))
 
 

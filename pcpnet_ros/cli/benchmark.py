@@ -7,6 +7,7 @@ benchmark node [--source SOURCE] [--semantic-model FILE]
                                   the predictor's scan-to-last-output latency minus model time
                                   (and with semantics, minus both networks; labelling latency)
 benchmark node --processes [--source SEQUENCE_DIR] [--scans 100] [--load 2] [--model FILE]
+                           [--runs defaults,profile,pcpnet,packaged]
                                   across processes at 10 Hz: scans lost, windows predicted and
                                   dropped, latency and lead medians, on the CPU named, with
                                   --load CPU-bound processes beside
@@ -14,7 +15,7 @@ benchmark evaluate [--source SOURCE] [--model FILE]  evaluate's time per window 
 benchmark odometry SOURCE...      KISS-ICP's step errors against sources with poses
 benchmark train [--config C]... [--batch N]... [--precision fp32|bf16]... [--input NPZ]
                                   training steps: eager vs FastTrainingPCPNet (not in `all`)
-benchmark semantics DIR [--batch 5] [--repeats 3]
+benchmark semantics DIR [--batch 5] [--repeats 3] [--warmups 2]
                                   RangeNet++ (a lidar-bonnetal directory): eager vs exported
 benchmark all                     core, node, model and evaluate, each with its defaults
 """
@@ -159,17 +160,22 @@ def _run_node_processes(args: argparse.Namespace) -> int:
     import tempfile
 
     from pcpnet_ros.benchmarks.node import dense_model
-    from pcpnet_ros.benchmarks.processes import stream_timings
+    from pcpnet_ros.benchmarks.processes import STREAM_RUNS, stream_timings
     from pcpnet_ros.model.config import REALTIME
     from pcpnet_ros.sim.simulator import write_dataset
 
+    runs = args.runs.split(",")
+    unknown = sorted(set(runs) - set(STREAM_RUNS))
+    if unknown:
+        raise PcpnetError(f"--runs: unknown {unknown}; known: {','.join(STREAM_RUNS)}")
     with tempfile.TemporaryDirectory() as folder:
         sequence = Path(args.source) if args.source else None
         if sequence is None:
             write_dataset(Path(folder) / "drive", 1, 10, 0)
             sequence = Path(folder) / "drive" / "sequences" / "00"
         model = dense_model(Path(folder), REALTIME, name="realtime")
-        print("\n".join(stream_timings(sequence, model, args.scans, args.load, args.model)))
+        rows = stream_timings(sequence, model, args.scans, args.load, args.model, runs)
+        print("\n".join(rows))
     return 0
 
 
@@ -245,6 +251,9 @@ def _add_semantics_parser(
     parser.add_argument("directory", type=Path, help="lidar-bonnetal model directory")
     parser.add_argument("--batch", type=int, default=5, help="images per batch (default 5 = F)")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per case")
+    parser.add_argument(
+        "--warmups", type=int, default=2, help="untimed runs per case before them (default 2)"
+    )
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
     parser.set_defaults(run=_run_semantics)
 
@@ -252,7 +261,9 @@ def _add_semantics_parser(
 def _run_semantics(args: argparse.Namespace) -> int:
     from pcpnet_ros.semantics.benchmark import benchmark_semantics
 
-    benchmark_semantics(args.directory, batch=args.batch, repeats=args.repeats)
+    benchmark_semantics(
+        args.directory, batch=args.batch, repeats=args.repeats, warmups=args.warmups
+    )
     return 0
 
 
@@ -294,6 +305,12 @@ def _add_core_and_node_parsers(
         type=Path,
         help="with --processes: the PCPNet model file of the last two runs (default: the "
         "packaged one)",
+    )
+    node.add_argument(
+        "--runs",
+        default="defaults,profile,pcpnet,packaged",
+        help="with --processes: the runs, comma-separated (default all: Fast DDS defaults, the "
+        "shipped profile, the PCPNet, the packaged models with every output)",
     )
     node.add_argument("--scans", type=int, default=100, help="scans to send with --processes")
     node.add_argument(

@@ -23,11 +23,13 @@ from pcpnet_ros.semantics.runtime import load_semantic_model
 __all__ = ["benchmark_semantics"]
 
 
-def _median_seconds(calls: dict[str, Callable[[], Any]], repeats: int) -> dict[str, float]:
-    """Median wall-clock seconds of each call, after two warm-up runs, round-robin."""
+def _median_seconds(
+    calls: dict[str, Callable[[], Any]], repeats: int, warmups: int
+) -> dict[str, float]:
+    """Median wall-clock seconds of each call, after `warmups` warm-up runs, round-robin."""
     for call in calls.values():
-        call()
-        call()
+        for _ in range(warmups):
+            call()
     seconds: dict[str, list[float]] = {label: [] for label in calls}
     for _ in range(repeats):
         for label, call in calls.items():
@@ -42,9 +44,10 @@ def benchmark_semantics(
     batch: int = 5,
     repeats: int = 3,
     log: Callable[[str], None] = print,
+    warmups: int = 2,
 ) -> dict[str, float]:
     """Print and return seconds of the eager and the exported network at batch 1 and at batch
-    `batch` for the lidar-bonnetal model in `directory`."""
+    `batch` for the lidar-bonnetal model in `directory`, each after `warmups` untimed runs."""
     network, model = load_bonnetal(directory)
     inputs = sample_channels(model, batch)
     with tempfile.TemporaryDirectory() as scratch:
@@ -60,11 +63,13 @@ def benchmark_semantics(
                 f"exported, batch {batch}": lambda: exported(inputs),
             },
             repeats,
+            warmups,
         )
     h, w = model.geometry["height"], model.geometry["width"]
     log(
         f"RangeNet++ {model.config.backbone}, {len(model.channels)} input channel(s), {h} x {w}, "
-        f"{torch.get_num_threads()} threads, fp32 (median of {repeats})"
+        f"{torch.get_num_threads()} threads, fp32 (median of {repeats} after {warmups} warm-up "
+        "runs)"
     )
     for label, seconds in timings.items():
         log(f"  {label:<20} {seconds:8.3f} s")

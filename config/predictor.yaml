@@ -23,9 +23,9 @@ pcpnet_predictor:
     device: cpu
     # fp32; bf16 (CPUs with AMX, or CUDA); fp16 (CUDA only).
     precision: fp32
-    # CPU threads of the networks' forward passes (0 .. 256); 0 = torch's choice, one per core.
-    # On a CPU shared with KISS-ICP and other nodes, fewer threads can predict as fast with
-    # less waiting on each other (benchmark node --processes measures it).
+    # CPU threads of the networks' forward passes (0 .. 256); 0 = one per core but one (left to
+    # the intake and KISS-ICP), at least one. On 2 cores at 10 Hz one thread predicted more
+    # windows than two (benchmark node --processes measures it).
     network_threads: 0
     # PointCloud2 input (sensor-data QoS). KITTI bags use /kitti/velo/pointcloud; remap with
     # --ros-args -r /kitti/velo/pointcloud:=/your/points

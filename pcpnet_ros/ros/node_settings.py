@@ -88,7 +88,8 @@ class PredictorSettings:
     )
     network_threads: int = _parameter(
         0,
-        "CPU threads of the networks' forward passes; 0 = torch's choice (one per core)",
+        "CPU threads of the networks' forward passes; 0 = one per core but one (left to the "
+        "intake and KISS-ICP), at least one",
         fixed=True,
         limits=(0, 256),
     )

@@ -16,7 +16,7 @@ from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.labelling import Labeller, open_labeller
 from pcpnet_ros.semantics.runtime import default_semantic_model_path
 
-__all__ = ["Models", "ego_motion_text", "open_models"]
+__all__ = ["Models", "ego_motion_text", "network_threads", "open_models"]
 
 
 @dataclass(frozen=True)
@@ -29,13 +29,18 @@ class Models:
     predictor: Predictor
 
 
+def network_threads(setting: int, cores: int) -> int:
+    """The networks' threads for the `network_threads` setting on `cores` cores: the setting, or
+    for 0 one per core but one, left to the intake and KISS-ICP (at least one)."""
+    return setting or max(1, cores - 1)
+
+
 def open_models(
     settings: PredictorSettings, info: Callable[[str], None], warn: Callable[[str], None]
 ) -> Models:
     """The models of `settings` (an empty path: the packaged one), checked against them;
     SettingsError naming the parameter at fault. Logs what was loaded through `info` / `warn`."""
-    if settings.network_threads:
-        torch.set_num_threads(settings.network_threads)
+    torch.set_num_threads(network_threads(settings.network_threads, torch.get_num_threads()))
     path = settings.model_path or str(default_model_path())
     runtime = ModelRuntime(path, settings.device, settings.precision)
     metadata = runtime.metadata

@@ -182,3 +182,26 @@ def tiny_dense_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from model_presets import TINY
 
     return dense_model(tmp_path_factory.mktemp("models"), TINY, name="tiny_dense")
+
+
+@pytest.fixture(scope="session")
+def tiny_conditioned_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(checkpoint, its range-image cache) of one `train` step of the TINY network conditioned
+    on the rigid world (model_presets) on TINY_TRAINING_SPEC: a start for `train --init`."""
+    from pcpnet_ros.training import TrainingConfig, train
+
+    from model_presets import TINY, TINY_TRAINING_SPEC
+
+    folder = tmp_path_factory.mktemp("tiny_conditioned")
+    config = dataclasses.replace(TINY, feedforward=1024, prior="rigid_world")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        run = TrainingConfig(
+            train=(TINY_TRAINING_SPEC,), out=folder / "run", model=config,
+            cache=folder / "cache", threads=1, export=False, max_steps=1,
+        )  # fmt: skip
+        checkpoint = train(run, lambda _: None).checkpoint
+    finally:
+        torch.set_num_threads(threads)
+    return checkpoint, folder / "cache"

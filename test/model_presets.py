@@ -12,3 +12,6 @@ TINY = PCPNetConfig(
     geometry=SensorGeometry(16, 128, 3.0, -25.0, 1.0, 85.0),
 )
 """No encoder DownBlocks at a small 16 x 128 geometry, for fast tests."""
+
+TINY_TRAINING_SPEC = "sim:seed=0,scans=14"
+"""The drive the `tiny_conditioned_checkpoint` fixture trains on (five windows)."""

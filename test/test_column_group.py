@@ -23,10 +23,9 @@ from pcpnet_ros.model.export import build_inference_module, sample_input
 from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import PCPNet, group_columns, ungroup_columns
 from pcpnet_ros.range_image import KITTI_HDL64
-from pcpnet_ros.training import TrainingConfig, train
 from pcpnet_ros.training.pcpnet.lightning import hyper_parameters
 
-from model_presets import TINY
+from model_presets import TINY, TINY_TRAINING_SPEC
 
 CONDITIONED = dataclasses.replace(SMALL, prior="rigid_world")
 
@@ -119,20 +118,16 @@ def test_regrouped_weights_read_group_means_and_write_every_column() -> None:
 
 
 @pytest.mark.usefixtures("one_torch_thread")
-def test_train_init_with_column_group_regroups_the_network(tmp_path: Path) -> None:
-    spec = "sim:seed=0,scans=14"
-    config = dataclasses.replace(TINY, feedforward=1024, prior="rigid_world")
-    first = TrainingConfig(
-        train=(spec,), out=tmp_path / "first", model=config, cache=tmp_path / "cache",
-        threads=1, export=False, max_steps=1,
-    )  # fmt: skip
-    start = train(first, lambda _: None).checkpoint
-    common = ["--train", spec, "--max-steps", "1", "--cache", str(tmp_path / "cache"),
+def test_train_init_with_column_group_regroups_the_network(
+    tiny_conditioned_checkpoint: tuple[Path, Path], tmp_path: Path
+) -> None:
+    start, cache = tiny_conditioned_checkpoint
+    common = ["--train", TINY_TRAINING_SPEC, "--max-steps", "1", "--cache", str(cache),
               "--threads", "1", "--no-export"]  # fmt: skip
     arguments = [*common, "--init", str(start), "--column-group", "2", "--out", str(tmp_path / "g")]
     assert train_cli.main(arguments) == 0
     grouped = read_checkpoint(tmp_path / "g" / "last.ckpt")
-    assert grouped.config.column_group == 2 and grouped.config.channels == config.channels
+    assert grouped.config.column_group == 2 and grouped.config.channels == TINY.channels
     assert grouped.state_dict[INPUT_LAYER_WEIGHT].shape[1] == 4
     again = [*common, "--init", str(tmp_path / "g" / "last.ckpt"), "--column-group", "4",
              "--out", str(tmp_path / "again")]  # fmt: skip

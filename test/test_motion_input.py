@@ -24,10 +24,9 @@ from pcpnet_ros.predictor import Predictor
 from pcpnet_ros.prior import PriorError, rigid_prior, step_motion
 from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.sources import open_source
-from pcpnet_ros.training import TrainingConfig, train
 from pcpnet_ros.training.pcpnet.data import cached_source, network_input
 
-from model_presets import TINY
+from model_presets import TINY, TINY_TRAINING_SPEC
 
 PAST = FUTURE = 5
 CONDITIONED = dataclasses.replace(SMALL, prior="rigid_world")
@@ -140,22 +139,19 @@ def test_the_training_cache_holds_each_window_s_step(tmp_path: Path) -> None:
 
 
 @pytest.mark.usefixtures("one_torch_thread")
-def test_train_init_with_motion_input_grows_the_network(tmp_path: Path) -> None:
-    spec = "sim:seed=0,scans=14"
-    config = dataclasses.replace(TINY, feedforward=1024, prior="rigid_world")
-    first = TrainingConfig(
-        train=(spec,), out=tmp_path / "first", model=config, cache=tmp_path / "cache",
-        threads=1, export=False, max_steps=1,
-    )  # fmt: skip
-    start = train(first, lambda _: None).checkpoint
+def test_train_init_with_motion_input_grows_the_network(
+    tiny_conditioned_checkpoint: tuple[Path, Path], tmp_path: Path
+) -> None:
+    start, cache = tiny_conditioned_checkpoint
+    spec = TINY_TRAINING_SPEC
     arguments = [
         "--train", spec, "--init", str(start), "--motion-input", "--max-steps", "1",
-        "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "grown"), "--threads", "1",
+        "--cache", str(cache), "--out", str(tmp_path / "grown"), "--threads", "1",
         "--no-export",
     ]  # fmt: skip
     assert train_cli.main(arguments) == 0
     grown = read_checkpoint(tmp_path / "grown" / "last.ckpt")
-    assert grown.config.motion_input and grown.config.channels == config.channels
+    assert grown.config.motion_input and grown.config.channels == TINY.channels
     weight = grown.state_dict[INPUT_LAYER_WEIGHT]
     assert weight.shape[1] == 3
     assert bool((weight[:, MOTION_CHANNEL] != 0).any())  # one step taught it something

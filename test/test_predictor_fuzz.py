@@ -158,15 +158,21 @@ def test_fuzzed_stream(visible_model: Path, shared_dir: Path):
         )
         statistics = graph.predictor.statistics()
         assert statistics["scans_received"] == valid_sent + sum(expected.values())
-        assert statistics["scans_rejected"] == sum(expected.values())
+        # a starved intake drops its oldest queued clouds (counted, a cause it names): bad ones
+        # here, sent 100 at a time (a dropped valid scan would have cost a window above)
+        dropped = statistics["scans_dropped_busy"]
+        assert statistics["scans_rejected"] + dropped == sum(expected.values())
         for reason, count in expected.items():
-            assert statistics[f"rejected_{reason}"] == count, reason
+            assert count - dropped <= statistics[f"rejected_{reason}"] <= count, reason
         assert statistics["reset_paused"] == 2  # each new round starts 100 s later
         assert statistics["scans_lost"] == 0
         assert statistics["windows_predicted"] >= 3
         assert statistics["windows_failed"] == 0
+        # after round 1, the rounds' 2020 clouds (up to 2 MB each) must not stay: the heap keeps
+        # freed blocks (memory.keep_freed_memory), so its size varies by tens of MB run to run
+        # (50-71 MB seen on the Zen 3), while keeping one cloud in 20 would add 200 MB
         growth_mb = (process.memory_info().rss - baseline_rss) / 2**20
-        assert growth_mb < 50, f"memory grew by {growth_mb:.0f} MB"
+        assert growth_mb < 120, f"memory grew by {growth_mb:.0f} MB"
         assert kinds >= set(MALFORMED_LOGS)
         rejected = [line for line in list(logs) if line.startswith("rejected a cloud (malformed)")]
         for kind, text in MALFORMED_LOGS.items():

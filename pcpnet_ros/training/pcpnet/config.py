@@ -71,12 +71,7 @@ def network(args: argparse.Namespace) -> PCPNetConfig:
         initial = read_checkpoint(args.init).config  # the checkpoint's network, grown
         if args.motion_input and not initial.prior:
             raise TrainingError(f"--motion-input: {args.init} has no prior to go with it")
-        group = args.column_group or initial.column_group
-        if initial.column_group not in (group, 1):
-            raise TrainingError(
-                f"--column-group: {args.init} already groups its columns by "
-                f"{initial.column_group}; only an ungrouped network's weights regroup"
-            )
+        group = args.column_group or initial.column_group  # train() checks it can regroup
         motion_input = initial.motion_input or args.motion_input
         return replace(initial, motion_input=motion_input, column_group=group)
     if args.model_config is None:

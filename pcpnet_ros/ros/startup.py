@@ -4,6 +4,7 @@ geometry), the Predictor made for them, and the lines the node logs about them."
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -40,7 +41,8 @@ def open_models(
 ) -> Models:
     """The models of `settings` (an empty path: the packaged one), checked against them;
     SettingsError naming the parameter at fault. Logs what was loaded through `info` / `warn`."""
-    torch.set_num_threads(network_threads(settings.network_threads, torch.get_num_threads()))
+    cores = len(os.sched_getaffinity(0))  # not torch's count: a node before may have set it
+    torch.set_num_threads(network_threads(settings.network_threads, cores))
     path = settings.model_path or str(default_model_path())
     runtime = ModelRuntime(path, settings.device, settings.precision)
     metadata = runtime.metadata

@@ -189,11 +189,16 @@ def read_checkpoint(path: str | Path, config: PCPNetConfig | None = None) -> Che
     )
 
 
+def _state_shapes(config: PCPNetConfig) -> dict[str, tuple[int, ...]]:
+    """The state_dict keys of PCPNet(config) and the shapes of their tensors."""
+    return {key: tuple(value.shape) for key, value in PCPNet(config).state_dict().items()}
+
+
 def _check_state_dict(
     path: Path, config: PCPNetConfig, state_dict: dict[str, torch.Tensor]
 ) -> None:
     """Same keys and shapes as PCPNet(config), or a CheckpointError listing the differences."""
-    expected = {key: tuple(value.shape) for key, value in PCPNet(config).state_dict().items()}
+    expected = _state_shapes(config)
     missing = [key for key in expected if key not in state_dict]
     unexpected = [key for key in state_dict if key not in expected]
     wrong = [
@@ -237,7 +242,7 @@ def with_column_group(
     kernels of the H branch, which collapse fewer columns now, sum (convolutions) or average
     (transposed convolutions) runs of their taps. Not the same function: a start to fine-tune."""
     group = config.column_group
-    expected = {key: value.shape for key, value in PCPNet(config).state_dict().items()}
+    expected = _state_shapes(config)
     grown: dict[str, torch.Tensor] = {}
     for key, weight in state_dict.items():
         shape = expected.get(key)
@@ -253,7 +258,7 @@ def with_column_group(
             grown[key] = runs.mean(dim=-1) if transposed else runs.sum(dim=-1)
         else:
             raise CheckpointError(
-                f"weights {key} {tuple(weight.shape)} do not map onto {tuple(shape)} "
+                f"weights {key} {tuple(weight.shape)} do not map onto {shape} "
                 f"(column_group {group})"
             )
     return grown

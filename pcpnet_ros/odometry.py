@@ -16,11 +16,15 @@ from pcpnet_ros.scan_period import PAUSE_PERIODS
 __all__ = [
     "CONVERGENCE",
     "MAX_ITERATIONS",
+    "MAX_STEP_DEVIATION",
     "MAX_STEP_ROTATION",
     "MAX_STEP_TRANSLATION",
+    "MIN_POINTS",
     "ODOMETRY_VERSION",
+    "SETTLED_SCANS",
     "OdometryError",
     "StreamOdometry",
+    "check_registrable",
     "kiss_icp_poses",
     "scan_xyz",
     "track_breaks",
@@ -35,7 +39,7 @@ MIN_RANGE = 3.0
 VOXEL_SIZE = 1.0
 """Metres: KISS-ICP's map voxel, its own choice of max_range / 100 for a 64-beam car LiDAR."""
 
-ODOMETRY_VERSION = 1
+ODOMETRY_VERSION = 2
 """Bumped whenever StreamOdometry's poses change (training caches hold priors made from them)."""
 
 CONVERGENCE = 1e-3
@@ -50,12 +54,29 @@ that does not (a jump in the stream) took up to 1.5 s on a busy 2-core CPU, hold
 scan behind it, and now about 0.2 s."""
 
 
+MIN_POINTS = 100
+"""A scan with fewer points between MIN_RANGE and MAX_RANGE cannot be registered."""
+
 MAX_STEP_TRANSLATION = 5.0
 """Metres: a registration that moves the sensor farther between two scans (50 m/s at 10 Hz) is
 a failure or a jump in the stream (a bag that loops), not motion."""
 
 MAX_STEP_ROTATION = math.radians(30.0)
 """Radians: the same for the rotation between two scans."""
+
+MAX_STEP_DEVIATION = 0.3
+"""Metres: once a track is settled, a step that moves the sensor this much farther than the last
+step predicted (30 m/s² at 10 Hz, three times a braking car's) is a registration gone wrong or a
+jump in the stream, not motion: the real sample looped (the sensor 7 m back at every loop) gives
+0.52-0.58 m, and registered, such a step corrupts the map (the place held twice, every later
+registration slower and worse), so the track starts over instead. Settled steps deviate by at
+most 0.19 m on simulated drives at 7-11 m/s and 0.05 m on the real sample."""
+
+SETTLED_SCANS = 8
+"""Scans registered in a row (none coasted) before MAX_STEP_DEVIATION applies: KISS-ICP's first
+steps on a moving car come out short (no velocity yet) and are corrected within the first six
+scans, by up to 1.2 m; a registration after coasted scans corrects the coast (the sample's after
+five: 0.31 m), and the step after it inherits that correction."""
 
 
 class OdometryError(PcpnetError, ValueError):
@@ -71,8 +92,9 @@ def _step_size(step: npt.NDArray[np.float64]) -> tuple[float, float]:
 class StreamOdometry:
     """One KISS-ICP odometry over a stream of scans, each registered once, in order: `register`
     returns the newest scan's pose [4, 4] in the first scan's frame; `reset` starts over (a new
-    map, the next scan the identity). A scan with too few points or a step larger than
-    MAX_STEP_TRANSLATION / MAX_STEP_ROTATION raises OdometryError and resets."""
+    map, the next scan the identity). A scan with too few points, a step larger than
+    MAX_STEP_TRANSLATION / MAX_STEP_ROTATION or one deviating from the last step by more than
+    MAX_STEP_DEVIATION (after SETTLED_SCANS in a row) raises OdometryError and resets."""
 
     def __init__(
         self,
@@ -104,6 +126,7 @@ class StreamOdometry:
 
         self._odometry = KissICP(self._config)
         self.scans = 0
+        self._in_a_row = 0
 
     def register(self, points: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """The pose [4, 4] of the scan `points` [N, >=3] (x, y, z first) after the ones before."""
@@ -112,15 +135,13 @@ class StreamOdometry:
         except OdometryError:
             self.reset()
             raise
-        distance = np.linalg.norm(xyz, axis=1)
-        kept = np.count_nonzero((distance > self.min_range) & (distance < self.max_range))
-        if kept < 100:
+        try:
+            check_registrable(xyz, self.min_range, self.max_range)
+        except OdometryError:
             self.reset()
-            raise OdometryError(
-                f"a scan has {kept} points between {self.min_range:g} and {self.max_range:g} m "
-                "(odometry needs 100)"
-            )
+            raise
         previous = self._odometry.last_pose.copy()
+        predicted = previous @ self._odometry.last_delta
         self._odometry.register_frame(xyz, np.zeros(0))
         pose: npt.NDArray[np.float64] = np.array(self._odometry.last_pose, dtype=np.float64)
         translation, rotation = _step_size(np.linalg.solve(previous, pose))
@@ -130,7 +151,15 @@ class StreamOdometry:
                 f"odometry jumped {translation:.1f} m and {math.degrees(rotation):.0f} deg "
                 "between two scans (a degenerate scan or a jump in the stream)"
             )
+        deviation = float(np.linalg.norm(np.linalg.solve(predicted, pose)[:3, 3]))
+        if self._in_a_row >= SETTLED_SCANS and deviation > MAX_STEP_DEVIATION:
+            self.reset()
+            raise OdometryError(
+                f"odometry's step differs by {deviation:.2f} m from the last one (more than "
+                f"{MAX_STEP_DEVIATION:g} m: a jump in the stream or a registration gone wrong)"
+            )
         self.scans += 1
+        self._in_a_row += 1
         return pose
 
     @property
@@ -146,7 +175,22 @@ class StreamOdometry:
         pose: npt.NDArray[np.float64] = self._odometry.last_pose @ self._odometry.last_delta
         self._odometry.last_pose = pose
         self.scans += 1
+        self._in_a_row = 0
         return np.array(pose, dtype=np.float64)
+
+
+def check_registrable(
+    xyz: npt.NDArray[Any], min_range: float = MIN_RANGE, max_range: float = MAX_RANGE
+) -> None:
+    """OdometryError unless the points [N, 3] hold MIN_POINTS between min_range and max_range:
+    what a registration needs, checked before one starts."""
+    distance = np.sqrt(np.einsum("ij,ij->i", xyz, xyz))
+    kept = np.count_nonzero((distance > min_range) & (distance < max_range))
+    if kept < MIN_POINTS:
+        raise OdometryError(
+            f"a scan has {kept} points between {min_range:g} and {max_range:g} m "
+            f"(odometry needs {MIN_POINTS})"
+        )
 
 
 def scan_xyz(points: npt.ArrayLike) -> npt.NDArray[Any]:

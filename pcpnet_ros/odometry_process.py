@@ -28,6 +28,7 @@ from pcpnet_ros.odometry import (
     VOXEL_SIZE,
     OdometryError,
     StreamOdometry,
+    check_registrable,
     scan_xyz,
 )
 
@@ -44,8 +45,9 @@ CLOSE_TIMEOUT_S = 5.0
 
 class OdometryProcess:
     """StreamOdometry's register / coast / reset, run in a child process, registering every
-    `point_stride`-th point of a scan; `close` at the end. OdometryError as StreamOdometry
-    raises it, or when the child is gone."""
+    `point_stride`-th point of a scan (`register`, or `submit` then `collect` to work while the
+    child registers); `close` at the end. OdometryError as StreamOdometry raises it, or when
+    the child is gone."""
 
     def __init__(
         self,
@@ -57,6 +59,8 @@ class OdometryProcess:
         if point_stride < 1:
             raise ValueError(f"point_stride must be >= 1, got {point_stride}")
         self.point_stride = point_stride
+        self.min_range, self.max_range = min_range, max_range
+        self._submitted = False
         ours, theirs = socket.socketpair()
         command = [
             sys.executable, "-m", "pcpnet_ros.odometry_process", str(theirs.fileno()),
@@ -76,12 +80,31 @@ class OdometryProcess:
     def register(self, points: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """The pose [4, 4] of the scan `points` [N, >=3] after the ones before."""
         try:
-            xyz = scan_xyz(points)
+            self.submit(points)
         except OdometryError:
             self.reset()
             raise
-        xyz = np.ascontiguousarray(xyz[:: self.point_stride], dtype=np.float32)
-        return self._pose(self._call("register", xyz))
+        return self.collect()
+
+    def submit(self, points: npt.ArrayLike) -> None:
+        """Start registering the scan `points` [N, >=3] and return at once: the caller works
+        while the child registers, then takes the pose with `collect` (one per submit).
+        OdometryError, nothing sent and the track as it was, for a scan that cannot be
+        registered (a shape other than (N, >=3), too few points in range); `register` resets
+        the track then, as StreamOdometry does."""
+        if self._submitted:
+            raise RuntimeError("collect the pose of the scan submitted before submitting another")
+        xyz = np.ascontiguousarray(scan_xyz(points)[:: self.point_stride], dtype=np.float32)
+        check_registrable(xyz, self.min_range, self.max_range)
+        self._send("register", xyz)
+        self._submitted = True
+
+    def collect(self) -> npt.NDArray[np.float64]:
+        """The pose [4, 4] of the scan `submit` sent, waiting for the child's answer."""
+        if not self._submitted:
+            raise RuntimeError("no scan submitted")
+        self._submitted = False
+        return self._pose(self._receive())
 
     def coast(self) -> npt.NDArray[np.float64]:
         """The pose of a scan not registered, extrapolated at the last step's motion."""
@@ -96,17 +119,31 @@ class OdometryProcess:
         self.scans, pose = answer
         return pose
 
-    def _call(self, request: str, points: npt.NDArray[np.float32] | None = None) -> Any:
-        """Send one request (with a scan's points as raw bytes) and return the child's answer."""
+    def _call(self, request: str) -> Any:
+        """Send one request without points and return the child's answer."""
+        if self._submitted:
+            raise RuntimeError("collect the pose of the scan submitted first")
+        self._send(request)
+        return self._receive()
+
+    def _send(self, request: str, points: npt.NDArray[np.float32] | None = None) -> None:
+        """Send one request, with a scan's points as raw bytes."""
         try:
             self._connection.send((request, 0 if points is None else len(points)))
             if points is not None:
-                self._connection.send_bytes(points.tobytes())
+                self._connection.send_bytes(points.data)
+        except OSError:
+            raise self._ended() from None
+
+    def _ended(self) -> OdometryError:
+        return OdometryError(f"the odometry process ended (exit code {self._process.poll()})")
+
+    def _receive(self) -> Any:
+        """The child's answer to the request sent last (OdometryError as it raised it)."""
+        try:
             failed, value = self._connection.recv()
         except (EOFError, OSError):
-            raise OdometryError(
-                f"the odometry process ended (exit code {self._process.poll()})"
-            ) from None
+            raise self._ended() from None
         if failed:
             self.scans = 0  # StreamOdometry resets on every error it raises
             raise OdometryError(value)

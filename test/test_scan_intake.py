@@ -144,8 +144,9 @@ def test_clouds_refused_by_the_node_are_skipped_in_turn_and_counted(kitti_sample
 
 
 def test_the_odometry_process_reports_kiss_icp_errors_and_its_own_end(kitti_sample_xyz):
-    """A degenerate scan is KISS-ICP's OdometryError through the socket (the track starts over);
-    once closed, the child is gone and a registration says so instead of hanging."""
+    """A scan with too few points is refused before it is sent (the track starts over, as
+    StreamOdometry's does); once closed, the child is gone and a registration says so instead
+    of hanging."""
     odometry = OdometryProcess()
     try:
         odometry.register(kitti_sample_xyz[0])
@@ -159,3 +160,28 @@ def test_the_odometry_process_reports_kiss_icp_errors_and_its_own_end(kitti_samp
         odometry.close()
     with pytest.raises(OdometryError, match="odometry process ended"):
         odometry.register(kitti_sample_xyz[3])
+
+
+def test_a_submitted_scan_registers_as_register_does_while_the_caller_works(kitti_sample_xyz):
+    """submit + collect (the intake projects in between) give register's poses; a scan refused
+    at submit is never sent and leaves the track as it was; one scan in flight at a time."""
+    one = OdometryProcess(point_stride=POINT_STRIDE)
+    two = OdometryProcess(point_stride=POINT_STRIDE)
+    try:
+        registered = [one.register(points) for points in kitti_sample_xyz[:4]]
+        submitted = []
+        for points in kitti_sample_xyz[:4]:
+            two.submit(points)
+            with pytest.raises(RuntimeError, match="collect"):
+                two.submit(points)
+            submitted.append(two.collect())
+        np.testing.assert_array_equal(np.stack(submitted), np.stack(registered))
+        assert not np.allclose(submitted[-1], np.eye(4))  # the sample moves
+        with pytest.raises(OdometryError, match="odometry needs 100"):
+            two.submit(np.full((500, 3), 200.0, np.float32))  # every point beyond max_range
+        assert two.scans == 4 and two.can_coast
+        with pytest.raises(RuntimeError, match="no scan submitted"):
+            two.collect()
+    finally:
+        one.close()
+        two.close()

@@ -6,6 +6,7 @@ a scan that waited over SHED_AFTER_PERIODS with newer ones behind it coasts unre
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Callable
@@ -41,6 +42,17 @@ DEFAULT_PERIOD_S = 0.1
 SHED_AFTER_PERIODS = 2.0
 """A scan that waited longer than this many scan periods, newer ones behind it, is not registered
 (its pose coasts: registering it would delay every later window); a shorter burst is caught up."""
+
+
+@dataclass(frozen=True)
+class _Registration:
+    """A scan's ego-motion under way: submitted to the odometry process at `submitted`
+    (perf_counter seconds), or known already (`pose`: coasted, None for a duplicate), or
+    refused (`error`)."""
+
+    pose: npt.NDArray[np.float64] | None = None
+    error: OdometryError | None = None
+    submitted: float | None = None
 
 
 @dataclass(frozen=True)
@@ -179,13 +191,17 @@ class ScanIntake:
                 self._refused_in_turn(stamp_ns, waiting.frame_id)
                 self.diagnostics.reject(reason)
             return
+        # KISS-ICP registers the scan in its process while this thread projects it
+        registration = None if self.odometry is None else self._start_registration(waiting)
         start = time.perf_counter()
         try:
             projected = project_scan(waiting.scan, self.geometry)
         except RangeImageError as error:
+            self._abandon(registration)
             self._reject(waiting, "unprojectable", str(error))
             return
         if not projected.projection.valid.any():
+            self._abandon(registration)
             self._reject(waiting, "no_valid_points", "no finite point with a range above 0")
             return
         self.diagnostics.timings.add("projection_ms", (time.perf_counter() - start) * 1e3)
@@ -193,8 +209,8 @@ class ScanIntake:
             with self._matcher_lock:
                 queued = replace(waiting, scan=None, projected=projected)
                 self._handle_released(self.matcher.add_scan(waiting.stamp_ns, queued))
-        elif self.odometry is not None:
-            self._register_and_accept(projected, waiting.arrival)
+        elif registration is not None:
+            self._accept_registered(projected, registration, waiting.arrival)
         else:
             self._accept(projected, None, waiting.arrival, self.settings.odometry_frame)
 
@@ -246,12 +262,61 @@ class ScanIntake:
         if skipped.reset is not None:
             self._log_reset(skipped)
 
-    def _register_and_accept(self, projected: ProjectedScan, arrival: float) -> None:
-        """Register one scan with KISS-ICP (or coast over it when behind) and push it with its
-        pose; skipped without one."""
+    def _start_registration(self, waiting: Waiting) -> _Registration:
+        """Begin a scan's ego-motion with KISS-ICP: None for a duplicate (the window drops it
+        unregistered), the odometry started over first where the track breaks
+        (`odometry.track_breaks`); when the intake is behind, the pose extrapolated instead
+        (`StreamOdometry.coast`); else the scan submitted to the odometry process."""
+        assert self.odometry is not None and waiting.scan is not None
+        scan = waiting.scan
+        with self._lock:
+            last = self._last_scan
+            period_ns = self.window.scan_period_ns
+        if last == (scan.frame_id, scan.stamp_ns):
+            return _Registration(pose=None)
+        try:
+            if track_breaks(last, scan.frame_id, scan.stamp_ns, period_ns):
+                if self.odometry.scans:
+                    self.diagnostics.count("odometry_restarts")
+                self.odometry.reset()
+            elif self.odometry.can_coast and self._behind(waiting.arrival, period_ns):
+                self.diagnostics.count("odometry_shed")
+                return _Registration(pose=self.odometry.coast())
+            started = time.perf_counter()
+            self.odometry.submit(scan.points)
+        except OdometryError as error:
+            return _Registration(error=error)
+        return _Registration(submitted=started)
+
+    def _finish_registration(self, registration: _Registration) -> npt.NDArray[np.float64] | None:
+        """The pose a registration gave; OdometryError (the track started over) when it failed."""
+        assert self.odometry is not None
+        if registration.error is not None:
+            if self.odometry.scans:  # a scan refused before it reached the odometry
+                self.odometry.reset()
+            raise registration.error
+        if registration.submitted is None:
+            return registration.pose
+        pose = self.odometry.collect()
+        elapsed = time.perf_counter() - registration.submitted
+        self.diagnostics.timings.add("odometry_ms", elapsed * 1e3)
+        return pose
+
+    def _abandon(self, registration: _Registration | None) -> None:
+        """Take (and drop) the answer of a registration whose scan the window refuses: the
+        track goes on past it, as past a lost scan."""
+        if registration is not None and registration.submitted is not None:
+            assert self.odometry is not None
+            with contextlib.suppress(OdometryError):
+                self.odometry.collect()
+
+    def _accept_registered(
+        self, projected: ProjectedScan, registration: _Registration, arrival: float
+    ) -> None:
+        """Push a scan with the pose its registration gave; skipped without one."""
         scan = projected.scan
         try:
-            pose = self._register(projected, arrival)
+            pose = self._finish_registration(registration)
         except OdometryError as error:
             self.diagnostics.count("odometry_restarts")
             self._skip_without_odometry(scan.stamp_ns, scan.frame_id, ODOMETRY_FAILED, str(error))
@@ -265,29 +330,6 @@ class ScanIntake:
             return False
         period_s = period_ns / 1e9 if period_ns else DEFAULT_PERIOD_S
         return time.perf_counter() - arrival > SHED_AFTER_PERIODS * period_s
-
-    def _register(self, projected: ProjectedScan, arrival: float) -> npt.NDArray[np.float64] | None:
-        """KISS-ICP's pose of a scan (None for a duplicate, which the window drops unregistered),
-        the odometry started over first where the track breaks (`odometry.track_breaks`); when
-        the intake is behind, the pose extrapolated instead (`StreamOdometry.coast`)."""
-        assert self.odometry is not None
-        scan = projected.scan
-        with self._lock:
-            last = self._last_scan
-            period_ns = self.window.scan_period_ns
-        if last == (scan.frame_id, scan.stamp_ns):
-            return None
-        if track_breaks(last, scan.frame_id, scan.stamp_ns, period_ns):
-            if self.odometry.scans:
-                self.diagnostics.count("odometry_restarts")
-            self.odometry.reset()
-        elif self.odometry.can_coast and self._behind(arrival, period_ns):
-            self.diagnostics.count("odometry_shed")
-            return self.odometry.coast()
-        start = time.perf_counter()
-        pose = self.odometry.register(scan.points)
-        self.diagnostics.timings.add("odometry_ms", (time.perf_counter() - start) * 1e3)
-        return pose
 
     def _handle_released(self, released: list[Released[Waiting]]) -> None:
         """Scans leaving the odometry matcher, in order (the matcher lock held): pushed with

@@ -55,15 +55,15 @@ def render_ranges(
 ) -> npt.NDArray[np.float32]:
     """Range images [F, H, W] (EMPTY where no point) of the clouds [N_s, 3] seen through
     transforms [S, F, 4, 4] (cloud s at step k: T[s, k] @ points), the nearest point winning
-    each pixel. Torch's vectorised atan2 and asin, in place on one cloud at a time, and numpy's
-    minimum.at (the scatter-min, order-free and so exact) make the prior affordable at the
-    sensor's rate."""
+    each pixel. Torch's vectorised atan2 and asin, in place on one cloud at a time, integer pixel
+    indices and its scatter-min (order-free, so exact) make the prior affordable at the sensor's
+    rate."""
     height, width = geometry.shape
     steps = transforms.shape[1]
     pixels = height * width
     matrices = torch.from_numpy(transforms.astype(np.float32))
-    offsets = torch.arange(0, steps * pixels, pixels, dtype=torch.float32)[:, None]  # exact
-    nearest = np.full(steps * pixels, np.inf, dtype=np.float32)
+    offsets = torch.arange(0, steps * pixels, pixels, dtype=torch.int32)[:, None]
+    nearest = torch.full((steps * pixels,), math.inf)
     for points, matrix in zip(clouds, matrices, strict=True):
         moved = torch.matmul(matrix[:, :3, :3], torch.from_numpy(np.ascontiguousarray(points.T)))
         x, y, z = moved.add_(matrix[:, :3, 3:]).unbind(1)  # [F, N] each
@@ -75,11 +75,11 @@ def render_ranges(
         # z / depth, 0 where depth is 0 (0 / 0 and z / 0 alike): asin's argument
         row = z.div_(depth).nan_to_num_(0.0, 0.0, 0.0).clamp_(-1.0, 1.0).asin_()
         row.add_(abs(geometry.fov_down)).mul_(-height / geometry.fov).add_(height)
-        # clamp(floor(v), 0, size - 1), in floats: integers below 2^24 add up exactly
-        pixel = torch.add(offsets, row.clamp_(0, height - 1).trunc_(), alpha=width)
-        pixel += column.clamp_(0, width - 1).trunc_()
-        np.minimum.at(nearest, pixel.to(torch.int64).numpy().ravel(), depth.numpy().ravel())
-    images = torch.from_numpy(nearest).nan_to_num_(math.nan, EMPTY, EMPTY).numpy()  # inf: no point
+        # clamp(floor(v), 0, size - 1): the integer conversion truncates the clamped value
+        pixel = row.clamp_(0, height - 1).to(torch.int32).mul_(width).add_(offsets)
+        pixel += column.clamp_(0, width - 1).to(torch.int32)
+        nearest.scatter_reduce_(0, pixel.view(-1).to(torch.int64), depth.view(-1), "amin")
+    images = nearest.nan_to_num_(math.nan, EMPTY, EMPTY).numpy()  # inf: no point
     return images.reshape(steps, height, width)
 
 

@@ -83,8 +83,9 @@ def test_node_section_across_processes_compares_fast_dds_defaults_with_the_profi
     received, sent = map(int, rows["shipped profile"].groups())
     # how many arrive depends on the machine; with the profile, the first window's do
     assert sent == 10 and 5 <= received <= sent, output
-    predicted = re.findall(r"windows predicted\s+(\d+)/6 dropped\s+\d+", output)
-    assert len(predicted) == 3 and int(predicted[1]) >= 1, output  # the profile's run
+    predicted = re.findall(r"windows predicted\s+(\d+)/(\d+) formed \(6 in the stream", output)
+    assert len(predicted) == 3 and int(predicted[1][0]) >= 1, output  # the profile's run
+    assert all(int(p) <= int(formed) <= 6 for p, formed in predicted), output
     assert "default PCPNet" not in output  # the run left out
     assert "CPU " in output and "t+5" in output
     # the packaged models (semantics on), every output subscribed: clouds and label images

@@ -166,17 +166,22 @@ def _median(values: list[float]) -> str:
 
 def stream_row(label: str, run: StreamRun, past: int = 5) -> str:
     """Printable rows: scans delivered, lost, dropped by the busy node and shed by its odometry;
-    the stream's windows predicted and dropped; the node's median latency from a scan's arrival
+    the windows predicted of those the node formed (its ego-motion restarts the window where
+    odometry fails: a looped drive's jump back) and of the stream's, and those it dropped while
+    busy; the node's median latency from a scan's arrival
     to the publication of t+1 and t+F and their lead (the step's moment minus its publication,
     negative: late); and, across the three processes, scan sent -> t+1 and t+F received."""
     windows = max(0, len(run.sent) - past + 1)
+    formed = sum(run.value(f"windows_{kind}") for kind in ("predicted", "dropped", "failed"))
     diagnostics, last = run.diagnostics, FUTURE_STEPS
     return (
         f"  {label:<18} scans received {run.value('scans_received'):3d}/{len(run.sent)} lost "
         f"{run.value('scans_lost'):3d} (dropped busy {run.value('scans_dropped_busy')}, DDS "
         f"{run.value('scans_lost_in_transport')}), odometry shed {run.value('odometry_shed')}; "
-        f"windows predicted {run.value('windows_predicted'):3d}/{windows} dropped "
-        f"{run.value('windows_dropped'):3d} (model {diagnostics.get('inference_ms', '?')} ms, "
+        f"windows predicted {run.value('windows_predicted'):3d}/{formed} formed "
+        f"({windows} in the stream, {run.value('odometry_failures')} scans without odometry) "
+        f"dropped {run.value('windows_dropped'):3d} "
+        f"(model {diagnostics.get('inference_ms', '?')} ms, "
         f"prior {diagnostics.get('prior_ms', '?')} ms, odometry "
         f"{diagnostics.get('odometry_ms', '?')} ms, projection "
         f"{diagnostics.get('projection_ms', '?')} ms)\n"

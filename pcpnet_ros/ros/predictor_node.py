@@ -58,10 +58,12 @@ __all__ = ["PredictorNode", "main"]
 
 OUTLIER_POINTS = 4 * SCRATCH_POINTS
 """After a cloud this large the freed heap is handed back to the system (next diagnostics tick)."""
-INFERENCE_NICE, LABELLING_NICE = 5, 10
+INFERENCE_NICE, LABELLING_NICE = 0, 10
 """How much lower the inference and labelling stages (and their networks' threads) run than the
-rest of the node: on a CPU that cannot keep up, the intake (every scan, its odometry) and the
-DDS executor come first, then the clouds, and the labels get what is left."""
+rest of the node: on a CPU that cannot keep up, the labels get what is left. The clouds run at
+the node's own priority: lowered (+5), they fell behind the robot's other processes as well (two
+CPU-bound processes beside, Zen 3: the network 105 against 80 ms in the node, 36 against 39 of
+51 windows), with every scan received either way."""
 ODOMETRY_SUBSCRIPTION_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 """Reliable, as odometry is published (nav_msgs convention, KISS-ICP's node): a best-effort
 subscription loses samples of a burst under Fast DDS's data sharing. A deep history keeps a

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from pcpnet_ros.baselines import rigid_world
@@ -165,6 +166,25 @@ def test_two_workers_write_the_same_metrics(
     options = placeholder_options(placeholder_model)
     tool_stdout(main, str(kitti_sample_dir), "--out", str(out), "--workers", "2", *options)
     assert (out / "metrics.json").read_bytes() == (placeholder / "metrics.json").read_bytes()
+
+
+def test_workers_score_as_the_process_does_after_a_node_set_its_threads(
+    kitti_sample_dir: Path, tmp_path: Path
+):
+    """A node started in the process sets torch's threads (one on two cores): spawned workers
+    take that count too, so the last bits of the losses match the in-process scoring."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1 if before > 1 else 2)
+    try:
+        runs = {}
+        for workers in ("1", "2"):
+            out = tmp_path / workers
+            options = ["--methods", "repeat_last", "--workers", workers]
+            tool_stdout(main, str(kitti_sample_dir), "--out", str(out), *options)
+            runs[workers] = (out / "metrics.json").read_bytes()
+    finally:
+        torch.set_num_threads(before)
+    assert runs["1"] == runs["2"]
 
 
 def test_a_bag_of_the_sample_scores_as_the_folder(

@@ -3,8 +3,9 @@
 Windows are read and projected here, in source order (with one KISS-ICP over the stream when a
 method needs ego-motion the source does not give), and scored where there is a free worker;
 results come back in window order and each computation is deterministic, so any number of
-workers gives the same scores (workers keep torch's default thread count, which the last bits
-of torch's loss reductions depend on). At most two windows per worker are in flight (a window
+workers gives the same scores (workers take this process's torch thread count, which the last
+bits of torch's loss reductions depend on: a node started before in the process may have set
+it). At most two windows per worker are in flight (a window
 holds ten scans), so memory stays flat on long sequences. Where the source labels its scans,
 each window's true future images come with their mover pixels (`future_movers`).
 """
@@ -20,6 +21,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
+import torch
 from tqdm import tqdm
 
 from pcpnet_ros.evaluation.errors import EvaluationError
@@ -57,8 +59,9 @@ _scorer: Scorer | None = None
 """A worker process's scorer, built once by _start_worker."""
 
 
-def _start_worker(config: EvaluationConfig) -> None:
+def _start_worker(config: EvaluationConfig, threads: int) -> None:
     global _scorer  # noqa: PLW0603 (one scorer per worker process, loaded once)
+    torch.set_num_threads(threads)
     _scorer = Scorer(config)
 
 
@@ -82,7 +85,10 @@ def _scored(
         return
     context = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(
-        workers, mp_context=context, initializer=_start_worker, initargs=(config,)
+        workers,
+        mp_context=context,
+        initializer=_start_worker,
+        initargs=(config, torch.get_num_threads()),
     )
     pending: deque[Future[WindowScores]] = deque()
     try:

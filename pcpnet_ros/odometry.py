@@ -21,6 +21,8 @@ __all__ = [
     "MAX_STEP_TRANSLATION",
     "MIN_POINTS",
     "ODOMETRY_VERSION",
+    "QUICK_DEVIATION",
+    "QUICK_ITERATIONS",
     "SETTLED_SCANS",
     "OdometryError",
     "StreamOdometry",
@@ -39,7 +41,7 @@ MIN_RANGE = 3.0
 VOXEL_SIZE = 1.0
 """Metres: KISS-ICP's map voxel, its own choice of max_range / 100 for a 64-beam car LiDAR."""
 
-ODOMETRY_VERSION = 2
+ODOMETRY_VERSION = 3
 """Bumped whenever StreamOdometry's poses change (training caches hold priors made from them)."""
 
 CONVERGENCE = 1e-3
@@ -53,6 +55,23 @@ sample and of simulated drives converges well before (their poses are those of 5
 that does not (a jump in the stream) took up to 1.5 s on a busy 2-core CPU, holding up every
 scan behind it, and now about 0.2 s."""
 
+
+QUICK_ITERATIONS = 4
+"""ICP iterations tried first once a track's last two scans were registered (a velocity to
+guess from): where they move the constant-velocity guess by at most QUICK_DEVIATION the step is
+taken from them, else ICP goes on from there up to MAX_ITERATIONS (KISS-ICP's first steps on a
+moving car, a jump in the stream). The default model's Chamfer distance with these poses
+against those of full ICP (1 point in 2, as the node registers): real sample +0.9 %, windows
+6-17 of five simulated drives -1.9 to +0.5 %, their first 6 windows -5.7 to +1.4 %; a settled
+registration 31 -> 18-28 ms on the sample, 50 -> 29-36 ms on a simulated drive (Zen 3). Capped
+at 4 without going on, KISS-ICP's first steps on a moving car caught up over ten scans instead
+of five (a traffic drive's first 6 windows 1.27 instead of 0.83), and the looped sample's jump
+back moved only 0.10-0.26 m, inside MAX_STEP_DEVIATION."""
+
+QUICK_DEVIATION = 0.05
+"""Metres: the most QUICK_ITERATIONS may move the guess for the step to be taken from them (the
+real sample's settled steps: 0.01-0.05 m; its looped jump back: 0.10-0.13 m after 4 iterations,
+0.52-0.58 m once ICP converged, which MAX_STEP_DEVIATION refuses)."""
 
 MIN_POINTS = 100
 """A scan with fewer points between MIN_RANGE and MAX_RANGE cannot be registered."""
@@ -81,6 +100,11 @@ five: 0.31 m), and the step after it inherits that correction."""
 
 class OdometryError(PcpnetError, ValueError):
     """Scans odometry cannot run on (wrong shapes, too few points) or a step it cannot trust."""
+
+
+def _deviation(guess: npt.NDArray[np.float64], pose: npt.NDArray[np.float64]) -> float:
+    """Metres between the positions of two poses [4, 4], in the guess's frame."""
+    return float(np.linalg.norm(np.linalg.solve(guess, pose)[:3, 3]))
 
 
 def _step_size(step: npt.NDArray[np.float64]) -> tuple[float, float]:
@@ -118,6 +142,9 @@ class StreamOdometry:
             ),
         )
         self.min_range, self.max_range = min_range, max_range
+        from kiss_icp.registration import Registration
+
+        self._quick = Registration(QUICK_ITERATIONS, CONVERGENCE, max_num_threads=1)
         self.reset()
 
     def reset(self) -> None:
@@ -140,10 +167,13 @@ class StreamOdometry:
         except OdometryError:
             self.reset()
             raise
-        previous = self._odometry.last_pose.copy()
-        predicted = previous @ self._odometry.last_delta
-        self._odometry.register_frame(xyz, np.zeros(0))
-        pose: npt.NDArray[np.float64] = np.array(self._odometry.last_pose, dtype=np.float64)
+        settled = self._in_a_row >= SETTLED_SCANS
+        odometry = self._odometry  # KissICP.register_frame's steps, the map updated last
+        previous = odometry.last_pose.copy()
+        predicted = previous @ odometry.last_delta
+        frame = odometry.preprocessor.preprocess(xyz, np.zeros(0), odometry.last_delta)
+        source, frame_downsample = odometry.voxelize(frame)
+        pose = self._align(source, predicted, quick=self._in_a_row >= 2)
         translation, rotation = _step_size(np.linalg.solve(previous, pose))
         if translation > MAX_STEP_TRANSLATION or rotation > MAX_STEP_ROTATION:
             self.reset()
@@ -151,15 +181,44 @@ class StreamOdometry:
                 f"odometry jumped {translation:.1f} m and {math.degrees(rotation):.0f} deg "
                 "between two scans (a degenerate scan or a jump in the stream)"
             )
-        deviation = float(np.linalg.norm(np.linalg.solve(predicted, pose)[:3, 3]))
-        if self._in_a_row >= SETTLED_SCANS and deviation > MAX_STEP_DEVIATION:
+        deviation = _deviation(predicted, pose)
+        if settled and deviation > MAX_STEP_DEVIATION:
             self.reset()
             raise OdometryError(
                 f"odometry's step differs by {deviation:.2f} m from the last one (more than "
                 f"{MAX_STEP_DEVIATION:g} m: a jump in the stream or a registration gone wrong)"
             )
+        odometry.adaptive_threshold.update_model_deviation(np.linalg.solve(predicted, pose))
+        odometry.local_map.update(frame_downsample, pose)
+        odometry.last_delta = np.linalg.solve(previous, pose)
+        odometry.last_pose = pose
         self.scans += 1
         self._in_a_row += 1
+        return pose
+
+    def _align(
+        self, source: npt.NDArray[np.float64], guess: npt.NDArray[np.float64], quick: bool
+    ) -> npt.NDArray[np.float64]:
+        """ICP of the voxelised scan against the map from `guess`; with `quick`
+        QUICK_ITERATIONS first, going on only where they moved the guess by more than
+        QUICK_DEVIATION."""
+        odometry = self._odometry
+        sigma = odometry.adaptive_threshold.get_threshold()
+        registrations = [self._quick, odometry.registration] if quick else [odometry.registration]
+        pose = guess
+        for registration in registrations:
+            pose = np.asarray(
+                registration.align_points_to_map(
+                    points=source,
+                    voxel_map=odometry.local_map,
+                    initial_guess=pose,
+                    max_correspondance_distance=3 * sigma,
+                    kernel=sigma,
+                ),
+                dtype=np.float64,
+            )
+            if _deviation(guess, pose) <= QUICK_DEVIATION:
+                break
         return pose
 
     @property

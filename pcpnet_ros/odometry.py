@@ -159,38 +159,34 @@ class StreamOdometry:
         """The pose [4, 4] of the scan `points` [N, >=3] (x, y, z first) after the ones before."""
         try:
             xyz = scan_xyz(points).astype(np.float64)
-        except OdometryError:
-            self.reset()
-            raise
-        try:
             check_registrable(xyz, self.min_range, self.max_range)
         except OdometryError:
             self.reset()
             raise
-        settled = self._in_a_row >= SETTLED_SCANS
         odometry = self._odometry  # KissICP.register_frame's steps, the map updated last
         previous = odometry.last_pose.copy()
         predicted = previous @ odometry.last_delta
         frame = odometry.preprocessor.preprocess(xyz, np.zeros(0), odometry.last_delta)
         source, frame_downsample = odometry.voxelize(frame)
         pose = self._align(source, predicted, quick=self._in_a_row >= 2)
-        translation, rotation = _step_size(np.linalg.solve(previous, pose))
+        step, correction = np.linalg.solve(previous, pose), np.linalg.solve(predicted, pose)
+        translation, rotation = _step_size(step)
         if translation > MAX_STEP_TRANSLATION or rotation > MAX_STEP_ROTATION:
             self.reset()
             raise OdometryError(
                 f"odometry jumped {translation:.1f} m and {math.degrees(rotation):.0f} deg "
                 "between two scans (a degenerate scan or a jump in the stream)"
             )
-        deviation = _deviation(predicted, pose)
-        if settled and deviation > MAX_STEP_DEVIATION:
+        deviation = float(np.linalg.norm(correction[:3, 3]))
+        if self._in_a_row >= SETTLED_SCANS and deviation > MAX_STEP_DEVIATION:
             self.reset()
             raise OdometryError(
                 f"odometry's step differs by {deviation:.2f} m from the last one (more than "
                 f"{MAX_STEP_DEVIATION:g} m: a jump in the stream or a registration gone wrong)"
             )
-        odometry.adaptive_threshold.update_model_deviation(np.linalg.solve(predicted, pose))
+        odometry.adaptive_threshold.update_model_deviation(correction)
         odometry.local_map.update(frame_downsample, pose)
-        odometry.last_delta = np.linalg.solve(previous, pose)
+        odometry.last_delta = step
         odometry.last_pose = pose
         self.scans += 1
         self._in_a_row += 1

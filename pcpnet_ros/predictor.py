@@ -16,7 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from pcpnet_ros.baselines import repeat_last
-from pcpnet_ros.prior import rigid_prior, step_motion
+from pcpnet_ros.prior import aligned_past, rigid_prior, step_motion
 from pcpnet_ros.range_image import EMPTY, SensorGeometry, reproject
 from pcpnet_ros.semantics.carry import carry_window
 from pcpnet_ros.window import Window
@@ -68,9 +68,11 @@ class RangeModel(Protocol):
         past_range: npt.NDArray[np.float32],
         prior: npt.NDArray[np.float32] | None = None,
         motion: float | None = None,
+        aligned: npt.NDArray[np.float32] | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         """[P, H, W] raw ranges (and a model with a prior: its images [F, H, W]; with
-        motion_input: the step's motion, metres) -> (range [F, H, W], mask_logits [F, H, W])."""
+        motion_input: the step's motion, metres; with aligned_input: the aligned past
+        [P, H, W]) -> (range [F, H, W], mask_logits [F, H, W])."""
         ...
 
 
@@ -121,7 +123,8 @@ class Predictor:
     """A model plus the geometry and mask threshold that turn its output into clouds, and
     optionally a semantic labeller of its predictions. `prior_steps` is F for a model
     conditioned on ego-motion (each window's rigid-world prior is rendered for it), else 0;
-    `motion_input` gives such a model the step's motion too; `standing_step` (metres, 0: never)
+    `motion_input` gives such a model the step's motion too, `aligned_input` its past scans in
+    the newest scan's frame (prior.aligned_past); `standing_step` (metres, 0: never)
     is the step below which such a model's window is a standing sensor's (STANDING_STEP);
     `labelling` (of LABELLINGS) is how `label_window` labels."""
 
@@ -135,6 +138,7 @@ class Predictor:
         labelling: str = "predicted",
         motion_input: bool = False,
         standing_step: float = STANDING_STEP,
+        aligned_input: bool = False,
     ) -> None:
         if not 0.0 < mask_threshold < 1.0:
             raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
@@ -148,6 +152,7 @@ class Predictor:
         self.labeller = labeller
         self.prior_steps = prior_steps
         self.motion_input = motion_input
+        self.aligned_input = aligned_input
         self.standing_step = standing_step
         self.labelling = labelling
         # sigmoid(logit) >= threshold  <=>  logit >= log(threshold / (1 - threshold))
@@ -211,6 +216,13 @@ class Predictor:
             return None
         return rigid_prior(window, self.prior_steps, self.geometry)
 
+    def aligned(self, window: Window) -> npt.NDArray[np.float32] | None:
+        """The window's past scans in its newest scan's frame [P, H, W] when the model takes
+        them, else None; prior.PriorError when the window has no ego-motion."""
+        if not self.aligned_input:
+            return None
+        return aligned_past(window, self.geometry)
+
     def motion(self, window: Window) -> float | None:
         """The window's step motion (metres) when the model takes it, else None;
         prior.PriorError when the window has no ego-motion."""
@@ -229,16 +241,16 @@ class Predictor:
         """A full window's F steps before masking: for a standing sensor its newest range image
         repeated with certain logits; else the model on its ranges and, for a model with a prior,
         the prior rendered from its poses and pixel points (and with motion_input, the step's
-        motion)."""
+        motion; with aligned_input, the aligned past, its time counted in the prior's)."""
         if self.standing(window):
             newest = repeat_last(window.ranges, self.prior_steps)
             return ModelOutput(newest, certain_logits(newest), standing=True)
         start = time.perf_counter()
-        prior = self.prior(window)
+        prior, aligned = self.prior(window), self.aligned(window)
         rendered = time.perf_counter() - start
         motion = self.motion(window)
         start = time.perf_counter()
-        ranges, logits = self.model.predict(window.ranges, prior, motion)
+        ranges, logits = self.model.predict(window.ranges, prior, motion, aligned)
         return ModelOutput(ranges, logits, time.perf_counter() - start, rendered)
 
     def predict_window(
@@ -284,4 +296,5 @@ def model_predictor(
         labelling=labelling,
         motion_input=metadata.motion_input,
         standing_step=standing_step,
+        aligned_input=metadata.aligned_input,
     )

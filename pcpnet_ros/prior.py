@@ -28,6 +28,8 @@ __all__ = [
     "PRIOR_SCANS",
     "PRIOR_VERSION",
     "PriorError",
+    "aligned_past",
+    "render_each",
     "render_ranges",
     "rigid_prior",
     "step_motion",
@@ -48,39 +50,79 @@ class PriorError(PcpnetError, ValueError):
     """A window the prior cannot be made from (no poses or pixel points: no ego-motion)."""
 
 
+def _scatter_nearest(
+    points: npt.NDArray[np.float32],
+    matrices: torch.Tensor,
+    offsets: torch.Tensor,
+    nearest: torch.Tensor,
+    geometry: SensorGeometry,
+) -> None:
+    """Min-scatter the ranges of cloud [N, 3] seen through matrices [K, 4, 4] into `nearest`
+    (flat [images * H * W]), image k of them at offsets[k] [K, 1] (int32). Torch's vectorised
+    atan2 and asin, in place, integer pixel indices and its scatter-min (order-free, so exact)
+    make the rendering affordable at the sensor's rate."""
+    height, width = geometry.shape
+    moved = torch.matmul(matrices[:, :3, :3], torch.from_numpy(np.ascontiguousarray(points.T)))
+    x, y, z = moved.add_(matrices[:, :3, 3:]).unbind(1)  # [K, N] each
+    depth = x * x
+    depth += y * y
+    depth += z * z
+    depth.sqrt_()
+    column = torch.atan2(y, x).mul_(-0.5 / math.pi).add_(0.5).mul_(width)
+    # z / depth, 0 where depth is 0 (0 / 0 and z / 0 alike): asin's argument
+    row = z.div_(depth).nan_to_num_(0.0, 0.0, 0.0).clamp_(-1.0, 1.0).asin_()
+    row.add_(abs(geometry.fov_down)).mul_(-height / geometry.fov).add_(height)
+    # clamp(floor(v), 0, size - 1): the integer conversion truncates the clamped value
+    pixel = row.clamp_(0, height - 1).to(torch.int32).mul_(width).add_(offsets)
+    pixel += column.clamp_(0, width - 1).to(torch.int32)
+    nearest.scatter_reduce_(0, pixel.view(-1).to(torch.int64), depth.view(-1), "amin")
+
+
+def _images(nearest: torch.Tensor, geometry: SensorGeometry) -> npt.NDArray[np.float32]:
+    """The flat scatter buffer as range images [K, H, W], EMPTY where no point (inf)."""
+    images = nearest.nan_to_num_(math.nan, EMPTY, EMPTY).numpy()
+    return images.reshape(-1, *geometry.shape)
+
+
 def render_ranges(
     clouds: Sequence[npt.NDArray[np.float32]],
     transforms: npt.NDArray[np.float64],
     geometry: SensorGeometry,
 ) -> npt.NDArray[np.float32]:
     """Range images [F, H, W] (EMPTY where no point) of the clouds [N_s, 3] seen through
-    transforms [S, F, 4, 4] (cloud s at step k: T[s, k] @ points), the nearest point winning
-    each pixel. Torch's vectorised atan2 and asin, in place on one cloud at a time, integer pixel
-    indices and its scatter-min (order-free, so exact) make the prior affordable at the sensor's
-    rate."""
-    height, width = geometry.shape
-    steps = transforms.shape[1]
-    pixels = height * width
+    transforms [S, F, 4, 4] (cloud s at step k: T[s, k] @ points), the nearest point of any
+    cloud winning each pixel."""
+    steps, pixels = transforms.shape[1], geometry.height * geometry.width
     matrices = torch.from_numpy(transforms.astype(np.float32))
     offsets = torch.arange(0, steps * pixels, pixels, dtype=torch.int32)[:, None]
     nearest = torch.full((steps * pixels,), math.inf)
     for points, matrix in zip(clouds, matrices, strict=True):
-        moved = torch.matmul(matrix[:, :3, :3], torch.from_numpy(np.ascontiguousarray(points.T)))
-        x, y, z = moved.add_(matrix[:, :3, 3:]).unbind(1)  # [F, N] each
-        depth = x * x
-        depth += y * y
-        depth += z * z
-        depth.sqrt_()
-        column = torch.atan2(y, x).mul_(-0.5 / math.pi).add_(0.5).mul_(width)
-        # z / depth, 0 where depth is 0 (0 / 0 and z / 0 alike): asin's argument
-        row = z.div_(depth).nan_to_num_(0.0, 0.0, 0.0).clamp_(-1.0, 1.0).asin_()
-        row.add_(abs(geometry.fov_down)).mul_(-height / geometry.fov).add_(height)
-        # clamp(floor(v), 0, size - 1): the integer conversion truncates the clamped value
-        pixel = row.clamp_(0, height - 1).to(torch.int32).mul_(width).add_(offsets)
-        pixel += column.clamp_(0, width - 1).to(torch.int32)
-        nearest.scatter_reduce_(0, pixel.view(-1).to(torch.int64), depth.view(-1), "amin")
-    images = nearest.nan_to_num_(math.nan, EMPTY, EMPTY).numpy()  # inf: no point
-    return images.reshape(steps, height, width)
+        _scatter_nearest(points, matrix, offsets, nearest, geometry)
+    return _images(nearest, geometry)
+
+
+def render_each(
+    clouds: Sequence[npt.NDArray[np.float32]],
+    transforms: npt.NDArray[np.float64],
+    geometry: SensorGeometry,
+) -> npt.NDArray[np.float32]:
+    """One range image per cloud [S, H, W] (EMPTY where no point): cloud s seen through
+    transforms[s] [S, 4, 4], its nearest point winning each pixel."""
+    pixels = geometry.height * geometry.width
+    matrices = torch.from_numpy(transforms.astype(np.float32))
+    nearest = torch.full((len(clouds) * pixels,), math.inf)
+    for number, (points, matrix) in enumerate(zip(clouds, matrices, strict=True)):
+        offset = torch.tensor([[number * pixels]], dtype=torch.int32)
+        _scatter_nearest(points, matrix[None], offset, nearest, geometry)
+    return _images(nearest, geometry)
+
+
+def _hit_points(
+    image: npt.NDArray[np.float32], points: npt.NDArray[np.float32]
+) -> npt.NDArray[np.float32]:
+    """The pixel points [N, 3] of a range image's hit pixels (of points [H, W, 3])."""
+    hits = (image > 0).reshape(-1)  # compress: far cheaper than points[image > 0]
+    return np.compress(hits, points.reshape(-1, 3).astype(np.float32, copy=False), axis=0)
 
 
 def _motions(poses: npt.NDArray[np.float64], steps: int) -> npt.NDArray[np.float64]:
@@ -112,14 +154,31 @@ def rigid_prior(
     for image, points, pose in zip(
         window.ranges[-scans:], window.xyz[-scans:], window.poses[-scans:], strict=True
     ):
-        hits = (image > 0).reshape(-1)  # compress: far cheaper than points[image > 0]
-        clouds.append(
-            np.compress(hits, points.reshape(-1, 3).astype(np.float32, copy=False), axis=0)
-        )
+        clouds.append(_hit_points(image, points))
         transforms.append(motions @ np.linalg.solve(newest, pose))  # via the newest scan's frame
     images = render_ranges(clouds, np.stack(transforms), geometry)
     fill_holes(images, window.ranges[-1])
     return images
+
+
+def aligned_past(window: Window, geometry: SensorGeometry) -> npt.NDArray[np.float32]:
+    """The window's past scans [P, H, W] each rendered into the newest scan's frame by the
+    poses (the newest one as it is; EMPTY where no point): the static world the same in every
+    image, so what moved is the difference, what an aligned_input model takes; PriorError
+    when the window has no poses or pixel points."""
+    if window.poses is None or window.xyz is None:
+        raise PriorError(
+            "the aligned past needs the poses of the window's scans (ego-motion: odometry or "
+            "a source with poses); this window has none"
+        )
+    newest = window.poses[-1]
+    clouds = [
+        _hit_points(image, points)
+        for image, points in zip(window.ranges[:-1], window.xyz[:-1], strict=True)
+    ]
+    transforms = np.stack([np.linalg.solve(newest, pose) for pose in window.poses[:-1]])
+    rendered = render_each(clouds, transforms, geometry)
+    return np.concatenate([rendered, window.ranges[-1:]]).astype(np.float32, copy=False)
 
 
 def step_motion(window: Window) -> float:

@@ -70,8 +70,9 @@ class RepeatLast:
         past_range: npt.NDArray[np.float32],
         prior: npt.NDArray[np.float32] | None = None,
         motion: float | None = None,
+        aligned: npt.NDArray[np.float32] | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        assert prior is None and motion is None  # not conditioned: no prior_steps
+        assert prior is None and motion is None and aligned is None  # not conditioned
         ranges = repeat_last(past_range, FUTURE)
         return ranges, np.full_like(ranges, 10.0)
 

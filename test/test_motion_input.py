@@ -18,7 +18,7 @@ from pcpnet_ros.model.checkpoint import INPUT_LAYER_WEIGHT, read_checkpoint, wit
 from pcpnet_ros.model.config import SMALL
 from pcpnet_ros.model.errors import ConfigError, ModelError
 from pcpnet_ros.model.export import build_inference_module, export_model, npz_input, sample_input
-from pcpnet_ros.model.pcpnet import MOTION_CENTRE, MOTION_CHANNEL, MOTION_SCALE, PCPNet
+from pcpnet_ros.model.pcpnet import MOTION_CENTRE, MOTION_SCALE, PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime
 from pcpnet_ros.predictor import Predictor
 from pcpnet_ros.prior import PriorError, rigid_prior, step_motion
@@ -31,6 +31,7 @@ from model_presets import TINY, TINY_TRAINING_SPEC
 PAST = FUTURE = 5
 CONDITIONED = dataclasses.replace(SMALL, prior="rigid_world")
 MOVING = dataclasses.replace(CONDITIONED, motion_input=True)
+MOTION_CHANNEL = MOVING.motion_channel
 
 
 def _trained_motion(model: PCPNet, seed: int = 1) -> PCPNet:

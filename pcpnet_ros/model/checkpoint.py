@@ -31,6 +31,7 @@ __all__ = [
     "CheckpointError",
     "load_model",
     "read_checkpoint",
+    "with_aligned_input",
     "with_column_group",
     "with_motion_input",
 ]
@@ -133,7 +134,8 @@ def _torch_load(path: Path) -> Any:
 
 
 INPUT_LAYER_WEIGHT = "input_layer.conv.weight"
-"""The input layer's weights: the state_dict entry motion_input and column_group grow."""
+"""The input layer's weights: the state_dict entry motion_input, aligned_input and column_group
+grow."""
 
 
 def read_checkpoint(path: str | Path, config: PCPNetConfig | None = None) -> Checkpoint:
@@ -230,6 +232,20 @@ def with_motion_input(
     weight = grown[INPUT_LAYER_WEIGHT]
     zeros = weight.new_zeros((weight.size(0), column_group, *weight.shape[2:]))
     grown[INPUT_LAYER_WEIGHT] = torch.cat((weight, zeros), dim=1)
+    return grown
+
+
+def with_aligned_input(
+    state_dict: Mapping[str, torch.Tensor], config: PCPNetConfig
+) -> dict[str, torch.Tensor]:
+    """The weights of `config`'s network without aligned_input, grown by that channel (its
+    column_group input channels, before the step's motion): their weights are zero, so the
+    grown network computes what it did."""
+    grown = dict(state_dict)
+    weight = grown[INPUT_LAYER_WEIGHT]
+    at = config.aligned_channel * config.column_group
+    zeros = weight.new_zeros((weight.size(0), config.column_group, *weight.shape[2:]))
+    grown[INPUT_LAYER_WEIGHT] = torch.cat((weight[:, :at], zeros, weight[:, at:]), dim=1)
     return grown
 
 

@@ -64,6 +64,12 @@ class PCPNetConfig:
     images (a standing car's future is its newest scan; a moving one's is distorted and lies
     beyond the merged prior). It starts with zero weights: the network without it.
 
+    `aligned_input` (with a prior, off by default): a range channel after the prior's, the P
+    past scans each rendered into the newest scan's frame by the poses (prior.aligned_past), so
+    that the static world is the same in every image and a moving object is the difference
+    (in the first channel each scan is in its own frame and the network would have to undo the
+    ego-motion to find one). It starts with zero weights: the network without it.
+
     `column_group` (not in the authors' network, 1 by default): the network's layers run at
     1 / column_group of the image width, each group of that many adjacent columns entering the
     input layer as channels and leaving the output layer as channels (space-to-depth along the
@@ -85,6 +91,7 @@ class PCPNetConfig:
     residual: bool = False
     prior: str = ""
     motion_input: bool = False
+    aligned_input: bool = False
     column_group: int = 1
     geometry: SensorGeometry = KITTI_HDL64
     mean: tuple[float, ...] = field(default=KITTI_MEAN)
@@ -120,6 +127,8 @@ class PCPNetConfig:
             )
         if self.motion_input and not self.prior:
             raise ConfigError("motion_input needs a prior (the step's motion comes with it)")
+        if self.aligned_input and not self.prior:
+            raise ConfigError("aligned_input needs a prior (its poses align the past scans)")
         if self.prior and self.residual:
             raise ConfigError("a network with a prior predicts around it: residual must be off")
         if not 0.0 < self.mask_threshold < 1.0:
@@ -143,8 +152,8 @@ class PCPNetConfig:
 
     @property
     def input_channels(self) -> int:
-        """Input channels: the past ranges, the prior's images when there is a prior, and the
-        step's motion when motion_input."""
+        """Input channels: the past ranges, the prior's images when there is a prior, the
+        aligned past when aligned_input and the step's motion when motion_input."""
         return self.range_channels + self.motion_input
 
     @property
@@ -154,9 +163,19 @@ class PCPNetConfig:
 
     @property
     def range_channels(self) -> int:
-        """The input channels that hold ranges (standardised as ranges): the past ranges, and
-        the prior's images when there is a prior."""
-        return 1 + bool(self.prior)
+        """The input channels that hold ranges (standardised as ranges): the past ranges, the
+        prior's images when there is a prior and the aligned past when aligned_input."""
+        return 1 + bool(self.prior) + self.aligned_input
+
+    @property
+    def aligned_channel(self) -> int:
+        """The input channel of the aligned past (aligned_input), after the prior's."""
+        return 2
+
+    @property
+    def motion_channel(self) -> int:
+        """The input channel of the step's motion (motion_input), after the ranges."""
+        return self.range_channels
 
     @property
     def downsamplings(self) -> int:
@@ -256,6 +275,7 @@ class PCPNetConfig:
                 residual=bool(model.get("RESIDUAL", False)),
                 prior=str(model.get("PRIOR", "")),
                 motion_input=bool(model.get("MOTION_INPUT", False)),
+                aligned_input=bool(model.get("ALIGNED_INPUT", False)),
                 column_group=int(model.get("COLUMN_GROUP", 1)),
                 **sensor,
             )

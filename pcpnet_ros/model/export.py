@@ -16,7 +16,7 @@ from pcpnet_ros import __version__
 from pcpnet_ros.model.config import PCPNetConfig
 from pcpnet_ros.model.errors import ModelError
 from pcpnet_ros.model.inference import REWRITES, InferencePCPNet
-from pcpnet_ros.model.pcpnet import MOTION_CHANNEL, PCPNet
+from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.model.runtime import (
     METADATA_NAME,
     REDUCED_AGREEMENT_LIMIT,
@@ -85,15 +85,17 @@ def sample_input(config: PCPNetConfig, seed: int = 0) -> torch.Tensor:
     empty = torch.rand(shape, generator=generator) < 0.1
     sample = torch.where(empty, torch.full_like(ranges, EMPTY), ranges)
     if config.motion_input:
-        sample[:, MOTION_CHANNEL] = SAMPLE_MOTION
+        sample[:, config.motion_channel] = SAMPLE_MOTION
     return sample
 
 
 def npz_input(path: Path, config: PCPNetConfig) -> torch.Tensor:
     """The network's input [1, C, P, H, W] of an npz holding past_range [P, H, W] (and prior
-    [F, H, W] for a network with a prior, motion in metres for one with motion_input) or the
-    input itself as past_range [B, C, P, H, W]; ModelError naming what is missing."""
-    names = ("past_range", "prior") if config.prior else ("past_range",)
+    [F, H, W] for a network with a prior, aligned [P, H, W] for one with aligned_input, motion
+    in metres for one with motion_input) or the input itself as past_range [B, C, P, H, W];
+    ModelError naming what is missing."""
+    names: tuple[str, ...] = ("past_range", "prior") if config.prior else ("past_range",)
+    names += ("aligned",) if config.aligned_input else ()
     wanted = " and ".join(names + (("motion",) if config.motion_input else ()))
     try:
         with np.load(path) as archive:

@@ -20,7 +20,6 @@ from pcpnet_ros.range_image import EMPTY
 __all__ = [
     "MASK_PRIOR",
     "MOTION_CENTRE",
-    "MOTION_CHANNEL",
     "MOTION_SCALE",
     "PRIOR_OUTPUT_SCALE",
     "PCPNet",
@@ -31,9 +30,6 @@ __all__ = [
     "residual_outputs",
     "ungroup_columns",
 ]
-
-MOTION_CHANNEL = 2
-"""The input channel of the step's motion (motion_input), after the ranges and the prior."""
 
 MOTION_CENTRE, MOTION_SCALE = 0.5, 0.1
 """The motion channel is (metres - MOTION_CENTRE) / MOTION_SCALE. Centred near the training
@@ -126,7 +122,7 @@ def check_input(past_range: torch.Tensor, channels: int) -> None:
     """ValueError unless past_range is [B, channels, P, H, W]."""
     if past_range.dim() != 5 or past_range.shape[1] != channels:
         what = {1: "ranges", 2: "ranges and prior images"}.get(
-            channels, "ranges, prior images and the step's motion"
+            channels, "ranges, prior images and the aligned past or the step's motion"
         )
         raise ValueError(
             f"PCPNet wants [B, {channels}, P, H, W] {what}, got {tuple(past_range.shape)}"
@@ -135,8 +131,9 @@ def check_input(past_range: torch.Tensor, channels: int) -> None:
 
 class PCPNet(nn.Module):
     """Range-image sequence predictor: [B, C, P, H, W] metres -> (range, mask_logits), each
-    [B, F, H, W]; C is 1 (the past ranges) or, with a prior, 2 (then the prior's F images) and
-    with motion_input 3 (then the step's motion). Its layers see the columns in groups of
+    [B, F, H, W]; C is 1 (the past ranges) or, with a prior, 2 (then the prior's F images), one
+    more with aligned_input (the aligned past) and one more with motion_input (the step's
+    motion): config.input_channels. Its layers see the columns in groups of
     config.column_group (group_columns)."""
 
     def __init__(self, config: PCPNetConfig) -> None:
@@ -178,9 +175,14 @@ class PCPNet(nn.Module):
                 self.output_layer.conv.weight.mul_(PRIOR_OUTPUT_SCALE)
                 assert self.output_layer.conv.bias is not None
                 self.output_layer.conv.bias.zero_()
-                if config.motion_input:  # the network without it, until it learns to use it
-                    motion = slice(MOTION_CHANNEL * group, (MOTION_CHANNEL + 1) * group)
-                    self.input_layer.conv.weight[:, motion].zero_()
+                # the network without them, until it learns to use them
+                for channel, grown in (
+                    (config.aligned_channel, config.aligned_input),
+                    (config.motion_channel, config.motion_input),
+                ):
+                    if grown:
+                        weight = self.input_layer.conv.weight
+                        weight[:, channel * group : (channel + 1) * group].zero_()
 
     def normalize(self, past_range: torch.Tensor) -> torch.Tensor:
         """Standardised input (`normalize_input`): ranges 0 where the pixel is empty (EMPTY)."""

@@ -81,10 +81,16 @@ class ModelMetadata:
         return bool(self.config.get("motion_input", False))
 
     @property
+    def aligned_input(self) -> bool:
+        """True when the network also takes the past scans rendered into the newest scan's
+        frame (prior.aligned_past) as an input channel."""
+        return bool(self.config.get("aligned_input", False))
+
+    @property
     def input_channels(self) -> int:
-        """Channels of the network's input: the past ranges, then the prior's F images, then the
-        step's motion."""
-        return 1 + bool(self.prior) + self.motion_input
+        """Channels of the network's input: the past ranges, then the prior's F images, the
+        aligned past, the step's motion."""
+        return 1 + bool(self.prior) + self.aligned_input + self.motion_input
 
     @property
     def ego_motion(self) -> bool:
@@ -124,6 +130,7 @@ class ModelMetadata:
                     "channels": [
                         "past range",
                         *([f"{self.prior} prior"] if self.prior else []),
+                        *(["past in the newest frame"] if self.aligned_input else []),
                         *(["step motion (m, every pixel)"] if self.motion_input else []),
                     ],
                 },
@@ -167,12 +174,16 @@ def stack_input(
     past_range: npt.NDArray[np.float32],
     prior: npt.NDArray[np.float32] | None = None,
     motion: float | None = None,
+    aligned: npt.NDArray[np.float32] | None = None,
 ) -> npt.NDArray[np.float32]:
     """The network's input [C, P, H, W] of one window: its past ranges [P, H, W], then the
-    prior's images [F, H, W] and an image of the step's motion (metres) where given."""
+    prior's images [F, H, W], the aligned past [P, H, W] and an image of the step's motion
+    (metres) where given."""
     channels = [np.asarray(past_range, dtype=np.float32)]
     if prior is not None:
         channels.append(np.asarray(prior, dtype=np.float32))
+    if aligned is not None:
+        channels.append(np.asarray(aligned, dtype=np.float32))
     if motion is not None:
         channels.append(np.full_like(channels[0], motion))
     return np.stack(channels)
@@ -283,11 +294,13 @@ class ModelRuntime:
         past_range: npt.NDArray[np.float32],
         prior: npt.NDArray[np.float32] | None = None,
         motion: float | None = None,
+        aligned: npt.NDArray[np.float32] | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         """One window [P, H, W] (metres, -1 empty, oldest first), with the prior's images
-        [F, H, W] for a model that has a prior (metadata.prior) and the step's motion (metres)
-        for one with metadata.motion_input -> (range [F, H, W] metres, mask_logits [F, H, W]),
-        float32 numpy arrays on the CPU."""
+        [F, H, W] for a model that has a prior (metadata.prior), the step's motion (metres)
+        for one with metadata.motion_input and the aligned past [P, H, W] for one with
+        metadata.aligned_input -> (range [F, H, W] metres, mask_logits [F, H, W]), float32
+        numpy arrays on the CPU."""
         window = np.asarray(past_range, dtype=np.float32)
         if window.shape != self.input_shape:
             raise ModelError(
@@ -314,8 +327,20 @@ class ModelRuntime:
                     else "this model does not take the step's motion"
                 )
             )
+        if (aligned is None) == self.metadata.aligned_input:
+            raise ModelError(
+                f"{self.path}: "
+                + (
+                    "this model needs the past scans in the newest scan's frame (ego-motion: "
+                    "the poses of the window's scans)"
+                    if aligned is None
+                    else "this model does not take the aligned past"
+                )
+            )
         if prior is not None and np.shape(prior) != window.shape:
             raise ModelError(f"prior images must be {window.shape}, got {np.shape(prior)}")
-        tensor = torch.from_numpy(stack_input(window, prior, motion))[None]
+        if aligned is not None and np.shape(aligned) != window.shape:
+            raise ModelError(f"aligned past images must be {window.shape}, got {np.shape(aligned)}")
+        tensor = torch.from_numpy(stack_input(window, prior, motion, aligned))[None]
         predicted, mask_logits = self.forward(tensor)
         return predicted[0].cpu().numpy(), mask_logits[0].cpu().numpy()

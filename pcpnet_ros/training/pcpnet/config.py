@@ -50,6 +50,13 @@ NETWORK_FLAGS = (
         "with --init: its network gains the input with zero weights)",
     ),
     flag(
+        "--aligned-input",
+        action="store_true",
+        help="give the network with a prior the past scans rendered into the newest scan's "
+        "frame as an input (with --prior, or with --init: its network gains the input with "
+        "zero weights)",
+    ),
+    flag(
         "--column-group",
         type=int,
         metavar="N",
@@ -67,22 +74,29 @@ def network(args: argparse.Namespace) -> PCPNetConfig:
         raise TrainingError(
             f"--{chosen[0]} goes with --preset (--init keeps its checkpoint's network)"
         )
-    if args.init is not None and (args.motion_input or args.column_group):
+    grows = args.motion_input or args.aligned_input or args.column_group
+    if args.init is not None and grows:
         initial = read_checkpoint(args.init).config  # the checkpoint's network, grown
-        if args.motion_input and not initial.prior:
-            raise TrainingError(f"--motion-input: {args.init} has no prior to go with it")
+        for name in ("motion_input", "aligned_input"):
+            if getattr(args, name) and not initial.prior:
+                raise TrainingError(f"{flag_name(name)}: {args.init} has no prior to go with it")
         group = args.column_group or initial.column_group  # train() checks it can regroup
-        motion_input = initial.motion_input or args.motion_input
-        return replace(initial, motion_input=motion_input, column_group=group)
+        return replace(
+            initial,
+            motion_input=initial.motion_input or args.motion_input,
+            aligned_input=initial.aligned_input or args.aligned_input,
+            column_group=group,
+        )
     if args.model_config is None:
         return replace(
             PRESETS[args.preset],
             residual=args.residual,
             prior=args.prior or "",
             motion_input=args.motion_input,
+            aligned_input=args.aligned_input,
             column_group=args.column_group or 1,
         )
-    for name in ("motion_input", "column_group"):
+    for name in ("motion_input", "aligned_input", "column_group"):
         if getattr(args, name):
             raise TrainingError(
                 f"{flag_name(name)} goes with --preset; set {name} in --model-config"
@@ -158,6 +172,14 @@ class TrainingConfig(RunControl):
     semantic_weight: float | None = field(
         default=None, metadata=option(exact=True, help="alpha_S (default 1 with --semantic-model)")
     )
+    mover_weight: float = field(
+        default=0.0,
+        metadata=option(
+            exact=True,
+            help="alpha_V: weight of the range error on the true scans' moving objects (needs "
+            "labelled sources: simulated drives, SemanticKITTI; 0: off)",
+        ),
+    )
     max_grad_norm: float = field(
         default=0.0,
         metadata=option(
@@ -194,6 +216,8 @@ class TrainingConfig(RunControl):
             if not weight >= 0:
                 raise TrainingError(f"--semantic-weight {weight}: need 0 or more")
             object.__setattr__(self, "semantic_weight", weight)
+        if not self.mover_weight >= 0:
+            raise TrainingError(f"--mover-weight {self.mover_weight}: need 0 (off) or more")
         if not self.max_grad_norm >= 0:
             raise TrainingError(f"--max-grad-norm {self.max_grad_norm}: need 0 (off) or more")
         if self.prior_poses != "source" and not self.model.prior and self.init is None:

@@ -32,6 +32,7 @@ def hyper_parameters(config: PCPNetConfig, training: dict[str, Any]) -> dict[str
         "RESIDUAL": config.residual,
         "PRIOR": config.prior,
         "MOTION_INPUT": config.motion_input,
+        "ALIGNED_INPUT": config.aligned_input,
         "COLUMN_GROUP": config.column_group,
     }
     data = {

@@ -1,4 +1,9 @@
-"""The training loss L = L_R + L_M + alpha_S L_S + alpha_C L_C, differentiable.
+"""The training loss L = L_R + L_M + alpha_S L_S + alpha_C L_C + alpha_V L_V, differentiable.
+
+L_V (not in the paper) is the mean L1 range error on the pixels where the true future scan sees
+a moving class (labels: simulated drives, SemanticKITTI): movers are a few percent of the
+pixels, so L_R barely sees them and the rigid-world prior, which freezes them, is already
+nearly optimal for it.
 
 L_R and L_M are metrics.range_loss and mask_loss on the whole batch. L_C is the squared Chamfer
 distance (both directions, as metrics.chamfer) between the re-projected predicted points (mask >=
@@ -42,6 +47,7 @@ __all__ = [
     "SemanticTerm",
     "chamfer_loss",
     "load_semantic_term",
+    "mover_loss",
     "semantic_term_loss",
     "training_loss",
 ]
@@ -50,13 +56,14 @@ __all__ = [
 @dataclass(frozen=True)
 class LossTerms:
     """The total loss and its terms (chamfer is None when alpha_C = 0, semantic without a
-    semantic network: not computed)."""
+    semantic network, movers without mover pixels: not computed)."""
 
     total: torch.Tensor
     range: torch.Tensor
     mask: torch.Tensor
     chamfer: torch.Tensor | None
     semantic: torch.Tensor | None = None
+    movers: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -181,6 +188,15 @@ def chamfer_loss(
     return torch.stack(terms).mean() if terms else predicted_range.sum() * 0.0
 
 
+def mover_loss(
+    predicted_range: torch.Tensor, target_range: torch.Tensor, movers: torch.Tensor
+) -> torch.Tensor:
+    """L_V: mean |predicted - true range| over the mover pixels [B, F, H, W] (bool; 0 when
+    there is none)."""
+    errors = (predicted_range - target_range).abs()[movers]
+    return errors.mean() if errors.numel() else predicted_range.sum() * 0.0
+
+
 def training_loss(
     predicted_range: torch.Tensor,
     mask_logits: torch.Tensor,
@@ -191,9 +207,12 @@ def training_loss(
     points: int,
     seeds: Sequence[int],
     semantic: SemanticTerm | None = None,
+    movers: torch.Tensor | None = None,
+    mover_weight: float = 0.0,
 ) -> LossTerms:
-    """L_R + L_M + alpha_S L_S + chamfer_weight * L_C on outputs and targets [B, F, H, W]
-    (fp32); L_S only with a `semantic` term."""
+    """L_R + L_M + alpha_S L_S + chamfer_weight * L_C + mover_weight * L_V on outputs and
+    targets [B, F, H, W] (fp32); L_S only with a `semantic` term, L_V only with `movers`
+    [B, F, H, W]."""
     ranges, logits = predicted_range.float(), mask_logits.float()
     l_r, l_m = range_loss(ranges, target_range), mask_loss(logits, target_range)
     total, l_s, l_c = l_r + l_m, None, None
@@ -203,4 +222,8 @@ def training_loss(
     if chamfer_weight != 0:
         l_c = chamfer_loss(ranges, logits, target_range, geometry, mask_threshold, points, seeds)
         total = total + chamfer_weight * l_c
-    return LossTerms(total, l_r, l_m, l_c, l_s)
+    l_v = None
+    if movers is not None:
+        l_v = mover_loss(ranges, target_range, movers)
+        total = total + mover_weight * l_v
+    return LossTerms(total, l_r, l_m, l_c, l_s, l_v)

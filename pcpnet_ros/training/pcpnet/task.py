@@ -20,7 +20,12 @@ import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
-from pcpnet_ros.model.checkpoint import read_checkpoint, with_column_group, with_motion_input
+from pcpnet_ros.model.checkpoint import (
+    read_checkpoint,
+    with_aligned_input,
+    with_column_group,
+    with_motion_input,
+)
 from pcpnet_ros.model.export import export_model
 from pcpnet_ros.model.fast_training import fast_training_module
 from pcpnet_ros.model.pcpnet import PCPNet
@@ -29,7 +34,13 @@ from pcpnet_ros.training.distributed import Processes, data_parallel
 from pcpnet_ros.training.errors import TrainingError
 from pcpnet_ros.training.loop import CHECKPOINT, LOOP_COLUMNS, run
 from pcpnet_ros.training.pcpnet.config import TrainingConfig
-from pcpnet_ros.training.pcpnet.data import WindowSet, cached_source, load_batch, network_input
+from pcpnet_ros.training.pcpnet.data import (
+    WindowSet,
+    cached_source,
+    load_batch,
+    network_input,
+    split_movers,
+)
 from pcpnet_ros.training.pcpnet.lightning import hyper_parameters
 from pcpnet_ros.training.pcpnet.loss import SemanticTerm, load_semantic_term, training_loss
 from pcpnet_ros.training.pcpnet.validation import (
@@ -55,8 +66,9 @@ __all__ = [
 MODEL_FILE, LOG, CURVES = "model.pt", "training.csv", "curves.png"
 """File names in the output folder (besides the loop's CHECKPOINT)."""
 
-LOSSES = ("loss", "range_loss", "mask_loss", "chamfer_loss", "semantic_loss")
-"""The step's loss columns: L, L_R, L_M, L_C, L_S (the last two empty when not computed)."""
+LOSSES = ("loss", "range_loss", "mask_loss", "chamfer_loss", "semantic_loss", "mover_loss")
+"""The step's loss columns: L, L_R, L_M, L_C, L_S, L_V (the last three empty when not
+computed)."""
 
 TRAINING_KEY = "pcpnet_ros_training"
 """Checkpoint entry holding what a resumed run needs beyond Lightning's keys."""
@@ -119,13 +131,21 @@ class PCPNetTask:
             self.stored_config["semantic_model_sha256"] = self.semantic.sha256
         shape = model.geometry, model.past_steps, model.future_steps
         prior = model.prior, config.prior_poses
+        movers, aligned = config.mover_weight > 0, model.aligned_input
         self.windows = WindowSet(
-            [cached_source(spec, *shape, config.cache, *prior) for spec in config.train],
+            [
+                cached_source(spec, *shape, config.cache, *prior, movers, aligned)
+                for spec in config.train
+            ],
             motion=model.motion_input,
             min_step=config.min_step,
+            movers=movers,
         )
         if config.val and processes.main:
-            val = [cached_source(spec, *shape, config.cache, *prior) for spec in config.val]
+            val = [
+                cached_source(spec, *shape, config.cache, *prior, aligned=aligned)
+                for spec in config.val
+            ]
             self.validation = Validation(
                 val, config.val_windows, model, config.batch_size, config.min_step
             )
@@ -138,10 +158,16 @@ class PCPNetTask:
             initial = read_checkpoint(config.init)
             state = initial.state_dict
             if config.model.column_group != initial.config.column_group:
-                regrouped = replace(config.model, motion_input=initial.config.motion_input)
+                regrouped = replace(
+                    config.model,
+                    motion_input=initial.config.motion_input,
+                    aligned_input=initial.config.aligned_input,
+                )
                 state = with_column_group(state, regrouped)
             if config.model.motion_input and not initial.config.motion_input:
                 state = with_motion_input(state, config.model.column_group)
+            if config.model.aligned_input and not initial.config.aligned_input:
+                state = with_aligned_input(state, config.model)
             self.model.load_state_dict(state)
         self.model.to(processes.device)
         # the fast forward shares model's modules, so the synchronised batch norms reach both
@@ -156,8 +182,8 @@ class PCPNetTask:
     def step(
         self, net: nn.Module, optimizer: torch.optim.Optimizer, indices: list[int], epoch: int
     ) -> torch.Tensor:
-        """One optimiser step over accumulated micro-batches; (L, L_R, L_M, L_C, L_S) averaged
-        over them (L_C, L_S NaN when not computed)."""
+        """One optimiser step over accumulated micro-batches; (L, L_R, L_M, L_C, L_S, L_V)
+        averaged over them (L_C, L_S, L_V NaN when not computed)."""
         config, micro = self.config, self.config.batch_size
         past, future = config.model.past_steps, config.model.future_steps
         batches = [
@@ -174,13 +200,16 @@ class PCPNetTask:
         optimizer.zero_grad(set_to_none=True)
         totals = torch.zeros(len(LOSSES))
         for number, (batch, seeds) in enumerate(batches):
-            images = batch.to(self.device)
+            images, movers = batch.to(self.device), None
+            if self.windows.movers:
+                images, movers = split_movers(images, future)
             accumulating = number < len(batches) - 1 and isinstance(net, DistributedDataParallel)
             with net.no_sync() if accumulating else contextlib.nullcontext():  # type: ignore[operator]
                 with torch.autocast(
                     self.device.type, self.dtype, enabled=self.dtype != torch.float32
                 ):
-                    ranges, logits = net(network_input(images, past, future))
+                    inputs = network_input(images, past, future, config.model.aligned_input)
+                    ranges, logits = net(inputs)
                 terms = training_loss(
                     ranges,
                     logits,
@@ -191,12 +220,15 @@ class PCPNetTask:
                     config.chamfer_points,
                     seeds,
                     self.semantic,
+                    movers,
+                    config.mover_weight,
                 )
                 self.scaler.scale(terms.total / len(batches)).backward()  # type: ignore[no-untyped-call]
             missing = torch.tensor(float("nan"))
             chamfer = missing if terms.chamfer is None else terms.chamfer
             l_s = missing if terms.semantic is None else terms.semantic
-            values = torch.stack([terms.total, terms.range, terms.mask, chamfer, l_s])
+            l_v = missing if terms.movers is None else terms.movers
+            values = torch.stack([terms.total, terms.range, terms.mask, chamfer, l_s, l_v])
             totals += values.detach().cpu() / len(batches)
         if config.max_grad_norm > 0:  # the spike that diverged the first conditioned run
             self.scaler.unscale_(optimizer)
@@ -216,13 +248,14 @@ class PCPNetTask:
     def cells(self, losses: torch.Tensor | None, scores: Scores | None) -> dict[str, Any]:
         values: dict[str, Any] = {}
         if losses is not None:
-            loss, l_r, l_m, l_c, l_s = (float(value) for value in losses)
+            loss, l_r, l_m, l_c, l_s, l_v = (float(value) for value in losses)
             values = {
                 "loss": loss,
                 "range_loss": l_r,
                 "mask_loss": l_m,
                 "chamfer_loss": None if np.isnan(l_c) else l_c,
                 "semantic_loss": None if np.isnan(l_s) else l_s,
+                "mover_loss": None if np.isnan(l_v) else l_v,
             }
         return values if scores is None else {**values, **score_cells(scores)}
 
@@ -272,13 +305,16 @@ class PCPNetTask:
 
 def train(config: TrainingConfig, log: Callable[[str], None] = print) -> TrainingResult:
     """Run `config` (continuing config.resume; from config.init's network and weights when
-    given, gaining the step-motion input or the column groups when config.model has them) in
+    given, gaining the step-motion or aligned-past input or the column groups when config.model
+    has them) in
     every process of a torchrun or initialised process group, rank 0 writing. Raises
     TrainingError (or a source's error) on a bad input."""
     if config.init is not None:
         initial = read_checkpoint(config.init).config
-        if config.model.motion_input and not initial.prior:
-            raise TrainingError(f"{config.init}: the step's motion needs a network with a prior")
+        if (config.model.motion_input or config.model.aligned_input) and not initial.prior:
+            raise TrainingError(
+                f"{config.init}: the step's motion and the aligned past need a network with a prior"
+            )
         group = config.model.column_group
         if group not in (1, initial.column_group) and initial.column_group != 1:
             raise TrainingError(
@@ -288,6 +324,7 @@ def train(config: TrainingConfig, log: Callable[[str], None] = print) -> Trainin
         grown = replace(
             initial,
             motion_input=initial.motion_input or config.model.motion_input,
+            aligned_input=initial.aligned_input or config.model.aligned_input,
             column_group=initial.column_group if group == 1 else group,
         )
         config = replace(config, model=grown)

@@ -173,7 +173,8 @@ class Validation:
             chosen = self.windows[first : first + self.batch]
             motion = self.config.motion_input
             images = np.stack([source.window(number, motion) for source, number in chosen])
-            inputs = network_input(torch.from_numpy(images), past, future)
+            aligned = self.config.aligned_input
+            inputs = network_input(torch.from_numpy(images), past, future, aligned)
             ranges, logits = forward.batch(inputs)
             for window, predicted, mask_logits in zip(images, ranges, logits, strict=True):
                 clouds = predictor.from_output(predicted, mask_logits).points
@@ -204,10 +205,12 @@ class _Forward:
         past_range: npt.NDArray[np.float32],
         prior: npt.NDArray[np.float32] | None = None,
         motion: float | None = None,
+        aligned: npt.NDArray[np.float32] | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-        """[P, H, W] (and prior [F, H, W], the step's motion) -> (range, mask_logits), each
-        [F, H, W]."""
-        ranges, logits = self.batch(torch.from_numpy(stack_input(past_range, prior, motion))[None])
+        """[P, H, W] (and prior [F, H, W], the step's motion, the aligned past [P, H, W]) ->
+        (range, mask_logits), each [F, H, W]."""
+        stacked = stack_input(past_range, prior, motion, aligned)
+        ranges, logits = self.batch(torch.from_numpy(stacked)[None])
         return ranges[0], logits[0]
 
 

@@ -178,7 +178,7 @@ def aligned_past(window: Window, geometry: SensorGeometry) -> npt.NDArray[np.flo
     ]
     transforms = np.stack([np.linalg.solve(newest, pose) for pose in window.poses[:-1]])
     rendered = render_each(clouds, transforms, geometry)
-    return np.concatenate([rendered, window.ranges[-1:]]).astype(np.float32, copy=False)
+    return np.concatenate([rendered, window.ranges[-1:]])
 
 
 def step_motion(window: Window) -> float:

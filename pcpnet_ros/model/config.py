@@ -170,7 +170,7 @@ class PCPNetConfig:
     @property
     def aligned_channel(self) -> int:
         """The input channel of the aligned past (aligned_input), after the prior's."""
-        return 2
+        return 1 + bool(self.prior)
 
     @property
     def motion_channel(self) -> int:

@@ -289,6 +289,12 @@ class ModelRuntime:
             predicted, mask_logits = self.module(past_range.to(self.device, torch.float32))
         return predicted.float(), mask_logits.float()
 
+    def _check_given(self, given: bool, wanted: bool, needs: str, refuses: str) -> None:
+        """ModelError "this model <needs>" for an input it wants and was not given, "this model
+        <refuses>" for one it was given and does not take."""
+        if given != wanted:
+            raise ModelError(f"{self.path}: this model {refuses if given else needs}")
+
     def predict(
         self,
         past_range: npt.NDArray[np.float32],
@@ -307,36 +313,26 @@ class ModelRuntime:
                 f"predict wants past ranges of shape {self.input_shape} (P, H, W), got "
                 f"{window.shape}"
             )
-        if (prior is None) != (not self.metadata.prior):
-            raise ModelError(
-                f"{self.path}: "
-                + (
-                    f"this model predicts around a {self.metadata.prior} prior and needs its "
-                    "images (ego-motion: the poses of the window's scans)"
-                    if prior is None
-                    else "this model has no prior (it sees the past ranges only)"
-                )
-            )
-        if (motion is None) == self.metadata.motion_input:
-            raise ModelError(
-                f"{self.path}: "
-                + (
-                    "this model needs the step's motion (ego-motion: the poses of the window's "
-                    "scans)"
-                    if motion is None
-                    else "this model does not take the step's motion"
-                )
-            )
-        if (aligned is None) == self.metadata.aligned_input:
-            raise ModelError(
-                f"{self.path}: "
-                + (
-                    "this model needs the past scans in the newest scan's frame (ego-motion: "
-                    "the poses of the window's scans)"
-                    if aligned is None
-                    else "this model does not take the aligned past"
-                )
-            )
+        poses = "(ego-motion: the poses of the window's scans)"
+        metadata = self.metadata
+        self._check_given(
+            prior is not None,
+            bool(metadata.prior),
+            f"predicts around a {metadata.prior} prior and needs its images {poses}",
+            "has no prior (it sees the past ranges only)",
+        )
+        self._check_given(
+            motion is not None,
+            metadata.motion_input,
+            f"needs the step's motion {poses}",
+            "does not take the step's motion",
+        )
+        self._check_given(
+            aligned is not None,
+            metadata.aligned_input,
+            f"needs the past scans in the newest scan's frame {poses}",
+            "does not take the aligned past",
+        )
         if prior is not None and np.shape(prior) != window.shape:
             raise ModelError(f"prior images must be {window.shape}, got {np.shape(prior)}")
         if aligned is not None and np.shape(aligned) != window.shape:

@@ -56,7 +56,7 @@ __all__ = [
 @dataclass(frozen=True)
 class LossTerms:
     """The total loss and its terms (chamfer is None when alpha_C = 0, semantic without a
-    semantic network, movers without mover pixels: not computed)."""
+    semantic network, movers without a mover-weighted loss: not computed)."""
 
     total: torch.Tensor
     range: torch.Tensor

@@ -29,6 +29,7 @@ __all__ = [
     "CERTAIN_MASK_LOGIT",
     "LABELLINGS",
     "STANDING_STEP",
+    "ModelInputs",
     "ModelOutput",
     "Prediction",
     "Predictor",
@@ -90,6 +91,21 @@ class ModelOutput:
 
 
 @dataclass(frozen=True)
+class ModelInputs:
+    """A full window and what the network takes beside its ranges (`Predictor.inputs`): the
+    prior [F, H, W], the aligned past [P, H, W] and the step's motion where the model takes
+    them, the seconds their rendering took, and whether the window is a standing sensor's
+    (then nothing is rendered: STANDING_STEP)."""
+
+    window: Window
+    prior: npt.NDArray[np.float32] | None = None
+    aligned: npt.NDArray[np.float32] | None = None
+    motion: float | None = None
+    prior_seconds: float = 0.0
+    standing: bool = False
+
+
+@dataclass(frozen=True)
 class Prediction:
     """F future steps: range images with rejected pixels set to -1 and the mask; points are
     re-projected on demand, so steps nobody uses cost nothing. `model_seconds` is the forward pass
@@ -126,7 +142,8 @@ class Predictor:
     `motion_input` gives such a model the step's motion too, `aligned_input` its past scans in
     the newest scan's frame (prior.aligned_past); `standing_step` (metres, 0: never)
     is the step below which such a model's window is a standing sensor's (STANDING_STEP);
-    `labelling` (of LABELLINGS) is how `label_window` labels."""
+    `labelling` (of LABELLINGS) is how `label_window` labels; `render_threads` how many
+    threads render the prior (the node's two cores; evaluate and train run one per worker)."""
 
     def __init__(
         self,
@@ -139,6 +156,7 @@ class Predictor:
         motion_input: bool = False,
         standing_step: float = STANDING_STEP,
         aligned_input: bool = False,
+        render_threads: int = 1,
     ) -> None:
         if not 0.0 < mask_threshold < 1.0:
             raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
@@ -146,6 +164,8 @@ class Predictor:
             raise ValueError(f"labelling must be one of {', '.join(LABELLINGS)}, got {labelling!r}")
         if not standing_step >= 0.0:
             raise ValueError(f"standing_step must be >= 0 metres, got {standing_step}")
+        if render_threads < 1:
+            raise ValueError(f"render_threads must be >= 1, got {render_threads}")
         self.model = model
         self.geometry = geometry
         self.mask_threshold = mask_threshold
@@ -155,6 +175,7 @@ class Predictor:
         self.aligned_input = aligned_input
         self.standing_step = standing_step
         self.labelling = labelling
+        self.render_threads = render_threads
         # sigmoid(logit) >= threshold  <=>  logit >= log(threshold / (1 - threshold))
         self._logit_threshold = math.log(mask_threshold / (1.0 - mask_threshold))
 
@@ -209,12 +230,14 @@ class Predictor:
         semantics = carry_window(self.labeller, window, prediction.range, steps)
         return replace(prediction, semantics=semantics)
 
-    def prior(self, window: Window) -> npt.NDArray[np.float32] | None:
-        """The window's rigid-world prior [F, H, W] when the model has one, else None;
-        prior.PriorError when the window has no ego-motion."""
+    def prior(self, window: Window, threads: int | None = None) -> npt.NDArray[np.float32] | None:
+        """The window's rigid-world prior [F, H, W] when the model has one (rendered on
+        `threads`, default render_threads), else None; prior.PriorError when the window has no
+        ego-motion."""
         if not self.prior_steps:
             return None
-        return rigid_prior(window, self.prior_steps, self.geometry)
+        threads = self.render_threads if threads is None else threads
+        return rigid_prior(window, self.prior_steps, self.geometry, threads=threads)
 
     def aligned(self, window: Window) -> npt.NDArray[np.float32] | None:
         """The window's past scans in its newest scan's frame [P, H, W] when the model takes
@@ -237,34 +260,49 @@ class Predictor:
             return False
         return step_motion(window) < self.standing_step
 
-    def output_window(self, window: Window) -> ModelOutput:
-        """A full window's F steps before masking: for a standing sensor its newest range image
-        repeated with certain logits; else the model on its ranges and, for a model with a prior,
-        the prior rendered from its poses and pixel points (and with motion_input, the step's
-        motion; with aligned_input, the aligned past, its time counted in the prior's)."""
+    def inputs(self, window: Window, render_threads: int | None = None) -> ModelInputs:
+        """What the network takes beside a full window's ranges, rendered from its poses and
+        pixel points as the model asks (prior on `render_threads`, default the Predictor's;
+        aligned past; step motion; nothing for a standing sensor's window): a stage of its own,
+        so the node renders window n + 1's while the network runs on window n;
+        prior.PriorError when the window has no ego-motion."""
         if self.standing(window):
-            newest = repeat_last(window.ranges, self.prior_steps)
+            return ModelInputs(window, standing=True)
+        start = time.perf_counter()
+        prior, aligned = self.prior(window, render_threads), self.aligned(window)
+        rendered = time.perf_counter() - start
+        return ModelInputs(window, prior, aligned, self.motion(window), rendered)
+
+    def output_window(self, window: Window) -> ModelOutput:
+        """A full window's F steps before masking (`output` of its `inputs`)."""
+        return self.output(self.inputs(window))
+
+    def output(self, inputs: ModelInputs) -> ModelOutput:
+        """A window's F steps before masking: for a standing sensor its newest range image
+        repeated with certain logits; else the model on its ranges and `inputs`."""
+        ranges = inputs.window.ranges
+        if inputs.standing:
+            newest = repeat_last(ranges, self.prior_steps)
             return ModelOutput(newest, certain_logits(newest), standing=True)
         start = time.perf_counter()
-        prior, aligned = self.prior(window), self.aligned(window)
-        rendered = time.perf_counter() - start
-        motion = self.motion(window)
-        start = time.perf_counter()
-        ranges, logits = self.model.predict(window.ranges, prior, motion, aligned)
-        return ModelOutput(ranges, logits, time.perf_counter() - start, rendered)
+        output = self.model.predict(ranges, inputs.prior, inputs.motion, inputs.aligned)
+        seconds = time.perf_counter() - start
+        return ModelOutput(*output, seconds, inputs.prior_seconds)
 
     def predict_window(
-        self, window: Window, label_steps: Sequence[int] | None = None
+        self, window: Window | ModelInputs, label_steps: Sequence[int] | None = None
     ) -> Prediction:
-        """`predict` on a full window (`output_window`: a standing sensor's newest scan, else the
-        model with the window's prior and step motion as it needs them), masked and labelled."""
-        output = self.output_window(window)
+        """`predict` on a full window or its `inputs` (`output`: a standing sensor's newest scan,
+        else the model with the window's prior and step motion as it needs them), masked and
+        labelled."""
+        inputs = window if isinstance(window, ModelInputs) else self.inputs(window)
+        output = self.output(inputs)
         prediction = replace(
             self.from_output(output.range, output.mask_logits, output.model_seconds),
             prior_seconds=output.prior_seconds,
             standing=output.standing,
         )
-        return self.label(prediction, window.remission, label_steps)
+        return self.label(prediction, inputs.window.remission, label_steps)
 
     def from_output(
         self,
@@ -283,9 +321,11 @@ def model_predictor(
     labeller: Labeller | None = None,
     labelling: str = "predicted",
     standing_step: float = STANDING_STEP,
+    render_threads: int = 1,
 ) -> Predictor:
     """The Predictor of a loaded model file as its metadata asks: its geometry and mask threshold,
-    a conditioned model's prior (F steps) and step motion, with `labeller` labelling its way."""
+    a conditioned model's prior (F steps, rendered on `render_threads`) and step motion, with
+    `labeller` labelling its way."""
     metadata = runtime.metadata
     return Predictor(
         runtime,
@@ -297,4 +337,5 @@ def model_predictor(
         motion_input=metadata.motion_input,
         standing_step=standing_step,
         aligned_input=metadata.aligned_input,
+        render_threads=render_threads,
     )

@@ -11,8 +11,10 @@ pixel-edge recomputation: a prior, not a measurement), so the node, `evaluate` a
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import numpy.typing as npt
@@ -84,21 +86,43 @@ def _images(nearest: torch.Tensor, geometry: SensorGeometry) -> npt.NDArray[np.f
     return images.reshape(-1, *geometry.shape)
 
 
+@functools.cache
+def _helpers(count: int) -> ThreadPoolExecutor:
+    """`count` threads rendering clouds beside the caller's (torch's operators release the
+    GIL, so two clouds render on two cores at once)."""
+    return ThreadPoolExecutor(count, thread_name_prefix="pcpnet-render")
+
+
 def render_ranges(
     clouds: Sequence[npt.NDArray[np.float32]],
     transforms: npt.NDArray[np.float64],
     geometry: SensorGeometry,
+    threads: int = 1,
 ) -> npt.NDArray[np.float32]:
     """Range images [F, H, W] (EMPTY where no point) of the clouds [N_s, 3] seen through
     transforms [S, F, 4, 4] (cloud s at step k: T[s, k] @ points), the nearest point of any
-    cloud winning each pixel."""
+    cloud winning each pixel; with `threads` > 1, clouds render on that many threads at once,
+    each into a buffer of its own (the minimum is the same in any order)."""
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    if len(transforms) != len(clouds):
+        raise ValueError(f"{len(clouds)} clouds but {len(transforms)} sets of transforms")
     steps, pixels = transforms.shape[1], geometry.height * geometry.width
     matrices = torch.from_numpy(transforms.astype(np.float32))
     offsets = torch.arange(0, steps * pixels, pixels, dtype=torch.int32)[:, None]
-    nearest = torch.full((steps * pixels,), math.inf)
-    for points, matrix in zip(clouds, matrices, strict=True):
-        _scatter_nearest(points, matrix, offsets, nearest, geometry)
-    return _images(nearest, geometry)
+    lanes = max(1, min(threads, len(clouds)))
+    buffers = [torch.full((steps * pixels,), math.inf) for _ in range(lanes)]
+
+    def render(lane: int) -> None:
+        for number in range(lane, len(clouds), lanes):
+            _scatter_nearest(clouds[number], matrices[number], offsets, buffers[lane], geometry)
+
+    helped = [_helpers(lanes - 1).submit(render, lane) for lane in range(1, lanes)]
+    render(0)
+    for lane, future in enumerate(helped, 1):
+        future.result()
+        torch.minimum(buffers[0], buffers[lane], out=buffers[0])
+    return _images(buffers[0], geometry)
 
 
 def render_each(
@@ -137,10 +161,15 @@ def _motions(poses: npt.NDArray[np.float64], steps: int) -> npt.NDArray[np.float
 
 
 def rigid_prior(
-    window: Window, future_steps: int, geometry: SensorGeometry, scans: int = PRIOR_SCANS
+    window: Window,
+    future_steps: int,
+    geometry: SensorGeometry,
+    scans: int = PRIOR_SCANS,
+    threads: int = 1,
 ) -> npt.NDArray[np.float32]:
     """The prior range images [F, H, W] (EMPTY where empty) of a window with poses and pixel
-    points; PriorError when it has none (a stream without ego-motion)."""
+    points, its scans rendered on `threads` threads; PriorError when it has none (a stream
+    without ego-motion)."""
     if window.poses is None or window.xyz is None:
         raise PriorError(
             "the rigid-world prior needs the poses of the window's scans (ego-motion: odometry "
@@ -156,9 +185,22 @@ def rigid_prior(
     ):
         clouds.append(_hit_points(image, points))
         transforms.append(motions @ np.linalg.solve(newest, pose))  # via the newest scan's frame
-    images = render_ranges(clouds, np.stack(transforms), geometry)
-    fill_holes(images, window.ranges[-1])
+    images = render_ranges(clouds, np.stack(transforms), geometry, threads)
+    _fill_holes(images, window.ranges[-1], threads)
     return images
+
+
+def _fill_holes(
+    images: npt.NDArray[np.float32], newest_range: npt.NDArray[np.float32], threads: int
+) -> None:
+    """`baselines.fill_holes` in place, the steps split over `threads` threads (each step's
+    holes are filled from that step alone; numpy releases the GIL)."""
+    lanes = max(1, min(threads, len(images)))
+    parts = np.array_split(images, lanes)  # views of the contiguous steps
+    helped = [_helpers(lanes - 1).submit(fill_holes, part, newest_range) for part in parts[1:]]
+    fill_holes(parts[0], newest_range)
+    for future in helped:
+        future.result()
 
 
 def aligned_past(window: Window, geometry: SensorGeometry) -> npt.NDArray[np.float32]:

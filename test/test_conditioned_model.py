@@ -94,6 +94,21 @@ def test_the_prior_equals_its_straightforward_computation(real_window: Evaluatio
     np.testing.assert_array_equal(prior.view(np.uint32), reference.view(np.uint32))
 
 
+def test_the_prior_on_two_threads_is_the_prior_on_one(real_window: EvaluationWindow) -> None:
+    """The node renders its two scans on two threads, each into a buffer of its own: the same
+    bits as one thread (and as three, with a cloud left over)."""
+    past = real_window.past
+    one = rigid_prior(past, FUTURE, KITTI_HDL64)
+    for threads in (2, 3):
+        threaded = rigid_prior(past, FUTURE, KITTI_HDL64, threads=threads)
+        np.testing.assert_array_equal(threaded.view(np.uint32), one.view(np.uint32))
+    three = rigid_prior(past, FUTURE, KITTI_HDL64, scans=3)
+    np.testing.assert_array_equal(rigid_prior(past, FUTURE, KITTI_HDL64, scans=3, threads=2), three)
+    assert not np.array_equal(three, one)  # the third scan is rendered, not dropped
+    with pytest.raises(ValueError, match="threads must be >= 1"):
+        rigid_prior(past, FUTURE, KITTI_HDL64, threads=0)
+
+
 def test_an_untrained_conditioned_network_predicts_its_prior(
     conditioned_model: Path, placeholder_model: Path, real_window: EvaluationWindow
 ) -> None:
@@ -110,6 +125,12 @@ def test_an_untrained_conditioned_network_predicts_its_prior(
     kept = prediction.mask
     assert np.median(np.abs(prediction.range[kept] - prior[kept])) < 0.05
     assert prediction.prior_seconds > 0
+    # the node's two stages: the inputs rendered first (its intake thread), the network after
+    inputs = predictor.inputs(real_window.past)
+    assert inputs.prior is not None and inputs.motion is None and not inputs.standing
+    np.testing.assert_array_equal(inputs.prior, prior)
+    staged = predictor.predict_window(inputs)
+    np.testing.assert_array_equal(staged.range, prediction.range)
 
 
 class _Unused:
@@ -130,6 +151,8 @@ def test_a_standing_sensor_s_window_is_its_newest_scan_without_the_network(
     predictor = Predictor(_Unused(), KITTI_HDL64, 0.5, prior_steps=FUTURE)
     assert predictor.standing(standing) and predictor.standing(creeping_window)
     assert not predictor.standing(moving)
+    inputs = predictor.inputs(creeping_window)
+    assert inputs.standing and inputs.prior is None  # nothing rendered for it
     prediction = predictor.predict_window(creeping_window)
     assert prediction.standing and prediction.model_seconds == 0.0
     newest = repeat_last(moving.ranges, FUTURE)

@@ -17,7 +17,7 @@ from pcpnet_ros.semantics.errors import SemanticModelError
 from pcpnet_ros.semantics.labelling import Labeller, open_labeller
 from pcpnet_ros.semantics.runtime import default_semantic_model_path
 
-__all__ = ["Models", "ego_motion_text", "network_threads", "open_models"]
+__all__ = ["PRIOR_RENDER_THREADS", "Models", "ego_motion_text", "network_threads", "open_models"]
 
 
 @dataclass(frozen=True)
@@ -28,6 +28,12 @@ class Models:
     runtime: ModelRuntime
     labeller: Labeller | None
     predictor: Predictor
+
+
+PRIOR_RENDER_THREADS = 2
+"""Threads that render the node's prior (its two newest scans, one each) where the CPU has
+the cores: the prior is on the path from a scan to its forecast, and the network of the window
+before is done by then."""
 
 
 def network_threads(setting: int, cores: int) -> int:
@@ -58,6 +64,7 @@ def open_models(
         labeller,
         labelling=_labelling(settings, labeller, info),
         standing_step=settings.standing_step,
+        render_threads=min(PRIOR_RENDER_THREADS, cores),
     )
     if metadata.is_placeholder:
         warn(

@@ -4,7 +4,7 @@
 # value succeeds, so `ros2 param load` of a `ros2 param dump` works): model_path,
 # semantics, semantic_model_path, device, precision, network_threads, input_topic, output_qos_depth,
 # labelling, semantic_encoding, diagnostics_period, ego_motion, kiss_icp_voxel_size,
-# kiss_icp_point_stride, odometry_topic, odometry_extrinsic, odometry_frame.
+# kiss_icp_point_stride, kiss_icp_speculate, odometry_topic, odometry_extrinsic, odometry_frame.
 # Standard node parameters (use_sim_time, ...) are accepted as for any ROS 2 node.
 pcpnet_predictor:
   ros__parameters:
@@ -89,6 +89,11 @@ pcpnet_predictor:
     # KISS-ICP registers every n-th point of a scan (1 .. 16): 2 keeps the step errors of every
     # point on simulated drives and halves a KITTI scan's registration time (see README).
     kiss_icp_point_stride: 2
+    # On a settled track (8 scans registered in a row), predict each window from its newest
+    # scan's pose guessed at the last step's motion while KISS-ICP registers it: the forecast
+    # is published once the registration confirms the guess (within 0.1 m and 0.5 deg), else
+    # predicted again from the registered pose. false: every window waits for KISS-ICP.
+    kiss_icp_speculate: true
     # frame_id of pcpnet/odometry with kiss_icp: the frame of the odometry's first scan. With
     # odometry_topic the messages keep the odometry's own frame_id.
     odometry_frame: pcpnet_odom

@@ -25,6 +25,7 @@ import numpy.typing as npt
 from pcpnet_ros.odometry import (
     MAX_RANGE,
     MIN_RANGE,
+    SETTLED_SCANS,
     VOXEL_SIZE,
     OdometryError,
     StreamOdometry,
@@ -46,8 +47,8 @@ CLOSE_TIMEOUT_S = 5.0
 class OdometryProcess:
     """StreamOdometry's register / coast / reset, run in a child process, registering every
     `point_stride`-th point of a scan (`register`, or `submit` then `collect` to work while the
-    child registers); `close` at the end. OdometryError as StreamOdometry raises it, or when
-    the child is gone."""
+    child registers); `guess`, the next scan's pose on a settled track; `close` at the end.
+    OdometryError as StreamOdometry raises it, or when the child is gone."""
 
     def __init__(
         self,
@@ -71,11 +72,22 @@ class OdometryProcess:
         theirs.close()
         self._connection = Connection(ours.detach())
         self.scans = 0
+        self._track: list[npt.NDArray[np.float64]] = []  # the last two poses of the track
+        self._in_a_row = 0  # scans registered since the last reset or coast
 
     @property
     def can_coast(self) -> bool:
         """Whether `coast` can extrapolate: two scans registered since the last reset."""
         return self.scans >= 2
+
+    def guess(self) -> npt.NDArray[np.float64] | None:
+        """The next scan's pose at the last step's motion (where ICP starts from) once the track
+        is settled (SETTLED_SCANS registered in a row: KISS-ICP's first steps are corrected by
+        then, and the child checks each step against this guess), else None."""
+        if self._in_a_row < SETTLED_SCANS:
+            return None
+        before, last = self._track
+        return np.asarray(last @ np.linalg.solve(before, last), dtype=np.float64)
 
     def register(self, points: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """The pose [4, 4] of the scan `points` [N, >=3] after the ones before."""
@@ -104,19 +116,28 @@ class OdometryProcess:
         if not self._submitted:
             raise RuntimeError("no scan submitted")
         self._submitted = False
-        return self._pose(self._receive())
+        pose = self._pose(self._receive())
+        self._in_a_row += 1
+        return pose
 
     def coast(self) -> npt.NDArray[np.float64]:
         """The pose of a scan not registered, extrapolated at the last step's motion."""
-        return self._pose(self._call("coast"))
+        pose = self._pose(self._call("coast"))
+        self._in_a_row = 0
+        return pose
 
     def reset(self) -> None:
         """Forget the map: the next scan registered is the identity."""
         self._call("reset")
-        self.scans = 0
+        self._forget()
+
+    def _forget(self) -> None:
+        self.scans, self._in_a_row = 0, 0
+        self._track.clear()
 
     def _pose(self, answer: tuple[int, npt.NDArray[np.float64]]) -> npt.NDArray[np.float64]:
         self.scans, pose = answer
+        self._track = [*self._track[-1:], pose]
         return pose
 
     def _call(self, request: str) -> Any:
@@ -145,7 +166,7 @@ class OdometryProcess:
         except (EOFError, OSError):
             raise self._ended() from None
         if failed:
-            self.scans = 0  # StreamOdometry resets on every error it raises
+            self._forget()  # StreamOdometry resets on every error it raises
             raise OdometryError(value)
         return value
 

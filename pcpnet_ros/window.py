@@ -292,6 +292,25 @@ class ScanWindow:
             return Arrival(reset=ResetReason.SCAN_REJECTED)
         return arrival
 
+    def correct_newest_pose(self, stamp_ns: int, pose: npt.NDArray[np.float64]) -> None:
+        """Give the newest scan (stamp `stamp_ns`) another pose: a pose it was pushed with on
+        trust (a guess, its registration still running) now that the true one is known."""
+        self._check_newest(stamp_ns)
+        self._poses[-1] = pose
+
+    def withdraw_newest(self, stamp_ns: int) -> Arrival:
+        """Turn the newest scan (stamp `stamp_ns`) into a rejected one, as `skip` would have:
+        no later window spans it (a scan pushed on trust whose registration then failed).
+        Returns what happened (a reset for SCAN_REJECTED when scans were buffered before it)."""
+        self._check_newest(stamp_ns)
+        had_scans = len(self) > 1
+        self._images[-1] = self._poses[-1] = self._xyz[-1] = None
+        return Arrival(reset=ResetReason.SCAN_REJECTED) if had_scans else Arrival()
+
+    def _check_newest(self, stamp_ns: int) -> None:
+        if not self._stamps or self._stamps[-1] != stamp_ns or self._images[-1] is None:
+            raise ValueError(f"the newest scan buffered is not stamped {stamp_ns} ns")
+
     def window(self) -> Window | None:
         """The current full window (a stacked copy), or None while filling."""
         if not self.full or self._frame_id is None:

@@ -223,6 +223,30 @@ def test_a_model_that_needs_ego_motion_predicts_from_kiss_icp_poses(
     assert diagnostics["odometry_published"] == "5"
 
 
+def test_a_settled_track_s_windows_are_predicted_before_their_registration(
+    conditioned_model, kitti_sample_xyz, tmp_path
+):
+    """Once eight scans are registered in a row, each window is predicted from its newest
+    scan's guessed pose while KISS-ICP registers it, and published once the registration
+    confirms the guess: every window of the sample once, in order, two of them speculated."""
+    with _predictor(conditioned_model, tmp_path) as node:
+        node.client.keep = True
+        ends = []
+        for number, points in enumerate(kitti_sample_xyz):
+            node.send(points, number)
+            if number >= 4:
+                window = node.client.wait_window(STAMP0_NS + number * PERIOD_NS, PERIOD_NS, 120.0)
+                ends.append(number)
+                assert window[1].size > 1000, f"window {number}: an empty forecast"
+        node.wait(lambda: node.diagnostic("windows_speculated") == "2", "two speculated windows")
+        node.wait(lambda: node.diagnostic("windows_predicted") == "6", "six windows")
+        diagnostics = node.client.diagnostics()
+    assert ends == [4, 5, 6, 7, 8, 9]
+    assert diagnostics["speculations_refuted"] == "0"
+    assert diagnostics["windows_dropped"] == "0" and diagnostics["windows_failed"] == "0"
+    assert diagnostics["odometry_published"] == "10"
+
+
 def test_a_standing_sensor_s_window_is_predicted_as_its_newest_scan(
     conditioned_model, kitti_sample_xyz, tmp_path
 ):

@@ -1,6 +1,7 @@
-"""The predictor's intake without a node: every decoded scan reaches the window in order, and an
+"""The predictor's intake without a node: every decoded scan reaches the window in order, an
 intake behind the stream coasts over the registration of older scans instead of queueing it, so
-its windows keep every scan, each with a pose, on one odometry track."""
+its windows keep every scan, each with a pose, on one odometry track, and on a settled track it
+hands windows on at their guessed pose, settled by the registration."""
 
 from __future__ import annotations
 
@@ -13,10 +14,12 @@ import pytest
 from pcpnet_ros.odometry import OdometryError, kiss_icp_poses
 from pcpnet_ros.odometry_process import POINT_STRIDE, OdometryProcess
 from pcpnet_ros.range_image import KITTI_HDL64
+from pcpnet_ros.ros import speculation
 from pcpnet_ros.ros.diagnostics import Diagnostics
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.node_settings import PredictorSettings
 from pcpnet_ros.ros.scan_intake import IntakeHooks, ScanIntake
+from pcpnet_ros.ros.speculation import Speculation
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.window import ScanWindow, Window
 
@@ -26,10 +29,12 @@ SCANS = 8
 
 
 class _Recorder:
-    """The intake's hooks: the windows and poses it hands on, its warnings and failures."""
+    """The intake's hooks: the windows (with their speculations) and poses it hands on, its
+    warnings and failures."""
 
     def __init__(self, expected_poses: int) -> None:
         self.windows: list[Window] = []
+        self.speculations: list[Speculation | None] = []
         self.poses: list[tuple[int, np.ndarray]] = []
         self.warnings: list[str] = []
         self.failures: list[Exception] = []
@@ -41,9 +46,13 @@ class _Recorder:
         if len(self.poses) == self._expected:
             self.done.set()
 
+    def window(self, window: Window, _arrival: float, speculation: Speculation | None) -> None:
+        self.windows.append(window)
+        self.speculations.append(speculation)
+
     def hooks(self) -> IntakeHooks:
         return IntakeHooks(
-            lambda window, _arrival: self.windows.append(window),
+            self.window,
             self.pose,
             lambda _message: None,
             self.warnings.append,
@@ -52,11 +61,13 @@ class _Recorder:
         )
 
 
-def _intake(recorder: _Recorder, diagnostics: Diagnostics) -> ScanIntake:
+def _intake(
+    recorder: _Recorder, diagnostics: Diagnostics, settings: PredictorSettings | None = None
+) -> ScanIntake:
     return ScanIntake(
         ScanWindow(5),
         KITTI_HDL64,
-        PredictorSettings(),  # ego_motion: kiss_icp
+        settings or PredictorSettings(kiss_icp_speculate=False),  # ego_motion: kiss_icp
         diagnostics,
         ReasonThrottle(10.0),
         recorder.hooks(),
@@ -185,3 +196,78 @@ def test_a_submitted_scan_registers_as_register_does_while_the_caller_works(kitt
     finally:
         one.close()
         two.close()
+
+
+def _feed(intake: ScanIntake, recorder: _Recorder, plan: list[tuple[np.ndarray, int]]) -> None:
+    """Hand the scans of `plan` (points, stamp number) one at a time, each once the last one's
+    pose or rejection is in."""
+    intake.start()
+    try:
+        for handled, (points, number) in enumerate(plan):
+            intake.scan(
+                Scan(STAMP0_NS + number * PERIOD_NS, "velodyne", points), time.perf_counter()
+            )
+            deadline = time.monotonic() + 30.0
+            while intake.pending and time.monotonic() < deadline:
+                time.sleep(0.005)
+            assert not intake.pending, f"scan {handled} still in the intake"
+    finally:
+        intake.close()
+
+
+def test_a_settled_track_hands_windows_on_at_the_guess_and_the_registration_settles_them(
+    kitti_sample_xyz,
+):
+    """After SETTLED_SCANS registered in a row, a scan's window is handed on before its
+    registration, at the pose guessed from the last step, and its Speculation confirmed by the
+    registered pose; the window after it holds the registered pose, not the guess."""
+    recorder, diagnostics = _Recorder(10), Diagnostics(semantics=False)
+    intake = _intake(recorder, diagnostics, PredictorSettings())
+    _feed(intake, recorder, [(points, number) for number, points in enumerate(kitti_sample_xyz)])
+    assert not recorder.failures and not recorder.warnings
+    registered = kiss_icp_poses([points[::POINT_STRIDE] for points in kitti_sample_xyz])
+    np.testing.assert_allclose(np.stack([p for _, p in recorder.poses]), registered, atol=1e-9)
+    ends = [(window.stamp_ns - STAMP0_NS) // PERIOD_NS for window in recorder.windows]
+    assert ends == [4, 5, 6, 7, 8, 9]  # each window once
+    speculated = recorder.speculations[4:]
+    assert recorder.speculations[:4] == [None] * 4  # the first eight scans are not settled
+    assert all(s is not None and s.confirmed(0.0) for s in speculated)
+    assert diagnostics.counter("speculated") == 2
+    for number, window in zip((8, 9), recorder.windows[4:], strict=True):
+        guess = registered[number - 1] @ np.linalg.solve(
+            registered[number - 2], registered[number - 1]
+        )
+        assert window.poses is not None
+        np.testing.assert_allclose(window.poses[-1], guess, atol=1e-9)
+        assert not np.allclose(window.poses[-1], registered[number], atol=1e-6)
+        np.testing.assert_allclose(window.poses[-2], registered[number - 1], atol=1e-9)
+
+
+def test_a_refuted_guess_is_handed_on_again_and_a_failed_one_withdrawn(
+    kitti_sample_xyz, monkeypatch
+):
+    """With no deviation tolerated every guess is refuted: the window comes again with its
+    registered pose. A jump on a settled track (the sample looped, stamps going on) fails
+    registration: its guessed window is refuted and the scan withdrawn, so the next window
+    starts after it."""
+    monkeypatch.setattr(speculation, "SPECULATION_TRANSLATION", 0.0)
+    recorder, diagnostics = _Recorder(16), Diagnostics(semantics=False)
+    intake = _intake(recorder, diagnostics, PredictorSettings())
+    plan = [(points, number) for number, points in enumerate(kitti_sample_xyz)]
+    plan += [(kitti_sample_xyz[n], 10 + n) for n in range(6)]  # the jump back at stamp 10
+    _feed(intake, recorder, plan)
+    registered = kiss_icp_poses([points[::POINT_STRIDE] for points in kitti_sample_xyz])
+    ends = [(window.stamp_ns - STAMP0_NS) // PERIOD_NS for window in recorder.windows]
+    assert ends == [4, 5, 6, 7, 8, 8, 9, 9, 10, 15]
+    guessed = [s for s in recorder.speculations if s is not None]
+    assert len(guessed) == 3 and not any(s.confirmed(0.0) for s in guessed)
+    for position, number in ((5, 8), (7, 9)):  # again, with the registered pose
+        window = recorder.windows[position]
+        assert recorder.speculations[position] is None and window.poses is not None
+        np.testing.assert_allclose(window.poses[-1], registered[number], atol=1e-9)
+    values = diagnostics.statistics(PERIOD_NS, 0, True)
+    assert values["odometry_failures"] == 1 and values["reset_odometry_failed"] == 1
+    assert [(stamp - STAMP0_NS) // PERIOD_NS for stamp, _ in recorder.poses] == [
+        *range(10),
+        *range(11, 16),
+    ]

@@ -131,3 +131,27 @@ def test_throttle_keeps_reasons_apart_and_reports_what_it_folded():
     clock.now = 11.0
     throttle("malformed", lines.append, "bad layout later")
     assert lines[-1] == "bad layout later"
+
+
+def test_the_newest_scan_s_pose_is_corrected_or_the_scan_withdrawn_by_its_stamp():
+    """A scan pushed on trust (its registration running): its pose corrected in the window, or
+    the scan withdrawn as a rejected one, so no later window spans it; only the newest, named by
+    its stamp."""
+    window = ScanWindow(3, scan_period=0.1)
+    guess, registered = np.eye(4), np.diag([1.0, 1.0, 1.0, 1.0])
+    registered[0, 3] = 1.5
+    for number in range(3):
+        window.push(number * PERIOD, "velo", IMAGE, pose=guess)
+    window.correct_newest_pose(2 * PERIOD, registered)
+    full = window.window()
+    assert full is not None and full.poses is not None
+    np.testing.assert_array_equal(full.poses[-1], registered)
+    np.testing.assert_array_equal(full.poses[-2], guess)
+    with pytest.raises(ValueError, match="not stamped"):
+        window.correct_newest_pose(PERIOD, registered)  # not the newest
+    assert window.withdraw_newest(2 * PERIOD).reset is ResetReason.SCAN_REJECTED
+    assert window.window() is None and len(window) == 0
+    with pytest.raises(ValueError, match="not stamped"):
+        window.withdraw_newest(2 * PERIOD)  # withdrawn already
+    window.push(3 * PERIOD, "velo", IMAGE, pose=guess)  # the stream goes on after it
+    assert len(window) == 1

@@ -113,7 +113,8 @@ class Diagnostics:
 
     def count(self, name: str, number: int = 1) -> None:
         """Add `number` to counter `name` (received, failed, memory_trims, transport_lost,
-        odometry_received, odometry_published, odometry_shed, odometry_restarts)."""
+        odometry_received, odometry_published, odometry_shed, odometry_restarts, speculated,
+        speculation_refuted)."""
         with self._lock:
             self._counters[name] += number
 
@@ -243,6 +244,8 @@ class Diagnostics:
                 "odometry_published": counters["odometry_published"],
                 "odometry_shed": counters["odometry_shed"],
                 "odometry_restarts": counters["odometry_restarts"],
+                "windows_speculated": counters["speculated"],
+                "speculations_refuted": counters["speculation_refuted"],
                 "odometry_failures": sum(
                     self._rejections[reason] for reason in (ODOMETRY_FAILED, ODOMETRY_MISSING)
                 ),

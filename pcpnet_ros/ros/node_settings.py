@@ -162,6 +162,13 @@ class PredictorSettings:
         fixed=True,
         limits=(1, 16),
     )
+    kiss_icp_speculate: bool = _parameter(
+        True,
+        "on a settled track, predict each window from its newest scan's pose guessed at the last "
+        "step's motion while KISS-ICP registers it, published once the registration confirms "
+        "the guess (kiss_icp)",
+        fixed=True,
+    )
     odometry_topic: str = _parameter(
         "/odom", "nav_msgs/Odometry topic (odometry_topic)", fixed=True
     )

@@ -49,6 +49,7 @@ from pcpnet_ros.ros.parameters import (
     review,
 )
 from pcpnet_ros.ros.scan_intake import IntakeHooks, ScanIntake
+from pcpnet_ros.ros.speculation import Speculation
 from pcpnet_ros.ros.startup import ego_motion_text, open_models
 from pcpnet_ros.ros.transport import use_large_data_profile
 from pcpnet_ros.window import ScanWindow, Window
@@ -68,6 +69,22 @@ ODOMETRY_SUBSCRIPTION_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.R
 """Reliable, as odometry is published (nav_msgs convention, KISS-ICP's node): a best-effort
 subscription loses samples of a burst under Fast DDS's data sharing. A deep history keeps a
 100 Hz odometry while the callback thread handles a cloud."""
+
+
+@dataclass(frozen=True)
+class _ToPredict:
+    """A full window handed to the inference worker: its newest scan's arrival time and, for a
+    window at a guessed pose, the Speculation to wait for before publishing."""
+
+    window: Window
+    arrival: float
+    speculation: Speculation | None = None
+
+
+def _same_window(waiting: _ToPredict, item: _ToPredict) -> _ToPredict | None:
+    """The window predicted again from its registered pose takes the place of its refuted guess
+    still waiting (not a window dropped)."""
+    return item if item.window.number == waiting.window.number else None
 
 
 @dataclass(frozen=True)
@@ -154,7 +171,7 @@ class PredictorNode(Node):
             self._publish_diagnostics,
             clock=Clock(clock_type=ClockType.STEADY_TIME),
         )
-        self._worker: LatestWorker[tuple[Window, float]] = LatestWorker(
+        self._worker: LatestWorker[_ToPredict] = LatestWorker(
             self._predict_and_publish, self._on_failure, "pcpnet-inference", nice=INFERENCE_NICE
         )
         self._worker.start()
@@ -203,8 +220,10 @@ class PredictorNode(Node):
         if self.intake.cloud(message, time.perf_counter()) > OUTLIER_POINTS:
             self._release_memory = True
 
-    def _hand_to_worker(self, window: Window, arrival: float) -> None:
-        self._worker.put((window, arrival))
+    def _hand_to_worker(
+        self, window: Window, arrival: float, speculation: Speculation | None
+    ) -> None:
+        self._worker.put(_ToPredict(window, arrival, speculation), _same_window)
 
     def _publish_pose(
         self, stamp_ns: int, frame_id: str, child_frame_id: str, pose: npt.NDArray[np.float64]
@@ -225,19 +244,26 @@ class PredictorNode(Node):
             f"prediction failed: {error}",
         )
 
-    def _predict_and_publish(self, item: tuple[Window, float]) -> None:
+    def _predict_and_publish(self, item: _ToPredict) -> None:
         """Worker: predict one window (never one handled already), publish its clouds and range
         images and hand it to the labelling stage; clouds with label fields (cloud_labels,
-        received by someone) wait for their labels instead, all outputs labelled here."""
-        window, arrival = item
+        received by someone) wait for their labels instead, all outputs labelled here. A window
+        predicted from a guessed pose is published only once its registration confirms it (a
+        refuted one comes again, its pose registered)."""
+        window, arrival = item.window, item.arrival
         if window.number <= self._last_window_number:
             return
-        self._last_window_number = window.number
         settings = self.settings
         toggles = Toggles.of(settings)
         label_steps = self.outputs.label_steps(toggles, settings.semantic_steps)
         coupled = bool(self.outputs.label_steps(toggles, settings.semantic_steps, True))
-        prediction = self.predictor.predict_window(window, [])
+        # a window at a guessed pose renders on one thread: KISS-ICP registers on the other core
+        inputs = self.predictor.inputs(window, 1 if item.speculation is not None else None)
+        prediction = self.predictor.predict_window(inputs, [])
+        if item.speculation is not None and not item.speculation.confirmed():
+            self.diagnostics.count("speculation_refuted")
+            return
+        self._last_window_number = window.number
         if coupled:
             prediction = self.predictor.label_window(prediction, window, label_steps)
         kinds = (CLOUD, RANGE, SEMANTICS, LABELS) if coupled else (CLOUD, RANGE)

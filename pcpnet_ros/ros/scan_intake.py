@@ -2,7 +2,9 @@
 reader never waits), then in a thread of their own and in order projected, given a pose (KISS-ICP
 in a process of its own, or nav_msgs/Odometry matched by stamp) and pushed into the ScanWindow,
 refused clouds skipped in their turn, full windows handed to the node. Behind the stream it sheds:
-a scan that waited over SHED_AFTER_PERIODS with newer ones behind it coasts unregistered."""
+a scan that waited over SHED_AFTER_PERIODS with newer ones behind it coasts unregistered. On a
+settled track a scan's window is handed on at its guessed pose before KISS-ICP has registered it,
+with the Speculation the registration then settles (ros.speculation)."""
 
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ from pcpnet_ros.ros.diagnostics import ODOMETRY_FAILED, ODOMETRY_MISSING, Diagno
 from pcpnet_ros.ros.ego_motion import OdometryMatcher, Released, extrinsic_matrix
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.node_settings import PredictorSettings
+from pcpnet_ros.ros.speculation import Speculation
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.window import Arrival, ProjectedScan, ResetReason, ScanWindow, Window, project_scan
 from pcpnet_ros.worker import LatestWorker
@@ -47,21 +50,24 @@ SHED_AFTER_PERIODS = 2.0
 @dataclass(frozen=True)
 class _Registration:
     """A scan's ego-motion under way: submitted to the odometry process at `submitted`
-    (perf_counter seconds), or known already (`pose`: coasted, None for a duplicate), or
-    refused (`error`)."""
+    (perf_counter seconds), with the settled track's `guess` of its pose when the node
+    speculates, or known already (`pose`: coasted, None for a duplicate), or refused
+    (`error`)."""
 
     pose: npt.NDArray[np.float64] | None = None
     error: OdometryError | None = None
     submitted: float | None = None
+    guess: npt.NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)
 class IntakeHooks:
-    """What the intake tells the node: a full window (and its scan's arrival time), a pose to
+    """What the intake tells the node: a full window (its scan's arrival time, and the
+    Speculation to wait for when its newest pose is a guess still being registered), a pose to
     publish (stamp, the odometry's frame, the cloud's frame, the pose), log lines, a failure of
     the odometry thread, and whether the node still runs (Ctrl-C ends registering)."""
 
-    window: Callable[[Window, float], None]
+    window: Callable[[Window, float, Speculation | None], None]
     pose: Callable[[int, str, str, npt.NDArray[np.float64]], None]
     info: Callable[[str], None]
     warn: Callable[[str], None]
@@ -252,6 +258,11 @@ class ScanIntake:
             skipped = self.window.skip(stamp_ns, frame_id)
             if not skipped.duplicate:
                 self._last_scan = (frame_id, stamp_ns)
+        self._report_skip(skipped, reason, detail)
+
+    def _report_skip(self, skipped: Arrival, reason: str, detail: str) -> None:
+        """Count, warn about and log a scan skipped without ego-motion (`_skip_without_odometry`
+        or withdrawn after a failed registration)."""
         if skipped.reset is ResetReason.SCAN_REJECTED:
             skipped = replace(skipped, reset=ResetReason.ODOMETRY_FAILED)
         self.diagnostics.arrival(skipped, kept=False)
@@ -282,11 +293,12 @@ class ScanIntake:
             elif self.odometry.can_coast and self._behind(waiting.arrival, period_ns):
                 self.diagnostics.count("odometry_shed")
                 return _Registration(pose=self.odometry.coast())
+            guess = self.odometry.guess() if self.settings.kiss_icp_speculate else None
             started = time.perf_counter()
             self.odometry.submit(scan.points)
         except OdometryError as error:
             return _Registration(error=error)
-        return _Registration(submitted=started)
+        return _Registration(submitted=started, guess=guess)
 
     def _finish_registration(self, registration: _Registration) -> npt.NDArray[np.float64] | None:
         """The pose a registration gave; OdometryError (the track started over) when it failed."""
@@ -313,7 +325,11 @@ class ScanIntake:
     def _accept_registered(
         self, projected: ProjectedScan, registration: _Registration, arrival: float
     ) -> None:
-        """Push a scan with the pose its registration gave; skipped without one."""
+        """Push a scan with the pose its registration gave; skipped without one. With a guess
+        (a settled track): `_accept_speculated`."""
+        if registration.guess is not None:
+            self._accept_speculated(projected, registration, registration.guess, arrival)
+            return
         scan = projected.scan
         try:
             pose = self._finish_registration(registration)
@@ -322,6 +338,56 @@ class ScanIntake:
             self._skip_without_odometry(scan.stamp_ns, scan.frame_id, ODOMETRY_FAILED, str(error))
             return
         self._accept(projected, pose, arrival, self.settings.odometry_frame)
+
+    def _accept_speculated(
+        self,
+        projected: ProjectedScan,
+        registration: _Registration,
+        guess: npt.NDArray[np.float64],
+        arrival: float,
+    ) -> None:
+        """Push a scan with its guessed pose and hand its window on at once; once registered,
+        settle the guess: the registered pose replaces it in the window (the window predicted
+        again where the guess was refuted), or the scan is withdrawn where registration failed."""
+        scan = projected.scan
+        pushed, speculation = self._speculate(projected, guess, arrival)
+        try:
+            pose = self._finish_registration(registration)
+        except OdometryError as error:
+            self.diagnostics.count("odometry_restarts")
+            if speculation is not None:
+                speculation.settle(None)
+            with self._lock:
+                withdrawn = self.window.withdraw_newest(scan.stamp_ns)
+            reset = pushed.reset or withdrawn.reset  # a break found when it was pushed counts
+            skipped = replace(withdrawn, reset=reset, lost=pushed.lost)
+            self._report_skip(skipped, ODOMETRY_FAILED, str(error))
+            return
+        assert pose is not None  # a submitted scan's registration gives one
+        with self._lock:
+            self.window.correct_newest_pose(scan.stamp_ns, pose)
+            window = self.window.window()
+        self._report_push(pushed)
+        if speculation is not None and not speculation.settle(pose) and window is not None:
+            self.hooks.window(window, arrival, None)  # the guess was wrong: predicted again
+        self.hooks.pose(scan.stamp_ns, self.settings.odometry_frame, scan.frame_id, pose)
+
+    def _speculate(
+        self, projected: ProjectedScan, guess: npt.NDArray[np.float64], arrival: float
+    ) -> tuple[Arrival, Speculation | None]:
+        """Push a scan with its guessed pose and hand its window on, if full, with the
+        Speculation that will judge the guess; what pushing did (reported once registered)."""
+        scan = projected.scan
+        with self._lock:
+            pushed = self.window.push_scan(projected, pose=guess)
+            window = self.window.window()
+            self._last_scan = (scan.frame_id, scan.stamp_ns)
+        if window is None:
+            return pushed, None
+        speculation = Speculation(guess)
+        self.diagnostics.count("speculated")
+        self.hooks.window(window, arrival, speculation)
+        return pushed, speculation
 
     def _behind(self, arrival: float, period_ns: int | None) -> bool:
         """Whether the intake is behind the stream: newer scans wait, and this one arrived more
@@ -364,17 +430,22 @@ class ScanIntake:
             window = self.window.window()
             if not pushed.duplicate:
                 self._last_scan = (scan.frame_id, scan.stamp_ns)
-        self.diagnostics.arrival(pushed)
+        self._report_push(pushed, scan.stamp_ns)
         if pushed.duplicate:
-            warning = f"dropped a duplicate scan: stamp {scan.stamp_ns} ns again (sent twice?)"
-            self.throttle("duplicate", self.hooks.warn, warning)
             return
-        if pushed.reset is not None:
-            self._log_reset(pushed)
         if window is not None:
-            self.hooks.window(window, arrival)
+            self.hooks.window(window, arrival, None)
         if pose is not None:
             self.hooks.pose(scan.stamp_ns, odometry_frame, scan.frame_id, pose)
+
+    def _report_push(self, pushed: Arrival, stamp_ns: int = 0) -> None:
+        """Count what pushing a scan did; warn of a duplicate (stamp `stamp_ns`), log a reset."""
+        self.diagnostics.arrival(pushed)
+        if pushed.duplicate:
+            warning = f"dropped a duplicate scan: stamp {stamp_ns} ns again (sent twice?)"
+            self.throttle("duplicate", self.hooks.warn, warning)
+        elif pushed.reset is not None:
+            self._log_reset(pushed)
 
     def _log_reset(self, pushed: Arrival) -> None:
         """Log a window reset, at most once per reason per warning period."""

@@ -180,7 +180,8 @@ def stream_row(label: str, run: StreamRun, past: int = 5) -> str:
         f"{run.value('scans_lost_in_transport')}), odometry shed {run.value('odometry_shed')}; "
         f"windows predicted {run.value('windows_predicted'):3d}/{formed} formed "
         f"({windows} in the stream, {run.value('odometry_failures')} scans without odometry) "
-        f"dropped {run.value('windows_dropped'):3d} "
+        f"dropped {run.value('windows_dropped'):3d}, speculated {run.value('windows_speculated')} "
+        f"(refuted {run.value('speculations_refuted')}) "
         f"(model {diagnostics.get('inference_ms', '?')} ms, "
         f"prior {diagnostics.get('prior_ms', '?')} ms, odometry "
         f"{diagnostics.get('odometry_ms', '?')} ms, projection "
@@ -233,11 +234,13 @@ def stream_timings(
     load: int = 0,
     pcpnet: Path | None = None,
     runs: Sequence[str] = STREAM_RUNS,
+    parameters: Sequence[str] = (),
 ) -> list[str]:
     """Printable rows of the chosen `runs` (STREAM_RUNS): delivery, windows and latency at 10
     Hz, Fast DDS defaults vs the profile (the dense `model`, clouds only), then the packaged
     PCPNet (or the `pcpnet` file) with its clouds and with the packaged segmentation every
-    output subscribed, on this machine's CPU, with `load` CPU-bound processes beside them."""
+    output subscribed, on this machine's CPU, with `load` CPU-bound processes beside them and
+    the node's `parameters` (NAME:=VALUE) in every run."""
     from pcpnet_ros.benchmarks.core import cpu_description
     from pcpnet_ros.ros.transport import (
         large_data_profile,
@@ -245,15 +248,17 @@ def stream_timings(
         write_defaults_profile,
     )
 
+    given = [argument for parameter in parameters for argument in ("-p", parameter)]
     predictor = [
-        sys.executable, "-m", "pcpnet_ros.ros.predictor_node", "--ros-args",
+        sys.executable, "-m", "pcpnet_ros.ros.predictor_node", "--ros-args", *given,
         "-p", f"model_path:={model}", "-p", "diagnostics_period:=0.5",
     ]  # fmt: skip
     rows = [
         f"node across processes: {scans} scans of {sequence} at 10 Hz from another process, "
         f"model {model.name}; {cpu_description()}; {load} CPU-bound process(es) beside"
+        + (f"; node parameters {' '.join(parameters)}" if parameters else "")
     ]
-    packaged = [*predictor[:4], "-p", "diagnostics_period:=0.5"]  # no model_path: the defaults
+    packaged = [*predictor[: 4 + len(given)], "-p", "diagnostics_period:=0.5"]  # default model
     if pcpnet is not None:
         packaged += ["-p", f"model_path:={pcpnet}"]
         rows.append(f"PCPNet model {pcpnet}")

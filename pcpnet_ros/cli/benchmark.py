@@ -174,7 +174,9 @@ def _run_node_processes(args: argparse.Namespace) -> int:
             write_dataset(Path(folder) / "drive", 1, 10, 0)
             sequence = Path(folder) / "drive" / "sequences" / "00"
         model = dense_model(Path(folder), REALTIME, name="realtime")
-        rows = stream_timings(sequence, model, args.scans, args.load, args.model, runs)
+        rows = stream_timings(
+            sequence, model, args.scans, args.load, args.model, runs, args.node_parameter
+        )
         print("\n".join(rows))
     return 0
 
@@ -325,6 +327,15 @@ def _add_core_and_node_parsers(
         type=Path,
         help="also time the node with this semantic model (export_model --rangenet) labelling "
         "every step, all outputs subscribed",
+    )
+    node.add_argument(
+        "-p",
+        "--node-parameter",
+        action="append",
+        default=[],
+        metavar="NAME:=VALUE",
+        help="with --processes: a parameter of the predictor node in every run (repeatable), "
+        "e.g. -p kiss_icp_speculate:=false",
     )
     node.set_defaults(run=_run_node)
     scoring = subparsers.add_parser("evaluate", help="evaluate's time per window per method")

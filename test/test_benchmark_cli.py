@@ -59,7 +59,10 @@ def test_node_section_prints_latency_minus_model(node_section: str):
     assert "node in its own process" in output
     assert _figure(output, "voxel 1.0 m: median") > 0
     assert _figure(output, "rigid-world prior (F = 5, 12 windows") > 0  # 2 plays x 6 windows
-    assert _figure(output, "odometry + prior, voxel 1.5 m:") > 0
+    for threads in (1, 2):  # one thread, and the node's two, interleaved
+        assert f"poses) on {threads} thread(s): median" in output
+    assert _figure(output, "odometry + prior (2 threads), voxel 1.5 m:") > 0
+    assert _figure(output, "settled track (predicted before its registration): projection") > 0
 
 
 def test_node_section_with_a_semantic_model_times_every_output(node_section: str):

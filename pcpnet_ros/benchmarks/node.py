@@ -185,12 +185,15 @@ def ego_motion_timings(
 ) -> list[str]:
     """Printable rows: KISS-ICP's time to register one scan as the node does (one StreamOdometry
     over the stream on every POINT_STRIDE-th point, starting over at each of `plays` plays of
-    `scans`), per voxel size, and the rigid-world prior's time on the windows those poses give
-    (the rest of the ego-motion budget: odometry plus prior per scan)."""
+    `scans`), per voxel size, the projection's, and the rigid-world prior's on the windows those
+    poses give, on one thread and on the node's PRIOR_RENDER_THREADS (interleaved): the rest of
+    the ego-motion budget, odometry plus prior per scan, or on a settled track (predicted before
+    its registration) projection plus prior, KISS-ICP beside them."""
     from pcpnet_ros.odometry import StreamOdometry
     from pcpnet_ros.odometry_process import POINT_STRIDE
     from pcpnet_ros.prior import rigid_prior
     from pcpnet_ros.range_image import KITTI_HDL64
+    from pcpnet_ros.ros.startup import PRIOR_RENDER_THREADS
     from pcpnet_ros.scan import Scan
     from pcpnet_ros.window import ScanWindow, project_scan
 
@@ -198,7 +201,9 @@ def ego_motion_timings(
         f"KISS-ICP registration, {len(scans[0])}-point scans, 1 point in {POINT_STRIDE} (the "
         f"node's kiss_icp_point_stride), {plays} x {len(scans)} scans, in this process"
     ]
-    prior_times: list[float] = []
+    lanes = sorted({1, PRIOR_RENDER_THREADS})
+    prior_times: dict[int, list[float]] = {threads: [] for threads in lanes}
+    projection_times: list[float] = []
     medians = []
     for voxel_size in voxel_sizes:
         odometry = StreamOdometry(voxel_size=voxel_size)
@@ -214,26 +219,36 @@ def ego_motion_timings(
                 if voxel_size != voxel_sizes[0]:
                     continue
                 scan = Scan(int(number * 1e8), "velodyne", points)
-                window.push_scan(project_scan(scan, KITTI_HDL64), pose)
+                start = time.perf_counter()
+                projected = project_scan(scan, KITTI_HDL64)
+                projection_times.append((time.perf_counter() - start) * 1e3)
+                window.push_scan(projected, pose)
                 past = window.window()
-                if past is not None:
+                for threads in lanes if past is not None else []:
                     start = time.perf_counter()
-                    rigid_prior(past, 5, KITTI_HDL64)
-                    prior_times.append((time.perf_counter() - start) * 1e3)
+                    rigid_prior(past, 5, KITTI_HDL64, threads=threads)
+                    prior_times[threads].append((time.perf_counter() - start) * 1e3)
         medians.append(float(np.median(times)))
         rows.append(
             f"  voxel {voxel_size:.1f} m: median {medians[-1]:6.1f} ms, "
             f"90th percentile {np.percentile(times, 90):6.1f} ms"
         )
-    prior_median = float(np.median(prior_times))
-    rows.append(
-        f"rigid-world prior (F = 5, {len(prior_times)} windows of voxel {voxel_sizes[0]:.1f} m "
-        f"poses): median {prior_median:6.1f} ms, 90th percentile "
-        f"{np.percentile(prior_times, 90):6.1f} ms"
-    )
+    for threads, times in prior_times.items():
+        rows.append(
+            f"rigid-world prior (F = 5, {len(times)} windows of voxel {voxel_sizes[0]:.1f} m "
+            f"poses) on {threads} thread(s): median {np.median(times):6.1f} ms, 90th percentile "
+            f"{np.percentile(times, 90):6.1f} ms"
+        )
+    node_prior = float(np.median(prior_times[PRIOR_RENDER_THREADS]))
     rows += [
-        f"  odometry + prior, voxel {voxel_size:.1f} m: {median + prior_median:6.1f} ms median "
-        "per scan (budget 30 ms)"
+        f"  odometry + prior ({PRIOR_RENDER_THREADS} threads), voxel {voxel_size:.1f} m: "
+        f"{median + node_prior:6.1f} ms median per scan (budget 30 ms)"
         for voxel_size, median in zip(voxel_sizes, medians, strict=True)
     ]
+    projection, one = float(np.median(projection_times)), float(np.median(prior_times[1]))
+    rows.append(
+        f"  settled track (predicted before its registration): projection {projection:.1f} + "
+        f"prior on 1 thread {one:.1f} = {projection + one:6.1f} ms median per scan, KISS-ICP "
+        "beside them (budget 30 ms)"
+    )
     return rows

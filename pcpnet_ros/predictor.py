@@ -264,8 +264,8 @@ class Predictor:
         """What the network takes beside a full window's ranges, rendered from its poses and
         pixel points as the model asks (prior on `render_threads`, default the Predictor's;
         aligned past; step motion; nothing for a standing sensor's window): a stage of its own,
-        so the node renders window n + 1's while the network runs on window n;
-        prior.PriorError when the window has no ego-motion."""
+        so the node can render a window at a guessed pose on fewer threads while KISS-ICP
+        registers it; prior.PriorError when the window has no ego-motion."""
         if self.standing(window):
             return ModelInputs(window, standing=True)
         start = time.perf_counter()

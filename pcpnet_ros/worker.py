@@ -26,7 +26,8 @@ T = TypeVar("T")
 
 class LatestWorker(Generic[T]):
     """Runs `handle` on the items put, oldest first, in a thread of its own, until stopped,
-    keeping at most `capacity` waiting; an exception from `handle` goes to `on_error` and the
+    keeping at most `capacity` waiting (an item dropped counts `weight(item)`, default 1: an
+    item standing for several); an exception from `handle` goes to `on_error` and the
     worker goes on with the next item. `nice` > 0 lowers the thread's scheduling priority by as
     much (Linux), and with it that of the threads it starts (a network's OpenMP team), so that
     on a busy CPU the other threads of the process come first."""
@@ -38,12 +39,14 @@ class LatestWorker(Generic[T]):
         name: str = "latest-worker",
         capacity: int = 1,
         nice: int = 0,
+        weight: Callable[[T], int] | None = None,
     ) -> None:
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         self._handle = handle
         self._on_error = on_error
         self._nice = nice
+        self._weight = weight
         self._condition = threading.Condition()
         self._items: deque[T] = deque(maxlen=capacity)
         self._replaced = 0
@@ -54,7 +57,8 @@ class LatestWorker(Generic[T]):
 
     @property
     def replaced(self) -> int:
-        """Items dropped for a newer one before the handler took them."""
+        """Items dropped for a newer one before the handler took them (each counted by its
+        weight)."""
         with self._condition:
             return self._replaced
 
@@ -91,7 +95,8 @@ class LatestWorker(Generic[T]):
                     self._condition.notify()
                     return
             if len(self._items) == self._items.maxlen:
-                self._replaced += 1
+                oldest = self._items[0]
+                self._replaced += 1 if self._weight is None else self._weight(oldest)
             self._items.append(item)
             self._condition.notify()
 

@@ -128,3 +128,35 @@ def test_merged_items_share_a_place_and_push_nothing_out():
     assert done.wait(30)
     worker.stop()
     assert handled == [(0,), (1,), tuple(range(-1, -101, -1)), (9,)]
+
+
+def test_a_dropped_item_counts_its_weight():
+    """An item standing for several (refusals merged into one place) counts as many when a newer
+    one pushes it out, so a count of dropped clouds stays a count of clouds."""
+    release, busy, done = threading.Event(), threading.Event(), threading.Event()
+    handled: list[tuple[int, ...]] = []
+
+    def handle(item: tuple[int, ...]) -> None:
+        handled.append(item)
+        if item == (0,):
+            busy.set()
+            release.wait()
+        if item == (9,):
+            done.set()
+
+    def merge(waiting: tuple[int, ...], item: tuple[int, ...]) -> tuple[int, ...] | None:
+        return waiting + item if waiting[0] < 0 and item[0] < 0 else None
+
+    worker: LatestWorker[tuple[int, ...]] = LatestWorker(handle, print, weight=len)
+    worker.start()
+    worker.put((0,), merge)
+    assert busy.wait(30)
+    for refusal in range(-1, -6, -1):
+        worker.put((refusal,), merge)  # five refusals, one place
+    worker.put((8,), merge)  # pushes the five out
+    worker.put((9,), merge)  # pushes the 8 out
+    assert worker.replaced == 6
+    release.set()
+    assert done.wait(30)
+    worker.stop()
+    assert handled == [(0,), (9,)]

@@ -60,6 +60,11 @@ class _Registration:
     guess: npt.NDArray[np.float64] | None = None
 
 
+def _clouds(waiting: Waiting) -> int:
+    """The clouds a queued item stands for: a scan, or the refused clouds merged into it."""
+    return max(1, len(waiting.refused))
+
+
 @dataclass(frozen=True)
 class IntakeHooks:
     """What the intake tells the node: a full window (its scan's arrival time, and the
@@ -114,7 +119,7 @@ class ScanIntake:
                 round(settings.odometry_stamp_tolerance * 1e9),
             )
         self._worker: LatestWorker[Waiting] = LatestWorker(
-            self._take, hooks.failure, "pcpnet-intake", INTAKE_BACKLOG
+            self._take, hooks.failure, "pcpnet-intake", INTAKE_BACKLOG, weight=_clouds
         )
 
     def start(self) -> None:
@@ -134,7 +139,8 @@ class ScanIntake:
 
     @property
     def dropped(self) -> int:
-        """Scans dropped from the intake's full queue (the node starved for seconds)."""
+        """Clouds dropped from the intake's full queue (the node starved for seconds): scans,
+        and refused clouds merged into one queued item, each counted."""
         return self._worker.replaced
 
     def periods(self) -> tuple[int | None, int | None]:

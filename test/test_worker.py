@@ -98,22 +98,33 @@ def test_with_more_slots_a_busy_handler_gets_every_item_in_order_up_to_the_capac
     assert handled == [0, 3, 4, 5]
 
 
+class _Blocking:
+    """A handler that holds item (0,) until released and signals when it handles (9,)."""
+
+    def __init__(self) -> None:
+        self.release, self.busy, self.done = threading.Event(), threading.Event(), threading.Event()
+        self.handled: list[tuple[int, ...]] = []
+
+    def handle(self, item: tuple[int, ...]) -> None:
+        self.handled.append(item)
+        if item == (0,):
+            self.busy.set()
+            self.release.wait()
+        if item == (9,):
+            self.done.set()
+
+
+def _merge_negatives(waiting: tuple[int, ...], item: tuple[int, ...]) -> tuple[int, ...] | None:
+    """Negative items (refusals, say) merge into a waiting negative one."""
+    return waiting + item if waiting[0] < 0 and item[0] < 0 else None
+
+
 def test_merged_items_share_a_place_and_push_nothing_out():
     """Negative items (refusals, say) merge into a waiting negative one; the positive ones behind
     a busy handler all survive a flood of them."""
-    release, busy, done = threading.Event(), threading.Event(), threading.Event()
-    handled: list[tuple[int, ...]] = []
-
-    def handle(item: tuple[int, ...]) -> None:
-        handled.append(item)
-        if item == (0,):
-            busy.set()
-            release.wait()
-        if item == (9,):
-            done.set()
-
-    def merge(waiting: tuple[int, ...], item: tuple[int, ...]) -> tuple[int, ...] | None:
-        return waiting + item if waiting[0] < 0 and item[0] < 0 else None
+    handler = _Blocking()
+    handle, handled, merge = handler.handle, handler.handled, _merge_negatives
+    busy, release, done = handler.busy, handler.release, handler.done
 
     worker: LatestWorker[tuple[int, ...]] = LatestWorker(handle, print, capacity=3)
     worker.start()
@@ -133,19 +144,9 @@ def test_merged_items_share_a_place_and_push_nothing_out():
 def test_a_dropped_item_counts_its_weight():
     """An item standing for several (refusals merged into one place) counts as many when a newer
     one pushes it out, so a count of dropped clouds stays a count of clouds."""
-    release, busy, done = threading.Event(), threading.Event(), threading.Event()
-    handled: list[tuple[int, ...]] = []
-
-    def handle(item: tuple[int, ...]) -> None:
-        handled.append(item)
-        if item == (0,):
-            busy.set()
-            release.wait()
-        if item == (9,):
-            done.set()
-
-    def merge(waiting: tuple[int, ...], item: tuple[int, ...]) -> tuple[int, ...] | None:
-        return waiting + item if waiting[0] < 0 and item[0] < 0 else None
+    handler = _Blocking()
+    handle, handled, merge = handler.handle, handler.handled, _merge_negatives
+    busy, release, done = handler.busy, handler.release, handler.done
 
     worker: LatestWorker[tuple[int, ...]] = LatestWorker(handle, print, weight=len)
     worker.start()

@@ -29,6 +29,7 @@ __all__ = [
     "check_registrable",
     "kiss_icp_poses",
     "scan_xyz",
+    "step_size",
     "track_breaks",
 ]
 
@@ -107,7 +108,7 @@ def _deviation(guess: npt.NDArray[np.float64], pose: npt.NDArray[np.float64]) ->
     return float(np.linalg.norm(np.linalg.solve(guess, pose)[:3, 3]))
 
 
-def _step_size(step: npt.NDArray[np.float64]) -> tuple[float, float]:
+def step_size(step: npt.NDArray[np.float64]) -> tuple[float, float]:
     """(translation in metres, rotation angle in radians) of a 4x4 rigid step."""
     cosine = (np.trace(step[:3, :3]) - 1.0) / 2.0
     return float(np.linalg.norm(step[:3, 3])), float(np.arccos(np.clip(cosine, -1.0, 1.0)))
@@ -170,7 +171,7 @@ class StreamOdometry:
         source, frame_downsample = odometry.voxelize(frame)
         pose = self._align(source, predicted, quick=self._in_a_row >= 2)
         step, correction = np.linalg.solve(previous, pose), np.linalg.solve(predicted, pose)
-        translation, rotation = _step_size(step)
+        translation, rotation = step_size(step)
         if translation > MAX_STEP_TRANSLATION or rotation > MAX_STEP_ROTATION:
             self.reset()
             raise OdometryError(

@@ -11,6 +11,8 @@ import threading
 import numpy as np
 import numpy.typing as npt
 
+from pcpnet_ros.odometry import step_size
+
 __all__ = [
     "SPECULATION_ROTATION",
     "SPECULATION_TRANSLATION",
@@ -57,9 +59,5 @@ class Speculation:
 
 def _close(guess: npt.NDArray[np.float64], pose: npt.NDArray[np.float64]) -> bool:
     """Whether two poses [4, 4] are within SPECULATION_TRANSLATION and SPECULATION_ROTATION."""
-    difference = np.linalg.solve(guess, pose)
-    cosine = (np.trace(difference[:3, :3]) - 1.0) / 2.0
-    angle = float(np.arccos(np.clip(cosine, -1.0, 1.0)))
-    return bool(np.linalg.norm(difference[:3, 3]) <= SPECULATION_TRANSLATION) and (
-        angle <= SPECULATION_ROTATION
-    )
+    translation, rotation = step_size(np.linalg.solve(guess, pose))
+    return translation <= SPECULATION_TRANSLATION and rotation <= SPECULATION_ROTATION

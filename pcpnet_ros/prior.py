@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -93,6 +93,15 @@ def _helpers(count: int) -> ThreadPoolExecutor:
     return ThreadPoolExecutor(count, thread_name_prefix="pcpnet-render")
 
 
+def _run_at_once(tasks: Sequence[Callable[[], None]]) -> None:
+    """Run `tasks` at once, the first on the caller's thread and the others on helper threads;
+    return when all are done (raising the first error)."""
+    helped = [_helpers(len(tasks) - 1).submit(task) for task in tasks[1:]]
+    tasks[0]()
+    for future in helped:
+        future.result()
+
+
 def render_ranges(
     clouds: Sequence[npt.NDArray[np.float32]],
     transforms: npt.NDArray[np.float64],
@@ -117,11 +126,9 @@ def render_ranges(
         for number in range(lane, len(clouds), lanes):
             _scatter_nearest(clouds[number], matrices[number], offsets, buffers[lane], geometry)
 
-    helped = [_helpers(lanes - 1).submit(render, lane) for lane in range(1, lanes)]
-    render(0)
-    for lane, future in enumerate(helped, 1):
-        future.result()
-        torch.minimum(buffers[0], buffers[lane], out=buffers[0])
+    _run_at_once([functools.partial(render, lane) for lane in range(lanes)])
+    for buffer in buffers[1:]:
+        torch.minimum(buffers[0], buffer, out=buffers[0])
     return _images(buffers[0], geometry)
 
 
@@ -195,12 +202,8 @@ def _fill_holes(
 ) -> None:
     """`baselines.fill_holes` in place, the steps split over `threads` threads (each step's
     holes are filled from that step alone; numpy releases the GIL)."""
-    lanes = max(1, min(threads, len(images)))
-    parts = np.array_split(images, lanes)  # views of the contiguous steps
-    helped = [_helpers(lanes - 1).submit(fill_holes, part, newest_range) for part in parts[1:]]
-    fill_holes(parts[0], newest_range)
-    for future in helped:
-        future.result()
+    parts = np.array_split(images, max(1, min(threads, len(images))))  # views of the steps
+    _run_at_once([functools.partial(fill_holes, part, newest_range) for part in parts])
 
 
 def aligned_past(window: Window, geometry: SensorGeometry) -> npt.NDArray[np.float32]:

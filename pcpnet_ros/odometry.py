@@ -223,6 +223,14 @@ class StreamOdometry:
         """Whether `coast` can extrapolate: two scans registered since the last reset."""
         return self.scans >= 2
 
+    def guess(self) -> npt.NDArray[np.float64] | None:
+        """The next scan's pose at the last step's motion (where ICP starts from) once the track
+        is settled (SETTLED_SCANS registered in a row: KISS-ICP's first steps are corrected by
+        then, and each step is checked against this guess), else None."""
+        if self._in_a_row < SETTLED_SCANS:
+            return None
+        return np.array(self._odometry.last_pose @ self._odometry.last_delta, dtype=np.float64)
+
     def coast(self) -> npt.NDArray[np.float64]:
         """The pose of a scan not registered (a node shedding work), extrapolated at the last
         step's motion; the next `register` starts from one step further, so the track goes on."""

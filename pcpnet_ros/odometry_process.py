@@ -25,7 +25,6 @@ import numpy.typing as npt
 from pcpnet_ros.odometry import (
     MAX_RANGE,
     MIN_RANGE,
-    SETTLED_SCANS,
     VOXEL_SIZE,
     OdometryError,
     StreamOdometry,
@@ -72,8 +71,7 @@ class OdometryProcess:
         theirs.close()
         self._connection = Connection(ours.detach())
         self.scans = 0
-        self._track: list[npt.NDArray[np.float64]] = []  # the last two poses of the track
-        self._in_a_row = 0  # scans registered since the last reset or coast
+        self._guess: npt.NDArray[np.float64] | None = None  # the child's, after its last answer
 
     @property
     def can_coast(self) -> bool:
@@ -81,13 +79,9 @@ class OdometryProcess:
         return self.scans >= 2
 
     def guess(self) -> npt.NDArray[np.float64] | None:
-        """The next scan's pose at the last step's motion (where ICP starts from) once the track
-        is settled (SETTLED_SCANS registered in a row: KISS-ICP's first steps are corrected by
-        then, and the child checks each step against this guess), else None."""
-        if self._in_a_row < SETTLED_SCANS:
-            return None
-        before, last = self._track
-        return np.asarray(last @ np.linalg.solve(before, last), dtype=np.float64)
+        """StreamOdometry.guess of the child after the last scan: the next scan's pose on a
+        settled track, else None."""
+        return self._guess
 
     def register(self, points: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """The pose [4, 4] of the scan `points` [N, >=3] after the ones before."""
@@ -116,15 +110,11 @@ class OdometryProcess:
         if not self._submitted:
             raise RuntimeError("no scan submitted")
         self._submitted = False
-        pose = self._pose(self._receive())
-        self._in_a_row += 1
-        return pose
+        return self._pose(self._receive())
 
     def coast(self) -> npt.NDArray[np.float64]:
         """The pose of a scan not registered, extrapolated at the last step's motion."""
-        pose = self._pose(self._call("coast"))
-        self._in_a_row = 0
-        return pose
+        return self._pose(self._call("coast"))
 
     def reset(self) -> None:
         """Forget the map: the next scan registered is the identity."""
@@ -132,12 +122,10 @@ class OdometryProcess:
         self._forget()
 
     def _forget(self) -> None:
-        self.scans, self._in_a_row = 0, 0
-        self._track.clear()
+        self.scans, self._guess = 0, None
 
-    def _pose(self, answer: tuple[int, npt.NDArray[np.float64]]) -> npt.NDArray[np.float64]:
-        self.scans, pose = answer
-        self._track = [*self._track[-1:], pose]
+    def _pose(self, answer: tuple[int, npt.NDArray[np.float64], Any]) -> npt.NDArray[np.float64]:
+        self.scans, pose, self._guess = answer
         return pose
 
     def _call(self, request: str) -> Any:
@@ -192,10 +180,10 @@ def _serve(connection: Connection, odometry: StreamOdometry) -> None:
                 buffer = connection.recv_bytes()
                 points = np.frombuffer(buffer, dtype=np.float32).reshape(size, 3)
                 pose = odometry.register(points)
-                answer: Any = (odometry.scans, pose)
+                answer: Any = (odometry.scans, pose, odometry.guess())
             elif request == "coast":
                 pose = odometry.coast()
-                answer = (odometry.scans, pose)
+                answer = (odometry.scans, pose, odometry.guess())
             else:
                 odometry.reset()
                 answer = None

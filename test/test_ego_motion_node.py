@@ -72,7 +72,8 @@ class _Collector:
     def wait(self, condition: object, what: str, timeout: float = 60.0) -> None:
         assert callable(condition)
         assert wait_for(condition, timeout, 0.01), (
-            f"{what}; the node's log:\n{self.log.read_text()}"
+            f"{what}; diagnostics {self.client.diagnostics()}; the node's log:\n"
+            f"{self.log.read_text()}"
         )
 
 
@@ -234,6 +235,8 @@ def test_a_settled_track_s_windows_are_predicted_before_their_registration(
         ends = []
         for number, points in enumerate(kitti_sample_xyz):
             node.send(points, number)
+            # each scan registered before the next is sent: none waits, so none is shed
+            node.wait(lambda n=number: len(node.odometry()) == n + 1, f"pose {number}")
             if number >= 4:
                 window = node.client.wait_window(STAMP0_NS + number * PERIOD_NS, PERIOD_NS, 120.0)
                 ends.append(number)

@@ -89,7 +89,7 @@ pcpnet_predictor:
     # KISS-ICP registers every n-th point of a scan (1 .. 16): 2 keeps the step errors of every
     # point on simulated drives and halves a KITTI scan's registration time (see README).
     kiss_icp_point_stride: 2
-    # On a settled track (8 scans registered in a row), predict each window from its newest
+    # Once KISS-ICP has registered 4 scans in a row (every window of a track), predict each window from its newest
     # scan's pose guessed at the last step's motion while KISS-ICP registers it: the forecast
     # is published once the registration confirms the guess (within 0.1 m and 0.5 deg), else
     # predicted again from the registered pose. false: every window waits for KISS-ICP.

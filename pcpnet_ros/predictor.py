@@ -16,7 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from pcpnet_ros.baselines import repeat_last
-from pcpnet_ros.prior import aligned_past, rigid_prior, step_motion
+from pcpnet_ros.prior import RenderedAhead, aligned_past, render_ahead, rigid_prior, step_motion
 from pcpnet_ros.range_image import EMPTY, SensorGeometry, reproject
 from pcpnet_ros.semantics.carry import carry_window
 from pcpnet_ros.window import Window
@@ -230,14 +230,29 @@ class Predictor:
         semantics = carry_window(self.labeller, window, prediction.range, steps)
         return replace(prediction, semantics=semantics)
 
-    def prior(self, window: Window, threads: int | None = None) -> npt.NDArray[np.float32] | None:
+    def prior(
+        self, window: Window, threads: int | None = None, ahead: RenderedAhead | None = None
+    ) -> npt.NDArray[np.float32] | None:
         """The window's rigid-world prior [F, H, W] when the model has one (rendered on
-        `threads`, default render_threads), else None; prior.PriorError when the window has no
-        ego-motion."""
+        `threads`, default render_threads, a scan rendered `ahead` taken from it), else None;
+        prior.PriorError when the window has no ego-motion."""
         if not self.prior_steps:
             return None
         threads = self.render_threads if threads is None else threads
-        return rigid_prior(window, self.prior_steps, self.geometry, threads=threads)
+        return rigid_prior(window, self.prior_steps, self.geometry, threads=threads, ahead=ahead)
+
+    def render_ahead(
+        self,
+        range_image: npt.NDArray[np.float32],
+        xyz: npt.NDArray[np.float32],
+        pose: npt.NDArray[np.float64],
+        guess: npt.NDArray[np.float64],
+    ) -> RenderedAhead | None:
+        """A scan's share of the next window's prior, that window's newest scan at `guess`
+        (`prior.render_ahead`), when the model has a prior, else None."""
+        if not self.prior_steps:
+            return None
+        return render_ahead(range_image, xyz, pose, guess, self.prior_steps, self.geometry)
 
     def aligned(self, window: Window) -> npt.NDArray[np.float32] | None:
         """The window's past scans in its newest scan's frame [P, H, W] when the model takes
@@ -260,16 +275,22 @@ class Predictor:
             return False
         return step_motion(window) < self.standing_step
 
-    def inputs(self, window: Window, render_threads: int | None = None) -> ModelInputs:
+    def inputs(
+        self,
+        window: Window,
+        render_threads: int | None = None,
+        ahead: RenderedAhead | None = None,
+    ) -> ModelInputs:
         """What the network takes beside a full window's ranges, rendered from its poses and
-        pixel points as the model asks (prior on `render_threads`, default the Predictor's;
-        aligned past; step motion; nothing for a standing sensor's window): a stage of its own,
-        so the node can render a window at a guessed pose on fewer threads while KISS-ICP
-        registers it; prior.PriorError when the window has no ego-motion."""
+        pixel points as the model asks (prior on `render_threads`, default the Predictor's, a
+        scan rendered `ahead` taken from it; aligned past; step motion; nothing for a standing
+        sensor's window): a stage of its own, so the node can render a window at a guessed pose
+        on fewer threads while KISS-ICP registers it; prior.PriorError when the window has no
+        ego-motion."""
         if self.standing(window):
             return ModelInputs(window, standing=True)
         start = time.perf_counter()
-        prior, aligned = self.prior(window, render_threads), self.aligned(window)
+        prior, aligned = self.prior(window, render_threads, ahead), self.aligned(window)
         rendered = time.perf_counter() - start
         return ModelInputs(window, prior, aligned, self.motion(window), rendered)
 

@@ -15,6 +15,7 @@ import functools
 import math
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -30,7 +31,9 @@ __all__ = [
     "PRIOR_SCANS",
     "PRIOR_VERSION",
     "PriorError",
+    "RenderedAhead",
     "aligned_past",
+    "render_ahead",
     "render_each",
     "render_ranges",
     "rigid_prior",
@@ -107,10 +110,12 @@ def render_ranges(
     transforms: npt.NDArray[np.float64],
     geometry: SensorGeometry,
     threads: int = 1,
+    rendered: Sequence[torch.Tensor] = (),
 ) -> npt.NDArray[np.float32]:
     """Range images [F, H, W] (EMPTY where no point) of the clouds [N_s, 3] seen through
     transforms [S, F, 4, 4] (cloud s at step k: T[s, k] @ points), the nearest point of any
-    cloud winning each pixel; with `threads` > 1, clouds render on that many threads at once,
+    cloud winning each pixel, and of any of the clouds `rendered` already (flat scatter
+    buffers of `RenderedAhead`); with `threads` > 1, clouds render on that many threads at once,
     each into a buffer of its own (the minimum is the same in any order)."""
     if threads < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
@@ -127,7 +132,7 @@ def render_ranges(
             _scatter_nearest(clouds[number], matrices[number], offsets, buffers[lane], geometry)
 
     _run_at_once([functools.partial(render, lane) for lane in range(lanes)])
-    for buffer in buffers[1:]:
+    for buffer in [*buffers[1:], *rendered]:
         torch.minimum(buffers[0], buffer, out=buffers[0])
     return _images(buffers[0], geometry)
 
@@ -167,16 +172,62 @@ def _motions(poses: npt.NDArray[np.float64], steps: int) -> npt.NDArray[np.float
     return transforms
 
 
+def _prior_transforms(
+    poses: npt.NDArray[np.float64], future_steps: int, scans: int
+) -> npt.NDArray[np.float64]:
+    """[S, F, 4, 4]: the newest `scans` of poses [P, 4, 4] brought into the newest sensor frame,
+    then moved by the last step's motion k = 1..F times (`_motions`)."""
+    newest, motions = poses[-1], _motions(poses, future_steps)
+    return np.stack([motions @ np.linalg.solve(newest, pose) for pose in poses[-scans:]])
+
+
+@dataclass(frozen=True)
+class RenderedAhead:
+    """A scan's share of the next window's prior, rendered before that window's newest scan
+    arrives (its pose a guess: `render_ahead`): the scan's pixel points (the same array the
+    window will hold), the transforms it was rendered through and the flat scatter buffer."""
+
+    xyz: npt.NDArray[np.float32]
+    transforms: npt.NDArray[np.float64]
+    nearest: torch.Tensor
+
+    def matches(self, xyz: npt.NDArray[np.float32], transforms: npt.NDArray[np.float64]) -> bool:
+        """Whether this is the rendering of those pixel points through those transforms."""
+        return xyz is self.xyz and np.array_equal(transforms, self.transforms)
+
+
+def render_ahead(
+    range_image: npt.NDArray[np.float32],
+    xyz: npt.NDArray[np.float32],
+    pose: npt.NDArray[np.float64],
+    guess: npt.NDArray[np.float64],
+    future_steps: int,
+    geometry: SensorGeometry,
+) -> RenderedAhead:
+    """Render a scan (its range image [H, W], pixel points [H, W, 3] and pose [4, 4]) as the
+    prior of the window after it will, that window's newest scan at `guess` [4, 4]: its newest
+    PRIOR_SCANS being this scan and the next, the scan's share of that prior is known before
+    the next scan arrives, and `rigid_prior` takes it instead of rendering it again."""
+    transforms = _prior_transforms(np.stack([pose, guess]), future_steps, 2)[0]
+    pixels = geometry.height * geometry.width
+    nearest = torch.full((future_steps * pixels,), math.inf)
+    offsets = torch.arange(0, future_steps * pixels, pixels, dtype=torch.int32)[:, None]
+    matrices = torch.from_numpy(transforms.astype(np.float32))
+    _scatter_nearest(_hit_points(range_image, xyz), matrices, offsets, nearest, geometry)
+    return RenderedAhead(xyz, transforms, nearest)
+
+
 def rigid_prior(
     window: Window,
     future_steps: int,
     geometry: SensorGeometry,
     scans: int = PRIOR_SCANS,
     threads: int = 1,
+    ahead: RenderedAhead | None = None,
 ) -> npt.NDArray[np.float32]:
     """The prior range images [F, H, W] (EMPTY where empty) of a window with poses and pixel
-    points, its scans rendered on `threads` threads; PriorError when it has none (a stream
-    without ego-motion)."""
+    points, its scans rendered on `threads` threads, a scan `ahead` matches taken from it;
+    PriorError when it has none (a stream without ego-motion)."""
     if window.poses is None or window.xyz is None:
         raise PriorError(
             "the rigid-world prior needs the poses of the window's scans (ego-motion: odometry "
@@ -184,15 +235,18 @@ def rigid_prior(
         )
     if len(window.poses) < 2 or not 1 <= scans <= len(window.poses):
         raise PriorError(f"need >= 2 poses and 1 <= scans <= {len(window.poses)}, got {scans}")
-    newest = window.poses[-1]
-    motions = _motions(window.poses, future_steps)
-    clouds, transforms = [], []
-    for image, points, pose in zip(
-        window.ranges[-scans:], window.xyz[-scans:], window.poses[-scans:], strict=True
+    all_transforms = _prior_transforms(window.poses, future_steps, scans)
+    clouds, transforms, rendered = [], [], []
+    for image, points, transform in zip(
+        window.ranges[-scans:], window.xyz[-scans:], all_transforms, strict=True
     ):
-        clouds.append(_hit_points(image, points))
-        transforms.append(motions @ np.linalg.solve(newest, pose))  # via the newest scan's frame
-    images = render_ranges(clouds, np.stack(transforms), geometry, threads)
+        if ahead is not None and ahead.matches(points, transform):
+            rendered.append(ahead.nearest)
+        else:
+            clouds.append(_hit_points(image, points))
+            transforms.append(transform)
+    stacked = np.stack(transforms) if transforms else np.empty((0, future_steps, 4, 4))
+    images = render_ranges(clouds, stacked, geometry, threads, rendered)
     _fill_holes(images, window.ranges[-1], threads)
     return images
 

@@ -4,6 +4,7 @@ prior, the refusals when ego-motion is missing, export parity and the training c
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ from pcpnet_ros.model.pcpnet import PCPNet
 from pcpnet_ros.model.runtime import ModelRuntime, read_metadata
 from pcpnet_ros.odometry import StreamOdometry
 from pcpnet_ros.predictor import Predictor
-from pcpnet_ros.prior import PriorError, rigid_prior
+from pcpnet_ros.prior import PriorError, render_ahead, rigid_prior
 from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.training import TrainingConfig
 from pcpnet_ros.training.errors import TrainingError
@@ -107,6 +108,31 @@ def test_the_prior_on_two_threads_is_the_prior_on_one(real_window: EvaluationWin
     assert not np.array_equal(three, one)  # the third scan is rendered, not dropped
     with pytest.raises(ValueError, match="threads must be >= 1"):
         rigid_prior(past, FUTURE, KITTI_HDL64, threads=0)
+
+
+def test_a_scan_rendered_ahead_gives_the_prior_rendered_at_once(
+    real_window: EvaluationWindow,
+) -> None:
+    """The window's older prior scan rendered before the newest arrived, the newest at a guess
+    (render_ahead, as the node does while its network runs): the window at that guess gets the
+    same prior bit for bit, taking the rendered share (a changed buffer shows), and a window at
+    another pose or other points renders the scan itself."""
+    past = real_window.past
+    assert past.poses is not None and past.xyz is not None
+    guess = past.poses[-2] @ np.linalg.solve(past.poses[-3], past.poses[-2])
+    guessed = dataclasses.replace(past, poses=np.concatenate([past.poses[:-1], guess[None]]))
+    ahead = render_ahead(past.ranges[-2], past.xyz[-2], past.poses[-2], guess, FUTURE, KITTI_HDL64)
+    at_once = rigid_prior(guessed, FUTURE, KITTI_HDL64)
+    taken = rigid_prior(guessed, FUTURE, KITTI_HDL64, ahead=ahead)
+    np.testing.assert_array_equal(taken.view(np.uint32), at_once.view(np.uint32))
+    emptied = dataclasses.replace(ahead, nearest=torch.full_like(ahead.nearest, math.inf))
+    assert (rigid_prior(guessed, FUTURE, KITTI_HDL64, ahead=emptied) > 0).sum() < (
+        at_once > 0
+    ).sum()
+    registered = rigid_prior(past, FUTURE, KITTI_HDL64)
+    np.testing.assert_array_equal(rigid_prior(past, FUTURE, KITTI_HDL64, ahead=emptied), registered)
+    copied = dataclasses.replace(emptied, xyz=past.xyz[-2].copy())  # not the window's points
+    np.testing.assert_array_equal(rigid_prior(guessed, FUTURE, KITTI_HDL64, ahead=copied), at_once)
 
 
 def test_an_untrained_conditioned_network_predicts_its_prior(

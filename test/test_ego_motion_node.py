@@ -227,9 +227,9 @@ def test_a_model_that_needs_ego_motion_predicts_from_kiss_icp_poses(
 def test_a_settled_track_s_windows_are_predicted_before_their_registration(
     conditioned_model, kitti_sample_xyz, tmp_path
 ):
-    """Once eight scans are registered in a row, each window is predicted from its newest
-    scan's guessed pose while KISS-ICP registers it, and published once the registration
-    confirms the guess: every window of the sample once, in order, two of them speculated."""
+    """Once four scans are registered in a row (GUESS_SCANS), each window is predicted from
+    its newest scan's guessed pose while KISS-ICP registers it, and published once the
+    registration confirms the guess: every window of the sample once, in order, each speculated."""
     with _predictor(conditioned_model, tmp_path) as node:
         node.client.keep = True
         ends = []
@@ -241,7 +241,7 @@ def test_a_settled_track_s_windows_are_predicted_before_their_registration(
                 window = node.client.wait_window(STAMP0_NS + number * PERIOD_NS, PERIOD_NS, 120.0)
                 ends.append(number)
                 assert window[1].size > 1000, f"window {number}: an empty forecast"
-        node.wait(lambda: node.diagnostic("windows_speculated") == "2", "two speculated windows")
+        node.wait(lambda: node.diagnostic("windows_speculated") == "6", "six speculated windows")
         node.wait(lambda: node.diagnostic("windows_predicted") == "6", "six windows")
         diagnostics = node.client.diagnostics()
     assert ends == [4, 5, 6, 7, 8, 9]
@@ -315,14 +315,16 @@ def test_odometry_from_a_topic_and_from_kiss_icp_give_the_same_windows(
 ):
     """The node fed KISS-ICP's poses of the scans on a topic predicts what it predicts with
     KISS-ICP inside: the same poses published, the same prior (the untrained conditioned
-    model predicts its prior), the same cloud."""
+    model predicts its prior), the same cloud. (KISS-ICP's window waits for its registration:
+    predicted at the guessed pose, it differs by the guess.)"""
     scans = kitti_sample_xyz[:5]
     poses = _node_poses(scans)
     clouds, published = [], []
-    for parameters in [(), ("ego_motion:=odometry_topic", "odometry_topic:=/test/odom")]:
+    inside = ("kiss_icp_speculate:=false",)
+    for parameters in [inside, ("ego_motion:=odometry_topic", "odometry_topic:=/test/odom")]:
         with _predictor(conditioned_model, tmp_path, *parameters) as node:
             node.client.keep = True
-            clouds.append(_first_window(node, scans, poses if parameters else None))
+            clouds.append(_first_window(node, scans, None if parameters is inside else poses))
             published.append(_poses(node.odometry()))
     np.testing.assert_allclose(published[0], poses, rtol=0, atol=1e-9)
     np.testing.assert_allclose(published[1], poses, rtol=0, atol=1e-9)

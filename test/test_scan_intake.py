@@ -1,7 +1,7 @@
 """The predictor's intake without a node: every decoded scan reaches the window in order, an
 intake behind the stream coasts over the registration of older scans instead of queueing it, so
-its windows keep every scan, each with a pose, on one odometry track, and on a settled track it
-hands windows on at their guessed pose, settled by the registration."""
+its windows keep every scan, each with a pose, on one odometry track, and once the track has a
+guess it hands windows on at their guessed pose, settled by the registration."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from pcpnet_ros.odometry import OdometryError, kiss_icp_poses
+from pcpnet_ros.odometry import GUESS_SCANS, OdometryError, kiss_icp_poses
 from pcpnet_ros.odometry_process import POINT_STRIDE, OdometryProcess
 from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.ros import speculation
@@ -21,7 +21,7 @@ from pcpnet_ros.ros.node_settings import PredictorSettings
 from pcpnet_ros.ros.scan_intake import IntakeHooks, ScanIntake
 from pcpnet_ros.ros.speculation import Speculation
 from pcpnet_ros.scan import Scan
-from pcpnet_ros.window import ScanWindow, Window
+from pcpnet_ros.window import ProjectedScan, ScanWindow, Window
 
 PERIOD_NS = 100_000_000
 STAMP0_NS = 1_000_000_000_000
@@ -36,6 +36,7 @@ class _Recorder:
         self.windows: list[Window] = []
         self.speculations: list[Speculation | None] = []
         self.poses: list[tuple[int, np.ndarray]] = []
+        self.aheads: list[tuple[int, np.ndarray, np.ndarray]] = []
         self.warnings: list[str] = []
         self.failures: list[Exception] = []
         self._expected = expected_poses
@@ -50,10 +51,14 @@ class _Recorder:
         self.windows.append(window)
         self.speculations.append(speculation)
 
+    def ahead(self, projected: ProjectedScan, pose: np.ndarray, guess: np.ndarray) -> None:
+        self.aheads.append((projected.scan.stamp_ns, pose, guess))
+
     def hooks(self) -> IntakeHooks:
         return IntakeHooks(
             self.window,
             self.pose,
+            self.ahead,
             lambda _message: None,
             self.warnings.append,
             self.failures.append,
@@ -218,7 +223,7 @@ def _feed(intake: ScanIntake, recorder: _Recorder, plan: list[tuple[np.ndarray, 
 def test_a_settled_track_hands_windows_on_at_the_guess_and_the_registration_settles_them(
     kitti_sample_xyz,
 ):
-    """After SETTLED_SCANS registered in a row, a scan's window is handed on before its
+    """After GUESS_SCANS registered in a row, a scan's window is handed on before its
     registration, at the pose guessed from the last step, and its Speculation confirmed by the
     registered pose; the window after it holds the registered pose, not the guess."""
     recorder, diagnostics = _Recorder(10), Diagnostics(semantics=False)
@@ -228,12 +233,13 @@ def test_a_settled_track_hands_windows_on_at_the_guess_and_the_registration_sett
     registered = kiss_icp_poses([points[::POINT_STRIDE] for points in kitti_sample_xyz])
     np.testing.assert_allclose(np.stack([p for _, p in recorder.poses]), registered, atol=1e-9)
     ends = [(window.stamp_ns - STAMP0_NS) // PERIOD_NS for window in recorder.windows]
-    assert ends == [4, 5, 6, 7, 8, 9]  # each window once
-    speculated = recorder.speculations[4:]
-    assert recorder.speculations[:4] == [None] * 4  # the first eight scans are not settled
-    assert all(s is not None and s.confirmed(0.0) for s in speculated)
-    assert diagnostics.counter("speculated") == 2
-    for number, window in zip((8, 9), recorder.windows[4:], strict=True):
+    assert ends == [4, 5, 6, 7, 8, 9]  # each window once, every one at a guess
+    assert GUESS_SCANS == 4  # the first window's newest scan follows four registered ones
+    assert all(s is not None and s.confirmed(0.0) for s in recorder.speculations)
+    assert diagnostics.counter("speculated") == 6
+    # each registered scan from the fourth on told the node the next scan's guess
+    assert [(stamp - STAMP0_NS) // PERIOD_NS for stamp, _, _ in recorder.aheads] == [*range(3, 10)]
+    for number, window in zip(ends, recorder.windows, strict=True):
         guess = registered[number - 1] @ np.linalg.solve(
             registered[number - 2], registered[number - 1]
         )
@@ -241,13 +247,16 @@ def test_a_settled_track_hands_windows_on_at_the_guess_and_the_registration_sett
         np.testing.assert_allclose(window.poses[-1], guess, atol=1e-9)
         assert not np.allclose(window.poses[-1], registered[number], atol=1e-6)
         np.testing.assert_allclose(window.poses[-2], registered[number - 1], atol=1e-9)
+        _, pose, told = recorder.aheads[number - 4]  # the look-ahead the window was made at
+        np.testing.assert_array_equal(told, window.poses[-1])
+        np.testing.assert_array_equal(pose, window.poses[-2])
 
 
 def test_a_refuted_guess_is_handed_on_again_and_a_failed_one_withdrawn(
     kitti_sample_xyz, monkeypatch
 ):
     """With no deviation tolerated every guess is refuted: the window comes again with its
-    registered pose. A jump on a settled track (the sample looped, stamps going on) fails
+    registered pose. A jump on a guessed track (the sample looped, stamps going on) fails
     registration: its guessed window is refuted and the scan withdrawn, so the next window
     starts after it."""
     monkeypatch.setattr(speculation, "SPECULATION_TRANSLATION", 0.0)
@@ -258,13 +267,16 @@ def test_a_refuted_guess_is_handed_on_again_and_a_failed_one_withdrawn(
     _feed(intake, recorder, plan)
     registered = kiss_icp_poses([points[::POINT_STRIDE] for points in kitti_sample_xyz])
     ends = [(window.stamp_ns - STAMP0_NS) // PERIOD_NS for window in recorder.windows]
-    assert ends == [4, 5, 6, 7, 8, 8, 9, 9, 10, 15]
+    assert ends == [4, 4, 5, 5, 6, 6, 7, 7, 8, 8, 9, 9, 10, 15, 15]
     guessed = [s for s in recorder.speculations if s is not None]
-    assert len(guessed) == 3 and not any(s.confirmed(0.0) for s in guessed)
-    for position, number in ((5, 8), (7, 9)):  # again, with the registered pose
+    assert len(guessed) == 8 and not any(s.confirmed(0.0) for s in guessed)
+    # after the jump, a new track from the sample's scans 1..5 (stamps 11..15)
+    restarted = kiss_icp_poses([points[::POINT_STRIDE] for points in kitti_sample_xyz[1:6]])
+    again = [(1 + 2 * n, registered[4 + n]) for n in range(6)] + [(14, restarted[-1])]
+    for position, pose in again:  # again, with the registered pose
         window = recorder.windows[position]
         assert recorder.speculations[position] is None and window.poses is not None
-        np.testing.assert_allclose(window.poses[-1], registered[number], atol=1e-9)
+        np.testing.assert_allclose(window.poses[-1], pose, atol=1e-9)
     values = diagnostics.statistics(PERIOD_NS, 0, True)
     assert values["odometry_failures"] == 1 and values["reset_odometry_failed"] == 1
     assert [(stamp - STAMP0_NS) // PERIOD_NS for stamp, _ in recorder.poses] == [

@@ -187,8 +187,8 @@ def ego_motion_timings(
     over the stream on every POINT_STRIDE-th point, starting over at each of `plays` plays of
     `scans`), per voxel size, the projection's, and the rigid-world prior's on the windows those
     poses give, on one thread and on the node's PRIOR_RENDER_THREADS (interleaved): the rest of
-    the ego-motion budget, odometry plus prior per scan, or on a settled track (predicted before
-    its registration) projection plus prior, KISS-ICP beside them."""
+    the ego-motion budget, odometry plus prior per scan, or on a track with a guess (predicted
+    before its registration) projection plus prior, KISS-ICP beside them."""
     from pcpnet_ros.odometry import StreamOdometry
     from pcpnet_ros.odometry_process import POINT_STRIDE
     from pcpnet_ros.prior import rigid_prior
@@ -247,7 +247,7 @@ def ego_motion_timings(
     ]
     projection, one = float(np.median(projection_times)), float(np.median(prior_times[1]))
     rows.append(
-        f"  settled track (predicted before its registration): projection {projection:.1f} + "
+        f"  predicted before its registration: projection {projection:.1f} + "
         f"prior on 1 thread {one:.1f} = {projection + one:6.1f} ms median per scan, KISS-ICP "
         "beside them (budget 30 ms)"
     )

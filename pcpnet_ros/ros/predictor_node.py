@@ -37,6 +37,7 @@ from sensor_msgs.msg import PointCloud2
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.memory import release_freed_memory
 from pcpnet_ros.predictor import Prediction
+from pcpnet_ros.prior import RenderedAhead
 from pcpnet_ros.range_image import SCRATCH_POINTS
 from pcpnet_ros.ros import diagnostics
 from pcpnet_ros.ros.diagnostics import Diagnostics
@@ -52,7 +53,7 @@ from pcpnet_ros.ros.scan_intake import IntakeHooks, ScanIntake
 from pcpnet_ros.ros.speculation import Speculation
 from pcpnet_ros.ros.startup import ego_motion_text, open_models
 from pcpnet_ros.ros.transport import use_large_data_profile
-from pcpnet_ros.window import ScanWindow, Window
+from pcpnet_ros.window import ProjectedScan, ScanWindow, Window
 from pcpnet_ros.worker import LatestWorker
 
 __all__ = ["PredictorNode", "main"]
@@ -119,9 +120,11 @@ class PredictorNode(Node):
         )
         self.diagnostics = Diagnostics(semantics=self.labeller is not None)
         self._throttle = ReasonThrottle(self.settings.warning_period)
+        self._ahead: RenderedAhead | None = None
         hooks = IntakeHooks(
             self._hand_to_worker,
             self._publish_pose,
+            self._render_ahead,
             self._info,
             self._warn,
             self._on_failure,
@@ -232,6 +235,18 @@ class PredictorNode(Node):
         if self.outputs.publish_pose(stamp_ns, frame_id, child_frame_id, pose):
             self.diagnostics.count("odometry_published")
 
+    def _render_ahead(
+        self,
+        projected: ProjectedScan,
+        pose: npt.NDArray[np.float64],
+        guess: npt.NDArray[np.float64],
+    ) -> None:
+        """Intake: render a registered scan's share of the next window's prior, the next scan at
+        its guessed pose, while the worker runs the network: a window predicted at that guess
+        renders only its newest scan."""
+        projection = projected.projection
+        self._ahead = self.predictor.render_ahead(projection.range, projection.xyz, pose, guess)
+
     def _on_failure(self, error: Exception) -> None:
         """A window the worker could not predict or publish. A publish refused because Ctrl-C
         shut the context down is the end of the run, not an error."""
@@ -258,7 +273,11 @@ class PredictorNode(Node):
         label_steps = self.outputs.label_steps(toggles, settings.semantic_steps)
         coupled = bool(self.outputs.label_steps(toggles, settings.semantic_steps, True))
         # a window at a guessed pose renders on one thread: KISS-ICP registers on the other core
-        inputs = self.predictor.inputs(window, 1 if item.speculation is not None else None)
+        threads = 1 if item.speculation is not None else None
+        inputs = self.predictor.inputs(window, threads, self._ahead)
+        if item.speculation is not None and item.speculation.refuted():
+            self.diagnostics.count("speculation_refuted")  # refuted during the prior: no network
+            return
         prediction = self.predictor.predict_window(inputs, [])
         if item.speculation is not None and not item.speculation.confirmed():
             self.diagnostics.count("speculation_refuted")

@@ -2,9 +2,10 @@
 reader never waits), then in a thread of their own and in order projected, given a pose (KISS-ICP
 in a process of its own, or nav_msgs/Odometry matched by stamp) and pushed into the ScanWindow,
 refused clouds skipped in their turn, full windows handed to the node. Behind the stream it sheds:
-a scan that waited over SHED_AFTER_PERIODS with newer ones behind it coasts unregistered. On a
-settled track a scan's window is handed on at its guessed pose before KISS-ICP has registered it,
-with the Speculation the registration then settles (ros.speculation)."""
+a scan that waited over SHED_AFTER_PERIODS with newer ones behind it coasts unregistered. Once the
+track has a guess (odometry.GUESS_SCANS registered in a row), a scan's window is handed on at its
+guessed pose before KISS-ICP has registered it, with the Speculation the registration then
+settles (ros.speculation)."""
 
 from __future__ import annotations
 
@@ -50,7 +51,7 @@ SHED_AFTER_PERIODS = 2.0
 @dataclass(frozen=True)
 class _Registration:
     """A scan's ego-motion under way: submitted to the odometry process at `submitted`
-    (perf_counter seconds), with the settled track's `guess` of its pose when the node
+    (perf_counter seconds), with the track's `guess` of its pose when the node
     speculates, or known already (`pose`: coasted, None for a duplicate), or refused
     (`error`)."""
 
@@ -69,11 +70,14 @@ def _clouds(waiting: Waiting) -> int:
 class IntakeHooks:
     """What the intake tells the node: a full window (its scan's arrival time, and the
     Speculation to wait for when its newest pose is a guess still being registered), a pose to
-    publish (stamp, the odometry's frame, the cloud's frame, the pose), log lines, a failure of
-    the odometry thread, and whether the node still runs (Ctrl-C ends registering)."""
+    publish (stamp, the odometry's frame, the cloud's frame, the pose), a scan registered while
+    the track has a guess of the next one's pose (the scan, its pose, that guess: the next
+    window can be prepared before its scan arrives), log lines, a failure of the odometry
+    thread, and whether the node still runs (Ctrl-C ends registering)."""
 
     window: Callable[[Window, float, Speculation | None], None]
     pose: Callable[[int, str, str, npt.NDArray[np.float64]], None]
+    ahead: Callable[[ProjectedScan, npt.NDArray[np.float64], npt.NDArray[np.float64]], None]
     info: Callable[[str], None]
     warn: Callable[[str], None]
     failure: Callable[[Exception], None]
@@ -332,7 +336,7 @@ class ScanIntake:
         self, projected: ProjectedScan, registration: _Registration, arrival: float
     ) -> None:
         """Push a scan with the pose its registration gave; skipped without one. With a guess
-        (a settled track): `_accept_speculated`."""
+        (GUESS_SCANS registered in a row): `_accept_speculated`."""
         if registration.guess is not None:
             self._accept_speculated(projected, registration, registration.guess, arrival)
             return
@@ -344,6 +348,17 @@ class ScanIntake:
             self._skip_without_odometry(scan.stamp_ns, scan.frame_id, ODOMETRY_FAILED, str(error))
             return
         self._accept(projected, pose, arrival, self.settings.odometry_frame)
+        self._look_ahead(projected, pose)
+
+    def _look_ahead(self, projected: ProjectedScan, pose: npt.NDArray[np.float64] | None) -> None:
+        """Tell the node the next scan's guessed pose once a scan is registered, when the node
+        predicts at guesses (kiss_icp_speculate) and the track has one."""
+        if pose is None or not self.settings.kiss_icp_speculate:
+            return
+        assert self.odometry is not None
+        guess = self.odometry.guess()
+        if guess is not None:
+            self.hooks.ahead(projected, pose, guess)
 
     def _accept_speculated(
         self,
@@ -377,6 +392,7 @@ class ScanIntake:
         if speculation is not None and not speculation.settle(pose) and window is not None:
             self.hooks.window(window, arrival, None)  # the guess was wrong: predicted again
         self.hooks.pose(scan.stamp_ns, self.settings.odometry_frame, scan.frame_id, pose)
+        self._look_ahead(projected, pose)
 
     def _speculate(
         self, projected: ProjectedScan, guess: npt.NDArray[np.float64], arrival: float

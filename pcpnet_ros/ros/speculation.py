@@ -1,7 +1,8 @@
-"""A window predicted before KISS-ICP has registered its newest scan: on a settled track the
-scan's pose is guessed at the last step's motion (where ICP starts from), the prior rendered and
-the network run while the odometry process registers it, and the forecast published only once
-the registration confirms the guess (`Speculation`); a refuted window is predicted again."""
+"""A window predicted before KISS-ICP has registered its newest scan: once the track has a
+guess (odometry.GUESS_SCANS registered in a row), the scan's pose is guessed at the last step's
+motion (where ICP starts from), the prior rendered and the network run while the odometry
+process registers it, and the forecast published only once the registration confirms the guess
+(`Speculation`); a refuted window is predicted again."""
 
 from __future__ import annotations
 
@@ -50,6 +51,11 @@ class Speculation:
         self._confirmed = pose is not None and _close(self.guess, pose)
         self._settled.set()
         return self._confirmed
+
+    def refuted(self) -> bool:
+        """Whether the registration has already refuted the guess (no waiting): the worker
+        drops such a window before its network runs."""
+        return self._settled.is_set() and not self._confirmed
 
     def confirmed(self, timeout: float = SPECULATION_WAIT_S) -> bool:
         """Whether the registration confirmed the guess (False once `timeout` seconds pass

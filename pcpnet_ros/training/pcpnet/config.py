@@ -180,6 +180,14 @@ class TrainingConfig(RunControl):
             "labelled sources: simulated drives, SemanticKITTI; 0: off)",
         ),
     )
+    prior_error_weight: float = field(
+        default=0.0,
+        metadata=option(
+            exact=True,
+            help="alpha_W: weight of the range and mask errors on the pixels where the "
+            "rigid-world prior is wrong (a network with a prior; no labels needed; 0: off)",
+        ),
+    )
     max_grad_norm: float = field(
         default=0.0,
         metadata=option(
@@ -218,6 +226,12 @@ class TrainingConfig(RunControl):
             object.__setattr__(self, "semantic_weight", weight)
         if not self.mover_weight >= 0:
             raise TrainingError(f"--mover-weight {self.mover_weight}: need 0 (off) or more")
+        if not self.prior_error_weight >= 0:
+            raise TrainingError(
+                f"--prior-error-weight {self.prior_error_weight}: need 0 (off) or more"
+            )
+        if self.prior_error_weight and not self.model.prior and self.init is None:
+            raise TrainingError("--prior-error-weight: only a network with a prior has one")
         if not self.max_grad_norm >= 0:
             raise TrainingError(f"--max-grad-norm {self.max_grad_norm}: need 0 (off) or more")
         if self.prior_poses != "source" and not self.model.prior and self.init is None:

@@ -1,9 +1,15 @@
-"""The training loss L = L_R + L_M + alpha_S L_S + alpha_C L_C + alpha_V L_V, differentiable.
+"""The training loss L = L_R + L_M + alpha_S L_S + alpha_C L_C + alpha_V L_V + alpha_W L_W,
+differentiable.
 
 L_V (not in the paper) is the mean L1 range error on the pixels where the true future scan sees
 a moving class (labels: simulated drives, SemanticKITTI): movers are a few percent of the
 pixels, so L_R barely sees them and the rigid-world prior, which freezes them, is already
 nearly optimal for it.
+
+L_W (not in the paper) is the range and mask error on the pixels where the rigid-world prior
+is wrong (`prior_wrong`): a frozen mover where the truth sees what was behind it, a mover's new
+place, a disocclusion. It needs no labels, and unlike L_V it sees the frozen copy of a mover,
+which costs L_V nothing.
 
 L_R and L_M are metrics.range_loss and mask_loss on the whole batch. L_C is the squared Chamfer
 distance (both directions, as metrics.chamfer) between the re-projected predicted points (mask >=
@@ -33,6 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from torch.nn import functional
 
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.metrics import mask_loss, range_loss, semantic_loss
@@ -43,20 +50,30 @@ from pcpnet_ros.semantics.runtime import read_semantic_metadata
 from pcpnet_ros.training.errors import TrainingError
 
 __all__ = [
+    "PRIOR_ERROR",
     "LossTerms",
     "SemanticTerm",
     "chamfer_loss",
     "load_semantic_term",
     "mover_loss",
+    "prior_error_loss",
+    "prior_wrong",
     "semantic_term_loss",
     "training_loss",
 ]
 
 
+PRIOR_ERROR = 1.0
+"""Metres: a prior pixel this far from the true range is wrong for L_W (beam resampling and
+surface noise of a rigid world stay well below it; a mover's frozen copy and a disocclusion
+are metres off)."""
+
+
 @dataclass(frozen=True)
 class LossTerms:
     """The total loss and its terms (chamfer is None when alpha_C = 0, semantic without a
-    semantic network, movers without a mover-weighted loss: not computed)."""
+    semantic network, movers without a mover-weighted loss, prior_error without L_W: not
+    computed)."""
 
     total: torch.Tensor
     range: torch.Tensor
@@ -64,6 +81,7 @@ class LossTerms:
     chamfer: torch.Tensor | None
     semantic: torch.Tensor | None = None
     movers: torch.Tensor | None = None
+    prior_error: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -197,6 +215,36 @@ def mover_loss(
     return errors.mean() if errors.numel() else predicted_range.sum() * 0.0
 
 
+def prior_wrong(prior: torch.Tensor, target_range: torch.Tensor) -> torch.Tensor:
+    """The pixels [B, F, H, W] (bool) where the prior (EMPTY where empty) is wrong: more than
+    PRIOR_ERROR from the true range, or exactly one of the two empty."""
+    seen, predicted = target_range > 0, prior > 0
+    far = (prior - target_range).abs() > PRIOR_ERROR
+    return (seen != predicted) | (seen & predicted & far)
+
+
+def prior_error_loss(
+    predicted_range: torch.Tensor,
+    mask_logits: torch.Tensor,
+    target_range: torch.Tensor,
+    prior: torch.Tensor,
+) -> torch.Tensor:
+    """L_W: on the pixels where the prior is wrong (`prior_wrong`), the mean |predicted - true
+    range| where the truth has a point plus the mean binary cross-entropy of the mask against
+    the truth's validity (0 where the prior is right everywhere)."""
+    wrong = prior_wrong(prior, target_range)
+    if not wrong.any():
+        return predicted_range.sum() * 0.0
+    seen = target_range > 0
+    loss = functional.binary_cross_entropy_with_logits(
+        mask_logits[wrong], seen[wrong].to(mask_logits.dtype)
+    )
+    hits = wrong & seen
+    if hits.any():
+        loss = loss + (predicted_range[hits] - target_range[hits]).abs().mean()
+    return loss
+
+
 def training_loss(
     predicted_range: torch.Tensor,
     mask_logits: torch.Tensor,
@@ -209,9 +257,12 @@ def training_loss(
     semantic: SemanticTerm | None = None,
     movers: torch.Tensor | None = None,
     mover_weight: float = 0.0,
+    prior: torch.Tensor | None = None,
+    prior_error_weight: float = 0.0,
 ) -> LossTerms:
-    """L_R + L_M + alpha_S L_S + chamfer_weight * L_C + mover_weight * L_V on outputs and
-    targets [B, F, H, W] (fp32); L_S only with a `semantic` term, L_V only with `movers`
+    """L_R + L_M + alpha_S L_S + chamfer_weight * L_C + mover_weight * L_V +
+    prior_error_weight * L_W on outputs and targets [B, F, H, W] (fp32); L_S only with a
+    `semantic` term, L_V only with `movers` [B, F, H, W], L_W only with the `prior`
     [B, F, H, W]."""
     ranges, logits = predicted_range.float(), mask_logits.float()
     l_r, l_m = range_loss(ranges, target_range), mask_loss(logits, target_range)
@@ -226,4 +277,8 @@ def training_loss(
     if movers is not None:
         l_v = mover_loss(ranges, target_range, movers)
         total = total + mover_weight * l_v
-    return LossTerms(total, l_r, l_m, l_c, l_s, l_v)
+    l_w = None
+    if prior is not None:
+        l_w = prior_error_loss(ranges, logits, target_range, prior)
+        total = total + prior_error_weight * l_w
+    return LossTerms(total, l_r, l_m, l_c, l_s, l_v, l_w)

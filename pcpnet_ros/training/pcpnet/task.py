@@ -66,7 +66,15 @@ __all__ = [
 MODEL_FILE, LOG, CURVES = "model.pt", "training.csv", "curves.png"
 """File names in the output folder (besides the loop's CHECKPOINT)."""
 
-LOSSES = ("loss", "range_loss", "mask_loss", "chamfer_loss", "semantic_loss", "mover_loss")
+LOSSES = (
+    "loss",
+    "range_loss",
+    "mask_loss",
+    "chamfer_loss",
+    "semantic_loss",
+    "mover_loss",
+    "prior_error_loss",
+)
 """The step's loss columns: L, L_R, L_M, L_C, L_S, L_V (the last three empty when not
 computed)."""
 
@@ -199,6 +207,7 @@ class PCPNetTask:
         ]
         optimizer.zero_grad(set_to_none=True)
         totals = torch.zeros(len(LOSSES))
+        weigh_prior = config.prior_error_weight > 0
         for number, (batch, seeds) in enumerate(batches):
             images, movers = batch.to(self.device), None
             if self.windows.movers:
@@ -222,13 +231,16 @@ class PCPNetTask:
                     self.semantic,
                     movers,
                     config.mover_weight,
+                    images[:, past + future : past + 2 * future] if weigh_prior else None,
+                    config.prior_error_weight,
                 )
                 self.scaler.scale(terms.total / len(batches)).backward()  # type: ignore[no-untyped-call]
             missing = torch.tensor(float("nan"))
             chamfer = missing if terms.chamfer is None else terms.chamfer
             l_s = missing if terms.semantic is None else terms.semantic
             l_v = missing if terms.movers is None else terms.movers
-            values = torch.stack([terms.total, terms.range, terms.mask, chamfer, l_s, l_v])
+            l_w = missing if terms.prior_error is None else terms.prior_error
+            values = torch.stack([terms.total, terms.range, terms.mask, chamfer, l_s, l_v, l_w])
             totals += values.detach().cpu() / len(batches)
         if config.max_grad_norm > 0:  # the spike that diverged the first conditioned run
             self.scaler.unscale_(optimizer)
@@ -248,7 +260,7 @@ class PCPNetTask:
     def cells(self, losses: torch.Tensor | None, scores: Scores | None) -> dict[str, Any]:
         values: dict[str, Any] = {}
         if losses is not None:
-            loss, l_r, l_m, l_c, l_s, l_v = (float(value) for value in losses)
+            loss, l_r, l_m, l_c, l_s, l_v, l_w = (float(value) for value in losses)
             values = {
                 "loss": loss,
                 "range_loss": l_r,
@@ -256,6 +268,7 @@ class PCPNetTask:
                 "chamfer_loss": None if np.isnan(l_c) else l_c,
                 "semantic_loss": None if np.isnan(l_s) else l_s,
                 "mover_loss": None if np.isnan(l_v) else l_v,
+                "prior_error_loss": None if np.isnan(l_w) else l_w,
             }
         return values if scores is None else {**values, **score_cells(scores)}
 
@@ -315,6 +328,8 @@ def train(config: TrainingConfig, log: Callable[[str], None] = print) -> Trainin
             raise TrainingError(
                 f"{config.init}: the step's motion and the aligned past need a network with a prior"
             )
+        if config.prior_error_weight and not initial.prior:
+            raise TrainingError(f"{config.init}: --prior-error-weight needs a network with a prior")
         group = config.model.column_group
         if group not in (1, initial.column_group) and initial.column_group != 1:
             raise TrainingError(

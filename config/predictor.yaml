@@ -89,10 +89,10 @@ pcpnet_predictor:
     # KISS-ICP registers every n-th point of a scan (1 .. 16): 2 keeps the step errors of every
     # point on simulated drives and halves a KITTI scan's registration time (see README).
     kiss_icp_point_stride: 2
-    # Once KISS-ICP has registered 4 scans in a row (every window of a track), predict each window from its newest
-    # scan's pose guessed at the last step's motion while KISS-ICP registers it: the forecast
-    # is published once the registration confirms the guess (within 0.1 m and 0.5 deg), else
-    # predicted again from the registered pose. false: every window waits for KISS-ICP.
+    # Where the constant-velocity guess held for the scan before, predict each window from its
+    # newest scan's pose guessed at the last step's motion while KISS-ICP registers it: the
+    # forecast is published once the registration confirms the guess (within 0.1 m and 0.5 deg),
+    # else predicted again from the registered pose. false: every window waits for KISS-ICP.
     kiss_icp_speculate: true
     # frame_id of pcpnet/odometry with kiss_icp: the frame of the odometry's first scan. With
     # odometry_topic the messages keep the odometry's own frame_id.

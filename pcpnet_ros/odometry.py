@@ -15,7 +15,6 @@ from pcpnet_ros.scan_period import PAUSE_PERIODS
 
 __all__ = [
     "CONVERGENCE",
-    "GUESS_SCANS",
     "MAX_ITERATIONS",
     "MAX_STEP_DEVIATION",
     "MAX_STEP_ROTATION",
@@ -98,15 +97,6 @@ SETTLED_SCANS = 8
 steps on a moving car come out short (no velocity yet) and are corrected within the first six
 scans, by up to 1.2 m; a registration after coasted scans corrects the coast (the sample's after
 five: 0.31 m), and the step after it inherits that correction."""
-
-
-GUESS_SCANS = 4
-"""Scans registered in a row before `guess` offers the next scan's pose: from then on every
-window of a track (full after five scans) can be predicted before its registration. The guess
-after four registered in a row was within the speculation's 0.1 m / 0.5 deg of the registered
-pose at 10 of the looped real sample's 10 tracks (after two: 1 of 10; the refutations after
-eight or more are the loop's jumps, which no guess can follow) and at most simulated drives'
-(docs/node.md)."""
 
 
 class OdometryError(PcpnetError, ValueError):
@@ -234,9 +224,9 @@ class StreamOdometry:
         return self.scans >= 2
 
     def guess(self) -> npt.NDArray[np.float64] | None:
-        """The next scan's pose at the last step's motion (where ICP starts from) once
-        GUESS_SCANS were registered in a row, else None."""
-        if self._in_a_row < GUESS_SCANS:
+        """The next scan's pose at the last step's motion (where ICP starts from) once two
+        scans were registered in a row (a velocity), else None."""
+        if self._in_a_row < 2:
             return None
         return np.array(self._odometry.last_pose @ self._odometry.last_delta, dtype=np.float64)
 

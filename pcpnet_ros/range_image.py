@@ -7,11 +7,11 @@ by range (min/max range only scale the network output), but r = 0 and non-finite
 
 A point gets the same pixel on every CPU: the floor of its column and row coordinates computed in
 float64 (pcpnet_ros.angles: an arc tangent from basic operations only, whose bits do not depend on
-the CPU's SIMD code). Most points take a float32 shortcut in the reference's order (numpy's
-atan2 / asin, which differ in the last bit between CPUs): a coordinate further than EDGE_MARGIN
-of the image size from a pixel edge floors to the same pixel whatever those bits; the few nearer
-ones are recomputed in float64. Pixels therefore equal the reference's (float32 on whatever CPU
-it ran) except where a point lies within float32 rounding of a pixel edge.
+the CPU's SIMD code). Most points take a float32 shortcut in the reference's order (torch's
+atan2, numpy's asin, which differ in the last bit between CPUs): a coordinate further than
+EDGE_MARGIN of the image size from a pixel edge floors to the same pixel whatever those bits; the
+few nearer ones are recomputed in float64. Pixels therefore equal the reference's (float32 on
+whatever CPU it ran) except where a point lies within float32 rounding of a pixel edge.
 """
 
 from __future__ import annotations
@@ -238,6 +238,17 @@ def _scratch_for(count: int, pixels: int) -> _Scratch:
     return scratch
 
 
+def _atan2_float32(
+    y: npt.NDArray[np.float32], x: npt.NDArray[np.float32], out: npt.NDArray[np.float32]
+) -> None:
+    """atan2(y, x) into `out` with torch's vectorised float32 arc tangent (numpy's is scalar
+    code on a CPU without AVX-512); torch is imported here, so that the tools that only
+    publish clouds (the player, the client) never load it."""
+    import torch
+
+    torch.atan2(torch.from_numpy(y), torch.from_numpy(x), out=torch.from_numpy(out))
+
+
 def _near_edge(
     coordinate: npt.NDArray[np.float32], size: int, distance: npt.NDArray[np.float32]
 ) -> npt.NDArray[np.bool_]:
@@ -304,7 +315,7 @@ def project(points: npt.ArrayLike, geometry: SensorGeometry = KITTI_HDL64) -> Pr
     count = len(depth)
     column, row, distance = scratch.angles[:, :count]
 
-    np.arctan2(y, x, out=column)
+    _atan2_float32(y, x, column)
     column *= np.float32(-1.0)
     column /= np.float32(math.pi)
     column += np.float32(1.0)

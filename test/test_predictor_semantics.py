@@ -83,6 +83,11 @@ def _one_window(graph: Graph, scans: list[np.ndarray]) -> None:
         graph.publish_and_wait(np.ascontiguousarray(points[:, :3]), STAMP0 + 0.1 * number)
 
 
+WAIT_FOR_REGISTRATION = {"kiss_icp_speculate": False}
+"""For a window compared with `_offline`'s, made from the registered poses: predicted at its
+guessed pose, its labels would be carried along the guess."""
+
+
 @functools.cache
 def _offline_networks(visible_model: Path, semantic_model: Path) -> tuple[ModelRuntime, Labeller]:
     """The networks `_offline` runs, loaded once for every test here (neither keeps state
@@ -128,6 +133,7 @@ def test_every_step_gets_probabilities_labels_and_labelled_clouds(
         "cloud_labels": True,
         "diagnostics_period": 0.2,
         "labelling": labelling,
+        **WAIT_FOR_REGISTRATION,
     }
     with ros_graph(visible_model, parameters) as graph:
         node = graph.predictor
@@ -293,6 +299,7 @@ def test_the_next_window_is_written_into_the_messages_published_before(
         "semantic_model_path": str(range_semantic_model),
         "semantic_steps": [1],
         "cloud_labels": True,
+        **WAIT_FOR_REGISTRATION,
     }
     topics = {"future_semantics": Image, "future_labels": Image, "future_cloud": PointCloud2}
     with ros_graph(visible_model, parameters) as graph:
@@ -504,7 +511,11 @@ def test_compact_probabilities_are_the_network_s_in_one_byte(
 ):
     """semantic_encoding 8UC: each probability times 255, rounded, in an 8UC20 image a quarter
     the size of 32FC20's, within half a step (1/510) of the network's."""
-    parameters = {"semantic_model_path": str(range_semantic_model), "semantic_encoding": "8UC"}
+    parameters = {
+        "semantic_model_path": str(range_semantic_model),
+        "semantic_encoding": "8UC",
+        **WAIT_FOR_REGISTRATION,
+    }
     with ros_graph(visible_model, parameters) as graph:
         _subscribe(graph, {"future_semantics": Image})
         _one_window(graph, kitti_sample_points)

@@ -11,10 +11,9 @@ import time
 import numpy as np
 import pytest
 
-from pcpnet_ros.odometry import GUESS_SCANS, OdometryError, kiss_icp_poses
+from pcpnet_ros.odometry import OdometryError, kiss_icp_poses
 from pcpnet_ros.odometry_process import POINT_STRIDE, OdometryProcess
 from pcpnet_ros.range_image import KITTI_HDL64
-from pcpnet_ros.ros import speculation
 from pcpnet_ros.ros.diagnostics import Diagnostics
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.node_settings import PredictorSettings
@@ -234,11 +233,10 @@ def test_a_settled_track_hands_windows_on_at_the_guess_and_the_registration_sett
     np.testing.assert_allclose(np.stack([p for _, p in recorder.poses]), registered, atol=1e-9)
     ends = [(window.stamp_ns - STAMP0_NS) // PERIOD_NS for window in recorder.windows]
     assert ends == [4, 5, 6, 7, 8, 9]  # each window once, every one at a guess
-    assert GUESS_SCANS == 4  # the first window's newest scan follows four registered ones
     assert all(s is not None and s.confirmed(0.0) for s in recorder.speculations)
     assert diagnostics.counter("speculated") == 6
-    # each registered scan from the fourth on told the node the next scan's guess
-    assert [(stamp - STAMP0_NS) // PERIOD_NS for stamp, _, _ in recorder.aheads] == [*range(3, 10)]
+    # each registered scan whose guess held (from the third on) told the node the next one's
+    assert [(stamp - STAMP0_NS) // PERIOD_NS for stamp, _, _ in recorder.aheads] == [*range(2, 10)]
     for number, window in zip(ends, recorder.windows, strict=True):
         guess = registered[number - 1] @ np.linalg.solve(
             registered[number - 2], registered[number - 1]
@@ -247,36 +245,45 @@ def test_a_settled_track_hands_windows_on_at_the_guess_and_the_registration_sett
         np.testing.assert_allclose(window.poses[-1], guess, atol=1e-9)
         assert not np.allclose(window.poses[-1], registered[number], atol=1e-6)
         np.testing.assert_allclose(window.poses[-2], registered[number - 1], atol=1e-9)
-        _, pose, told = recorder.aheads[number - 4]  # the look-ahead the window was made at
+        _, pose, told = recorder.aheads[number - 3]  # the look-ahead the window was made at
         np.testing.assert_array_equal(told, window.poses[-1])
         np.testing.assert_array_equal(pose, window.poses[-2])
 
 
-def test_a_refuted_guess_is_handed_on_again_and_a_failed_one_withdrawn(
-    kitti_sample_xyz, monkeypatch
-):
-    """With no deviation tolerated every guess is refuted: the window comes again with its
-    registered pose. A jump on a guessed track (the sample looped, stamps going on) fails
+def test_a_refuted_guess_is_handed_on_again_and_the_next_scan_waits(kitti_sample_xyz):
+    """A scan left out of the stream (the sensor moves two steps, stamps go on) refutes the
+    guess: the window comes again with the registered pose, and the scans after it wait for
+    their registration until a guess holds again."""
+    recorder, diagnostics = _Recorder(9), Diagnostics(semantics=False)
+    intake = _intake(recorder, diagnostics, PredictorSettings())
+    order = [0, 1, 2, 3, 4, 5, 7, 8, 9]  # scan 6 never sent: stamp 6 holds scan 7
+    _feed(intake, recorder, [(kitti_sample_xyz[n], number) for number, n in enumerate(order)])
+    assert not recorder.failures
+    ends = [(window.stamp_ns - STAMP0_NS) // PERIOD_NS for window in recorder.windows]
+    assert ends == [4, 5, 6, 6, 7, 8]
+    speculations = recorder.speculations
+    assert speculations[3:] == [None] * 3  # again, then waiting for the registration
+    assert [s is not None and s.confirmed(0.0) for s in speculations[:3]] == [True, True, False]
+    registered = dict(recorder.poses)
+    again = recorder.windows[3]
+    assert again.poses is not None
+    np.testing.assert_array_equal(again.poses[-1], registered[STAMP0_NS + 6 * PERIOD_NS])
+    assert diagnostics.counter("speculated") == 3
+
+
+def test_a_guessed_scan_whose_registration_fails_is_withdrawn(kitti_sample_xyz):
+    """A jump on a track whose guesses held (the sample looped, stamps going on) fails
     registration: its guessed window is refuted and the scan withdrawn, so the next window
-    starts after it."""
-    monkeypatch.setattr(speculation, "SPECULATION_TRANSLATION", 0.0)
-    recorder, diagnostics = _Recorder(16), Diagnostics(semantics=False)
+    starts after it, on a new track."""
+    recorder, diagnostics = _Recorder(15), Diagnostics(semantics=False)
     intake = _intake(recorder, diagnostics, PredictorSettings())
     plan = [(points, number) for number, points in enumerate(kitti_sample_xyz)]
     plan += [(kitti_sample_xyz[n], 10 + n) for n in range(6)]  # the jump back at stamp 10
     _feed(intake, recorder, plan)
-    registered = kiss_icp_poses([points[::POINT_STRIDE] for points in kitti_sample_xyz])
     ends = [(window.stamp_ns - STAMP0_NS) // PERIOD_NS for window in recorder.windows]
-    assert ends == [4, 4, 5, 5, 6, 6, 7, 7, 8, 8, 9, 9, 10, 15, 15]
-    guessed = [s for s in recorder.speculations if s is not None]
-    assert len(guessed) == 8 and not any(s.confirmed(0.0) for s in guessed)
-    # after the jump, a new track from the sample's scans 1..5 (stamps 11..15)
-    restarted = kiss_icp_poses([points[::POINT_STRIDE] for points in kitti_sample_xyz[1:6]])
-    again = [(1 + 2 * n, registered[4 + n]) for n in range(6)] + [(14, restarted[-1])]
-    for position, pose in again:  # again, with the registered pose
-        window = recorder.windows[position]
-        assert recorder.speculations[position] is None and window.poses is not None
-        np.testing.assert_allclose(window.poses[-1], pose, atol=1e-9)
+    assert ends == [4, 5, 6, 7, 8, 9, 10, 15]
+    jumped = recorder.speculations[6]
+    assert jumped is not None and jumped.refuted()
     values = diagnostics.statistics(PERIOD_NS, 0, True)
     assert values["odometry_failures"] == 1 and values["reset_odometry_failed"] == 1
     assert [(stamp - STAMP0_NS) // PERIOD_NS for stamp, _ in recorder.poses] == [

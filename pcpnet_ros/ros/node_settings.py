@@ -164,9 +164,9 @@ class PredictorSettings:
     )
     kiss_icp_speculate: bool = _parameter(
         True,
-        "once KISS-ICP has registered 4 scans in a row, predict each window from its newest "
-        "scan's pose guessed at the last step's motion while KISS-ICP registers it, published "
-        "once the registration confirms the guess (kiss_icp)",
+        "where the constant-velocity guess held for the scan before, predict each window from "
+        "its newest scan's pose guessed at the last step's motion while KISS-ICP registers it, "
+        "published once the registration confirms the guess (kiss_icp)",
         fixed=True,
     )
     odometry_topic: str = _parameter(

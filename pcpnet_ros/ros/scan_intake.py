@@ -2,10 +2,10 @@
 reader never waits), then in a thread of their own and in order projected, given a pose (KISS-ICP
 in a process of its own, or nav_msgs/Odometry matched by stamp) and pushed into the ScanWindow,
 refused clouds skipped in their turn, full windows handed to the node. Behind the stream it sheds:
-a scan that waited over SHED_AFTER_PERIODS with newer ones behind it coasts unregistered. Once the
-track has a guess (odometry.GUESS_SCANS registered in a row), a scan's window is handed on at its
-guessed pose before KISS-ICP has registered it, with the Speculation the registration then
-settles (ros.speculation)."""
+a scan that waited over SHED_AFTER_PERIODS with newer ones behind it coasts unregistered. Where
+the track's guess of the scan before held, a scan's window is handed on at its guessed pose
+before KISS-ICP has registered it, with the Speculation the registration then settles
+(ros.speculation)."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ from pcpnet_ros.ros.diagnostics import ODOMETRY_FAILED, ODOMETRY_MISSING, Diagno
 from pcpnet_ros.ros.ego_motion import OdometryMatcher, Released, extrinsic_matrix
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.node_settings import PredictorSettings
-from pcpnet_ros.ros.speculation import Speculation
+from pcpnet_ros.ros.speculation import Speculation, guess_holds
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.window import Arrival, ProjectedScan, ResetReason, ScanWindow, Window, project_scan
 from pcpnet_ros.worker import LatestWorker
@@ -51,14 +51,15 @@ SHED_AFTER_PERIODS = 2.0
 @dataclass(frozen=True)
 class _Registration:
     """A scan's ego-motion under way: submitted to the odometry process at `submitted`
-    (perf_counter seconds), with the track's `guess` of its pose when the node
-    speculates, or known already (`pose`: coasted, None for a duplicate), or refused
-    (`error`)."""
+    (perf_counter seconds), with the track's `guess` of its pose when it has one and whether
+    the node `speculates` on it, or known already (`pose`: coasted, None for a duplicate), or
+    refused (`error`)."""
 
     pose: npt.NDArray[np.float64] | None = None
     error: OdometryError | None = None
     submitted: float | None = None
     guess: npt.NDArray[np.float64] | None = None
+    speculates: bool = False
 
 
 def _clouds(waiting: Waiting) -> int:
@@ -108,6 +109,7 @@ class ScanIntake:
         self.odometry_topic = settings.odometry_topic
         self._lock = threading.Lock()  # the window, and the last scan it saw
         self._last_scan: tuple[str, int] | None = None
+        self._guess_held = False  # the last registered scan's guess held: speculate on the next
         self._loss_marks = (0, 0)  # busy drops and transport losses at the last loss reported
         self.odometry: OdometryProcess | None = None
         self.matcher: OdometryMatcher[Waiting] | None = None
@@ -303,12 +305,19 @@ class ScanIntake:
             elif self.odometry.can_coast and self._behind(waiting.arrival, period_ns):
                 self.diagnostics.count("odometry_shed")
                 return _Registration(pose=self.odometry.coast())
-            guess = self.odometry.guess() if self.settings.kiss_icp_speculate else None
+            guess = self.odometry.guess()
             started = time.perf_counter()
             self.odometry.submit(scan.points)
         except OdometryError as error:
             return _Registration(error=error)
-        return _Registration(submitted=started, guess=guess)
+        speculates = guess is not None and self._speculating()
+        return _Registration(submitted=started, guess=guess, speculates=speculates)
+
+    def _speculating(self) -> bool:
+        """Whether the next scan is predicted at its guess: kiss_icp_speculate, and the guess
+        of the last scan registered held (KISS-ICP's first steps on a moving car, a stop or a
+        jump break it: a guess refuted costs a network time)."""
+        return self.settings.kiss_icp_speculate and self._guess_held
 
     def _finish_registration(self, registration: _Registration) -> npt.NDArray[np.float64] | None:
         """The pose a registration gave; OdometryError (the track started over) when it failed."""
@@ -335,25 +344,29 @@ class ScanIntake:
     def _accept_registered(
         self, projected: ProjectedScan, registration: _Registration, arrival: float
     ) -> None:
-        """Push a scan with the pose its registration gave; skipped without one. With a guess
-        (GUESS_SCANS registered in a row): `_accept_speculated`."""
-        if registration.guess is not None:
-            self._accept_speculated(projected, registration, registration.guess, arrival)
+        """Push a scan with the pose its registration gave; skipped without one. Speculating
+        on it: `_accept_speculated`."""
+        guess = registration.guess
+        if registration.speculates and guess is not None:
+            self._accept_speculated(projected, registration, guess, arrival)
             return
         scan = projected.scan
         try:
             pose = self._finish_registration(registration)
         except OdometryError as error:
+            self._guess_held = False
             self.diagnostics.count("odometry_restarts")
             self._skip_without_odometry(scan.stamp_ns, scan.frame_id, ODOMETRY_FAILED, str(error))
             return
+        self._guess_held = guess is not None and pose is not None and guess_holds(guess, pose)
         self._accept(projected, pose, arrival, self.settings.odometry_frame)
         self._look_ahead(projected, pose)
 
     def _look_ahead(self, projected: ProjectedScan, pose: npt.NDArray[np.float64] | None) -> None:
         """Tell the node the next scan's guessed pose once a scan is registered, when the node
-        predicts at guesses (kiss_icp_speculate) and the track has one."""
-        if pose is None or not self.settings.kiss_icp_speculate:
+        will predict the next scan at it (`_speculating`) and no newer scan waits (an intake
+        behind the stream has no time to prepare the next window)."""
+        if pose is None or not self._speculating() or self._worker.waiting:
             return
         assert self.odometry is not None
         guess = self.odometry.guess()
@@ -375,6 +388,7 @@ class ScanIntake:
         try:
             pose = self._finish_registration(registration)
         except OdometryError as error:
+            self._guess_held = False
             self.diagnostics.count("odometry_restarts")
             if speculation is not None:
                 speculation.settle(None)
@@ -389,6 +403,7 @@ class ScanIntake:
             self.window.correct_newest_pose(scan.stamp_ns, pose)
             window = self.window.window()
         self._report_push(pushed)
+        self._guess_held = guess_holds(guess, pose)
         if speculation is not None and not speculation.settle(pose) and window is not None:
             self.hooks.window(window, arrival, None)  # the guess was wrong: predicted again
         self.hooks.pose(scan.stamp_ns, self.settings.odometry_frame, scan.frame_id, pose)

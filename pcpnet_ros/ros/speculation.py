@@ -1,8 +1,8 @@
-"""A window predicted before KISS-ICP has registered its newest scan: once the track has a
-guess (odometry.GUESS_SCANS registered in a row), the scan's pose is guessed at the last step's
-motion (where ICP starts from), the prior rendered and the network run while the odometry
-process registers it, and the forecast published only once the registration confirms the guess
-(`Speculation`); a refuted window is predicted again."""
+"""A window predicted before KISS-ICP has registered its newest scan: where the guess of the
+scan before held, the scan's pose is guessed at the last step's motion (where ICP starts from),
+the prior rendered and the network run while the odometry process registers it, and the
+forecast published only once the registration confirms the guess (`Speculation`); a refuted
+window is predicted again."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ __all__ = [
     "SPECULATION_TRANSLATION",
     "SPECULATION_WAIT_S",
     "Speculation",
+    "guess_holds",
 ]
 
 SPECULATION_TRANSLATION = 0.1
@@ -48,7 +49,7 @@ class Speculation:
     def settle(self, pose: npt.NDArray[np.float64] | None) -> bool:
         """Judge the guess against the registered `pose` (None: the registration failed) and
         wake the waiting worker; whether the guess holds."""
-        self._confirmed = pose is not None and _close(self.guess, pose)
+        self._confirmed = pose is not None and guess_holds(self.guess, pose)
         self._settled.set()
         return self._confirmed
 
@@ -63,7 +64,8 @@ class Speculation:
         return self._settled.wait(timeout) and self._confirmed
 
 
-def _close(guess: npt.NDArray[np.float64], pose: npt.NDArray[np.float64]) -> bool:
-    """Whether two poses [4, 4] are within SPECULATION_TRANSLATION and SPECULATION_ROTATION."""
+def guess_holds(guess: npt.NDArray[np.float64], pose: npt.NDArray[np.float64]) -> bool:
+    """Whether a guessed pose and the registered one [4, 4] are within SPECULATION_TRANSLATION
+    and SPECULATION_ROTATION of each other."""
     translation, rotation = step_size(np.linalg.solve(guess, pose))
     return translation <= SPECULATION_TRANSLATION and rotation <= SPECULATION_ROTATION

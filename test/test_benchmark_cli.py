@@ -63,6 +63,7 @@ def test_node_section_prints_latency_minus_model(node_section: str):
         assert f"poses) on {threads} thread(s): median" in output
     assert _figure(output, "odometry + prior (2 threads), voxel 1.5 m:") > 0
     assert _figure(output, "predicted before its registration: projection") > 0
+    assert _figure(output, "its older scan rendered ahead,") > 0
 
 
 def test_node_section_with_a_semantic_model_times_every_output(node_section: str):

@@ -23,6 +23,7 @@ of 52 MB of probabilities a window to the node.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import tempfile
@@ -36,6 +37,7 @@ import numpy.typing as npt
 
 if TYPE_CHECKING:
     from pcpnet_ros.model.config import PCPNetConfig
+    from pcpnet_ros.window import Window
 
 DIAGNOSTICS_PERIOD = 0.2
 REPLAY_PAUSE = 20
@@ -186,9 +188,10 @@ def ego_motion_timings(
     """Printable rows: KISS-ICP's time to register one scan as the node does (one StreamOdometry
     over the stream on every POINT_STRIDE-th point, starting over at each of `plays` plays of
     `scans`), per voxel size, the projection's, and the rigid-world prior's on the windows those
-    poses give, on one thread and on the node's PRIOR_RENDER_THREADS (interleaved): the rest of
-    the ego-motion budget, odometry plus prior per scan, or on a track with a guess (predicted
-    before its registration) projection plus prior, KISS-ICP beside them."""
+    poses give, on one thread and on the node's PRIOR_RENDER_THREADS (interleaved), and at the
+    guessed pose with the older scan rendered ahead (as the node predicts before the
+    registration): the rest of the ego-motion budget, odometry plus prior per scan, or predicted
+    before its registration projection plus that prior, KISS-ICP beside them."""
     from pcpnet_ros.odometry import StreamOdometry
     from pcpnet_ros.odometry_process import POINT_STRIDE
     from pcpnet_ros.prior import rigid_prior
@@ -203,6 +206,7 @@ def ego_motion_timings(
     ]
     lanes = sorted({1, PRIOR_RENDER_THREADS})
     prior_times: dict[int, list[float]] = {threads: [] for threads in lanes}
+    ahead_times: list[float] = []
     projection_times: list[float] = []
     medians = []
     for voxel_size in voxel_sizes:
@@ -213,6 +217,7 @@ def ego_motion_timings(
             odometry.reset()
             window.reset()
             for number, points in enumerate(scans):
+                guess = odometry.guess()
                 start = time.perf_counter()
                 pose = odometry.register(points[::POINT_STRIDE])
                 times.append((time.perf_counter() - start) * 1e3)
@@ -228,6 +233,8 @@ def ego_motion_timings(
                     start = time.perf_counter()
                     rigid_prior(past, 5, KITTI_HDL64, threads=threads)
                     prior_times[threads].append((time.perf_counter() - start) * 1e3)
+                if past is not None and guess is not None:
+                    ahead_times.append(_prior_ahead(past, guess))
         medians.append(float(np.median(times)))
         rows.append(
             f"  voxel {voxel_size:.1f} m: median {medians[-1]:6.1f} ms, "
@@ -245,10 +252,26 @@ def ego_motion_timings(
         f"{median + node_prior:6.1f} ms median per scan (budget 30 ms)"
         for voxel_size, median in zip(voxel_sizes, medians, strict=True)
     ]
-    projection, one = float(np.median(projection_times)), float(np.median(prior_times[1]))
+    projection, ahead = float(np.median(projection_times)), float(np.median(ahead_times))
     rows.append(
-        f"  predicted before its registration: projection {projection:.1f} + "
-        f"prior on 1 thread {one:.1f} = {projection + one:6.1f} ms median per scan, KISS-ICP "
-        "beside them (budget 30 ms)"
+        f"  predicted before its registration: projection {projection:.1f} + prior on 1 thread, "
+        f"its older scan rendered ahead, {ahead:.1f} = {projection + ahead:6.1f} ms median per "
+        "scan, KISS-ICP beside them (budget 30 ms)"
     )
     return rows
+
+
+def _prior_ahead(past: Window, guess: npt.NDArray[np.float64]) -> float:
+    """Milliseconds of the prior of `past` at its newest scan's guessed pose `guess` on one
+    thread, its older scan rendered ahead (untimed: the node renders it while the network of
+    the window before runs)."""
+    from pcpnet_ros.prior import render_ahead, rigid_prior
+    from pcpnet_ros.range_image import KITTI_HDL64
+
+    assert past.poses is not None and past.xyz is not None
+    poses = np.concatenate([past.poses[:-1], guess[None]])
+    guessed = dataclasses.replace(past, poses=poses)
+    ahead = render_ahead(past.ranges[-2], past.xyz[-2], poses[-2], guess, 5, KITTI_HDL64)
+    start = time.perf_counter()
+    rigid_prior(guessed, 5, KITTI_HDL64, ahead=ahead)
+    return (time.perf_counter() - start) * 1e3

@@ -5,6 +5,7 @@ guess it hands windows on at their guessed pose, settled by the registration."""
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -17,7 +18,7 @@ from pcpnet_ros.range_image import KITTI_HDL64
 from pcpnet_ros.ros.diagnostics import Diagnostics
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.node_settings import PredictorSettings
-from pcpnet_ros.ros.scan_intake import IntakeHooks, ScanIntake
+from pcpnet_ros.ros.scan_intake import IntakeHooks, ScanIntake, _core_free
 from pcpnet_ros.ros.speculation import Speculation
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.window import ProjectedScan, ScanWindow, Window
@@ -290,3 +291,14 @@ def test_a_guessed_scan_whose_registration_fails_is_withdrawn(kitti_sample_xyz):
         *range(10),
         *range(11, 16),
     ]
+
+
+def test_rendering_ahead_waits_for_a_free_core(tmp_path):
+    """The intake renders ahead only while at most one task more than its cores is runnable
+    (Linux's /proc/loadavg), and where the kernel does not say, always."""
+    cores = len(os.sched_getaffinity(0))
+    loadavg = tmp_path / "loadavg"
+    for runnable, free in ((cores + 1, True), (cores + 2, False), (1, True)):
+        loadavg.write_text(f"1.06 1.20 1.49 {runnable}/124 22013\n")
+        assert _core_free(loadavg) is free
+    assert _core_free(tmp_path / "missing")

@@ -10,10 +10,12 @@ before KISS-ICP has registered it, with the Speculation the registration then se
 from __future__ import annotations
 
 import contextlib
+import os
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -60,6 +62,22 @@ class _Registration:
     submitted: float | None = None
     guess: npt.NDArray[np.float64] | None = None
     speculates: bool = False
+
+
+LOADAVG = Path("/proc/loadavg")
+"""Where Linux says how many tasks are runnable now (its 4th field: runnable/total)."""
+
+
+def _core_free(loadavg: Path = LOADAVG) -> bool:
+    """Whether the CPU has a core for this thread beside the network: at most one runnable
+    task more than the cores this process may use (this thread and the network's, idle), read
+    from `loadavg` (True where there is none). Beside two CPU-bound processes, rendering
+    ahead there slowed the network more than it saved."""
+    try:
+        runnable = int(loadavg.read_text().split()[3].split("/")[0])
+    except (OSError, IndexError, ValueError):
+        return True
+    return runnable <= len(os.sched_getaffinity(0)) + 1
 
 
 def _clouds(waiting: Waiting) -> int:
@@ -364,9 +382,10 @@ class ScanIntake:
 
     def _look_ahead(self, projected: ProjectedScan, pose: npt.NDArray[np.float64] | None) -> None:
         """Tell the node the next scan's guessed pose once a scan is registered, when the node
-        will predict the next scan at it (`_speculating`) and no newer scan waits (an intake
-        behind the stream has no time to prepare the next window)."""
-        if pose is None or not self._speculating() or self._worker.waiting:
+        will predict the next scan at it (`_speculating`), no newer scan waits (an intake
+        behind the stream has no time to prepare the next window) and a core is free for it
+        beside the network (`_core_free`)."""
+        if pose is None or not self._speculating() or self._worker.waiting or not _core_free():
             return
         assert self.odometry is not None
         guess = self.odometry.guess()

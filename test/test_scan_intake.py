@@ -15,6 +15,7 @@ import pytest
 from pcpnet_ros.odometry import OdometryError, kiss_icp_poses
 from pcpnet_ros.odometry_process import POINT_STRIDE, OdometryProcess
 from pcpnet_ros.range_image import KITTI_HDL64
+from pcpnet_ros.ros import scan_intake
 from pcpnet_ros.ros.diagnostics import Diagnostics
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
 from pcpnet_ros.ros.node_settings import PredictorSettings
@@ -220,12 +221,14 @@ def _feed(intake: ScanIntake, recorder: _Recorder, plan: list[tuple[np.ndarray, 
         intake.close()
 
 
-def test_a_settled_track_hands_windows_on_at_the_guess_and_the_registration_settles_them(
-    kitti_sample_xyz,
+def test_a_held_guess_hands_the_next_window_on_at_its_guess_and_the_registration_settles_it(
+    kitti_sample_xyz, monkeypatch
 ):
-    """After GUESS_SCANS registered in a row, a scan's window is handed on before its
-    registration, at the pose guessed from the last step, and its Speculation confirmed by the
-    registered pose; the window after it holds the registered pose, not the guess."""
+    """Where the last scan's guess held, a scan's window is handed on before its registration,
+    at the pose guessed from the last step, and its Speculation confirmed by the registered
+    pose; the window after it holds the registered pose, not the guess. (A core counted free
+    for rendering ahead, whatever else runs on this machine.)"""
+    monkeypatch.setattr(scan_intake, "_core_free", lambda: True)
     recorder, diagnostics = _Recorder(10), Diagnostics(semantics=False)
     intake = _intake(recorder, diagnostics, PredictorSettings())
     _feed(intake, recorder, [(points, number) for number, points in enumerate(kitti_sample_xyz)])

@@ -422,8 +422,9 @@ class ScanIntake:
             self.window.correct_newest_pose(scan.stamp_ns, pose)
             window = self.window.window()
         self._report_push(pushed)
-        self._guess_held = guess_holds(guess, pose)
-        if speculation is not None and not speculation.settle(pose) and window is not None:
+        held = guess_holds(guess, pose) if speculation is None else speculation.settle(pose)
+        self._guess_held = held
+        if not held and speculation is not None and window is not None:
             self.hooks.window(window, arrival, None)  # the guess was wrong: predicted again
         self.hooks.pose(scan.stamp_ns, self.settings.odometry_frame, scan.frame_id, pose)
         self._look_ahead(projected, pose)

@@ -239,10 +239,7 @@ def prior_error_loss(
     loss = functional.binary_cross_entropy_with_logits(
         mask_logits[wrong], seen[wrong].to(mask_logits.dtype)
     )
-    hits = wrong & seen
-    if hits.any():
-        loss = loss + (predicted_range[hits] - target_range[hits]).abs().mean()
-    return loss
+    return loss + mover_loss(predicted_range, target_range, wrong & seen)  # L1 on those pixels
 
 
 def training_loss(

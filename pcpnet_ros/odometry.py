@@ -58,16 +58,16 @@ scan behind it, and now about 0.2 s."""
 
 
 QUICK_ITERATIONS = 4
-"""ICP iterations tried first once a track's last two scans were registered (a velocity to
-guess from): where they move the constant-velocity guess by at most QUICK_DEVIATION the step is
-taken from them, else ICP goes on from there up to MAX_ITERATIONS (KISS-ICP's first steps on a
-moving car, a jump in the stream). The default model's Chamfer distance with these poses
-against those of full ICP (1 point in 2, as the node registers): real sample +0.9 %, windows
-6-17 of five simulated drives -1.9 to +0.5 %, their first 6 windows -5.7 to +1.4 %; a settled
-registration 31 -> 18-28 ms on the sample, 50 -> 29-36 ms on a simulated drive (Zen 3). Capped
-at 4 without going on, KISS-ICP's first steps on a moving car caught up over ten scans instead
-of five (a traffic drive's first 6 windows 1.27 instead of 0.83), and the looped sample's jump
-back moved only 0.10-0.26 m, inside MAX_STEP_DEVIATION."""
+"""ICP iterations tried first once a track has a velocity to guess from (two scans registered since
+its start; coasting keeps it): where they move the constant-velocity guess by at most
+QUICK_DEVIATION the step is taken from them, else ICP goes on from there up to MAX_ITERATIONS
+(KISS-ICP's first steps on a moving car, a jump in the stream). The default model's Chamfer
+distance with these poses against those of full ICP (1 point in 2, as the node registers): real
+sample +0.9 %, windows 6-17 of five simulated drives -1.9 to +0.5 %, their first 6 windows -5.7 to
++1.4 %; a settled registration 31 -> 18-28 ms on the sample, 50 -> 29-36 ms on a simulated drive
+(Zen 3). Capped at 4 without going on, KISS-ICP's first steps on a moving car caught up over ten
+scans instead of five (a traffic drive's first 6 windows 1.27 instead of 0.83), and the looped
+sample's jump back moved only 0.10-0.26 m, inside MAX_STEP_DEVIATION."""
 
 QUICK_DEVIATION = 0.05
 """Metres: the most QUICK_ITERATIONS may move the guess for the step to be taken from them (the
@@ -154,7 +154,8 @@ class StreamOdometry:
 
         self._odometry = KissICP(self._config)
         self.scans = 0
-        self._in_a_row = 0
+        self._in_a_row = 0  # scans registered since the last reset or coast
+        self._velocity = False  # last_delta is a step between two poses of this track
 
     def register(self, points: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """The pose [4, 4] of the scan `points` [N, >=3] (x, y, z first) after the ones before."""
@@ -169,7 +170,7 @@ class StreamOdometry:
         predicted = previous @ odometry.last_delta
         frame = odometry.preprocessor.preprocess(xyz, np.zeros(0), odometry.last_delta)
         source, frame_downsample = odometry.voxelize(frame)
-        pose = self._align(source, predicted, quick=self._in_a_row >= 2)
+        pose = self._align(source, predicted, quick=self._velocity)
         step, correction = np.linalg.solve(previous, pose), np.linalg.solve(predicted, pose)
         translation, rotation = step_size(step)
         if translation > MAX_STEP_TRANSLATION or rotation > MAX_STEP_ROTATION:
@@ -189,6 +190,7 @@ class StreamOdometry:
         odometry.local_map.update(frame_downsample, pose)
         odometry.last_delta = step
         odometry.last_pose = pose
+        self._velocity = self.scans > 0
         self.scans += 1
         self._in_a_row += 1
         return pose
@@ -224,15 +226,19 @@ class StreamOdometry:
         return self.scans >= 2
 
     def guess(self) -> npt.NDArray[np.float64] | None:
-        """The next scan's pose at the last step's motion (where ICP starts from) once two
-        scans were registered in a row (a velocity), else None."""
-        if self._in_a_row < 2:
+        """The next scan's pose at the last step's motion (where ICP starts from) once the
+        track has a velocity (two scans registered since the last reset; coasting keeps it),
+        else None."""
+        if not self._velocity:
             return None
         return np.array(self._odometry.last_pose @ self._odometry.last_delta, dtype=np.float64)
 
     def coast(self) -> npt.NDArray[np.float64]:
         """The pose of a scan not registered (a node shedding work), extrapolated at the last
-        step's motion; the next `register` starts from one step further, so the track goes on."""
+        step's motion; the next `register` starts from one step further, so the track goes on,
+        its quick ICP first (a coasted step is the constant-velocity guess: registering the
+        next scan from it in full cost 4x a settled step, and a node behind the stream fell
+        further behind)."""
         if not self.can_coast:
             raise OdometryError("coasting needs two registered scans")
         pose: npt.NDArray[np.float64] = self._odometry.last_pose @ self._odometry.last_delta

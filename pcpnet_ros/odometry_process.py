@@ -46,7 +46,7 @@ CLOSE_TIMEOUT_S = 5.0
 class OdometryProcess:
     """StreamOdometry's register / coast / reset, run in a child process, registering every
     `point_stride`-th point of a scan (`register`, or `submit` then `collect` to work while the
-    child registers); `guess`, the next scan's pose once two were registered in a row;
+    child registers); `guess`, the next scan's pose once the track has a velocity;
     `close` at the end. OdometryError as StreamOdometry raises it, or when the child is gone."""
 
     def __init__(
@@ -80,7 +80,7 @@ class OdometryProcess:
 
     def guess(self) -> npt.NDArray[np.float64] | None:
         """StreamOdometry.guess of the child after the last scan: the next scan's pose once
-        two scans were registered in a row, else None."""
+        the track has a velocity, else None."""
         return self._guess
 
     def register(self, points: npt.ArrayLike) -> npt.NDArray[np.float64]:

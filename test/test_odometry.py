@@ -49,3 +49,21 @@ def test_a_pose_after_coasted_scans_is_kept(kitti_sample_xyz):
     for points in kitti_sample_xyz[7:]:
         odometry.register(points)
     assert odometry.scans == 10
+
+
+def test_coasting_keeps_the_tracks_velocity(kitti_sample_xyz):
+    """A coasted scan is the constant-velocity guess: the track still guesses the next pose at
+    the same step (a node behind the stream goes on speculating and registers the next scan by
+    quick ICP), where a reset track has no guess."""
+    odometry = StreamOdometry()
+    first, second = (odometry.register(points) for points in kitti_sample_xyz[:2])
+    step = np.linalg.solve(first, second)
+    coasted = odometry.coast()
+    np.testing.assert_allclose(coasted, second @ step, atol=1e-9)
+    guess = odometry.guess()
+    assert guess is not None
+    np.testing.assert_allclose(guess, coasted @ step, atol=1e-9)
+    registered = odometry.register(kitti_sample_xyz[3])
+    assert np.linalg.norm(registered[:3, 3] - guess[:3, 3]) < 0.5
+    odometry.reset()
+    assert odometry.guess() is None

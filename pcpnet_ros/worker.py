@@ -68,6 +68,11 @@ class LatestWorker(Generic[T]):
         with self._condition:
             return len(self._items)
 
+    def any_waiting(self, test: Callable[[T], bool]) -> bool:
+        """Whether an item put and not yet taken passes `test`."""
+        with self._condition:
+            return any(test(item) for item in self._items)
+
     @property
     def pending(self) -> int:
         """Items put and not yet handled: those waiting and the one being handled."""

@@ -141,6 +141,7 @@ def test_diagnostics_report_model_and_counters(visible_model, kitti_sample_xyz):
         assert values["model_trained"] == "False"
         assert float(values["inference_ms"]) > 0
         assert float(values["end_to_end_ms"]) >= float(values["inference_ms"])
+        assert float(values["intake_ms"]) >= 0 and float(values["queued_ms"]) >= 0
         status = graph.messages("/diagnostics")[-1].status[0]
         assert status.name == "pcpnet_ros: predictor"
 

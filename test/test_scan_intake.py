@@ -84,7 +84,8 @@ def test_an_intake_behind_the_stream_coasts_over_older_scans_and_keeps_every_sca
     """Eight scans that arrived a second ago wait before the intake starts: the first two are
     registered (coasting needs a step), the next five, each with a newer one waiting, coast,
     and the newest is registered from the coasted track, near where KISS-ICP on every scan
-    puts it."""
+    puts it. Only the newest window is handed on: the three before it, their next scan waiting
+    already, are superseded (counted among the dropped)."""
     recorder, diagnostics = _Recorder(SCANS), Diagnostics(semantics=False)
     intake = _intake(recorder, diagnostics)
     arrived = time.perf_counter() - 1.0
@@ -101,10 +102,11 @@ def test_an_intake_behind_the_stream_coasts_over_older_scans_and_keeps_every_sca
     assert [stamp for stamp, _ in recorder.poses] == [
         STAMP0_NS + number * PERIOD_NS for number in range(SCANS)
     ]
-    ends = [window.stamp_ns for window in recorder.windows]
-    assert ends == [STAMP0_NS + number * PERIOD_NS for number in range(4, SCANS)]
-    for window in recorder.windows:  # five consecutive scans, each with its pose
-        assert window.poses is not None and len(window.poses) == 5
+    assert [window.stamp_ns for window in recorder.windows] == [STAMP0_NS + 7 * PERIOD_NS]
+    assert diagnostics.counter("superseded") == 3
+    assert diagnostics.statistics(None, 0, True)["windows_dropped"] == 3
+    handed = recorder.windows[0]  # five consecutive scans, each with its pose
+    assert handed.poses is not None and len(handed.poses) == 5
     registered = kiss_icp_poses(kitti_sample_xyz[:SCANS])
     newest = recorder.poses[-1][1]
     assert np.linalg.norm(newest[:3, 3] - registered[-1][:3, 3]) < 0.5
@@ -158,6 +160,34 @@ def test_clouds_refused_by_the_node_are_skipped_in_turn_and_counted(kitti_sample
     assert values["scans_lost"] == 0
     assert values["reset_scan_rejected"] == 1
     assert recorder.windows == []  # four scans after the refused one: no full window yet
+
+
+def test_only_the_streams_next_scan_waiting_supersedes_a_window(kitti_sample_xyz):
+    """Seven scans queued at once, then a refused cloud and a scan of another sensor: the
+    windows of the fifth and sixth scans are superseded by the scan after them, the seventh's
+    is handed on (what waits behind it is no scan of its stream), and so is the other sensor's
+    first window once its fifth scan came."""
+    recorder, diagnostics = _Recorder(0), Diagnostics(semantics=False)
+    intake = _intake(recorder, diagnostics, PredictorSettings(ego_motion="none"))
+    now = time.perf_counter()
+    stamps = [STAMP0_NS + number * PERIOD_NS for number in range(13)]
+    for stamp, points in zip(stamps[:7], kitti_sample_xyz, strict=False):
+        intake.scan(Scan(stamp, "velodyne", points), now)
+    intake.refused(stamps[7], "velodyne", "empty")
+    for stamp, points in zip(stamps[8:], kitti_sample_xyz, strict=False):
+        intake.scan(Scan(stamp, "front", points), now)
+    intake.start()
+    try:
+        deadline = time.monotonic() + 60.0
+        while len(recorder.windows) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        intake.close()
+    assert [(w.frame_id, w.stamp_ns) for w in recorder.windows] == [
+        ("velodyne", stamps[6]),
+        ("front", stamps[12]),
+    ]
+    assert diagnostics.counter("superseded") == 2
 
 
 def test_the_odometry_process_reports_kiss_icp_errors_and_its_own_end(kitti_sample_xyz):

@@ -114,7 +114,8 @@ class Diagnostics:
     def count(self, name: str, number: int = 1) -> None:
         """Add `number` to counter `name` (received, failed, memory_trims, transport_lost,
         odometry_received, odometry_published, odometry_shed, odometry_restarts, speculated,
-        speculation_refuted)."""
+        speculation_refuted, superseded: a window the intake did not hand on, the stream's
+        next scan waiting already; windows_dropped counts it)."""
         with self._lock:
             self._counters[name] += number
 
@@ -234,7 +235,7 @@ class Diagnostics:
                 "scan_spacing_doubted_s": doubted_period_ns / 1e9 if doubted_period_ns else 0.0,
                 "windows_predicted": counters["predicted"],
                 "windows_standing": counters["standing"],
-                "windows_dropped": windows_dropped,
+                "windows_dropped": windows_dropped + counters["superseded"],
                 "windows_failed": counters["failed"],
                 "work_pending": pending,
                 "model_trained": model_trained,

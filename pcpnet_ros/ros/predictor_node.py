@@ -80,6 +80,7 @@ class _ToPredict:
     window: Window
     arrival: float
     speculation: Speculation | None = None
+    handed: float = 0.0
 
 
 def _same_window(waiting: _ToPredict, item: _ToPredict) -> _ToPredict | None:
@@ -226,7 +227,9 @@ class PredictorNode(Node):
     def _hand_to_worker(
         self, window: Window, arrival: float, speculation: Speculation | None
     ) -> None:
-        self._worker.put(_ToPredict(window, arrival, speculation), _same_window)
+        handed = time.perf_counter()
+        self.diagnostics.timings.add("intake_ms", (handed - arrival) * 1e3)
+        self._worker.put(_ToPredict(window, arrival, speculation, handed), _same_window)
 
     def _publish_pose(
         self, stamp_ns: int, frame_id: str, child_frame_id: str, pose: npt.NDArray[np.float64]
@@ -268,6 +271,7 @@ class PredictorNode(Node):
         window, arrival = item.window, item.arrival
         if window.number <= self._last_window_number:
             return
+        self.diagnostics.timings.add("queued_ms", (time.perf_counter() - item.handed) * 1e3)
         settings = self.settings
         toggles = Toggles.of(settings)
         label_steps = self.outputs.label_steps(toggles, settings.semantic_steps)

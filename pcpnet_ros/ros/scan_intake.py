@@ -376,7 +376,8 @@ class ScanIntake:
             self.diagnostics.count("odometry_restarts")
             self._skip_without_odometry(scan.stamp_ns, scan.frame_id, ODOMETRY_FAILED, str(error))
             return
-        self._guess_held = guess is not None and pose is not None and guess_holds(guess, pose)
+        if registration.submitted is not None:  # a coasted pose is the guess: nothing judged
+            self._guess_held = guess is not None and pose is not None and guess_holds(guess, pose)
         self._accept(projected, pose, arrival, self.settings.odometry_frame)
         self._look_ahead(projected, pose)
 
@@ -425,7 +426,7 @@ class ScanIntake:
         held = guess_holds(guess, pose) if speculation is None else speculation.settle(pose)
         self._guess_held = held
         if not held and speculation is not None and window is not None:
-            self.hooks.window(window, arrival, None)  # the guess was wrong: predicted again
+            self._hand(window, arrival, None)  # the guess was wrong: predicted again
         self.hooks.pose(scan.stamp_ns, self.settings.odometry_frame, scan.frame_id, pose)
         self._look_ahead(projected, pose)
 
@@ -441,10 +442,36 @@ class ScanIntake:
             self._last_scan = (scan.frame_id, scan.stamp_ns)
         if window is None:
             return pushed, None
+        if self._superseded(window):
+            self.diagnostics.count("superseded")
+            return pushed, None
         speculation = Speculation(guess)
         self.diagnostics.count("speculated")
         self.hooks.window(window, arrival, speculation)
         return pushed, speculation
+
+    def _hand(self, window: Window, arrival: float, speculation: Speculation | None) -> None:
+        """Hand a full window to the node, unless it is superseded (counted)."""
+        if self._superseded(window):
+            self.diagnostics.count("superseded")
+        else:
+            self.hooks.window(window, arrival, speculation)
+
+    def _superseded(self, window: Window) -> bool:
+        """Whether the stream's next scan waits already: its window, formed one intake step
+        later, replaces this one (the node predicts from the newest window only; handed to an
+        idle network, this one would hold the newer a network time)."""
+        with self._lock:
+            period_ns = self.window.scan_period_ns or round(DEFAULT_PERIOD_S * 1e9)
+            gap_ns = self.window.max_gap_factor * period_ns
+        frame_id, stamp_ns = window.frame_id, window.stamp_ns
+        return self._worker.any_waiting(
+            lambda waiting: (
+                waiting.scan is not None
+                and waiting.frame_id == frame_id
+                and 0 < waiting.stamp_ns - stamp_ns <= gap_ns
+            )
+        )
 
     def _behind(self, arrival: float, period_ns: int | None) -> bool:
         """Whether the intake is behind the stream: newer scans wait, and this one arrived more
@@ -491,7 +518,7 @@ class ScanIntake:
         if pushed.duplicate:
             return
         if window is not None:
-            self.hooks.window(window, arrival, None)
+            self._hand(window, arrival, None)
         if pose is not None:
             self.hooks.pose(scan.stamp_ns, odometry_frame, scan.frame_id, pose)
 

@@ -104,7 +104,8 @@ def test_an_intake_behind_the_stream_coasts_over_older_scans_and_keeps_every_sca
     ]
     assert [window.stamp_ns for window in recorder.windows] == [STAMP0_NS + 7 * PERIOD_NS]
     assert diagnostics.counter("superseded") == 3
-    assert diagnostics.statistics(None, 0, True)["windows_dropped"] == 3
+    values = diagnostics.statistics(None, 0, True)
+    assert values["windows_dropped"] == values["windows_superseded"] == 3
     handed = recorder.windows[0]  # five consecutive scans, each with its pose
     assert handed.poses is not None and len(handed.poses) == 5
     registered = kiss_icp_poses(kitti_sample_xyz[:SCANS])

@@ -236,6 +236,7 @@ class Diagnostics:
                 "windows_predicted": counters["predicted"],
                 "windows_standing": counters["standing"],
                 "windows_dropped": windows_dropped + counters["superseded"],
+                "windows_superseded": counters["superseded"],
                 "windows_failed": counters["failed"],
                 "work_pending": pending,
                 "model_trained": model_trained,

@@ -54,7 +54,9 @@ MAX_ITERATIONS = 50
 """ICP gives up after this many iterations (KISS-ICP's default: 500). Every scan of the real
 sample and of simulated drives converges well before (their poses are those of 500); a scan
 that does not (a jump in the stream) took up to 1.5 s on a busy 2-core CPU, holding up every
-scan behind it, and now about 0.2 s."""
+scan behind it, and about 0.2 s with 50. On a settled track a probe now gives up once the pose
+leaves MAX_STEP_DEVIATION (`StreamOdometry._align`; the looped sample's jump back: 133 -> 40
+ms)."""
 
 
 QUICK_ITERATIONS = 4
@@ -106,6 +108,13 @@ class OdometryError(PcpnetError, ValueError):
 def _deviation(guess: npt.NDArray[np.float64], pose: npt.NDArray[np.float64]) -> float:
     """Metres between the positions of two poses [4, 4], in the guess's frame."""
     return float(np.linalg.norm(np.linalg.solve(guess, pose)[:3, 3]))
+
+
+def _still(pose: npt.NDArray[np.float64], moved: npt.NDArray[np.float64]) -> bool:
+    """Whether ICP's iterations from `pose` to `moved` moved it by less than CONVERGENCE (its
+    first step was below the criterion: it had converged)."""
+    translation, rotation = step_size(np.linalg.solve(pose, moved))
+    return translation + rotation < CONVERGENCE
 
 
 def step_size(step: npt.NDArray[np.float64]) -> tuple[float, float]:
@@ -170,7 +179,8 @@ class StreamOdometry:
         predicted = previous @ odometry.last_delta
         frame = odometry.preprocessor.preprocess(xyz, np.zeros(0), odometry.last_delta)
         source, frame_downsample = odometry.voxelize(frame)
-        pose = self._align(source, predicted, quick=self._velocity)
+        settled = self._in_a_row >= SETTLED_SCANS
+        pose = self._align(source, predicted, quick=self._velocity, watched=settled)
         step, correction = np.linalg.solve(previous, pose), np.linalg.solve(predicted, pose)
         translation, rotation = step_size(step)
         if translation > MAX_STEP_TRANSLATION or rotation > MAX_STEP_ROTATION:
@@ -183,7 +193,7 @@ class StreamOdometry:
         if self._in_a_row >= SETTLED_SCANS and deviation > MAX_STEP_DEVIATION:
             self.reset()
             raise OdometryError(
-                f"odometry's step differs by {deviation:.2f} m from the last one (more than "
+                f"odometry's step differs by {deviation:.3f} m from the last one (more than "
                 f"{MAX_STEP_DEVIATION:g} m: a jump in the stream or a registration gone wrong)"
             )
         odometry.adaptive_threshold.update_model_deviation(correction)
@@ -196,29 +206,49 @@ class StreamOdometry:
         return pose
 
     def _align(
-        self, source: npt.NDArray[np.float64], guess: npt.NDArray[np.float64], quick: bool
+        self,
+        source: npt.NDArray[np.float64],
+        guess: npt.NDArray[np.float64],
+        quick: bool,
+        watched: bool,
     ) -> npt.NDArray[np.float64]:
         """ICP of the voxelised scan against the map from `guess`; with `quick`
         QUICK_ITERATIONS first, going on only where they moved the guess by more than
-        QUICK_DEVIATION."""
+        QUICK_DEVIATION; `watched` (a settled track) probing on first QUICK_ITERATIONS at a
+        time, the probe's pose returned as soon as it is more than MAX_STEP_DEVIATION from
+        the guess (a step `register` refuses: a jump back in the stream, which ICP took 50
+        iterations to give up on), else dropped (the pose is ICP's own from where the quick
+        iterations left it: a settled track goes on there on 2-3 scans of 100)."""
+        pose = guess
+        if quick:
+            pose = self._icp(self._quick, source, guess)
+            if _deviation(guess, pose) <= QUICK_DEVIATION:
+                return pose
+        if watched:
+            probe = pose
+            for _ in range(QUICK_ITERATIONS, MAX_ITERATIONS, QUICK_ITERATIONS):
+                moved = self._icp(self._quick, source, probe)
+                if _deviation(guess, moved) > MAX_STEP_DEVIATION:
+                    return moved
+                if _still(probe, moved):
+                    break
+                probe = moved
+        return self._icp(self._odometry.registration, source, pose)
+
+    def _icp(
+        self, registration: Any, source: npt.NDArray[np.float64], start: npt.NDArray[np.float64]
+    ) -> npt.NDArray[np.float64]:
+        """`registration`'s ICP of `source` against the map from the pose `start`."""
         odometry = self._odometry
         sigma = odometry.adaptive_threshold.get_threshold()
-        registrations = [self._quick, odometry.registration] if quick else [odometry.registration]
-        pose = guess
-        for registration in registrations:
-            pose = np.asarray(
-                registration.align_points_to_map(
-                    points=source,
-                    voxel_map=odometry.local_map,
-                    initial_guess=pose,
-                    max_correspondance_distance=3 * sigma,
-                    kernel=sigma,
-                ),
-                dtype=np.float64,
-            )
-            if _deviation(guess, pose) <= QUICK_DEVIATION:
-                break
-        return pose
+        pose = registration.align_points_to_map(
+            points=source,
+            voxel_map=odometry.local_map,
+            initial_guess=start,
+            max_correspondance_distance=3 * sigma,
+            kernel=sigma,
+        )
+        return np.asarray(pose, dtype=np.float64)
 
     @property
     def can_coast(self) -> bool:

@@ -7,20 +7,23 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pcpnet_ros.odometry import SETTLED_SCANS, OdometryError, StreamOdometry
+from pcpnet_ros.odometry import MAX_STEP_DEVIATION, SETTLED_SCANS, OdometryError, StreamOdometry
 from pcpnet_ros.sources import open_source
 
 
 def test_a_settled_track_refuses_the_jump_back_of_a_looped_stream_and_starts_over(
     kitti_sample_xyz,
 ):
-    """The sample twice in a row: the first scan again (the sensor 7 m back) raises, the track
-    starts over there, and the second loop registers as the first did."""
+    """The sample twice in a row: the first scan again (the sensor 7 m back) raises as soon as
+    ICP has taken the pose past MAX_STEP_DEVIATION (converged, it would be 0.52-0.58 m off), the
+    track starts over there, and the second loop registers as the first did."""
     odometry = StreamOdometry()
     first = [odometry.register(points) for points in kitti_sample_xyz]
     assert odometry.scans == len(kitti_sample_xyz) >= SETTLED_SCANS
-    with pytest.raises(OdometryError, match="differs by"):
+    with pytest.raises(OdometryError, match="differs by") as refused:
         odometry.register(kitti_sample_xyz[0])
+    deviation = float(str(refused.value).split("differs by ")[1].split(" m")[0])
+    assert MAX_STEP_DEVIATION < deviation < 0.5
     assert odometry.scans == 0
     again = [odometry.register(points) for points in kitti_sample_xyz[1:]]
     np.testing.assert_allclose(again[-1], np.linalg.solve(first[1], first[-1]), atol=0.1)

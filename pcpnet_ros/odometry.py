@@ -113,7 +113,7 @@ def _deviation(guess: npt.NDArray[np.float64], pose: npt.NDArray[np.float64]) ->
 def _still(pose: npt.NDArray[np.float64], moved: npt.NDArray[np.float64]) -> bool:
     """Whether ICP's iterations from `pose` to `moved` moved it by less than CONVERGENCE (its
     first step was below the criterion: it had converged)."""
-    translation, rotation = step_size(np.linalg.solve(pose, moved))
+    translation, rotation = step_size(np.asarray(np.linalg.solve(pose, moved), dtype=np.float64))
     return translation + rotation < CONVERGENCE
 
 

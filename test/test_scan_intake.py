@@ -84,8 +84,8 @@ def test_an_intake_behind_the_stream_coasts_over_older_scans_and_keeps_every_sca
     """Eight scans that arrived a second ago wait before the intake starts: the first two are
     registered (coasting needs a step), the next five, each with a newer one waiting, coast,
     and the newest is registered from the coasted track, near where KISS-ICP on every scan
-    puts it. Only the newest window is handed on: the three before it, their next scan waiting
-    already, are superseded (counted among the dropped)."""
+    puts it. Every window is handed on: a next scan waiting for KISS-ICP (no speculation)
+    supersedes none."""
     recorder, diagnostics = _Recorder(SCANS), Diagnostics(semantics=False)
     intake = _intake(recorder, diagnostics)
     arrived = time.perf_counter() - 1.0
@@ -102,12 +102,11 @@ def test_an_intake_behind_the_stream_coasts_over_older_scans_and_keeps_every_sca
     assert [stamp for stamp, _ in recorder.poses] == [
         STAMP0_NS + number * PERIOD_NS for number in range(SCANS)
     ]
-    assert [window.stamp_ns for window in recorder.windows] == [STAMP0_NS + 7 * PERIOD_NS]
-    assert diagnostics.counter("superseded") == 3
-    values = diagnostics.statistics(None, 0, True)
-    assert values["windows_dropped"] == values["windows_superseded"] == 3
-    handed = recorder.windows[0]  # five consecutive scans, each with its pose
-    assert handed.poses is not None and len(handed.poses) == 5
+    ends = [window.stamp_ns for window in recorder.windows]
+    assert ends == [STAMP0_NS + number * PERIOD_NS for number in range(4, SCANS)]
+    for window in recorder.windows:  # five consecutive scans, each with its pose
+        assert window.poses is not None and len(window.poses) == 5
+    assert diagnostics.counter("superseded") == 0
     registered = kiss_icp_poses(kitti_sample_xyz[:SCANS])
     newest = recorder.poses[-1][1]
     assert np.linalg.norm(newest[:3, 3] - registered[-1][:3, 3]) < 0.5
@@ -189,6 +188,33 @@ def test_only_the_streams_next_scan_waiting_supersedes_a_window(kitti_sample_xyz
         ("front", stamps[12]),
     ]
     assert diagnostics.counter("superseded") == 2
+
+
+def test_a_window_is_superseded_by_a_waiting_scan_predicted_at_its_guess(kitti_sample_xyz):
+    """Eight scans queued at once, ten seconds apart (none waits long enough to be shed),
+    speculating: once the track's guess holds (on the sample from its third scan), a window
+    whose next scan waits is superseded by that scan's, handed at its guess (counted among
+    the dropped). The newest window is handed on; none is lost uncounted."""
+    recorder, diagnostics = _Recorder(SCANS), Diagnostics(semantics=False)
+    intake = _intake(recorder, diagnostics, PredictorSettings(kiss_icp_speculate=True))
+    slow_period_ns = 100 * PERIOD_NS
+    now = time.perf_counter()
+    stamps = [STAMP0_NS + number * slow_period_ns for number in range(SCANS)]
+    for stamp, points in zip(stamps, kitti_sample_xyz, strict=False):
+        intake.scan(Scan(stamp, "velodyne", points), now)
+    intake.start()
+    try:
+        assert recorder.done.wait(60.0), recorder.failures
+    finally:
+        intake.close()
+    handed = [window.stamp_ns for window in recorder.windows]
+    values = diagnostics.statistics(None, 0, True)
+    superseded = values["windows_superseded"]
+    assert values["odometry_shed"] == 0 and superseded > 0
+    assert values["windows_dropped"] == superseded
+    assert handed[-1] == stamps[-1] and handed == sorted(set(handed))
+    assert len(handed) + superseded == SCANS - 4
+    assert recorder.speculations[-1] is not None  # the newest came at its guess
 
 
 def test_the_odometry_process_reports_kiss_icp_errors_and_its_own_end(kitti_sample_xyz):

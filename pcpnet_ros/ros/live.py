@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from pcpnet_ros.evaluation import Evaluation, EvaluationConfig, evaluate
+from pcpnet_ros.evaluation import Evaluation, EvaluationConfig, EvaluationError, evaluate
 from pcpnet_ros.evaluation.methods import NODE, recorded
 from pcpnet_ros.evaluation.windows import EvaluationWindow
 from pcpnet_ros.range_image import EMPTY
@@ -249,5 +249,14 @@ def evaluate_live(
         return window.past.stamp_ns in live.ranges
 
     extra = {NODE: recorded(metadata.geometry, live.ranges)}
-    evaluation = evaluate(source, config, picture=picture, extra=extra, only=predicted)
+    try:
+        evaluation = evaluate(source, config, picture=picture, extra=extra, only=predicted)
+    except EvaluationError:
+        if not missed:
+            raise
+        raise EvaluationError(
+            f"{source}: the node predicted none of the {len(missed)} windows with true future "
+            f"scans ({len(live.ranges)} predicted in all): a node behind the stream predicts "
+            "the newest window only; play more scans"
+        ) from None
     return LiveEvaluation(evaluation, live, missed)

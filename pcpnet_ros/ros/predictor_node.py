@@ -389,6 +389,11 @@ def main(argv: list[str] | None = None) -> int:
     except (PcpnetError, ParameterException) as error:
         print(f"predictor: {error}", file=sys.stderr)
         return 2
+    except RuntimeError:  # rclpy's RCLError
+        # Ctrl-C shut the context down between the executor's check and its wait set, which
+        # rcl then refuses ("the given context is not valid"): the end of the run, not a fault
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.close()  # the worker is joined before the context goes

@@ -458,9 +458,14 @@ class ScanIntake:
             self.hooks.window(window, arrival, speculation)
 
     def _superseded(self, window: Window) -> bool:
-        """Whether the stream's next scan waits already: its window, formed one intake step
-        later, replaces this one (the node predicts from the newest window only; handed to an
-        idle network, this one would hold the newer a network time)."""
+        """Whether the stream's next scan waits already and its window will be handed on
+        without waiting for ego-motion (none, or predicted at its guess): it replaces this
+        one a projection later (the node predicts from the newest window only; handed to an
+        idle network, this one would hold the newer a network time). A next scan that waits
+        for KISS-ICP or an odometry message does not: the network would idle meanwhile, and
+        a track's first windows (no guess held yet) always reach an idle network."""
+        if self.matcher is not None or (self.odometry is not None and not self._speculating()):
+            return False
         with self._lock:
             period_ns = self.window.scan_period_ns or round(DEFAULT_PERIOD_S * 1e9)
             gap_ns = self.window.max_gap_factor * period_ns

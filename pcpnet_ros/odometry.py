@@ -55,7 +55,7 @@ MAX_ITERATIONS = 50
 sample and of simulated drives converges well before (their poses are those of 500); a scan
 that does not (a jump in the stream) took up to 1.5 s on a busy 2-core CPU, holding up every
 scan behind it, and about 0.2 s with 50. On a settled track a probe now gives up once the pose
-leaves MAX_STEP_DEVIATION (`StreamOdometry._align`; the looped sample's jump back: 133 -> 40
+leaves MAX_STEP_DEVIATION (`StreamOdometry._align`; the looped sample's jump back: 145 -> 53
 ms)."""
 
 

@@ -212,13 +212,13 @@ class StreamOdometry:
         quick: bool,
         watched: bool,
     ) -> npt.NDArray[np.float64]:
-        """ICP of the voxelised scan against the map from `guess`; with `quick`
-        QUICK_ITERATIONS first, going on only where they moved the guess by more than
-        QUICK_DEVIATION; `watched` (a settled track) probing on first QUICK_ITERATIONS at a
-        time, the probe's pose returned as soon as it is more than MAX_STEP_DEVIATION from
-        the guess (a step `register` refuses: a jump back in the stream, which ICP took 50
-        iterations to give up on), else dropped (the pose is ICP's own from where the quick
-        iterations left it: a settled track goes on there on 2-3 scans of 100)."""
+        """ICP of the voxelised scan against the map from `guess`: with `quick`
+        QUICK_ITERATIONS first, the step taken from them where they moved the guess by at most
+        QUICK_DEVIATION, else ICP's own from there. `watched` (a settled track) probes first,
+        QUICK_ITERATIONS at a time, and returns the probe's pose as soon as it is more than
+        MAX_STEP_DEVIATION from the guess, for `register` to refuse (a jump back in the
+        stream, which ICP took 50 iterations to give up on); a probe that settles is dropped,
+        so every pose kept is ICP's own."""
         pose = guess
         if quick:
             pose = self._icp(self._quick, source, guess)

@@ -115,7 +115,7 @@ class Diagnostics:
         """Add `number` to counter `name` (received, failed, memory_trims, transport_lost,
         odometry_received, odometry_published, odometry_shed, odometry_restarts, speculated,
         speculation_refuted, superseded: a window the intake did not hand on, the stream's
-        next scan waiting already; windows_dropped counts it)."""
+        next scan waiting already to be predicted at its guess; windows_dropped counts it)."""
         with self._lock:
             self._counters[name] += number
 

@@ -67,6 +67,15 @@ class _Recorder:
         )
 
 
+def _run_until_done(intake: ScanIntake, recorder: _Recorder) -> None:
+    """Start the intake, wait until every pose expected was handed on, close it."""
+    intake.start()
+    try:
+        assert recorder.done.wait(60.0), recorder.failures
+    finally:
+        intake.close()
+
+
 def _intake(
     recorder: _Recorder, diagnostics: Diagnostics, settings: PredictorSettings | None = None
 ) -> ScanIntake:
@@ -91,11 +100,7 @@ def test_an_intake_behind_the_stream_coasts_over_older_scans_and_keeps_every_sca
     arrived = time.perf_counter() - 1.0
     for number, points in enumerate(kitti_sample_xyz[:SCANS]):
         intake.scan(Scan(STAMP0_NS + number * PERIOD_NS, "velodyne", points), arrived)
-    intake.start()
-    try:
-        assert recorder.done.wait(60.0), recorder.failures
-    finally:
-        intake.close()
+    _run_until_done(intake, recorder)
     assert not recorder.failures and not recorder.warnings
     assert diagnostics.counter("odometry_shed") == SCANS - 3
     assert diagnostics.counter("odometry_restarts") == 0
@@ -150,11 +155,7 @@ def test_clouds_refused_by_the_node_are_skipped_in_turn_and_counted(kitti_sample
             intake.refused(stamp, "velodyne", "empty")
         else:
             intake.scan(Scan(stamp, "velodyne", points), now)
-    intake.start()
-    try:
-        assert recorder.done.wait(60.0), recorder.failures
-    finally:
-        intake.close()
+    _run_until_done(intake, recorder)
     values = diagnostics.statistics(PERIOD_NS, 0, True)
     assert values["rejected_empty"] == 1
     assert values["scans_lost"] == 0
@@ -202,11 +203,7 @@ def test_a_window_is_superseded_by_a_waiting_scan_predicted_at_its_guess(kitti_s
     stamps = [STAMP0_NS + number * slow_period_ns for number in range(SCANS)]
     for stamp, points in zip(stamps, kitti_sample_xyz, strict=False):
         intake.scan(Scan(stamp, "velodyne", points), now)
-    intake.start()
-    try:
-        assert recorder.done.wait(60.0), recorder.failures
-    finally:
-        intake.close()
+    _run_until_done(intake, recorder)
     handed = [window.stamp_ns for window in recorder.windows]
     values = diagnostics.statistics(None, 0, True)
     superseded = values["windows_superseded"]

@@ -165,9 +165,9 @@ def test_clouds_refused_by_the_node_are_skipped_in_turn_and_counted(kitti_sample
 
 def test_only_the_streams_next_scan_waiting_supersedes_a_window(kitti_sample_xyz):
     """Seven scans queued at once, then a refused cloud and a scan of another sensor: the
-    windows of the fifth and sixth scans are superseded by the scan after them, the seventh's
-    is handed on (what waits behind it is no scan of its stream), and so is the other sensor's
-    first window once its fifth scan came."""
+    first window (the fifth scan's) is handed on, the sixth's is superseded by the scan after
+    it, the seventh's is handed on (what waits behind it is no scan of its stream), and so is
+    the other sensor's first window once its fifth scan came."""
     recorder, diagnostics = _Recorder(0), Diagnostics(semantics=False)
     intake = _intake(recorder, diagnostics, PredictorSettings(ego_motion="none"))
     now = time.perf_counter()
@@ -180,22 +180,24 @@ def test_only_the_streams_next_scan_waiting_supersedes_a_window(kitti_sample_xyz
     intake.start()
     try:
         deadline = time.monotonic() + 60.0
-        while len(recorder.windows) < 2 and time.monotonic() < deadline:
+        while len(recorder.windows) < 3 and time.monotonic() < deadline:
             time.sleep(0.01)
     finally:
         intake.close()
     assert [(w.frame_id, w.stamp_ns) for w in recorder.windows] == [
+        ("velodyne", stamps[4]),
         ("velodyne", stamps[6]),
         ("front", stamps[12]),
     ]
-    assert diagnostics.counter("superseded") == 2
+    assert diagnostics.counter("superseded") == 1
 
 
 def test_a_window_is_superseded_by_a_waiting_scan_predicted_at_its_guess(kitti_sample_xyz):
     """Eight scans queued at once, ten seconds apart (none waits long enough to be shed),
-    speculating: once the track's guess holds (on the sample from its third scan), a window
-    whose next scan waits is superseded by that scan's, handed at its guess (counted among
-    the dropped). The newest window is handed on; none is lost uncounted."""
+    speculating: the first window is handed on; after it, once the track's guess holds (on
+    the sample from its third scan), a window whose next scan waits is superseded by that
+    scan's, handed at its guess (counted among the dropped). The newest window is handed on;
+    none is lost uncounted."""
     recorder, diagnostics = _Recorder(SCANS), Diagnostics(semantics=False)
     intake = _intake(recorder, diagnostics, PredictorSettings(kiss_icp_speculate=True))
     slow_period_ns = 100 * PERIOD_NS
@@ -209,7 +211,8 @@ def test_a_window_is_superseded_by_a_waiting_scan_predicted_at_its_guess(kitti_s
     superseded = values["windows_superseded"]
     assert values["odometry_shed"] == 0 and superseded > 0
     assert values["windows_dropped"] == superseded
-    assert handed[-1] == stamps[-1] and handed == sorted(set(handed))
+    assert handed[0] == stamps[4] and handed[-1] == stamps[-1]
+    assert handed == sorted(set(handed))
     assert len(handed) + superseded == SCANS - 4
     assert recorder.speculations[-1] is not None  # the newest came at its guess
 

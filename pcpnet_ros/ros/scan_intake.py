@@ -128,6 +128,7 @@ class ScanIntake:
         self._lock = threading.Lock()  # the window, and the last scan it saw
         self._last_scan: tuple[str, int] | None = None
         self._guess_held = False  # the last registered scan's guess held: speculate on the next
+        self._track_handed = False  # a window was handed on since the window last restarted
         self._loss_marks = (0, 0)  # busy drops and transport losses at the last loss reported
         self.odometry: OdometryProcess | None = None
         self.matcher: OdometryMatcher[Waiting] | None = None
@@ -441,12 +442,14 @@ class ScanIntake:
             window = self.window.window()
             self._last_scan = (scan.frame_id, scan.stamp_ns)
         if window is None:
+            self._track_handed = False
             return pushed, None
         if self._superseded(window):
             self.diagnostics.count("superseded")
             return pushed, None
         speculation = Speculation(guess)
         self.diagnostics.count("speculated")
+        self._track_handed = True
         self.hooks.window(window, arrival, speculation)
         return pushed, speculation
 
@@ -455,16 +458,20 @@ class ScanIntake:
         if self._superseded(window):
             self.diagnostics.count("superseded")
         else:
+            self._track_handed = True
             self.hooks.window(window, arrival, speculation)
 
     def _superseded(self, window: Window) -> bool:
         """Whether the stream's next scan waits already and its window will be handed on
         without waiting for ego-motion (none, or predicted at its guess): it replaces this
         one a projection later (the node predicts from the newest window only; handed to an
-        idle network, this one would hold the newer a network time). A next scan that waits
-        for KISS-ICP or an odometry message does not: the network would idle meanwhile, and
-        a track's first windows (no guess held yet) always reach an idle network."""
-        if self.matcher is not None or (self.odometry is not None and not self._speculating()):
+        idle network, this one would hold the newer a network time). Never the first window
+        since the window restarted (a forecast now rather than none; the demo and a short
+        stream score it), and not for a next scan that waits for KISS-ICP or an odometry
+        message: the network would idle meanwhile."""
+        if not self._track_handed or self.matcher is not None:
+            return False
+        if self.odometry is not None and not self._speculating():
             return False
         with self._lock:
             period_ns = self.window.scan_period_ns or round(DEFAULT_PERIOD_S * 1e9)
@@ -522,7 +529,9 @@ class ScanIntake:
         self._report_push(pushed, scan.stamp_ns)
         if pushed.duplicate:
             return
-        if window is not None:
+        if window is None:
+            self._track_handed = False
+        else:
             self._hand(window, arrival, None)
         if pose is not None:
             self.hooks.pose(scan.stamp_ns, odometry_frame, scan.frame_id, pose)

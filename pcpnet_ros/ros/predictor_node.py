@@ -74,13 +74,14 @@ subscription loses samples of a burst under Fast DDS's data sharing. A deep hist
 
 @dataclass(frozen=True)
 class _ToPredict:
-    """A full window handed to the inference worker: its newest scan's arrival time and, for a
-    window at a guessed pose, the Speculation to wait for before publishing."""
+    """A full window handed to the inference worker: its newest scan's arrival time, when it
+    was handed (perf_counter seconds, both) and, for a window at a guessed pose, the
+    Speculation to wait for before publishing."""
 
     window: Window
     arrival: float
+    handed: float
     speculation: Speculation | None = None
-    handed: float = 0.0
 
 
 def _same_window(waiting: _ToPredict, item: _ToPredict) -> _ToPredict | None:
@@ -229,7 +230,7 @@ class PredictorNode(Node):
     ) -> None:
         handed = time.perf_counter()
         self.diagnostics.timings.add("intake_ms", (handed - arrival) * 1e3)
-        self._worker.put(_ToPredict(window, arrival, speculation, handed), _same_window)
+        self._worker.put(_ToPredict(window, arrival, handed, speculation), _same_window)
 
     def _publish_pose(
         self, stamp_ns: int, frame_id: str, child_frame_id: str, pose: npt.NDArray[np.float64]

@@ -444,22 +444,20 @@ class ScanIntake:
         if window is None:
             self._track_handed = False
             return pushed, None
-        if self._superseded(window):
-            self.diagnostics.count("superseded")
-            return pushed, None
         speculation = Speculation(guess)
+        if not self._hand(window, arrival, speculation):
+            return pushed, None
         self.diagnostics.count("speculated")
-        self._track_handed = True
-        self.hooks.window(window, arrival, speculation)
         return pushed, speculation
 
-    def _hand(self, window: Window, arrival: float, speculation: Speculation | None) -> None:
-        """Hand a full window to the node, unless it is superseded (counted)."""
+    def _hand(self, window: Window, arrival: float, speculation: Speculation | None) -> bool:
+        """Hand a full window to the node unless it is superseded (counted); whether it was."""
         if self._superseded(window):
             self.diagnostics.count("superseded")
-        else:
-            self._track_handed = True
-            self.hooks.window(window, arrival, speculation)
+            return False
+        self._track_handed = True
+        self.hooks.window(window, arrival, speculation)
+        return True
 
     def _superseded(self, window: Window) -> bool:
         """Whether the stream's next scan waits already and its window will be handed on

@@ -13,6 +13,10 @@ InferencePCPNet computes what PCPNet computes, from its weights, rewritten for s
   convolutions (kernel = stride, no overlap) as one matmul with the bias folded in, whose pixel
   shuffle, gating and padding are again one write, the gate of the last block folded into the
   output layer's weights, activations and gating in place, channel means over contiguous axes;
+- the input's standardisation folded into the 1x1x1 input convolution (an empty pixel filled
+  with the range mean contributes nothing, as the standardised 0 does), which runs as one
+  matmul per input channel straight on the [B, C, P, H, W] input: the grouped columns of one
+  channel are already its matmul rows, so neither standardised nor space-to-depth copies exist;
 - batch-first attention through scaled_dot_product_attention.
 Nothing device- or dtype-specific is baked in: the module is scripted, not traced, branches on
 the input's device at run time, and computes in the dtype of its `body`, so a runtime can move
@@ -29,9 +33,9 @@ from torch import nn
 from pcpnet_ros.model.axial_transformer import AxialTransformer
 from pcpnet_ros.model.layers import ECA, NEGATIVE_SLOPE, DownBlock, Norm3d, PaddedConv3d, UpBlock
 from pcpnet_ros.model.pcpnet import (
+    MOTION_CENTRE,
+    MOTION_SCALE,
     PCPNet,
-    group_columns,
-    normalize_input,
     prior_outputs,
     residual_outputs,
 )
@@ -460,9 +464,27 @@ class InferencePCPNet(nn.Module):
         self.register_buffer("range_std", model.std[0].detach().clone())
         conv = model.input_layer.conv
         assert conv.bias is not None
-        # [C_in * group, C_out]: the 1x1x1 input conv's weight of each (grouped) input channel
-        self.register_buffer("input_weight", conv.weight.detach().flatten(1).t().clone())
-        self.register_buffer("input_bias", conv.bias.detach().clone())
+        # [C_in, group, C_out]: the 1x1x1 input conv's weight of each input channel's grouped
+        # columns, the standardisation (x - centre) / scale folded in
+        group, channels = config.column_group, config.input_channels
+        centre = torch.tensor(
+            [
+                float(model.mean[0]) if c < self.range_channels else MOTION_CENTRE
+                for c in range(channels)
+            ]
+        )
+        scale = torch.tensor(
+            [
+                float(model.std[0]) if c < self.range_channels else MOTION_SCALE
+                for c in range(channels)
+            ]
+        )
+        weight = (
+            conv.weight.detach().flatten(1).t().reshape(channels, group, -1) / scale[:, None, None]
+        )
+        bias = conv.bias.detach() - (centre[:, None, None] * weight).sum((0, 1))
+        self.register_buffer("input_weight", weight.clone())
+        self.register_buffer("input_bias", bias.clone())
         self.body = InferenceBody(model)
         conv = model.output_layer.conv
         assert conv.bias is not None
@@ -488,28 +510,22 @@ class InferencePCPNet(nn.Module):
                 f"this PCPNet model wants P, H, W = {[self.past_steps, self.height, self.width]}, "
                 f"got {[t, h, w]}"
             )
-        x = normalize_input(
-            past_range.to(torch.float32),
-            self.range_mean,
-            self.range_std,
-            self.range_channels,
-            self.empty,
-        )
-        x = group_columns(x, self.column_group)
-        w = w // self.column_group
+        group = self.column_group
+        w = w // group
+        rows = b * t * h * w
+        x = past_range.to(torch.float32)
+        ranges = x[:, : self.range_channels]
+        filled = ranges.masked_fill(ranges == self.empty, self.range_mean)
+        out = torch.addmm(self.input_bias, filled[:, 0].reshape(rows, group), self.input_weight[0])
+        for channel in range(1, self.input_channels):
+            source = filled[:, channel] if channel < self.range_channels else x[:, channel]
+            out.addmm_(source.reshape(rows, group), self.input_weight[channel])
         pad = self.pad
-        if pad > 0:
-            x = torch.cat((x[..., -pad:], x, x[..., :pad]), dim=-1)
-        # the 1x1x1 input conv as a broadcast per input channel, in fp32, written padded in the
-        # body's dtype
         padded = torch.empty(
-            [b, t, h, w + 2 * pad, self.input_weight.size(1)],
-            dtype=self.body.dtype_marker.dtype,
-            device=x.device,
+            [b, t, h, w + 2 * pad, out.size(1)], dtype=self.body.dtype_marker.dtype, device=x.device
         )
-        torch.addcmul(self.input_bias, x[:, 0, ..., None], self.input_weight[0], out=padded)
-        for channel in range(1, self.input_weight.size(0)):
-            padded.addcmul_(x[:, channel, ..., None], self.input_weight[channel])
+        padded[:, :, :, pad : pad + w].copy_(out.view(b, t, h, w, -1))
+        _wrap(padded, pad)
         y, gate = self.body(padded)
         c = y.size(4)
         y = y.to(torch.float32).reshape(b * t, h * w, c)
@@ -544,6 +560,7 @@ REWRITES = (
     "batch norm folded into convolutions",
     "channels-last (NTHWC) activations",
     "oneDNN convolutions on CPU",
+    "input standardisation folded into the input convolution",
     "transposed and 1x1x1 convolutions as matmuls",
     "ECA gating, skip concatenation and circular padding merged into single writes",
     "batch-first scaled-dot-product attention",

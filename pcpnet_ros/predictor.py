@@ -16,7 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from pcpnet_ros.baselines import repeat_last
-from pcpnet_ros.prior import RenderedAhead, aligned_past, render_ahead, rigid_prior, step_motion
+from pcpnet_ros.prior import RenderedAhead, aligned_past, prior_images, render_ahead, step_motion
 from pcpnet_ros.range_image import EMPTY, SensorGeometry, reproject
 from pcpnet_ros.semantics.carry import carry_window
 from pcpnet_ros.window import Window
@@ -138,9 +138,9 @@ class Prediction:
 class Predictor:
     """A model plus the geometry and mask threshold that turn its output into clouds, and
     optionally a semantic labeller of its predictions. `prior_steps` is F for a model
-    conditioned on ego-motion (each window's rigid-world prior is rendered for it), else 0;
-    `motion_input` gives such a model the step's motion too, `aligned_input` its past scans in
-    the newest scan's frame (prior.aligned_past); `standing_step` (metres, 0: never)
+    conditioned on ego-motion (each window's `prior`, of prior.PRIORS, is rendered for it),
+    else 0; `motion_input` gives such a model the step's motion too, `aligned_input` its past
+    scans in the newest scan's frame (prior.aligned_past); `standing_step` (metres, 0: never)
     is the step below which such a model's window is a standing sensor's (STANDING_STEP);
     `labelling` (of LABELLINGS) is how `label_window` labels; `render_threads` how many
     threads render the prior (the node's two cores; evaluate and train run one per worker)."""
@@ -157,6 +157,7 @@ class Predictor:
         standing_step: float = STANDING_STEP,
         aligned_input: bool = False,
         render_threads: int = 1,
+        prior: str = "rigid_world",
     ) -> None:
         if not 0.0 < mask_threshold < 1.0:
             raise ValueError(f"mask_threshold must be in (0, 1), got {mask_threshold}")
@@ -171,6 +172,7 @@ class Predictor:
         self.mask_threshold = mask_threshold
         self.labeller = labeller
         self.prior_steps = prior_steps
+        self.prior_name = prior
         self.motion_input = motion_input
         self.aligned_input = aligned_input
         self.standing_step = standing_step
@@ -233,13 +235,15 @@ class Predictor:
     def prior(
         self, window: Window, threads: int | None = None, ahead: RenderedAhead | None = None
     ) -> npt.NDArray[np.float32] | None:
-        """The window's rigid-world prior [F, H, W] when the model has one (rendered on
+        """The window's prior [F, H, W] when the model has one (rendered on
         `threads`, default render_threads, a scan rendered `ahead` taken from it), else None;
         prior.PriorError when the window has no ego-motion."""
         if not self.prior_steps:
             return None
         threads = self.render_threads if threads is None else threads
-        return rigid_prior(window, self.prior_steps, self.geometry, threads=threads, ahead=ahead)
+        return prior_images(
+            self.prior_name, window, self.prior_steps, self.geometry, threads, ahead
+        )
 
     def render_ahead(
         self,
@@ -359,4 +363,5 @@ def model_predictor(
         standing_step=standing_step,
         aligned_input=metadata.aligned_input,
         render_threads=render_threads,
+        prior=metadata.prior or "rigid_world",
     )

@@ -24,6 +24,7 @@ import torch
 from pcpnet_ros.baselines import fill_holes, last_motion
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.range_image import EMPTY, SensorGeometry
+from pcpnet_ros.tracking import Mover, find_movers
 from pcpnet_ros.window import Window
 
 __all__ = [
@@ -33,6 +34,8 @@ __all__ = [
     "PriorError",
     "RenderedAhead",
     "aligned_past",
+    "moving_prior",
+    "prior_images",
     "render_ahead",
     "render_each",
     "render_ranges",
@@ -43,8 +46,9 @@ __all__ = [
 PRIOR_VERSION = 3
 """Bumped whenever the prior's images change (training caches hold them)."""
 
-PRIORS = ("rigid_world",)
-"""The priors a conditioned model can name in its config."""
+PRIORS = ("rigid_world", "moving_world")
+"""The priors a conditioned model can name in its config: the rigid world, or the rigid world
+with the movers `tracking.find_movers` finds moved on (`moving_prior`)."""
 
 PRIOR_SCANS = 2
 """How many of the newest scans the prior moves: two beat one and three on the real window and
@@ -289,3 +293,68 @@ def step_motion(window: Window) -> float:
             "odometry or a source with poses); this window has none"
         )
     return float(np.linalg.norm(last_motion(window.poses)[:3, 3]))
+
+
+def moving_prior(
+    window: Window,
+    future_steps: int,
+    geometry: SensorGeometry,
+    movers: Sequence[Mover],
+    scans: int = PRIOR_SCANS,
+    threads: int = 1,
+    ahead: RenderedAhead | None = None,
+) -> npt.NDArray[np.float32]:
+    """`rigid_prior` (the same images where `movers` is empty) with the window's movers
+    (`tracking.find_movers`) moved on: each mover's newest points carried k steps by its last
+    step's translation, its older copy dropped, and the pixels it leaves not filled from where
+    it was (a scan rendered `ahead` holds its movers' copies: it is rendered again)."""
+    if not movers:
+        return rigid_prior(window, future_steps, geometry, scans, threads, ahead)
+    if window.poses is None or window.xyz is None:
+        raise PriorError("the moving prior needs the poses and pixel points of the window's scans")
+    all_transforms = _prior_transforms(window.poses, future_steps, scans)
+    newest_left = np.zeros(geometry.shape, dtype=bool)
+    previous_left = np.zeros(geometry.shape, dtype=bool)
+    for mover in movers:
+        newest_left |= mover.newest
+        previous_left |= mover.previous
+    left = {scans - 1: newest_left, scans - 2: previous_left}
+    clouds, transforms = [], []
+    for number, (image, points, transform) in enumerate(
+        zip(window.ranges[-scans:], window.xyz[-scans:], all_transforms, strict=True)
+    ):
+        hit = (image > 0) & ~left[number] if number in left else image > 0
+        clouds.append(np.compress(hit.reshape(-1), points.reshape(-1, 3), axis=0))
+        transforms.append(transform)
+    steps = np.arange(1, future_steps + 1)[:, None]
+    for mover in movers:
+        shifts = np.tile(np.eye(4), (future_steps, 1, 1))
+        shifts[:, :3, 3] = steps * mover.step
+        clouds.append(window.xyz[-1][mover.newest])
+        transforms.append(all_transforms[-1] @ shifts)
+    images = render_ranges(
+        [cloud.astype(np.float32, copy=False) for cloud in clouds],
+        np.stack(transforms),
+        geometry,
+        threads,
+    )
+    _fill_holes(images, np.where(newest_left, np.float32(EMPTY), window.ranges[-1]), threads)
+    return images
+
+
+def prior_images(
+    name: str,
+    window: Window,
+    future_steps: int,
+    geometry: SensorGeometry,
+    threads: int = 1,
+    ahead: RenderedAhead | None = None,
+) -> npt.NDArray[np.float32]:
+    """The prior `name` (of PRIORS) of a window with poses and pixel points [F, H, W]; the one
+    entry the node, `evaluate` and `train` render a conditioned model's prior through."""
+    if name == "rigid_world":
+        return rigid_prior(window, future_steps, geometry, threads=threads, ahead=ahead)
+    if name == "moving_world":
+        movers = find_movers(window, geometry)
+        return moving_prior(window, future_steps, geometry, movers, threads=threads, ahead=ahead)
+    raise PriorError(f"unknown prior {name!r}: choose from {', '.join(PRIORS)}")

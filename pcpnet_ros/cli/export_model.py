@@ -2,6 +2,7 @@
 
 export_model CHECKPOINT --out FILE [--check-input NPZ]
 export_model --random small --seed 0 [--prior rigid_world] --out FILE
+export_model CKPT --prior moving_world --out FILE   a conditioned network around another prior
 export_model --rangenet DIR --out FILE [--check-input NPZ]   (a lidar-bonnetal RangeNet++)
 """
 
@@ -50,7 +51,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--prior",
         choices=PRIORS,
-        help="with --random: a network conditioned on ego-motion, predicting around this prior",
+        help="with --random: a network conditioned on ego-motion, predicting around this prior; "
+        "with a conditioned checkpoint: the prior it runs around",
     )
     parser.add_argument(
         "--motion-input",
@@ -126,13 +128,20 @@ def main(argv: list[str] | None = None) -> int:
                 "seed": args.seed,
                 "trained": False,
             }
-        elif args.prior or args.motion_input:
-            raise ModelError(
-                "--prior and --motion-input go with --random (a checkpoint keeps its network)"
-            )
+        elif args.motion_input:
+            raise ModelError("--motion-input goes with --random (a checkpoint keeps its network)")
         else:
             print(f"[model] reading checkpoint {args.checkpoint} (weights only, safe unpickling)")
             model, checkpoint = load_model(args.checkpoint)
+            if args.prior and args.prior != model.config.prior:
+                if not model.config.prior:
+                    raise ModelError(
+                        "--prior with a checkpoint needs a network conditioned on ego-motion "
+                        "(it predicts a change to any prior it is given); this one has none"
+                    )
+                print(f"[model] trained around {model.config.prior}, runs around {args.prior}")
+                config = replace(model.config, prior=args.prior)
+                model, checkpoint = load_model(args.checkpoint, config)
             weights = checkpoint.provenance()
         config = model.config
         parameters = sum(p.numel() for p in model.parameters())

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -22,6 +22,7 @@ from pcpnet_ros.predictor import (
     certain_logits,
     model_predictor,
 )
+from pcpnet_ros.prior import prior_images
 from pcpnet_ros.range_image import SensorGeometry
 
 __all__ = [
@@ -40,7 +41,7 @@ __all__ = [
     "recorded",
 ]
 
-BASELINES = ("repeat_last", "constant_velocity", "rigid_world")
+BASELINES = ("repeat_last", "constant_velocity", "rigid_world", "moving_world")
 """The hand-made predictors, in the order tables list them."""
 
 METHODS = ("model", *BASELINES)
@@ -49,7 +50,7 @@ METHODS = ("model", *BASELINES)
 STRONGEST_BASELINE = "rigid_world"
 """The strongest hand-made predictor (README, Evaluation): what a learned model must beat."""
 
-POSED = frozenset({"constant_velocity", "rigid_world"})
+POSED = frozenset({"constant_velocity", "rigid_world", "moving_world"})
 """The baselines that need each window's ego-motion (its past scans' poses)."""
 
 NODE = "node"
@@ -171,6 +172,13 @@ def build_methods(
                 steps,
                 geometry,
                 newest_range=window.past.ranges[-1],
+            ),
+        )
+    if "moving_world" in names:
+        methods["moving_world"] = _baseline(
+            geometry,
+            lambda window: prior_images(
+                "moving_world", replace(window.past, poses=past_poses(window)), steps, geometry
             ),
         )
     return methods

@@ -49,6 +49,7 @@ LABELS = {
     "repeat_last": "Repeat last",
     "constant_velocity": "Constant velocity",
     "rigid_world": "Rigid world",
+    "moving_world": "Moving world",
     GROUND_TRUTH: "Ground truth",
 }
 """Column titles of the methods and of the ground truth."""

@@ -30,10 +30,11 @@ from tqdm import tqdm
 
 from pcpnet_ros.evaluation.windows import evaluation_windows
 from pcpnet_ros.odometry import ODOMETRY_VERSION, StreamOdometry
-from pcpnet_ros.prior import PRIOR_VERSION, PriorError, aligned_past, rigid_prior, step_motion
+from pcpnet_ros.prior import PRIOR_VERSION, PriorError, aligned_past, prior_images, step_motion
 from pcpnet_ros.range_image import SensorGeometry
 from pcpnet_ros.scan import Scan
 from pcpnet_ros.sources import ScanSource, open_source
+from pcpnet_ros.tracking import TRACKING_VERSION
 from pcpnet_ros.training.augment import Turn, sample_rng
 from pcpnet_ros.training.cache import building, canonical_spec, entry_name
 from pcpnet_ros.training.errors import TrainingError
@@ -88,7 +89,8 @@ def cache_key(
         "future_steps": future,
     }
     if prior:  # entries without a prior keep their names
-        identity["prior"] = f"{prior}-{PRIOR_VERSION}"
+        tracking = f"-tracking-{TRACKING_VERSION}" if prior == "moving_world" else ""
+        identity["prior"] = f"{prior}-{PRIOR_VERSION}{tracking}"
         identity["prior_files"] = PRIOR_FILES_VERSION
         identity["prior_poses"] = f"{prior_poses}-{ODOMETRY_VERSION}"
     if movers:  # entries without movers keep their names
@@ -175,7 +177,7 @@ def _build(
         for window in tqdm(scans, desc=f"cache {spec}", unit="window", disable=None):
             if prior:
                 try:
-                    priors.append(rigid_prior(window.past, future, geometry))
+                    priors.append(prior_images(prior, window.past, future, geometry))
                     motions.append(step_motion(window.past))
                     if aligned:
                         renders.append(aligned_past(window.past, geometry)[:-1])

@@ -1,0 +1,175 @@
+"""Movers found without labels (`tracking.find_movers`) and the moving-world prior built on them:
+a hand-made street whose box drives at a known speed past a parked one while the sensor drives
+too, checked for the box's step, for nothing found where nothing moves, and for the box moved
+on in the prior; then simulated drives checked against their labels: what is found moves, and
+a street of parked cars gives nothing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pcpnet_ros.labels import moving_pixels, pixel_labels
+from pcpnet_ros.prior import moving_prior, prior_images, rigid_prior
+from pcpnet_ros.range_image import KITTI_HDL64, project, reproject
+from pcpnet_ros.sources import open_source
+from pcpnet_ros.tracking import find_movers
+from pcpnet_ros.window import Window
+
+PERIOD_S = 0.1
+PAST = 5
+FUTURE = 5
+EGO_SPEED = 5.0
+"""The sensor drives along +x at 5 m/s (0.5 m a scan)."""
+
+
+def box(centre: tuple[float, float], size: tuple[float, float, float]) -> np.ndarray:
+    """The surface of a box standing on the road (z = -1.73), sampled every 5 cm."""
+    length, width, height = size
+    faces = []
+    for axis, extent in ((0, length), (1, width)):
+        for sign in (-1.0, 1.0):
+            u, v = np.meshgrid(
+                np.arange(-0.5, 0.5, 0.05 / (width if axis == 0 else length)),
+                np.arange(0.0, height, 0.05),
+            )
+            face = np.zeros((u.size, 3))
+            face[:, axis] = sign * extent / 2
+            face[:, 1 - axis] = u.ravel() * (width if axis == 0 else length)
+            face[:, 2] = v.ravel()
+            faces.append(face)
+    top_u, top_v = np.meshgrid(np.arange(-0.5, 0.5, 0.02), np.arange(-0.5, 0.5, 0.05))
+    top = np.stack([top_u.ravel() * length, top_v.ravel() * width, np.full(top_u.size, height)], 1)
+    surface = np.concatenate([*faces, top])
+    return surface + np.array([centre[0], centre[1], -1.73])
+
+
+ROAD = np.stack(
+    [*(axis.ravel() for axis in np.meshgrid(np.arange(-30, 60, 0.1), np.arange(-12, 12, 0.1))),
+     np.full(900 * 240, -1.73)],
+    axis=1,
+)  # fmt: skip
+WALL = np.stack(
+    [*(axis.ravel() for axis in np.meshgrid(np.arange(-30, 60, 0.05), [12.0])), np.zeros(1800)],
+    axis=1,
+)[:, [0, 1, 2]]
+WALL = np.concatenate([WALL + np.array([0.0, 0.0, z]) for z in np.arange(-1.73, 3.0, 0.1)])
+PARKED = box((14.0, -4.0), (4.2, 1.8, 1.5))
+
+
+def street_window(mover_speed: float | None, steps: int = PAST) -> tuple[Window, list[np.ndarray]]:
+    """The window of `steps` scans of the street (a car at 4 m beside the sensor's lane driving
+    along +x at mover_speed m/s from x = 8 m, or none), and the points of each scan's moving car
+    in the newest sensor frame."""
+    ranges, xyz, poses, cars = [], [], [], []
+    for scan in range(steps):
+        sensor = np.array([EGO_SPEED * PERIOD_S * scan, 0.0, 0.0])
+        world = [ROAD, WALL, PARKED]
+        car = None
+        if mover_speed is not None:
+            car = box((8.0 + mover_speed * PERIOD_S * scan, 4.0), (4.5, 1.8, 1.5))
+            world.append(car)
+        projection = project((np.concatenate(world) - sensor).astype(np.float32), KITTI_HDL64)
+        ranges.append(projection.range)
+        xyz.append(projection.xyz)
+        pose = np.eye(4)
+        pose[:3, 3] = sensor
+        poses.append(pose)
+        cars.append(car)
+    newest = poses[-1][:3, 3]
+    window = Window(
+        np.stack(ranges), steps * 100_000_000, "velodyne", 100_000_000, 1,
+        poses=np.stack(poses), xyz=tuple(xyz),
+    )  # fmt: skip
+    return window, [car - newest if car is not None else np.empty((0, 3)) for car in cars]
+
+
+def test_a_car_driving_beside_the_sensor_is_found_with_its_step():
+    """At 12 m/s the car moves 1.2 m a scan; the parked car and the wall stand."""
+    window, _ = street_window(12.0)
+    movers = find_movers(window, KITTI_HDL64)
+    assert len(movers) == 1
+    (mover,) = movers
+    assert mover.step == pytest.approx([1.2, 0.0, 0.0], abs=0.08)
+    # its newest pixels are the car's (with the road in its cells): 4 m to the side, never the
+    # parked car at y = -4; and (nearly) all of the car is in them, its wheels too
+    points = window.xyz[-1][mover.newest]
+    assert np.all((points[:, 1] > 2.5) & (points[:, 1] < 5.5))
+    xyz, hit = window.xyz[-1], window.ranges[-1] > 0
+    car = hit & (xyz[..., 1] > 3.05) & (xyz[..., 1] < 4.95) & (xyz[..., 2] > -1.70)
+    assert car.sum() > 1000 and mover.newest[car].mean() > 0.9
+    assert mover.previous.sum() > 1000
+
+
+@pytest.mark.parametrize("speed", [None, 0.0])
+def test_nothing_is_found_where_nothing_moves(speed: float | None):
+    """The sensor moves, the world does not (a car standing beside the lane included)."""
+    window, _ = street_window(speed)
+    assert find_movers(window, KITTI_HDL64) == []
+
+
+def test_a_window_without_poses_has_no_movers():
+    window, _ = street_window(12.0)
+    assert find_movers(Window(window.ranges, 1, "v", 100_000_000, 1), KITTI_HDL64) == []
+
+
+def test_the_moving_prior_moves_the_car_on_and_drops_its_old_copies():
+    """Step k of the prior holds the car 1.2 k m further along, seen from the sensor 0.5 k m
+    further: its rear face at rear + 0.7 k in the sensor frame of step k, nothing of it behind.
+    The rigid world freezes both of its copies (the newest scan's and the one before, 1.2 m
+    further back), so its rear is at rear - 1.2 - 0.5 k."""
+    window, cars = street_window(12.0)
+    movers = find_movers(window, KITTI_HDL64)
+    moving = moving_prior(window, FUTURE, KITTI_HDL64, movers)
+    rigid = rigid_prior(window, FUTURE, KITTI_HDL64)
+    rear = cars[-1][:, 0].min()
+    for step in (1, 3, 5):
+        moved_rear = rear + (12.0 - EGO_SPEED) * PERIOD_S * step
+        frozen_rear = rear - 12.0 * PERIOD_S - EGO_SPEED * PERIOD_S * step
+        for images, wanted in ((moving[step - 1], moved_rear), (rigid[step - 1], frozen_rear)):
+            points = reproject(images, KITTI_HDL64)
+            beside = points[(points[:, 1] > 3.0) & (points[:, 1] < 5.0) & (points[:, 2] > -1.3)]
+            assert beside[:, 0].min() == pytest.approx(wanted, abs=0.3)
+
+
+def test_without_movers_the_moving_prior_is_the_rigid_prior():
+    window, _ = street_window(None)
+    assert np.array_equal(
+        prior_images("moving_world", window, FUTURE, KITTI_HDL64),
+        rigid_prior(window, FUTURE, KITTI_HDL64),
+    )
+
+
+def labelled_window(spec: str, first: int) -> tuple[Window, np.ndarray]:
+    """The window of scans first .. first + P - 1 of a labelled simulated drive with its true
+    poses, and the moving pixels of its newest scan (labels)."""
+    with open_source(spec) as source:
+        scans = [source.scan(first + number) for number in range(PAST)]
+    projections = [project(scan.points, KITTI_HDL64) for scan in scans]
+    window = Window(
+        np.stack([projection.range for projection in projections]), 1, "v", 100_000_000, 1,
+        poses=np.stack([scan.pose for scan in scans]),
+        xyz=tuple(projection.xyz for projection in projections),
+    )  # fmt: skip
+    labels = scans[-1].labels
+    assert labels is not None
+    return window, moving_pixels(pixel_labels(projections[-1].index, labels))
+
+
+def test_on_a_simulated_drive_what_is_found_moves():
+    """A car passing beside the ego (seed 302, its labels): found, and nearly all of what is
+    found is labelled moving."""
+    window, moving = labelled_window("sim:seed=302,scans=30,vary=1", 0)
+    movers = find_movers(window, KITTI_HDL64)
+    assert movers
+    found = np.logical_or.reduce([mover.newest for mover in movers])
+    assert found.sum() > 1000
+    assert moving[found].mean() > 0.95
+    assert moving[found].sum() > 0.5 * moving.sum()
+
+
+def test_a_street_of_parked_cars_gives_no_mover():
+    """The lined street (seed 303): the parked cars slide past the driving sensor and stand."""
+    window, moving = labelled_window("sim:seed=303,scans=30,scene=lined", 0)
+    found = [mover.newest for mover in find_movers(window, KITTI_HDL64)]
+    assert sum(int((mask & ~moving).sum()) for mask in found) == 0

@@ -16,6 +16,7 @@ import pytest
 from PIL import Image
 
 from pcpnet_ros.cli import demo
+from pcpnet_ros.evaluation.methods import BASELINES
 from pcpnet_ros.sources import open_source
 
 PAST, FUTURE = 5, 5
@@ -69,16 +70,18 @@ def test_demo_scores_the_node_on_a_simulated_drive(
     assert len(list((tmp_path / "drive" / "sequences" / "00" / "velodyne").glob("*.bin"))) == 11
     assert (tmp_path / "drive_bag" / "metadata.yaml").is_file()
     header = next(line for line in output.splitlines() if line.startswith("| Metric"))
-    assert header.endswith("| Node (live) | Repeat last | Constant velocity | Rigid world |")
+    assert header.endswith(
+        "| Node (live) | Repeat last | Constant velocity | Rigid world | Moving world |"
+    )
     chamfer = next(line for line in output.splitlines() if line.startswith("| Chamfer"))
-    assert len(re.findall(r"\d+\.\d{4}", chamfer)) == 4  # the node's predictions are not empty
+    assert len(re.findall(r"\d+\.\d{4}", chamfer)) == 5  # the node's predictions are not empty
     assert "Rigid world, the strongest hand-made predictor" in output
     movers = output.split("## Moving objects", 1)[1]  # the bag keeps the drive's labels
     assert header in movers  # the same columns as Table I
     mover_chamfer = next(line for line in movers.splitlines() if line.startswith("| Mover Ch"))
-    assert len(re.findall(r"\d+\.\d{4}", mover_chamfer)) == 4
+    assert len(re.findall(r"\d+\.\d{4}", mover_chamfer)) == 5
     metrics = json.loads((tmp_path / "metrics.json").read_text())
-    assert metrics["methods"] == ["node", "repeat_last", "constant_velocity", "rigid_world"]
+    assert metrics["methods"] == ["node", *BASELINES]
     assert len(metrics["windows"]) == scored
     for picture in tmp_path.glob("*.png"):
         assert Image.open(picture).width > 100

@@ -2,14 +2,20 @@
 a hand-made street whose box drives at a known speed past a parked one while the sensor drives
 too, checked for the box's step, for nothing found where nothing moves, and for the box moved
 on in the prior; then simulated drives checked against their labels: what is found moves, and
-a street of parked cars gives nothing."""
+a street of parked cars gives nothing; and a conditioned checkpoint exported around the
+moving world."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from pcpnet_ros.cli import export_model as export_cli
 from pcpnet_ros.labels import moving_pixels, pixel_labels
+from pcpnet_ros.model.runtime import ModelRuntime, read_metadata
+from pcpnet_ros.predictor import model_predictor
 from pcpnet_ros.prior import moving_prior, prior_images, rigid_prior
 from pcpnet_ros.range_image import KITTI_HDL64, project, reproject
 from pcpnet_ros.sources import open_source
@@ -173,3 +179,35 @@ def test_a_street_of_parked_cars_gives_no_mover():
     window, moving = labelled_window("sim:seed=303,scans=30,scene=lined", 0)
     found = [mover.newest for mover in find_movers(window, KITTI_HDL64)]
     assert sum(int((mask & ~moving).sum()) for mask in found) == 0
+
+
+GROUPED16 = Path(__file__).resolve().parents[1] / (
+    "training_runs/grouped16/pcpnet_grouped16_step300_weights.ckpt"
+)
+
+
+def test_a_conditioned_checkpoint_exported_around_the_moving_world_predicts_around_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    """export_model --prior moving_world on the shipped default's weights: the model file names
+    the prior, and its predictor renders the moving prior (not the rigid one) for the network."""
+    out = tmp_path / "moving.pt"
+    assert export_cli.main([str(GROUPED16), "--prior", "moving_world", "--out", str(out)]) == 0
+    assert "trained around rigid_world, runs around moving_world" in capsys.readouterr().out
+    assert read_metadata(out).prior == "moving_world"
+    predictor = model_predictor(ModelRuntime(out))
+    window, _ = street_window(12.0)
+    prior = predictor.prior(window)
+    expected = moving_prior(window, FUTURE, KITTI_HDL64, find_movers(window, KITTI_HDL64))
+    assert prior is not None and np.array_equal(prior, expected)
+    assert not np.array_equal(prior, rigid_prior(window, FUTURE, KITTI_HDL64))
+
+
+def test_an_unconditioned_checkpoint_cannot_change_its_prior(
+    shared_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    checkpoint = shared_dir / "fixtures/pcpnet_official_small.ckpt"
+    out = tmp_path / "x.pt"
+    assert export_cli.main([str(checkpoint), "--prior", "moving_world", "--out", str(out)]) == 2
+    assert "needs a network conditioned on ego-motion" in capsys.readouterr().err
+    assert not out.exists()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -82,6 +83,24 @@ def _moved(points: Points, pose: npt.NDArray[np.float64]) -> Points:
     return points @ rotation.T + translation
 
 
+def _around(
+    image: npt.NDArray[Any], reduce: np.ufunc, wrap_columns: bool = True
+) -> npt.NDArray[Any]:
+    """The minimum or maximum (`reduce`: np.minimum, np.maximum) of each pixel's 3 x 3
+    neighbourhood in a 2D array, the edge rows repeated, the columns wrapped around (a range
+    image's azimuth) or repeated; shifted slices, far cheaper than ndimage's filters."""
+    rows = image.copy()
+    reduce(rows[1:], image[:-1], out=rows[1:])
+    reduce(rows[:-1], image[1:], out=rows[:-1])
+    if wrap_columns:
+        out = reduce(rows, np.roll(rows, 1, axis=1))
+        return reduce(out, np.roll(rows, -1, axis=1), out=out)
+    out = rows.copy()
+    reduce(out[:, 1:], rows[:, :-1], out=out[:, 1:])
+    reduce(out[:, :-1], rows[:, 1:], out=out[:, :-1])
+    return out
+
+
 def _seen_through(
     points: Points, other_range: npt.NDArray[np.float32], geometry: SensorGeometry, margin: float
 ) -> npt.NDArray[np.bool_]:
@@ -91,7 +110,7 @@ def _seen_through(
     field of view are not seen; pixels as the prior projects them."""
     height, width = geometry.shape
     known = np.where(other_range > 0, other_range, np.float32(0.0))
-    nearest = ndimage.minimum_filter(known, size=3, mode="wrap")
+    nearest = _around(known, np.minimum)
     x, y, z = points.T
     depth = np.sqrt(x * x + y * y + z * z)
     column = np.arctan2(y, x)
@@ -123,16 +142,23 @@ class _Ground:
         cells -= origin
         lowest = np.full(tuple(cells.max(axis=0) + 1), np.inf, dtype=np.float32)
         np.minimum.at(lowest, (cells[::4, 0], cells[::4, 1]), points[::4, 2])
-        return cls(ndimage.minimum_filter(lowest, size=3, mode="nearest"), origin)
+        return cls(_around(lowest, np.minimum, wrap_columns=False), origin)
 
     def below(self, points: Points, clearance: float) -> npt.NDArray[np.bool_]:
         """Which of points [N, 3] are more than clearance above it (none outside its cells)."""
-        cells = np.floor(points[:, :2] * 0.5).astype(np.intp) - self.origin
-        inside = np.all((cells >= 0) & (cells < self.lowest.shape), axis=1)
+        cells = np.floor(points[:, :2] * 0.5).astype(np.intp)
+        cells -= self.origin
+        inside = _within(cells, self.lowest.shape)
         above = np.zeros(len(points), dtype=bool)
         height = self.lowest[cells[inside, 0], cells[inside, 1]]
         above[inside] = points[inside, 2] > height + clearance
         return above
+
+
+def _within(cells: npt.NDArray[np.intp], shape: tuple[int, ...]) -> npt.NDArray[np.bool_]:
+    """Which grid cells [N, 2] lie inside a grid of that shape."""
+    rows, columns = cells[:, 0], cells[:, 1]
+    return (rows >= 0) & (rows < shape[0]) & (columns >= 0) & (columns < shape[1])
 
 
 def _spread(tree: cKDTree, points: npt.NDArray[np.float32], step: npt.NDArray[np.float64]) -> float:
@@ -184,8 +210,8 @@ def find_movers(
     if window.poses is None or window.xyz is None or len(window.poses) < 2:
         return []
     to_newest = np.linalg.solve(window.poses[-1], window.poses[-2])  # previous -> newest frame
-    newest, _ = _points(window.ranges[-1], window.xyz[-1], config.stride)  # newest frame
-    previous_own, _ = _points(window.ranges[-2], window.xyz[-2], config.stride)
+    newest, newest_pixels = _points(window.ranges[-1], window.xyz[-1], config.stride)
+    previous_own, previous_pixels = _points(window.ranges[-2], window.xyz[-2], config.stride)
     previous = _moved(previous_own, to_newest)
     back = np.linalg.inv(to_newest)
     moving = np.concatenate(
@@ -247,9 +273,14 @@ def find_movers(
         region[np.isin(labels[grown], parts) & (region == 0)] = label
         region = rim[grown]
         region[(labels[grown] == 0) & (region == 0)] = label
-    grids = _MoverCells(tracked, rim, low, ground)
-    newest_objects = grids.pixels(window.ranges[-1], window.xyz[-1], np.eye(4), config)
-    previous_objects = grids.pixels(window.ranges[-2], window.xyz[-2], to_newest, config)
+    grids = _MoverCells(tracked, rim, low, ground, config)
+    found = grids.labels(points)  # the subsampled points' (all in the newest frame)
+    newest_objects = grids.pixels(
+        window.xyz[-1], np.eye(4), newest_pixels, found[: len(newest)], window.ranges[-1] > 0
+    )
+    previous_objects = grids.pixels(
+        window.xyz[-2], to_newest, previous_pixels, found[len(newest) :], window.ranges[-2] > 0
+    )
     return [
         Mover(newest_objects == label, previous_objects == label, step)
         for label, step in steps.items()
@@ -259,43 +290,49 @@ def find_movers(
 @dataclass(frozen=True)
 class _MoverCells:
     """The movers' cells of the bird's-eye grid (offset by origin) and the free cells of their
-    boxes that take a pixel only above the ground."""
+    boxes that take a point only above the ground."""
 
     core: npt.NDArray[np.int32]
     rim: npt.NDArray[np.int32]
     origin: npt.NDArray[np.intp]
     ground: _Ground
+    config: TrackingConfig
+
+    def labels(self, points: Points) -> npt.NDArray[np.int32]:
+        """The mover label of each of points [N, 3] (newest frame), 0 outside the movers."""
+        cells = np.floor(points[:, :2] / self.config.cell).astype(np.intp)
+        cells -= self.origin
+        inside = np.flatnonzero(_within(cells, self.core.shape))
+        rows, columns = cells[inside, 0], cells[inside, 1]
+        labels = self.core[rows, columns]
+        rim = self.rim[rows, columns]
+        at_rim = np.flatnonzero(rim)
+        at_rim = at_rim[self.ground.below(points[inside[at_rim]], self.config.above_ground)]
+        labels[at_rim] = rim[at_rim]
+        found = np.zeros(len(points), dtype=self.core.dtype)
+        found[inside] = labels
+        return found
 
     def pixels(
         self,
-        image: npt.NDArray[np.float32],
         xyz: npt.NDArray[np.float32],
         pose: npt.NDArray[np.float64],
-        config: TrackingConfig,
+        coarse_pixels: npt.NDArray[np.intp],
+        coarse_labels: npt.NDArray[np.int32],
+        hit: npt.NDArray[np.bool_],
     ) -> npt.NDArray[np.int32]:
         """[H, W]: the mover label of each hit pixel's point [H, W, 3] (through `pose` into the
-        newest frame), 0 outside them: looked up on every stride-th row and column, then only in
-        the blocks around those found in one."""
-        height, width = image.shape
-        stride = config.stride
-
-        def look_up(pixels: npt.NDArray[np.intp]) -> npt.NDArray[np.int32]:
-            flat = _moved(xyz.reshape(-1, 3)[pixels].astype(np.float32, copy=False), pose)
-            cells = np.floor(flat[:, :2] / config.cell).astype(np.intp) - self.origin
-            inside = np.flatnonzero(np.all((cells >= 0) & (cells < self.core.shape), axis=1))
-            found = np.zeros(len(pixels), dtype=self.core.dtype)
-            found[inside] = self.core[cells[inside, 0], cells[inside, 1]]
-            rim = self.rim[cells[inside, 0], cells[inside, 1]]
-            at_rim = inside[(rim > 0) & self.ground.below(flat[inside], config.above_ground)]
-            found[at_rim] = rim[np.searchsorted(inside, at_rim)]
-            found[image.reshape(-1)[pixels] <= 0] = 0
-            return found
-
-        rows, columns = np.mgrid[0:height:stride, 0:width:stride]
-        coarse = look_up((rows * width + columns).reshape(-1)).reshape(rows.shape)
-        near = ndimage.maximum_filter(coarse > 0, size=3, mode="wrap")
-        block = np.kron(near, np.ones((stride, stride), dtype=bool))[:height, :width]
+        newest frame), 0 outside them, given those of the subsampled pixels (flat indices):
+        looked up only in the stride x stride blocks around the subsampled pixels found."""
+        height, width = hit.shape
+        stride = self.config.stride
+        coarse = np.zeros((-(-height // stride), -(-width // stride)), dtype=bool)
+        found = coarse_pixels[coarse_labels > 0]
+        coarse[found // width // stride, found % width // stride] = True
+        near = _around(coarse, np.maximum)
+        block = near.repeat(stride, axis=0).repeat(stride, axis=1)[:height, :width] & hit
         pixels = np.flatnonzero(block)
         objects = np.zeros(height * width, dtype=self.core.dtype)
-        objects[pixels] = look_up(pixels)
+        points = _moved(xyz.reshape(-1, 3)[pixels].astype(np.float32, copy=False), pose)
+        objects[pixels] = self.labels(points)
         return objects.reshape(height, width)

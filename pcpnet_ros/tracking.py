@@ -28,7 +28,7 @@ __all__ = ["TRACKING_VERSION", "Mover", "TrackingConfig", "find_movers"]
 
 Points = npt.NDArray[np.float32]
 
-TRACKING_VERSION = 1
+TRACKING_VERSION = 2
 """Bumped whenever the movers found change (training caches hold moving-world priors)."""
 
 ICP_POINTS = 400
@@ -105,11 +105,12 @@ def _seen_through(
     points: Points, other_range: npt.NDArray[np.float32], geometry: SensorGeometry, margin: float
 ) -> npt.NDArray[np.bool_]:
     """Which of points [N, 3] (in the other scan's sensor frame) that scan's beams passed
-    beyond: its range exceeds theirs by margin (+1 %) on all 3 x 3 pixels around them (an
-    empty pixel is no evidence: the beam may have been lost). Points outside the vertical
-    field of view are not seen; pixels as the prior projects them."""
+    beyond: its range exceeds theirs by margin (+1 %) on all the hit pixels of the 3 x 3 around
+    them (an empty pixel is no evidence either way: the beam may have been lost; a slow
+    pedestrian's fresh sliver is a few pixels wide, and a dropout beside it must not hide it).
+    Points outside the vertical field of view are not seen; pixels as the prior projects them."""
     height, width = geometry.shape
-    known = np.where(other_range > 0, other_range, np.float32(0.0))
+    known = np.where(other_range > 0, other_range, np.float32(np.inf))
     nearest = _around(known, np.minimum)
     x, y, z = points.T
     depth = np.sqrt(x * x + y * y + z * z)
@@ -123,7 +124,8 @@ def _seen_through(
     in_view = (row >= 0) & (row < height)
     rows = np.clip(row, 0, height - 1).astype(np.intp)
     columns = np.clip(column, 0, width - 1).astype(np.intp)
-    return in_view & (nearest[rows, columns] > depth * 1.01 + margin)
+    nearby = nearest[rows, columns]
+    return in_view & (nearby > depth * 1.01 + margin) & np.isfinite(nearby)
 
 
 @dataclass(frozen=True)

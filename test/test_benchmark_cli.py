@@ -13,6 +13,7 @@ import torch
 from pcpnet_ros import precision
 from pcpnet_ros.cli import benchmark
 from pcpnet_ros.model.pcpnet import PCPNet
+from pcpnet_ros.model.runtime import default_model_path, read_metadata
 from pcpnet_ros.precision import cpu_bf16_supported
 from pcpnet_ros.training.pcpnet.lightning import hyper_parameters
 
@@ -58,7 +59,8 @@ def test_node_section_prints_latency_minus_model(node_section: str):
     assert _figure(output, "clouds + range images    end-to-end minus model") > 0
     assert "node in its own process" in output
     assert _figure(output, "voxel 1.0 m: median") > 0
-    assert _figure(output, "rigid-world prior (F = 5, 12 windows") > 0  # 2 plays x 6 windows
+    prior = read_metadata(default_model_path()).prior  # the default's: rigid or moving world
+    assert _figure(output, f"prior {prior} (F = 5, 12 windows") > 0  # 2 plays x 6 windows
     for threads in (1, 2):  # one thread, and the node's two, interleaved
         assert f"poses) on {threads} thread(s): median" in output
     assert _figure(output, "odometry + prior (2 threads), voxel 1.5 m:") > 0

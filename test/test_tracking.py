@@ -7,13 +7,16 @@ moving world."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pcpnet_ros.cli import export_model as export_cli
+from pcpnet_ros.cli import train as train_cli
 from pcpnet_ros.labels import moving_pixels, pixel_labels
+from pcpnet_ros.model.checkpoint import read_checkpoint
 from pcpnet_ros.model.runtime import ModelRuntime, read_metadata
 from pcpnet_ros.predictor import model_predictor
 from pcpnet_ros.prior import moving_prior, prior_images, rigid_prior
@@ -21,6 +24,8 @@ from pcpnet_ros.range_image import KITTI_HDL64, project, reproject
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.tracking import find_movers
 from pcpnet_ros.window import Window
+
+from model_presets import TINY_TRAINING_SPEC
 
 PERIOD_S = 0.1
 PAST = 5
@@ -211,3 +216,26 @@ def test_an_unconditioned_checkpoint_cannot_change_its_prior(
     assert export_cli.main([str(checkpoint), "--prior", "moving_world", "--out", str(out)]) == 2
     assert "needs a network conditioned on ego-motion" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_train_init_with_prior_goes_on_around_the_moving_world(
+    tiny_conditioned_checkpoint: tuple[Path, Path],
+    shared_dir: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """train --init CONDITIONED --prior moving_world: the same network and weights, fine-tuned
+    around the moving world (its cache entry rendered with the movers moved on); an
+    unconditioned start is refused."""
+    start, cache = tiny_conditioned_checkpoint
+    common = ["--train", TINY_TRAINING_SPEC, "--max-steps", "1", "--cache", str(cache),
+              "--threads", "1", "--no-export", "--prior", "moving_world"]  # fmt: skip
+    entries = set(cache.iterdir())
+    assert train_cli.main([*common, "--init", str(start), "--out", str(tmp_path / "m")]) == 0
+    moving = read_checkpoint(tmp_path / "m" / "last.ckpt")
+    assert moving.config == replace(read_checkpoint(start).config, prior="moving_world")
+    assert set(cache.iterdir()) > entries  # the drive's windows cached with the moving prior
+    paper = shared_dir / "fixtures/pcpnet_official_small.ckpt"
+    assert train_cli.main([*common, "--init", str(paper), "--out", str(tmp_path / "p")]) == 2
+    assert "is not conditioned on ego-motion" in capsys.readouterr().err

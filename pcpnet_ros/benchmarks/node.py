@@ -12,7 +12,7 @@ The node registers every scan with KISS-ICP (its default ego-motion) before push
 end-to-end figure includes that, and the odometry time is printed beside it; the sample is
 played forward again and again, each time after a pause, so the odometry starts over instead of
 seeing the drive jump back. `ego_motion_timings` registers the same full scans in this process at
-several voxel sizes and renders the rigid-world prior from the poses.
+several voxel sizes and renders the default model's prior (rigid or moving world) from the poses.
 
 The node runs in a process of its own, as deployed (`ros2 run pcpnet_ros predictor`), with the
 shipped Fast DDS profile unless one is set; the scans are published and the outputs received in
@@ -166,7 +166,7 @@ def node_timings(
             )
         if semantic_model is None:
             rows.append("  semantic outputs: not measured (pass --semantic-model FILE)")
-            return rows + ego_motion_timings(scans)
+            return rows + ego_motion_timings(scans, prior=_default_prior())
         for encoding in SEMANTIC_ENCODINGS:
             result = _run(model, scans, windows, True, semantic_model, encoding)
             rows.append(
@@ -177,24 +177,32 @@ def node_timings(
                 f"{result['projection_ms']:.1f} ms, odometry {result['odometry_ms']:.1f} ms, "
                 f"dropped {result['windows_dropped']:.0f}, median of last 50)"
             )
-    return rows + ego_motion_timings(scans)
+    return rows + ego_motion_timings(scans, prior=_default_prior())
+
+
+def _default_prior() -> str:
+    """The prior the packaged default model renders (rigid_world for an unconditioned one)."""
+    from pcpnet_ros.model.runtime import default_model_path, read_metadata
+
+    return read_metadata(default_model_path()).prior or "rigid_world"
 
 
 def ego_motion_timings(
     scans: Sequence[npt.NDArray[np.float32]],
     voxel_sizes: Sequence[float] = VOXEL_SIZES,
     plays: int = 2,
+    prior: str = "rigid_world",
 ) -> list[str]:
     """Printable rows: KISS-ICP's time to register one scan as the node does (one StreamOdometry
     over the stream on every POINT_STRIDE-th point, starting over at each of `plays` plays of
-    `scans`), per voxel size, the projection's, and the rigid-world prior's on the windows those
+    `scans`), per voxel size, the projection's, and the `prior`'s on the windows those
     poses give, on one thread and on the node's PRIOR_RENDER_THREADS (interleaved), and at the
     guessed pose with the older scan rendered ahead (as the node predicts before the
     registration): the rest of the ego-motion budget, odometry plus prior per scan, or predicted
     before its registration projection plus that prior, KISS-ICP beside them."""
     from pcpnet_ros.odometry import StreamOdometry
     from pcpnet_ros.odometry_process import POINT_STRIDE
-    from pcpnet_ros.prior import rigid_prior
+    from pcpnet_ros.prior import prior_images
     from pcpnet_ros.range_image import KITTI_HDL64
     from pcpnet_ros.ros.startup import PRIOR_RENDER_THREADS
     from pcpnet_ros.scan import Scan
@@ -231,10 +239,10 @@ def ego_motion_timings(
                 past = window.window()
                 for threads in lanes if past is not None else []:
                     start = time.perf_counter()
-                    rigid_prior(past, 5, KITTI_HDL64, threads=threads)
+                    prior_images(prior, past, 5, KITTI_HDL64, threads=threads)
                     prior_times[threads].append((time.perf_counter() - start) * 1e3)
                 if past is not None and guess is not None:
-                    ahead_times.append(_prior_ahead(past, guess))
+                    ahead_times.append(_prior_ahead(past, guess, prior))
         medians.append(float(np.median(times)))
         rows.append(
             f"  voxel {voxel_size:.1f} m: median {medians[-1]:6.1f} ms, "
@@ -242,7 +250,7 @@ def ego_motion_timings(
         )
     for threads, times in prior_times.items():
         rows.append(
-            f"rigid-world prior (F = 5, {len(times)} windows of voxel {voxel_sizes[0]:.1f} m "
+            f"prior {prior} (F = 5, {len(times)} windows of voxel {voxel_sizes[0]:.1f} m "
             f"poses) on {threads} thread(s): median {np.median(times):6.1f} ms, 90th percentile "
             f"{np.percentile(times, 90):6.1f} ms"
         )
@@ -261,11 +269,11 @@ def ego_motion_timings(
     return rows
 
 
-def _prior_ahead(past: Window, guess: npt.NDArray[np.float64]) -> float:
+def _prior_ahead(past: Window, guess: npt.NDArray[np.float64], prior: str) -> float:
     """Milliseconds of the prior of `past` at its newest scan's guessed pose `guess` on one
     thread, its older scan rendered ahead (untimed: the node renders it while the network of
     the window before runs)."""
-    from pcpnet_ros.prior import render_ahead, rigid_prior
+    from pcpnet_ros.prior import prior_images, render_ahead
     from pcpnet_ros.range_image import KITTI_HDL64
 
     assert past.poses is not None and past.xyz is not None
@@ -273,5 +281,5 @@ def _prior_ahead(past: Window, guess: npt.NDArray[np.float64]) -> float:
     guessed = dataclasses.replace(past, poses=poses)
     ahead = render_ahead(past.ranges[-2], past.xyz[-2], poses[-2], guess, 5, KITTI_HDL64)
     start = time.perf_counter()
-    rigid_prior(guessed, 5, KITTI_HDL64, ahead=ahead)
+    prior_images(prior, guessed, 5, KITTI_HDL64, ahead=ahead)
     return (time.perf_counter() - start) * 1e3

@@ -41,7 +41,8 @@ NETWORK_FLAGS = (
         "--prior",
         choices=PRIORS,
         help="condition the network on ego-motion: predict around this prior, rendered from "
-        "the sources' poses (starts at the prior; with --preset)",
+        "the sources' poses (starts at the prior; with --preset, or with --init of a "
+        "conditioned checkpoint: the prior it goes on learning around)",
     ),
     flag(
         "--motion-input",
@@ -70,19 +71,20 @@ NETWORK_FLAGS = (
 def network(args: argparse.Namespace) -> PCPNetConfig:
     """The network of the parsed NETWORK_FLAGS and --init; TrainingError where they clash."""
     chosen = [name for name in ("residual", "prior") if getattr(args, name)]
-    if args.init is not None and chosen:
-        raise TrainingError(
-            f"--{chosen[0]} goes with --preset (--init keeps its checkpoint's network)"
-        )
-    grows = args.motion_input or args.aligned_input or args.column_group
+    if args.init is not None and args.residual:
+        raise TrainingError("--residual goes with --preset (--init keeps its checkpoint's network)")
+    grows = args.motion_input or args.aligned_input or args.column_group or args.prior
     if args.init is not None and grows:
         initial = read_checkpoint(args.init).config  # the checkpoint's network, grown
-        for name in ("motion_input", "aligned_input"):
+        for name in ("motion_input", "aligned_input", "prior"):
             if getattr(args, name) and not initial.prior:
-                raise TrainingError(f"{flag_name(name)}: {args.init} has no prior to go with it")
+                raise TrainingError(
+                    f"{flag_name(name)}: {args.init} is not conditioned on ego-motion (no prior)"
+                )
         group = args.column_group or initial.column_group  # train() checks it can regroup
         return replace(
             initial,
+            prior=args.prior or initial.prior,  # a conditioned network predicts around any prior
             motion_input=initial.motion_input or args.motion_input,
             aligned_input=initial.aligned_input or args.aligned_input,
             column_group=group,

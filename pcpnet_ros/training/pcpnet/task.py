@@ -338,6 +338,7 @@ def train(config: TrainingConfig, log: Callable[[str], None] = print) -> Trainin
             )
         grown = replace(
             initial,
+            prior=config.model.prior or initial.prior,  # a conditioned one switched by --prior
             motion_input=initial.motion_input or config.model.motion_input,
             aligned_input=initial.aligned_input or config.model.aligned_input,
             column_group=initial.column_group if group == 1 else group,

@@ -1,9 +1,10 @@
 """Moving objects found in a window without labels, each with its motion of the last step.
 
 The newest two scans are brought into the newest sensor frame by the window's poses. A point
-is *seen moving* when the other scan's beams passed through where it is now (or was): the
-other scan measured a range beyond it across the 3 x 3 pixels around its direction, so that
-place was free then (the test a rigid world never fails). The points above the ground of both
+is *seen moving* when the other scan's beams (or, for the newest scan's points, the window's
+oldest scan's) passed through where it is now (or was): that scan measured a range beyond it
+across the 3 x 3 pixels around its direction, so that place was free then (the test a rigid
+world never fails). The points above the ground of both
 scans are grouped into objects by their cells in a bird's-eye grid (touching cells, one
 object); an object of a vehicle's size with enough points seen moving gets the translation
 that carries its older points onto its newer ones (a trimmed, translation-only ICP in the
@@ -28,7 +29,7 @@ __all__ = ["TRACKING_VERSION", "Mover", "TrackingConfig", "find_movers"]
 
 Points = npt.NDArray[np.float32]
 
-TRACKING_VERSION = 2
+TRACKING_VERSION = 3
 """Bumped whenever the movers found change (training caches hold moving-world priors)."""
 
 ICP_POINTS = 400
@@ -215,12 +216,18 @@ def find_movers(
     newest, newest_pixels = _points(window.ranges[-1], window.xyz[-1], config.stride)
     previous_own, previous_pixels = _points(window.ranges[-2], window.xyz[-2], config.stride)
     previous = _moved(previous_own, to_newest)
-    back = np.linalg.inv(to_newest)
+    # seen moving: where the other scan of the two saw through, or the window's oldest (a slow
+    # walker's step is within the margin; four steps are not)
+    to_oldest = np.linalg.solve(window.poses[0], window.poses[-1])  # newest -> oldest frame
+    newest_moving = _seen_through(
+        _moved(newest, np.linalg.inv(to_newest)), window.ranges[-2], geometry, config.free_margin
+    )
+    if len(window.poses) > 2:
+        newest_moving |= _seen_through(
+            _moved(newest, to_oldest), window.ranges[0], geometry, config.free_margin
+        )
     moving = np.concatenate(
-        [
-            _seen_through(_moved(newest, back), window.ranges[-2], geometry, config.free_margin),
-            _seen_through(previous, window.ranges[-1], geometry, config.free_margin),
-        ]
+        [newest_moving, _seen_through(previous, window.ranges[-1], geometry, config.free_margin)]
     )
     points = np.concatenate([newest, previous])
     ground = _Ground.under(points)

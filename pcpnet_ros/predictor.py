@@ -16,9 +16,18 @@ import numpy as np
 import numpy.typing as npt
 
 from pcpnet_ros.baselines import repeat_last
-from pcpnet_ros.prior import RenderedAhead, aligned_past, prior_images, render_ahead, step_motion
+from pcpnet_ros.prior import (
+    RenderedAhead,
+    aligned_past,
+    mover_pixels,
+    moving_prior,
+    prior_images,
+    render_ahead,
+    step_motion,
+)
 from pcpnet_ros.range_image import EMPTY, SensorGeometry, reproject
 from pcpnet_ros.semantics.carry import carry_window
+from pcpnet_ros.tracking import find_movers
 from pcpnet_ros.window import Window
 
 if TYPE_CHECKING:
@@ -173,6 +182,8 @@ class Predictor:
         self.labeller = labeller
         self.prior_steps = prior_steps
         self.prior_name = prior
+        self._movers_found: tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]] | None = None
+        """The newest scan's pixel points of the last moving prior and its movers' pixels."""
         self.motion_input = motion_input
         self.aligned_input = aligned_input
         self.standing_step = standing_step
@@ -241,8 +252,15 @@ class Predictor:
         if not self.prior_steps:
             return None
         threads = self.render_threads if threads is None else threads
-        return prior_images(
-            self.prior_name, window, self.prior_steps, self.geometry, threads, ahead
+        if self.prior_name != "moving_world":
+            return prior_images(
+                self.prior_name, window, self.prior_steps, self.geometry, threads, ahead
+            )
+        movers = find_movers(window, self.geometry)
+        if window.xyz is not None:  # what render_ahead leaves out of this scan
+            self._movers_found = (window.xyz[-1], mover_pixels(movers, self.geometry))
+        return moving_prior(
+            window, self.prior_steps, self.geometry, movers, threads=threads, ahead=ahead
         )
 
     def render_ahead(
@@ -253,10 +271,20 @@ class Predictor:
         guess: npt.NDArray[np.float64],
     ) -> RenderedAhead | None:
         """A scan's share of the next window's prior, that window's newest scan at `guess`
-        (`prior.render_ahead`), when the model has a prior, else None."""
+        (`prior.render_ahead`), when the model has a prior, else None. For the moving world,
+        without the movers the window it was newest in found in it (None where that window's
+        prior has not been rendered: the next window renders the scan itself)."""
         if not self.prior_steps:
             return None
-        return render_ahead(range_image, xyz, pose, guess, self.prior_steps, self.geometry)
+        left_out = None
+        if self.prior_name == "moving_world":
+            found = self._movers_found
+            if found is None or found[0] is not xyz:
+                return None
+            left_out = found[1]
+        return render_ahead(
+            range_image, xyz, pose, guess, self.prior_steps, self.geometry, left_out
+        )
 
     def aligned(self, window: Window) -> npt.NDArray[np.float32] | None:
         """The window's past scans in its newest scan's frame [P, H, W] when the model takes

@@ -34,6 +34,7 @@ __all__ = [
     "PriorError",
     "RenderedAhead",
     "aligned_past",
+    "mover_pixels",
     "moving_prior",
     "prior_images",
     "render_ahead",
@@ -194,10 +195,18 @@ class RenderedAhead:
     xyz: npt.NDArray[np.float32]
     transforms: npt.NDArray[np.float64]
     nearest: torch.Tensor
+    left_out: npt.NDArray[np.bool_] | None = None
+    """[H, W]: the pixels not rendered (the movers the window before found in the scan, for
+    `moving_prior`), None: every hit pixel rendered (for `rigid_prior`)."""
 
     def matches(self, xyz: npt.NDArray[np.float32], transforms: npt.NDArray[np.float64]) -> bool:
         """Whether this is the rendering of those pixel points through those transforms."""
         return xyz is self.xyz and np.array_equal(transforms, self.transforms)
+
+    @property
+    def complete(self) -> bool:
+        """Whether every hit pixel of the scan was rendered."""
+        return self.left_out is None or not self.left_out.any()
 
 
 def render_ahead(
@@ -207,18 +216,21 @@ def render_ahead(
     guess: npt.NDArray[np.float64],
     future_steps: int,
     geometry: SensorGeometry,
+    left_out: npt.NDArray[np.bool_] | None = None,
 ) -> RenderedAhead:
     """Render a scan (its range image [H, W], pixel points [H, W, 3] and pose [4, 4]) as the
     prior of the window after it will, that window's newest scan at `guess` [4, 4]: its newest
     PRIOR_SCANS being this scan and the next, the scan's share of that prior is known before
-    the next scan arrives, and `rigid_prior` takes it instead of rendering it again."""
+    the next scan arrives, and `rigid_prior` (or, without the pixels `left_out` [H, W], the
+    movers found in it, `moving_prior`) takes it instead of rendering it again."""
     transforms = _prior_transforms(np.stack([pose, guess]), future_steps, 2)[0]
     pixels = geometry.height * geometry.width
     nearest = torch.full((future_steps * pixels,), math.inf)
     offsets = torch.arange(0, future_steps * pixels, pixels, dtype=torch.int32)[:, None]
     matrices = torch.from_numpy(transforms.astype(np.float32))
-    _scatter_nearest(_hit_points(range_image, xyz), matrices, offsets, nearest, geometry)
-    return RenderedAhead(xyz, transforms, nearest)
+    rendered = range_image if left_out is None else np.where(left_out, EMPTY, range_image)
+    _scatter_nearest(_hit_points(rendered, xyz), matrices, offsets, nearest, geometry)
+    return RenderedAhead(xyz, transforms, nearest, left_out)
 
 
 def rigid_prior(
@@ -244,7 +256,7 @@ def rigid_prior(
     for image, points, transform in zip(
         window.ranges[-scans:], window.xyz[-scans:], all_transforms, strict=True
     ):
-        if ahead is not None and ahead.matches(points, transform):
+        if ahead is not None and ahead.complete and ahead.matches(points, transform):
             rendered.append(ahead.nearest)
         else:
             clouds.append(_hit_points(image, points))
@@ -307,22 +319,21 @@ def moving_prior(
     """`rigid_prior` (the same images where `movers` is empty) with the window's movers
     (`tracking.find_movers`) moved on: each mover's newest points carried k steps by its last
     step's translation, its older copy dropped, and the pixels it leaves not filled from where
-    it was (a scan rendered `ahead` holds its movers' copies: it is rendered again)."""
+    it was. A scan rendered `ahead` without the movers found in it before (`left_out`) is
+    taken as it is: a mover found only now keeps its older copy there."""
     if not movers:
         return rigid_prior(window, future_steps, geometry, scans, threads, ahead)
     if window.poses is None or window.xyz is None:
         raise PriorError("the moving prior needs the poses and pixel points of the window's scans")
     all_transforms = _prior_transforms(window.poses, future_steps, scans)
-    newest_left = np.zeros(geometry.shape, dtype=bool)
-    previous_left = np.zeros(geometry.shape, dtype=bool)
-    for mover in movers:
-        newest_left |= mover.newest
-        previous_left |= mover.previous
-    left = {scans - 1: newest_left, scans - 2: previous_left}
-    clouds, transforms = [], []
+    left = {scans - 1: mover_pixels(movers, geometry), scans - 2: mover_pixels(movers, geometry, 1)}
+    clouds, transforms, rendered = [], [], []
     for number, (image, points, transform) in enumerate(
         zip(window.ranges[-scans:], window.xyz[-scans:], all_transforms, strict=True)
     ):
+        if ahead is not None and ahead.left_out is not None and ahead.matches(points, transform):
+            rendered.append(ahead.nearest)
+            continue
         hit = (image > 0) & ~left[number] if number in left else image > 0
         clouds.append(np.compress(hit.reshape(-1), points.reshape(-1, 3), axis=0))
         transforms.append(transform)
@@ -337,9 +348,21 @@ def moving_prior(
         np.stack(transforms),
         geometry,
         threads,
+        rendered,
     )
-    _fill_holes(images, np.where(newest_left, np.float32(EMPTY), window.ranges[-1]), threads)
+    _fill_holes(images, np.where(left[scans - 1], np.float32(EMPTY), window.ranges[-1]), threads)
     return images
+
+
+def mover_pixels(
+    movers: Sequence[Mover], geometry: SensorGeometry, scans_back: int = 0
+) -> npt.NDArray[np.bool_]:
+    """[H, W]: the pixels of any of `movers` in the window's newest scan (scans_back 0) or in
+    the one before (1)."""
+    pixels = np.zeros(geometry.shape, dtype=bool)
+    for mover in movers:
+        pixels |= mover.previous if scans_back else mover.newest
+    return pixels
 
 
 def prior_images(

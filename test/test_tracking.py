@@ -19,7 +19,7 @@ from pcpnet_ros.labels import moving_pixels, pixel_labels
 from pcpnet_ros.model.checkpoint import read_checkpoint
 from pcpnet_ros.model.runtime import ModelRuntime, read_metadata
 from pcpnet_ros.predictor import model_predictor
-from pcpnet_ros.prior import moving_prior, prior_images, rigid_prior
+from pcpnet_ros.prior import mover_pixels, moving_prior, prior_images, render_ahead, rigid_prior
 from pcpnet_ros.range_image import KITTI_HDL64, project, reproject
 from pcpnet_ros.sources import open_source
 from pcpnet_ros.tracking import find_movers
@@ -149,6 +149,49 @@ def test_without_movers_the_moving_prior_is_the_rigid_prior():
         prior_images("moving_world", window, FUTURE, KITTI_HDL64),
         rigid_prior(window, FUTURE, KITTI_HDL64),
     )
+
+
+def test_the_older_scan_rendered_ahead_without_its_movers_gives_the_prior_rendered_at_once():
+    """The node renders the older scan ahead without the movers the window before found in it
+    (here the same pixels as the mover's older copy): the moving prior taking it equals the one
+    rendered at once; the rigid prior, which needs every point, renders that scan itself."""
+    window, _ = street_window(12.0)
+    assert window.poses is not None and window.xyz is not None
+    movers = find_movers(window, KITTI_HDL64)
+    ahead = render_ahead(
+        window.ranges[-2], window.xyz[-2], window.poses[-2], window.poses[-1], FUTURE,
+        KITTI_HDL64, left_out=mover_pixels(movers, KITTI_HDL64, scans_back=1),
+    )  # fmt: skip
+    assert not ahead.complete
+    assert np.array_equal(
+        moving_prior(window, FUTURE, KITTI_HDL64, movers, ahead=ahead),
+        moving_prior(window, FUTURE, KITTI_HDL64, movers),
+    )
+    assert np.array_equal(
+        rigid_prior(window, FUTURE, KITTI_HDL64, ahead=ahead),
+        rigid_prior(window, FUTURE, KITTI_HDL64),
+    )
+
+
+def test_the_predictor_renders_ahead_without_the_movers_its_last_prior_found(tmp_path: Path):
+    """Predictor.prior (moving world) remembers the movers of its window's newest scan, and
+    render_ahead of that scan leaves them out; of another scan it renders nothing."""
+    out = tmp_path / "moving.pt"
+    assert export_cli.main([str(GROUPED16), "--prior", "moving_world", "--out", str(out)]) == 0
+    predictor = model_predictor(ModelRuntime(out))
+    window, _ = street_window(12.0)
+    assert window.poses is not None and window.xyz is not None
+    guess = window.poses[-1] @ np.linalg.solve(window.poses[-2], window.poses[-1])
+    newest = (window.ranges[-1], window.xyz[-1], window.poses[-1], guess)
+    assert predictor.render_ahead(*newest) is None  # no prior rendered yet
+    predictor.prior(window)
+    ahead = predictor.render_ahead(*newest)
+    movers = find_movers(window, KITTI_HDL64)
+    assert ahead is not None and ahead.left_out is not None
+    assert np.array_equal(ahead.left_out, mover_pixels(movers, KITTI_HDL64))
+    assert ahead.left_out.sum() > 1000
+    other = window.xyz[-2]
+    assert predictor.render_ahead(window.ranges[-2], other, window.poses[-2], guess) is None
 
 
 def labelled_window(spec: str, first: int) -> tuple[Window, np.ndarray]:

@@ -272,14 +272,22 @@ def ego_motion_timings(
 def _prior_ahead(past: Window, guess: npt.NDArray[np.float64], prior: str) -> float:
     """Milliseconds of the prior of `past` at its newest scan's guessed pose `guess` on one
     thread, its older scan rendered ahead (untimed: the node renders it while the network of
-    the window before runs)."""
-    from pcpnet_ros.prior import prior_images, render_ahead
+    the window before runs; for the moving world without the movers found in it then, here
+    in the window of the scans before `past`'s newest)."""
+    from pcpnet_ros.prior import mover_pixels, prior_images, render_ahead
     from pcpnet_ros.range_image import KITTI_HDL64
+    from pcpnet_ros.tracking import find_movers
 
     assert past.poses is not None and past.xyz is not None
+    left_out = None
+    if prior == "moving_world":
+        before = dataclasses.replace(
+            past, ranges=past.ranges[:-1], poses=past.poses[:-1], xyz=past.xyz[:-1]
+        )
+        left_out = mover_pixels(find_movers(before, KITTI_HDL64), KITTI_HDL64)
     poses = np.concatenate([past.poses[:-1], guess[None]])
     guessed = dataclasses.replace(past, poses=poses)
-    ahead = render_ahead(past.ranges[-2], past.xyz[-2], poses[-2], guess, 5, KITTI_HDL64)
+    ahead = render_ahead(past.ranges[-2], past.xyz[-2], poses[-2], guess, 5, KITTI_HDL64, left_out)
     start = time.perf_counter()
     prior_images(prior, guessed, 5, KITTI_HDL64, ahead=ahead)
     return (time.perf_counter() - start) * 1e3

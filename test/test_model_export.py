@@ -32,7 +32,7 @@ from pcpnet_ros.model.runtime import (
     verdict_refusal,
 )
 from pcpnet_ros.precision import cpu_bf16_supported
-from pcpnet_ros.predictor import Predictor
+from pcpnet_ros.predictor import model_predictor
 from pcpnet_ros.range_image import KITTI_HDL64, SensorGeometry
 
 from model_presets import TINY
@@ -338,8 +338,9 @@ def test_not_a_model_file(tmp_path: Path) -> None:
 def test_default_model_is_packaged_trained_and_predicts_real_scans(
     real_window: EvaluationWindow,
 ) -> None:
-    """The packaged default is trained, conditioned on ego-motion, small enough to ship, and
-    predicts clouds (not empty masks) from the real sample's scans and their KISS-ICP poses."""
+    """The packaged default is trained, conditioned on ego-motion (around the moving world),
+    small enough to ship, and predicts clouds (not empty masks) from the real sample's scans
+    and their KISS-ICP poses."""
     path = default_model_path()
     assert path.name == "pcpnet_default.pt"
     assert path.stat().st_size < 25_000_000
@@ -347,12 +348,10 @@ def test_default_model_is_packaged_trained_and_predicts_real_scans(
     assert not metadata.is_placeholder
     assert metadata.weights["trained"] is True
     assert metadata.geometry == KITTI_HDL64
-    assert metadata.ego_motion and metadata.prior == "rigid_world"
+    assert metadata.ego_motion and metadata.prior == "moving_world"
     past = real_window.past
-    runtime = ModelRuntime(path)
-    predictor = Predictor(
-        runtime, KITTI_HDL64, 0.5, prior_steps=5, motion_input=metadata.motion_input
-    )
+    predictor = model_predictor(ModelRuntime(path))
+    assert predictor.prior_name == "moving_world"
     prediction = predictor.predict_window(past)
     assert prediction.range.shape == (5, 64, 2048)
     kept = prediction.mask.mean(axis=(1, 2))

@@ -75,7 +75,7 @@ def test_demo_scores_the_node_on_a_simulated_drive(
     )
     chamfer = next(line for line in output.splitlines() if line.startswith("| Chamfer"))
     assert len(re.findall(r"\d+\.\d{4}", chamfer)) == 5  # the node's predictions are not empty
-    assert "Rigid world, the strongest hand-made predictor" in output
+    assert "Rigid world (a learned model is worth shipping only where it beats it" in output
     movers = output.split("## Moving objects", 1)[1]  # the bag keeps the drive's labels
     assert header in movers  # the same columns as Table I
     mover_chamfer = next(line for line in movers.splitlines() if line.startswith("| Mover Ch"))

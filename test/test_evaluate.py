@@ -93,7 +93,7 @@ def test_the_rigid_world_column_is_rigid_world_on_the_window(kitti_sample_dir: P
         summary["rigid_world"]["chamfer"]["mean"] < summary["constant_velocity"]["chamfer"]["mean"]
     )
     table = (evaluated[0] / "metrics.md").read_text()
-    assert "Rigid world, the strongest hand-made predictor" in table
+    assert "Rigid world (a learned model is worth shipping only where it beats it" in table
     assert "one KISS-ICP over the stream (each scan registered once) in 1," in table
 
 

@@ -2,10 +2,10 @@
 
 Simulates a short drive (or takes a KITTI sequence folder or a bag), writes it as a rosbag2 bag,
 starts the predictor node in a process of its own, replays the bag into it with `replay`, scores
-what the node publishes against the hand-made predictors (repeat-last, constant velocity and the
-strongest, the rigid world) on the same windows, prints the table and writes the tables, pictures
-and live.json (what the source offered, what the node did with it: windows predicted, dropped
-while busy, incomplete; what was scored).
+what the node publishes against the hand-made predictors (repeat-last, constant velocity, the
+rigid world and the moving world) on the same windows, prints the table and writes the tables,
+pictures and live.json (what the source offered, what the node did with it: windows predicted,
+dropped while busy, incomplete; what was scored).
 """
 
 from __future__ import annotations

@@ -38,11 +38,11 @@ __all__ = ["main"]
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="evaluate",
-        description="Score PCPNet, repeat-last, constant velocity and the rigid world (the "
-        "strongest hand-made predictor) on every window of P scans followed by F more (Chamfer "
-        "distance per step, full and 65,536 points, L_R, L_M; on a labelled source also the "
-        "range error and Chamfer distance of the moving objects; with --semantic-model also L_S "
-        "and semantic similarity).",
+        description="Score PCPNet, repeat-last, constant velocity, the rigid world and the "
+        "moving world (the strongest hand-made predictors) on every window of P scans followed "
+        "by F more (Chamfer distance per step, full and 65,536 points, L_R, L_M; on a labelled "
+        "source also the range error and Chamfer distance of the moving objects; with "
+        "--semantic-model also L_S and semantic similarity).",
     )
     parser.add_argument("source", metavar="SOURCE", help="bag, KITTI sequence folder or sim:...")
     parser.add_argument("--out", type=Path, required=True, help="folder for tables and pictures")

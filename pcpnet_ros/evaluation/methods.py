@@ -1,6 +1,6 @@
 """The predictors an evaluation compares, each turning an EvaluationWindow into F range images:
-the model (through `predictor.Predictor`) and the three baselines of `pcpnet_ros.baselines`, of
-which `rigid_world` is the strongest hand-made one (STRONGEST_BASELINE)."""
+the model (through `predictor.Predictor`), the three baselines of `pcpnet_ros.baselines` and the
+moving world (`prior.moving_prior`), the strongest hand-made one where things move."""
 
 from __future__ import annotations
 
@@ -48,7 +48,9 @@ METHODS = ("model", *BASELINES)
 """Names of the methods `build_methods` makes, in the order tables list them."""
 
 STRONGEST_BASELINE = "rigid_world"
-"""The strongest hand-made predictor (README, Evaluation): what a learned model must beat."""
+"""The hand-made predictor a learned model must beat on every drive (README, Evaluation), with
+`moving_world`, the strongest where things move (which renders pixels: the rigid world beats it
+on a street of parked cars)."""
 
 POSED = frozenset({"constant_velocity", "rigid_world", "moving_world"})
 """The baselines that need each window's ego-motion (its past scans' poses)."""

@@ -111,12 +111,18 @@ SEMANTIC_PAPER = (
 )
 
 RIGID_WORLD_NOTE = (
-    "Rigid world, the strongest hand-made predictor (a learned model is worth shipping only where "
-    "it beats it): the newest two past scans moved into the newest scan's frame by their poses, "
+    "Rigid world (a learned model is worth shipping only where it beats it and the moving "
+    "world): the newest two past scans moved into the newest scan's frame by their poses, "
     "seen from the sensor after the last step's motion repeats k times (nearest point wins); a "
     "pixel left empty where the newest scan had a point takes the nearest range of the "
     f"{2 * NEIGHBOURS[0] + 1} x {2 * NEIGHBOURS[1] + 1} pixels around it, else the newest scan's "
     "range there (what moves with the car stays where it was)."
+)
+MOVING_WORLD_NOTE = (
+    "Moving world, the strongest hand-made predictor where things move: the rigid world of the "
+    "newest two scans' pixels with the moving objects found without labels (objects another "
+    "scan's beams passed through, each given a translation-only ICP step) moved on by their "
+    "last step, their older copies dropped."
 )
 
 MOVERS_NOTE = (
@@ -385,6 +391,7 @@ def markdown(evaluation: Evaluation) -> str:
         "fraction of pixels whose validity it gets wrong.",
         *([_ego_motion(evaluation)] if POSED & set(methods) else []),
         *([RIGID_WORLD_NOTE] if STRONGEST_BASELINE in methods else []),
+        *([MOVING_WORLD_NOTE] if "moving_world" in methods else []),
         *([NODE_NOTE] if "node" in methods else []),
         PAPER,
     ]

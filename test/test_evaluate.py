@@ -112,7 +112,9 @@ def test_tables_and_pictures(evaluated):
     assert f"to {out}" in stdout
     assert "time per window" in stdout
     rows = [line for line in table.splitlines() if line.startswith("| ")]
-    assert rows[0] == ("| Metric | Step | PCPNet | Repeat last | Constant velocity | Rigid world |")
+    assert rows[0] == (
+        "| Metric | Step | PCPNet | Repeat last | Constant velocity | Rigid world | Moving world |"
+    )
     assert len(rows) == 1 + len(METRICS) * (FUTURE + 1)
     assert sum(row.split("|")[2].strip() == "mean" for row in rows) == len(METRICS)
     with (out / "metrics.csv").open() as file:

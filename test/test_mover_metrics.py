@@ -153,7 +153,9 @@ def labelled(tiny_dense_model: Path, tmp_path_factory: pytest.TempPathFactory) -
 def test_evaluate_prints_the_mover_metrics_of_every_method(labelled: tuple[Path, str]):
     out, stdout = labelled
     rows = table_rows(stdout, "## Moving objects")
-    assert rows[0] == "| Metric | Step | PCPNet | Repeat last | Constant velocity | Rigid world |"
+    assert rows[0] == (
+        "| Metric | Step | PCPNet | Repeat last | Constant velocity | Rigid world | Moving world |"
+    )
     assert len(rows) == 1 + len(MOVER_METRICS) * (STEPS + 1)
     assert rows[1].startswith("| Mover range error, median (m) | 1 |")
     for row in rows[1:]:

@@ -230,6 +230,8 @@ def find_movers(
         [newest_moving, _seen_through(previous, window.ranges[-1], geometry, config.free_margin)]
     )
     points = np.concatenate([newest, previous])
+    if len(newest) < config.min_points or len(previous) < config.min_points:
+        return []  # a blind or blocked sensor: nothing to track
     ground = _Ground.under(points)
     keep = ground.below(points, config.above_ground)
     keep &= np.hypot(points[:, 0], points[:, 1]) < config.reach

@@ -119,6 +119,20 @@ def test_nothing_is_found_where_nothing_moves(speed: float | None):
     assert find_movers(window, KITTI_HDL64) == []
 
 
+@pytest.mark.parametrize("empty_scans", [1, 2, PAST])
+def test_a_window_of_empty_scans_has_no_movers_and_the_rigid_prior(empty_scans: int):
+    """A blind or blocked sensor (its newest scans without a point): no mover, no error."""
+    window, _ = street_window(12.0)
+    ranges = window.ranges.copy()
+    ranges[-empty_scans:] = 0.0
+    blind = replace(window, ranges=ranges)
+    assert find_movers(blind, KITTI_HDL64) == []
+    assert np.array_equal(
+        prior_images("moving_world", blind, FUTURE, KITTI_HDL64),
+        rigid_prior(blind, FUTURE, KITTI_HDL64),
+    )
+
+
 def test_a_window_without_poses_has_no_movers():
     window, _ = street_window(12.0)
     assert find_movers(Window(window.ranges, 1, "v", 100_000_000, 1), KITTI_HDL64) == []

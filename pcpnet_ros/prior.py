@@ -6,7 +6,8 @@ world baseline fills them (`baselines.fill_holes`), so an untrained network is t
 It is `baselines.rigid_world` computed from the window's pixel points instead of the raw scans,
 rendered for all F steps at once (a scatter-min per scan, float32 angles without the projection's
 pixel-edge recomputation: a prior, not a measurement), so the node, `evaluate` and
-`train` share it at the cost of a few projections.
+`train` share it at the cost of a few projections. The moving world (`moving_prior`) is the same
+with the movers `tracking.find_movers` finds moved on by their last step.
 """
 
 from __future__ import annotations

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import torch
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
@@ -29,7 +30,7 @@ __all__ = ["TRACKING_VERSION", "Mover", "TrackingConfig", "find_movers"]
 
 Points = npt.NDArray[np.float32]
 
-TRACKING_VERSION = 3
+TRACKING_VERSION = 4
 """Bumped whenever the movers found change (training caches hold moving-world priors)."""
 
 ICP_POINTS = 400
@@ -113,20 +114,16 @@ def _seen_through(
     height, width = geometry.shape
     known = np.where(other_range > 0, other_range, np.float32(np.inf))
     nearest = _around(known, np.minimum)
-    x, y, z = points.T
-    depth = np.sqrt(x * x + y * y + z * z)
-    column = np.arctan2(y, x)
-    column *= -0.5 * width / math.pi
-    column += 0.5 * width
-    row = np.arcsin(np.clip(z / np.maximum(depth, np.float32(1e-6)), -1.0, 1.0))
-    row += abs(geometry.fov_down)
-    row *= -height / geometry.fov
-    row += height
-    in_view = (row >= 0) & (row < height)
-    rows = np.clip(row, 0, height - 1).astype(np.intp)
-    columns = np.clip(column, 0, width - 1).astype(np.intp)
+    x, y, z = torch.from_numpy(np.ascontiguousarray(points.T))  # torch's vectorised atan2, asin
+    depth = torch.sqrt(x * x + y * y + z * z)
+    column = torch.atan2(y, x).mul_(-0.5 * width / math.pi).add_(0.5 * width)
+    row = torch.asin((z / depth.clamp(min=1e-6)).clamp_(-1.0, 1.0))
+    row.add_(abs(geometry.fov_down)).mul_(-height / geometry.fov).add_(height)
+    in_view = ((row >= 0) & (row < height)).numpy()
+    rows = row.clamp_(0, height - 1).to(torch.int64).numpy()
+    columns = column.clamp_(0, width - 1).to(torch.int64).numpy()
     nearby = nearest[rows, columns]
-    return in_view & (nearby > depth * 1.01 + margin) & np.isfinite(nearby)
+    return in_view & (nearby > depth.numpy() * 1.01 + margin) & np.isfinite(nearby)
 
 
 @dataclass(frozen=True)
@@ -140,11 +137,12 @@ class _Ground:
     @classmethod
     def under(cls, points: Points) -> _Ground:
         """The ground under points [N, 3] (sensor frame)."""
-        cells = np.floor(points[:, :2] * 0.5).astype(np.intp)
-        origin = cells.min(axis=0)
-        cells -= origin
-        lowest = np.full(tuple(cells.max(axis=0) + 1), np.inf, dtype=np.float32)
-        np.minimum.at(lowest, (cells[::4, 0], cells[::4, 1]), points[::4, 2])
+        flat = points[:, :2]
+        origin = np.floor(flat.min(axis=0) * 0.5).astype(np.intp)  # floor is monotonic
+        shape = tuple(np.floor(flat.max(axis=0) * 0.5).astype(np.intp) - origin + 1)
+        cells = np.floor(points[::4, :2] * 0.5).astype(np.intp) - origin
+        lowest = np.full(shape, np.inf, dtype=np.float32)
+        np.minimum.at(lowest, (cells[:, 0], cells[:, 1]), points[::4, 2])
         return cls(_around(lowest, np.minimum, wrap_columns=False), origin)
 
     def below(self, points: Points, clearance: float) -> npt.NDArray[np.bool_]:

@@ -335,22 +335,16 @@ def moving_prior(
         if ahead is not None and ahead.left_out is not None and ahead.matches(points, transform):
             rendered.append(ahead.nearest)
             continue
-        hit = (image > 0) & ~left[number] if number in left else image > 0
-        clouds.append(np.compress(hit.reshape(-1), points.reshape(-1, 3), axis=0))
+        static = np.where(left[number], EMPTY, image) if number in left else image
+        clouds.append(_hit_points(static, points))
         transforms.append(transform)
     steps = np.arange(1, future_steps + 1)[:, None]
     for mover in movers:
         shifts = np.tile(np.eye(4), (future_steps, 1, 1))
         shifts[:, :3, 3] = steps * mover.step
-        clouds.append(window.xyz[-1][mover.newest])
+        clouds.append(window.xyz[-1][mover.newest].astype(np.float32, copy=False))
         transforms.append(all_transforms[-1] @ shifts)
-    images = render_ranges(
-        [cloud.astype(np.float32, copy=False) for cloud in clouds],
-        np.stack(transforms),
-        geometry,
-        threads,
-        rendered,
-    )
+    images = render_ranges(clouds, np.stack(transforms), geometry, threads, rendered)
     _fill_holes(images, np.where(left[scans - 1], np.float32(EMPTY), window.ranges[-1]), threads)
     return images
 

@@ -213,6 +213,8 @@ def find_movers(
     to_newest = np.linalg.solve(window.poses[-1], window.poses[-2])  # previous -> newest frame
     newest, newest_pixels = _points(window.ranges[-1], window.xyz[-1], config.stride)
     previous_own, previous_pixels = _points(window.ranges[-2], window.xyz[-2], config.stride)
+    if len(newest) < config.min_points or len(previous_own) < config.min_points:
+        return []  # a blind or blocked sensor: nothing to track
     previous = _moved(previous_own, to_newest)
     # seen moving: where the other scan of the two saw through, or the window's oldest (a slow
     # walker's step is within the margin; four steps are not)
@@ -228,8 +230,6 @@ def find_movers(
         [newest_moving, _seen_through(previous, window.ranges[-1], geometry, config.free_margin)]
     )
     points = np.concatenate([newest, previous])
-    if len(newest) < config.min_points or len(previous) < config.min_points:
-        return []  # a blind or blocked sensor: nothing to track
     ground = _Ground.under(points)
     keep = ground.below(points, config.above_ground)
     keep &= np.hypot(points[:, 0], points[:, 1]) < config.reach
@@ -246,10 +246,10 @@ def find_movers(
     sizes = np.bincount(object_of, minlength=count + 1)
     seen = np.bincount(object_of, weights=moving[kept], minlength=count + 1)
     newest_sizes = np.bincount(object_of, weights=kept < len(newest), minlength=count + 1)
+    boxes = ndimage.find_objects(labels)  # one per label: ndimage.label numbers them 1..count
     extents = np.zeros(count + 1)
-    for label, box in enumerate(ndimage.find_objects(labels), start=1):
-        if box is not None:
-            extents[label] = math.hypot(*(span.stop - span.start for span in box)) * config.cell
+    for label, box in enumerate(boxes, start=1):
+        extents[label] = math.hypot(*(span.stop - span.start for span in box)) * config.cell
     candidates = np.flatnonzero(
         (seen >= np.maximum(config.seen_moving, config.moving_share * sizes))
         & (extents <= config.max_extent)
@@ -267,7 +267,6 @@ def find_movers(
     # every pixel (those the subsample skipped too) takes the mover whose cells hold its point,
     # or those of a fragment inside its bounding box grown by one cell (a face the roof's
     # skipped rows cut off); or, above the ground, a free cell of that box (the roof)
-    boxes = ndimage.find_objects(labels)
     starts = np.array([[span.start for span in box] for box in boxes])
     stops = np.array([[span.stop for span in box] for box in boxes])
     tracked = np.zeros_like(labels)

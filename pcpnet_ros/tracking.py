@@ -13,6 +13,7 @@ ground plane). What moved more than `min_step` is a `Mover`: what `moving_world`
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -29,12 +30,21 @@ from pcpnet_ros.window import Window
 __all__ = ["TRACKING_VERSION", "Mover", "TrackingConfig", "find_movers"]
 
 Points = npt.NDArray[np.float32]
+"""Points as rows of coordinates [3, N] (x, y, z): numpy works on a contiguous row many times
+faster than on a column of [N, 3] points."""
 
 TRACKING_VERSION = 4
 """Bumped whenever the movers found change (training caches hold moving-world priors)."""
 
 ICP_POINTS = 400
 """The ICP of an object runs on at most about this many of its points per scan (evenly strided)."""
+
+LIFT = 1e4
+"""Metres between two objects' points in the third coordinate of the ICP's shared KD-tree: far
+beyond every query's bound, so no object's nearest point is another's."""
+
+TRIMS = (1.0, 0.6, 0.4, 0.3, 0.3, 0.3)
+"""The ICP's iterations: the distance (m) beyond which a pair of points is left out of each."""
 
 
 @dataclass(frozen=True)
@@ -80,9 +90,9 @@ class Mover:
 
 
 def _moved(points: Points, pose: npt.NDArray[np.float64]) -> Points:
-    """points [N, 3] through the 4 x 4 transform pose."""
-    rotation, translation = pose[:3, :3].astype(np.float32), pose[:3, 3].astype(np.float32)
-    return points @ rotation.T + translation
+    """points [3, N] through the 4 x 4 transform pose."""
+    rotation, translation = pose[:3, :3].astype(np.float32), pose[:3, 3:].astype(np.float32)
+    return rotation @ points + translation
 
 
 def _around(
@@ -106,24 +116,35 @@ def _around(
 def _seen_through(
     points: Points, other_range: npt.NDArray[np.float32], geometry: SensorGeometry, margin: float
 ) -> npt.NDArray[np.bool_]:
-    """Which of points [N, 3] (in the other scan's sensor frame) that scan's beams passed
+    """Which of points [3, N] (in the other scan's sensor frame) that scan's beams passed
     beyond: its range exceeds theirs by margin (+1 %) on all the hit pixels of the 3 x 3 around
     them (an empty pixel is no evidence either way: the beam may have been lost; a slow
     pedestrian's fresh sliver is a few pixels wide, and a dropout beside it must not hide it).
     Points outside the vertical field of view are not seen; pixels as the prior projects them."""
     height, width = geometry.shape
     known = np.where(other_range > 0, other_range, np.float32(np.inf))
-    nearest = _around(known, np.minimum)
-    x, y, z = torch.from_numpy(np.ascontiguousarray(points.T))  # torch's vectorised atan2, asin
+    nearest = _around(known, np.minimum).reshape(-1)
+    x, y, z = torch.from_numpy(points)  # torch's vectorised atan2, asin
     depth = torch.sqrt(x * x + y * y + z * z)
     column = torch.atan2(y, x).mul_(-0.5 * width / math.pi).add_(0.5 * width)
     row = torch.asin((z / depth.clamp(min=1e-6)).clamp_(-1.0, 1.0))
     row.add_(abs(geometry.fov_down)).mul_(-height / geometry.fov).add_(height)
     in_view = ((row >= 0) & (row < height)).numpy()
-    rows = row.clamp_(0, height - 1).to(torch.int64).numpy()
-    columns = column.clamp_(0, width - 1).to(torch.int64).numpy()
-    nearby = nearest[rows, columns]
+    pixel = row.clamp_(0, height - 1).to(torch.int64).mul_(width)
+    pixel += column.clamp_(0, width - 1).to(torch.int64)
+    nearby = nearest.take(pixel.numpy())
     return in_view & (nearby > depth.numpy() * 1.01 + margin) & np.isfinite(nearby)
+
+
+def _flat_cells(
+    points: Points, size: float, origin: npt.NDArray[np.intp], shape: tuple[int, int]
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
+    """The flat index in a grid of that shape (cells of `size` metres, its first at `origin`)
+    of each of points' [3, N] bird's-eye cells (0 outside the grid), and which are inside."""
+    rows = np.floor(points[0] / size).astype(np.intp) - origin[0]
+    columns = np.floor(points[1] / size).astype(np.intp) - origin[1]
+    inside = (rows >= 0) & (rows < shape[0]) & (columns >= 0) & (columns < shape[1])
+    return np.where(inside, rows * shape[1] + columns, 0), inside
 
 
 @dataclass(frozen=True)
@@ -136,71 +157,109 @@ class _Ground:
 
     @classmethod
     def under(cls, points: Points) -> _Ground:
-        """The ground under points [N, 3] (sensor frame)."""
-        flat = points[:, :2]
-        origin = np.floor(flat.min(axis=0) * 0.5).astype(np.intp)  # floor is monotonic
-        shape = tuple(np.floor(flat.max(axis=0) * 0.5).astype(np.intp) - origin + 1)
-        cells = np.floor(points[::4, :2] * 0.5).astype(np.intp) - origin
-        lowest = np.full(shape, np.inf, dtype=np.float32)
-        np.minimum.at(lowest, (cells[:, 0], cells[:, 1]), points[::4, 2])
-        return cls(_around(lowest, np.minimum, wrap_columns=False), origin)
+        """The ground under points [3, N] (sensor frame)."""
+        origin = np.floor(points[:2].min(axis=1) * 0.5).astype(np.intp)  # floor is monotonic
+        shape = (np.floor(points[:2].max(axis=1) * 0.5).astype(np.intp) - origin + 1).tolist()
+        cells, _ = _flat_cells(points[:, ::4], 2.0, origin, shape)
+        lowest = np.full(shape[0] * shape[1], np.inf, dtype=np.float32)
+        np.minimum.at(lowest, cells, points[2, ::4])
+        return cls(_around(lowest.reshape(shape), np.minimum, wrap_columns=False), origin)
 
     def below(self, points: Points, clearance: float) -> npt.NDArray[np.bool_]:
-        """Which of points [N, 3] are more than clearance above it (none outside its cells)."""
-        cells = np.floor(points[:, :2] * 0.5).astype(np.intp)
-        cells -= self.origin
-        inside = _within(cells, self.lowest.shape)
-        above = np.zeros(len(points), dtype=bool)
-        height = self.lowest[cells[inside, 0], cells[inside, 1]]
-        above[inside] = points[inside, 2] > height + clearance
-        return above
+        """Which of points [3, N] are more than clearance above it (none outside its cells)."""
+        cells, inside = _flat_cells(points, 2.0, self.origin, self.lowest.shape)
+        return inside & (points[2] > self.lowest.reshape(-1).take(cells) + clearance)
 
 
-def _within(cells: npt.NDArray[np.intp], shape: tuple[int, ...]) -> npt.NDArray[np.bool_]:
-    """Which grid cells [N, 2] lie inside a grid of that shape."""
-    rows, columns = cells[:, 0], cells[:, 1]
-    return (rows >= 0) & (rows < shape[0]) & (columns >= 0) & (columns < shape[1])
+def _group_medians(
+    values: npt.NDArray[np.float64], groups: npt.NDArray[np.intp], count: int
+) -> npt.NDArray[np.float64]:
+    """The median (np.median's) of each column of values [N, C] in each of `count` groups,
+    NaN where a group has none: one sort per column."""
+    sizes = np.bincount(groups, minlength=count)
+    starts = np.cumsum(sizes) - sizes
+    present = np.flatnonzero(sizes)
+    low = starts[present] + (sizes[present] - 1) // 2
+    high = starts[present] + sizes[present] // 2
+    medians = np.full((count, values.shape[1]), np.nan)
+    for column in range(values.shape[1]):
+        ordered = values[np.lexsort((values[:, column], groups)), column]
+        medians[present, column] = (ordered[low] + ordered[high]) / 2
+    return medians
 
 
-def _spread(tree: cKDTree, points: npt.NDArray[np.float32], step: npt.NDArray[np.float64]) -> float:
-    """Mean distance (at most 0.5 m) from ground-plane points [N, 2] moved by `step` to the
-    nearest of the tree's."""
-    distance, _ = tree.query(points + step, distance_upper_bound=0.5)
-    return float(np.minimum(distance, 0.5).mean())
+def _group_means(
+    values: npt.NDArray[np.float64], groups: npt.NDArray[np.intp], count: int
+) -> npt.NDArray[np.float64]:
+    """The mean of values [N] in each of `count` groups (each has at least one)."""
+    return np.bincount(groups, weights=values, minlength=count) / np.bincount(
+        groups, minlength=count
+    )
 
 
-def _translation(
-    older: Points, newer: Points, config: TrackingConfig
-) -> npt.NDArray[np.float64] | None:
-    """The ground-plane translation [3] carrying older [N, 3] onto newer [M, 3] points by a
-    trimmed translation-only ICP from their centroids' difference; None when it does not fit,
-    or when standing still fits nearly as well (a static object seen from a new place: its
-    visible part slides, its centroid with it)."""
-    flat_older = older[:: -(-len(older) // ICP_POINTS), :2]
-    flat_newer = newer[:: -(-len(newer) // ICP_POINTS), :2]
-    tree = cKDTree(flat_newer)
-    step = (flat_newer.mean(axis=0) - flat_older.mean(axis=0)).astype(np.float64)
-    for trim in (1.0, 0.6, 0.4, 0.3, 0.3, 0.3):
-        distance, nearest = tree.query(flat_older + step, distance_upper_bound=trim)
-        close = np.isfinite(distance)
-        if close.sum() < config.min_points:
-            return None
-        step += np.median(flat_newer[nearest[close]] - (flat_older[close] + step), axis=0)
-    moved, standing = _spread(tree, flat_older, step), _spread(tree, flat_older, np.zeros(2))
-    if moved > config.fit or standing < config.standing * moved:
-        return None
-    return np.array([step[0], step[1], 0.0])
+def _translations(
+    pairs: list[tuple[Points, Points]], config: TrackingConfig
+) -> list[npt.NDArray[np.float64] | None]:
+    """For each (older [3, N], newer [3, M]) pair of an object's points, the ground-plane
+    translation [3] carrying older onto newer by a trimmed translation-only ICP from their
+    centroids' difference; None when it does not fit, or when standing still fits nearly as
+    well (a static object seen from a new place: its visible part slides, its centroid with it).
+    Every pair at once: one KD-tree over all objects' newer points, lifted apart by LIFT."""
+    if not pairs:
+        return []
+    # [N, 2] ground-plane points, row-major (what the KD-tree takes)
+    olders = [
+        np.ascontiguousarray(old[:2, :: -(-old.shape[1] // ICP_POINTS)].T) for old, _ in pairs
+    ]
+    newers = [
+        np.ascontiguousarray(new[:2, :: -(-new.shape[1] // ICP_POINTS)].T) for _, new in pairs
+    ]
+    count = len(pairs)
+    older_of = np.repeat(np.arange(count), [len(older) for older in olders])
+    newer_of = np.repeat(np.arange(count), [len(newer) for newer in newers])
+    flat_older, flat_newer = np.concatenate(olders), np.concatenate(newers)
+    tree = cKDTree(np.column_stack([flat_newer, newer_of * LIFT]))
+    lift = older_of * LIFT
+    centres = zip(olders, newers, strict=True)
+    steps = np.array([new.mean(axis=0) - old.mean(axis=0) for old, new in centres], np.float64)
+
+    def nearest(step: npt.NDArray[np.float64], bound: float) -> tuple[Any, Any]:
+        """Distances and indices of the older points moved by their object's step."""
+        moved = flat_older + step[older_of]
+        return tree.query(np.column_stack([moved, lift]), distance_upper_bound=bound)
+
+    fits = np.ones(count, dtype=bool)
+    for trim in TRIMS:
+        distance, index = nearest(steps, trim)
+        close = np.flatnonzero(np.isfinite(distance))
+        fits &= np.bincount(older_of[close], minlength=count) >= config.min_points
+        residuals = flat_newer[index[close]] - (flat_older[close] + steps[older_of[close]])
+        steps[fits] += _group_medians(residuals, older_of[close], count)[fits]
+    moved = _group_means(np.minimum(nearest(steps, 0.5)[0], 0.5), older_of, count)
+    standing = _group_means(np.minimum(nearest(0 * steps, 0.5)[0], 0.5), older_of, count)
+    fits &= (moved <= config.fit) & (standing >= config.standing * moved)
+    return [
+        np.array([step[0], step[1], 0.0]) if fit else None
+        for step, fit in zip(steps, fits, strict=True)
+    ]
+
+
+@functools.cache
+def _subsampled(height: int, width: int, stride: int) -> npt.NDArray[np.intp]:
+    """The flat pixel indices of every `stride`-th row and column of an image."""
+    rows, columns = np.mgrid[0:height:stride, 0:width:stride]
+    return (rows * width + columns).reshape(-1)
 
 
 def _points(
     image: npt.NDArray[np.float32], xyz: npt.NDArray[np.float32], stride: int
 ) -> tuple[Points, npt.NDArray[np.intp]]:
-    """The points [N, 3] of every `stride`-th row and column's hit pixels of a range image
+    """The points [3, N] of every `stride`-th row and column's hit pixels of a range image
     [H, W] with pixel points [H, W, 3], and their flat pixel indices."""
-    rows, columns = np.mgrid[0 : image.shape[0] : stride, 0 : image.shape[1] : stride]
-    pixels = (rows * image.shape[1] + columns).reshape(-1)
-    pixels = pixels[image.reshape(-1)[pixels] > 0]
-    return xyz.reshape(-1, 3)[pixels].astype(np.float32, copy=False), pixels
+    pixels = _subsampled(*image.shape, stride)
+    pixels = pixels[image.reshape(-1).take(pixels) > 0]
+    points = xyz.reshape(-1, 3)[pixels].astype(np.float32, copy=False)
+    return np.ascontiguousarray(points.T), pixels
 
 
 def find_movers(
@@ -212,40 +271,44 @@ def find_movers(
         return []
     to_newest = np.linalg.solve(window.poses[-1], window.poses[-2])  # previous -> newest frame
     newest, newest_pixels = _points(window.ranges[-1], window.xyz[-1], config.stride)
-    previous_own, previous_pixels = _points(window.ranges[-2], window.xyz[-2], config.stride)
-    if len(newest) < config.min_points or len(previous_own) < config.min_points:
+    previous, previous_pixels = _points(window.ranges[-2], window.xyz[-2], config.stride)
+    if newest.shape[1] < config.min_points or previous.shape[1] < config.min_points:
         return []  # a blind or blocked sensor: nothing to track
-    previous = _moved(previous_own, to_newest)
+    newest_count, margin = newest.shape[1], config.free_margin
+    points = np.concatenate([newest, _moved(previous, to_newest)], axis=1)
+    ground = _Ground.under(points)
+    keep = ground.below(points, config.above_ground)
+    keep &= points[0] * points[0] + points[1] * points[1] < config.reach**2
+    kept = np.flatnonzero(keep)
+    kept_newest = newest.take(kept[kept < newest_count], axis=1)
     # seen moving: where the other scan of the two saw through, or the window's oldest (a slow
     # walker's step is within the margin; four steps are not)
     to_oldest = np.linalg.solve(window.poses[0], window.poses[-1])  # newest -> oldest frame
     newest_moving = _seen_through(
-        _moved(newest, np.linalg.inv(to_newest)), window.ranges[-2], geometry, config.free_margin
+        _moved(kept_newest, np.linalg.inv(to_newest)), window.ranges[-2], geometry, margin
     )
     if len(window.poses) > 2:
         newest_moving |= _seen_through(
-            _moved(newest, to_oldest), window.ranges[0], geometry, config.free_margin
+            _moved(kept_newest, to_oldest), window.ranges[0], geometry, margin
         )
+    kept_previous = points.take(kept[kept >= newest_count], axis=1)
     moving = np.concatenate(
-        [newest_moving, _seen_through(previous, window.ranges[-1], geometry, config.free_margin)]
-    )
-    points = np.concatenate([newest, previous])
-    ground = _Ground.under(points)
-    keep = ground.below(points, config.above_ground)
-    keep &= np.hypot(points[:, 0], points[:, 1]) < config.reach
-    if not (keep & moving).any():
+        [newest_moving, _seen_through(kept_previous, window.ranges[-1], geometry, margin)]
+    )  # of the kept points
+    if not moving.any():
         return []
-    kept = np.flatnonzero(keep)
-    cells = np.floor(points[kept, :2] / config.cell).astype(np.intp)
-    low = cells.min(axis=0)
-    cells -= low
-    grid = np.zeros(tuple(cells.max(axis=0) + 1), dtype=bool)
-    grid[cells[:, 0], cells[:, 1]] = True
-    labels, count = ndimage.label(grid, structure=np.ones((3, 3), dtype=bool))
-    object_of = labels[cells[:, 0], cells[:, 1]]
+    cells = np.floor(points[:2].take(kept, axis=1) / config.cell).astype(np.intp)
+    low = cells.min(axis=1)
+    cells -= low[:, None]
+    shape = (cells.max(axis=1) + 1).tolist()
+    flat = cells[0] * shape[1] + cells[1]
+    grid = np.zeros(shape[0] * shape[1], dtype=bool)
+    grid[flat] = True
+    labels, count = ndimage.label(grid.reshape(shape), structure=np.ones((3, 3), dtype=bool))
+    object_of = labels.reshape(-1).take(flat)
     sizes = np.bincount(object_of, minlength=count + 1)
-    seen = np.bincount(object_of, weights=moving[kept], minlength=count + 1)
-    newest_sizes = np.bincount(object_of, weights=kept < len(newest), minlength=count + 1)
+    seen = np.bincount(object_of, weights=moving, minlength=count + 1)
+    newest_sizes = np.bincount(object_of, weights=kept < newest_count, minlength=count + 1)
     boxes = ndimage.find_objects(labels)  # one per label: ndimage.label numbers them 1..count
     extents = np.zeros(count + 1)
     for label, box in enumerate(boxes, start=1):
@@ -255,13 +318,16 @@ def find_movers(
         & (extents <= config.max_extent)
         & (np.minimum(newest_sizes, sizes - newest_sizes) >= config.min_points)
     )
+    candidates = candidates[candidates > 0]
+    pairs = []
+    for candidate in candidates:
+        members = kept[object_of == candidate]
+        older, newer = members[members >= newest_count], members[members < newest_count]
+        pairs.append((points.take(older, axis=1), points.take(newer, axis=1)))
     steps: dict[int, npt.NDArray[np.float64]] = {}
-    for label in candidates[candidates > 0]:
-        members = kept[object_of == label]
-        older, newer = members[members >= len(newest)], members[members < len(newest)]
-        step = _translation(points[older], points[newer], config)
+    for candidate, step in zip(candidates, _translations(pairs, config), strict=True):
         if step is not None and config.min_step <= math.hypot(step[0], step[1]) <= config.max_step:
-            steps[int(label)] = step
+            steps[int(candidate)] = step
     if not steps:
         return []
     # every pixel (those the subsample skipped too) takes the mover whose cells hold its point,
@@ -284,10 +350,10 @@ def find_movers(
     grids = _MoverCells(tracked, rim, low, ground, config)
     found = grids.labels(points)  # the subsampled points' (all in the newest frame)
     newest_objects = grids.pixels(
-        window.xyz[-1], np.eye(4), newest_pixels, found[: len(newest)], window.ranges[-1] > 0
+        window.xyz[-1], np.eye(4), newest_pixels, found[:newest_count], window.ranges[-1] > 0
     )
     previous_objects = grids.pixels(
-        window.xyz[-2], to_newest, previous_pixels, found[len(newest) :], window.ranges[-2] > 0
+        window.xyz[-2], to_newest, previous_pixels, found[newest_count:], window.ranges[-2] > 0
     )
     return [
         Mover(newest_objects == label, previous_objects == label, step)
@@ -307,19 +373,13 @@ class _MoverCells:
     config: TrackingConfig
 
     def labels(self, points: Points) -> npt.NDArray[np.int32]:
-        """The mover label of each of points [N, 3] (newest frame), 0 outside the movers."""
-        cells = np.floor(points[:, :2] / self.config.cell).astype(np.intp)
-        cells -= self.origin
-        inside = np.flatnonzero(_within(cells, self.core.shape))
-        rows, columns = cells[inside, 0], cells[inside, 1]
-        labels = self.core[rows, columns]
-        rim = self.rim[rows, columns]
-        at_rim = np.flatnonzero(rim)
-        at_rim = at_rim[self.ground.below(points[inside[at_rim]], self.config.above_ground)]
-        labels[at_rim] = rim[at_rim]
-        found = np.zeros(len(points), dtype=self.core.dtype)
-        found[inside] = labels
-        return found
+        """The mover label of each of points [3, N] (newest frame), 0 outside the movers."""
+        cells, inside = _flat_cells(points, self.config.cell, self.origin, self.core.shape)
+        labels = np.where(inside, self.core.reshape(-1).take(cells), 0)
+        rim = np.flatnonzero(inside & (labels == 0) & (self.rim.reshape(-1).take(cells) > 0))
+        above = rim[self.ground.below(points.take(rim, axis=1), self.config.above_ground)]
+        labels[above] = self.rim.reshape(-1).take(cells[above])
+        return labels
 
     def pixels(
         self,
@@ -341,6 +401,6 @@ class _MoverCells:
         block = near.repeat(stride, axis=0).repeat(stride, axis=1)[:height, :width] & hit
         pixels = np.flatnonzero(block)
         objects = np.zeros(height * width, dtype=self.core.dtype)
-        points = _moved(xyz.reshape(-1, 3)[pixels].astype(np.float32, copy=False), pose)
-        objects[pixels] = self.labels(points)
+        points = xyz.reshape(-1, 3)[pixels].astype(np.float32, copy=False).T
+        objects[pixels] = self.labels(_moved(points, pose))
         return objects.reshape(height, width)

@@ -18,6 +18,7 @@ __all__ = [
     "NEIGHBOURS",
     "BaselineError",
     "constant_velocity",
+    "fill_empty_holes",
     "fill_holes",
     "last_motion",
     "nearest_neighbour",
@@ -115,10 +116,17 @@ def _in_newest_frame(
 def _nearest_or_inf(
     images: npt.NDArray[np.float32], rows: int, columns: int
 ) -> npt.NDArray[np.float32]:
-    """`nearest_neighbour` with inf where there is none. The columns' minimum runs over the row
-    padded by its wrapped ends, its window doubling with each step (slices, no rolled copies)."""
-    along_row = np.where(images > 0, images, np.float32(np.inf))
-    reach = min(columns, images.shape[2])
+    """`nearest_neighbour` with inf where there is none."""
+    return _nearest_of_ranges(np.where(images > 0, images, np.float32(np.inf)), rows, columns)
+
+
+def _nearest_of_ranges(
+    along_row: npt.NDArray[np.float32], rows: int, columns: int
+) -> npt.NDArray[np.float32]:
+    """`nearest_neighbour` of range images [F, H, W] that are inf where empty, inf where there
+    is none (a new array). The columns' minimum runs over the row padded by its wrapped ends,
+    its window doubling with each step (slices, no rolled copies)."""
+    reach, height = min(columns, along_row.shape[2]), along_row.shape[1]
     if reach:
         window, span = 2 * reach + 1, 1
         wrapped = np.concatenate([along_row[..., -reach:], along_row, along_row[..., :reach]], 2)
@@ -128,7 +136,7 @@ def _nearest_or_inf(
             span += step
         along_row = wrapped
     nearest = along_row.copy()
-    for row in range(1, min(rows, images.shape[1] - 1) + 1):  # rows do not wrap
+    for row in range(1, min(rows, height - 1) + 1):  # rows do not wrap
         np.minimum(nearest[:, row:], along_row[:, :-row], out=nearest[:, row:])
         np.minimum(nearest[:, :-row], along_row[:, row:], out=nearest[:, :-row])
     return nearest
@@ -206,3 +214,19 @@ def fill_holes(
         nearest = _nearest_or_inf(images, *neighbours).reshape(-1)[holes]
         fill = np.where(np.isfinite(nearest), nearest, fill)
     np.put(images, holes, fill)
+
+
+def fill_empty_holes(
+    ranges: npt.NDArray[np.float32],
+    newest_range: npt.NDArray[np.float32],
+    neighbours: tuple[int, int] = NEIGHBOURS,
+) -> None:
+    """`fill_holes` of range images [F, H, W] that are inf where empty (the prior's render
+    buffers, spared a conversion), in place; masked copies, no index arrays."""
+    holes = np.isinf(ranges) & (newest_range > 0)
+    if any(neighbours):
+        fill = _nearest_of_ranges(ranges, *neighbours)
+        np.copyto(fill, newest_range, where=np.isinf(fill))
+        np.copyto(ranges, fill, where=holes)
+    else:
+        np.copyto(ranges, newest_range, where=holes)

@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from pcpnet_ros.baselines import fill_holes, last_motion
+from pcpnet_ros.baselines import fill_empty_holes, last_motion
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.range_image import EMPTY, SensorGeometry
 from pcpnet_ros.tracking import Mover, find_movers
@@ -61,19 +61,25 @@ class PriorError(PcpnetError, ValueError):
     """A window the prior cannot be made from (no poses or pixel points: no ego-motion)."""
 
 
+def _coordinates(points: npt.NDArray[np.float32]) -> torch.Tensor:
+    """A cloud [N, 3] as the [3, N] rows `_scatter_nearest` takes."""
+    return torch.from_numpy(np.ascontiguousarray(points.T))
+
+
 def _scatter_nearest(
-    points: npt.NDArray[np.float32],
+    coordinates: torch.Tensor,
     matrices: torch.Tensor,
     offsets: torch.Tensor,
     nearest: torch.Tensor,
     geometry: SensorGeometry,
 ) -> None:
-    """Min-scatter the ranges of cloud [N, 3] seen through matrices [K, 4, 4] into `nearest`
-    (flat [images * H * W]), image k of them at offsets[k] [K, 1] (int32). Torch's vectorised
-    atan2 and asin, in place, integer pixel indices and its scatter-min (order-free, so exact)
-    make the rendering affordable at the sensor's rate."""
+    """Min-scatter the ranges of a cloud's coordinates [3, N] (or one cloud per image,
+    [K, 3, N]) seen through matrices [K, 4, 4] into `nearest` (flat [images * H * W]), image k
+    of them at offsets[k] [K, 1] (int32). Torch's vectorised atan2 and asin, in place, integer
+    pixel indices and its scatter-min (order-free, so exact) make the rendering affordable at
+    the sensor's rate."""
     height, width = geometry.shape
-    moved = torch.matmul(matrices[:, :3, :3], torch.from_numpy(np.ascontiguousarray(points.T)))
+    moved = torch.matmul(matrices[:, :3, :3], coordinates)
     x, y, z = moved.add_(matrices[:, :3, 3:]).unbind(1)  # [K, N] each
     depth = x * x
     depth += y * y
@@ -93,6 +99,21 @@ def _images(nearest: torch.Tensor, geometry: SensorGeometry) -> npt.NDArray[np.f
     """The flat scatter buffer as range images [K, H, W], EMPTY where no point (inf)."""
     images = nearest.nan_to_num_(math.nan, EMPTY, EMPTY).numpy()
     return images.reshape(-1, *geometry.shape)
+
+
+def _filled(
+    nearest: torch.Tensor,
+    newest_range: npt.NDArray[np.float32],
+    geometry: SensorGeometry,
+    threads: int,
+) -> npt.NDArray[np.float32]:
+    """The flat scatter buffer's range images [F, H, W] with their holes filled
+    (`baselines.fill_empty_holes`, the steps split over `threads` threads: each step's holes
+    are filled from that step alone, and numpy releases the GIL), EMPTY where no point."""
+    ranges = nearest.numpy().reshape(-1, *geometry.shape)
+    parts = np.array_split(ranges, max(1, min(threads, len(ranges))))  # views of the steps
+    _run_at_once([functools.partial(fill_empty_holes, part, newest_range) for part in parts])
+    return _images(nearest, geometry)
 
 
 @functools.cache
@@ -123,6 +144,19 @@ def render_ranges(
     cloud winning each pixel, and of any of the clouds `rendered` already (flat scatter
     buffers of `RenderedAhead`); with `threads` > 1, clouds render on that many threads at once,
     each into a buffer of its own (the minimum is the same in any order)."""
+    coordinates = [_coordinates(points) for points in clouds]
+    return _images(_render(coordinates, transforms, geometry, threads, rendered), geometry)
+
+
+def _render(
+    clouds: Sequence[torch.Tensor],
+    transforms: npt.NDArray[np.float64],
+    geometry: SensorGeometry,
+    threads: int = 1,
+    rendered: Sequence[torch.Tensor] = (),
+) -> torch.Tensor:
+    """`render_ranges` of clouds' coordinates ([3, N_s], or [F, 3, N_s]: one per step), as
+    the flat scatter buffer [F * H * W], inf where no point."""
     if threads < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
     if len(transforms) != len(clouds):
@@ -140,7 +174,7 @@ def render_ranges(
     _run_at_once([functools.partial(render, lane) for lane in range(lanes)])
     for buffer in [*buffers[1:], *rendered]:
         torch.minimum(buffers[0], buffer, out=buffers[0])
-    return _images(buffers[0], geometry)
+    return buffers[0]
 
 
 def render_each(
@@ -155,7 +189,7 @@ def render_each(
     nearest = torch.full((len(clouds) * pixels,), math.inf)
     for number, (points, matrix) in enumerate(zip(clouds, matrices, strict=True)):
         offset = torch.tensor([[number * pixels]], dtype=torch.int32)
-        _scatter_nearest(points, matrix[None], offset, nearest, geometry)
+        _scatter_nearest(_coordinates(points), matrix[None], offset, nearest, geometry)
     return _images(nearest, geometry)
 
 
@@ -230,7 +264,8 @@ def render_ahead(
     offsets = torch.arange(0, future_steps * pixels, pixels, dtype=torch.int32)[:, None]
     matrices = torch.from_numpy(transforms.astype(np.float32))
     rendered = range_image if left_out is None else np.where(left_out, EMPTY, range_image)
-    _scatter_nearest(_hit_points(rendered, xyz), matrices, offsets, nearest, geometry)
+    points = _coordinates(_hit_points(rendered, xyz))
+    _scatter_nearest(points, matrices, offsets, nearest, geometry)
     return RenderedAhead(xyz, transforms, nearest, left_out)
 
 
@@ -260,21 +295,11 @@ def rigid_prior(
         if ahead is not None and ahead.complete and ahead.matches(points, transform):
             rendered.append(ahead.nearest)
         else:
-            clouds.append(_hit_points(image, points))
+            clouds.append(_coordinates(_hit_points(image, points)))
             transforms.append(transform)
     stacked = np.stack(transforms) if transforms else np.empty((0, future_steps, 4, 4))
-    images = render_ranges(clouds, stacked, geometry, threads, rendered)
-    _fill_holes(images, window.ranges[-1], threads)
-    return images
-
-
-def _fill_holes(
-    images: npt.NDArray[np.float32], newest_range: npt.NDArray[np.float32], threads: int
-) -> None:
-    """`baselines.fill_holes` in place, the steps split over `threads` threads (each step's
-    holes are filled from that step alone; numpy releases the GIL)."""
-    parts = np.array_split(images, max(1, min(threads, len(images))))  # views of the steps
-    _run_at_once([functools.partial(fill_holes, part, newest_range) for part in parts])
+    nearest = _render(clouds, stacked, geometry, threads, rendered)
+    return _filled(nearest, window.ranges[-1], geometry, threads)
 
 
 def aligned_past(window: Window, geometry: SensorGeometry) -> npt.NDArray[np.float32]:
@@ -336,17 +361,29 @@ def moving_prior(
             rendered.append(ahead.nearest)
             continue
         static = np.where(left[number], EMPTY, image) if number in left else image
-        clouds.append(_hit_points(static, points))
+        clouds.append(_coordinates(_hit_points(static, points)))
         transforms.append(transform)
-    steps = np.arange(1, future_steps + 1)[:, None]
-    for mover in movers:
-        shifts = np.tile(np.eye(4), (future_steps, 1, 1))
-        shifts[:, :3, 3] = steps * mover.step
-        clouds.append(window.xyz[-1][mover.newest].astype(np.float32, copy=False))
-        transforms.append(all_transforms[-1] @ shifts)
-    images = render_ranges(clouds, np.stack(transforms), geometry, threads, rendered)
-    _fill_holes(images, np.where(left[scans - 1], np.float32(EMPTY), window.ranges[-1]), threads)
-    return images
+    clouds.append(_moved_on(window.xyz[-1], movers, future_steps))
+    transforms.append(all_transforms[-1])
+    nearest = _render(clouds, np.stack(transforms), geometry, threads, rendered)
+    newest_static = np.where(left[scans - 1], np.float32(EMPTY), window.ranges[-1])
+    return _filled(nearest, newest_static, geometry, threads)
+
+
+def _moved_on(
+    xyz: npt.NDArray[np.float32], movers: Sequence[Mover], future_steps: int
+) -> torch.Tensor:
+    """The coordinates [F, 3, N] of all movers' points in the newest scan (pixel points xyz
+    [H, W, 3]) carried k = 1..F steps by each one's step."""
+    owner = np.zeros(xyz.shape[:2], dtype=np.intp)
+    for number, mover in enumerate(movers, start=1):
+        owner[mover.newest] = number
+    pixels = np.flatnonzero(owner)
+    points = xyz.reshape(-1, 3)[pixels].astype(np.float32, copy=False)
+    steps = np.stack([np.zeros(3), *(mover.step for mover in movers)]).astype(np.float32)
+    step = steps[owner.reshape(-1)[pixels]]  # [N, 3]
+    k = np.arange(1, future_steps + 1, dtype=np.float32)[:, None, None]
+    return torch.from_numpy(np.ascontiguousarray((points + k * step).transpose(0, 2, 1)))
 
 
 def mover_pixels(

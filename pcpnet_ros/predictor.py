@@ -103,8 +103,9 @@ class ModelOutput:
 class ModelInputs:
     """A full window and what the network takes beside its ranges (`Predictor.inputs`): the
     prior [F, H, W], the aligned past [P, H, W] and the step's motion where the model takes
-    them, the seconds their rendering took, and whether the window is a standing sensor's
-    (then nothing is rendered: STANDING_STEP)."""
+    them, the seconds their rendering took (of them `tracking_seconds` the moving world's
+    tracker, 0 where it did not run), and whether the window is a standing sensor's (then
+    nothing is rendered: STANDING_STEP)."""
 
     window: Window
     prior: npt.NDArray[np.float32] | None = None
@@ -112,6 +113,7 @@ class ModelInputs:
     motion: float | None = None
     prior_seconds: float = 0.0
     standing: bool = False
+    tracking_seconds: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -244,24 +246,39 @@ class Predictor:
         return replace(prediction, semantics=semantics)
 
     def prior(
-        self, window: Window, threads: int | None = None, ahead: RenderedAhead | None = None
+        self,
+        window: Window,
+        threads: int | None = None,
+        ahead: RenderedAhead | None = None,
+        track_movers: bool = True,
     ) -> npt.NDArray[np.float32] | None:
         """The window's prior [F, H, W] when the model has one (rendered on
-        `threads`, default render_threads, a scan rendered `ahead` taken from it), else None;
+        `threads`, default render_threads, a scan rendered `ahead` taken from it; the moving
+        world without `track_movers` is the rigid world: no tracker run), else None;
         prior.PriorError when the window has no ego-motion."""
+        return self._timed_prior(window, threads, ahead, track_movers)[0]
+
+    def _timed_prior(
+        self, window: Window, threads: int | None, ahead: RenderedAhead | None, track: bool
+    ) -> tuple[npt.NDArray[np.float32] | None, float]:
+        """`prior` and the seconds its tracker took (0 where none ran)."""
         if not self.prior_steps:
-            return None
+            return None, 0.0
         threads = self.render_threads if threads is None else threads
         if self.prior_name != "moving_world":
-            return prior_images(
+            images = prior_images(
                 self.prior_name, window, self.prior_steps, self.geometry, threads, ahead
             )
-        movers = find_movers(window, self.geometry)
+            return images, 0.0
+        start = time.perf_counter()
+        movers = find_movers(window, self.geometry) if track else []
+        tracking = time.perf_counter() - start if track else 0.0
         if window.xyz is not None:  # what render_ahead leaves out of this scan
             self._movers_found = (window.xyz[-1], mover_pixels(movers, self.geometry))
-        return moving_prior(
+        images = moving_prior(
             window, self.prior_steps, self.geometry, movers, threads=threads, ahead=ahead
         )
+        return images, tracking
 
     def render_ahead(
         self,
@@ -312,19 +329,23 @@ class Predictor:
         window: Window,
         render_threads: int | None = None,
         ahead: RenderedAhead | None = None,
+        track_movers: bool = True,
     ) -> ModelInputs:
         """What the network takes beside a full window's ranges, rendered from its poses and
         pixel points as the model asks (prior on `render_threads`, default the Predictor's, a
-        scan rendered `ahead` taken from it; aligned past; step motion; nothing for a standing
-        sensor's window): a stage of its own, so the node can render a window at a guessed pose
-        on fewer threads while KISS-ICP registers it; prior.PriorError when the window has no
-        ego-motion."""
+        scan rendered `ahead` taken from it, the moving world's movers tracked unless not
+        `track_movers`; aligned past; step motion; nothing for a standing sensor's window): a
+        stage of its own, so the node can render a window at a guessed pose on fewer threads
+        while KISS-ICP registers it, and shed the tracker when it is late; prior.PriorError
+        when the window has no ego-motion."""
         if self.standing(window):
             return ModelInputs(window, standing=True)
         start = time.perf_counter()
-        prior, aligned = self.prior(window, render_threads, ahead), self.aligned(window)
+        prior, tracking = self._timed_prior(window, render_threads, ahead, track_movers)
+        aligned = self.aligned(window)
         rendered = time.perf_counter() - start
-        return ModelInputs(window, prior, aligned, self.motion(window), rendered)
+        motion = self.motion(window)
+        return ModelInputs(window, prior, aligned, motion, rendered, tracking_seconds=tracking)
 
     def output_window(self, window: Window) -> ModelOutput:
         """A full window's F steps before masking (`output` of its `inputs`)."""

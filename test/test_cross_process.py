@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from pcpnet_ros.benchmarks.processes import FUTURE_STEPS, StreamRun, run_stream
+from pcpnet_ros.model.runtime import default_model_path, read_metadata
 from pcpnet_ros.ros.scan_player import dropped
 from pcpnet_ros.ros.transport import large_data_profile, profile_environment
 from pcpnet_ros.sim.simulator import write_dataset
@@ -173,20 +174,21 @@ DRIVE_SCANS = 30
 def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A simulated drive of DRIVE_SCANS scans, played once (no loop: one odometry track)."""
     folder = tmp_path_factory.mktemp("drive")
-    write_dataset(folder, 1, DRIVE_SCANS, 5)
+    write_dataset(folder, 1, DRIVE_SCANS, 304)  # a drive at speed: no window a standing one
     return folder / "sequences" / "00"
 
 
-def test_a_model_slower_than_the_stream_drops_windows_never_scans(
-    fast_model, ros2_environment, drive
-):
-    """The network sleeps SLOW_S (three scan periods) a window, in the node's own process: every
-    scan sent at 10 Hz is received and registered on one KISS-ICP track (a pose for each, no
-    restart), and the windows the network could not take are dropped, each window published
-    once, of consecutive scans."""
+def test_a_model_slower_than_the_stream_drops_windows_never_scans(ros2_environment, drive):
+    """The packaged default's network sleeps SLOW_S (three scan periods) a window, in the node's
+    own process: every scan sent at 10 Hz is received and registered on one KISS-ICP track (a
+    pose for each, no restart), the windows the network could not take are dropped, each window
+    published once, of consecutive scans; and once a window took longer than a scan period,
+    every later one sheds the moving world's tracker (its t+1 would be late anyway)."""
     environment = profile_environment(large_data_profile(), ros2_environment)
+    default = default_model_path()
+    assert read_metadata(default).prior == "moving_world"
     predictor = predictor_command(
-        fast_model, "diagnostics_period:=0.5", "semantics:=false", launcher=SLOW_NETWORK
+        default, "diagnostics_period:=0.5", "semantics:=false", launcher=SLOW_NETWORK
     )
     run = run_stream(predictor, environment, drive, DRIVE_SCANS, steps=STEPS)
     assert len(run.sent) == DRIVE_SCANS
@@ -199,3 +201,6 @@ def test_a_model_slower_than_the_stream_drops_windows_never_scans(
     _assert_exact_stamps(run)
     _assert_consecutive(run)
     _assert_windows_add_up(run, DRIVE_SCANS - PAST + 1)
+    predicted = run.value("windows_predicted")
+    assert predicted >= 2, run.diagnostics
+    assert run.value("tracking_shed") >= predicted - 1, run.diagnostics

@@ -74,6 +74,12 @@ class Timings:
         with self._lock:
             return {name: statistics.median(v) for name, v in self._values.items() if v}
 
+    def median(self, name: str) -> float:
+        """The median of `name`'s latencies, 0 before the first."""
+        with self._lock:
+            values = self._values.get(name)
+            return statistics.median(values) if values else 0.0
+
 
 class _RecentCounts:
     """Event counts over the last `window_s` seconds (monotonic clock)."""
@@ -115,7 +121,8 @@ class Diagnostics:
         """Add `number` to counter `name` (received, failed, memory_trims, transport_lost,
         odometry_received, odometry_published, odometry_shed, odometry_restarts, speculated,
         speculation_refuted, superseded: a window the intake did not hand on, the stream's
-        next scan waiting already to be predicted at its guess; windows_dropped counts it)."""
+        next scan waiting already to be predicted at its guess; windows_dropped counts it;
+        tracking_shed: a window predicted without the moving world's tracker, late)."""
         with self._lock:
             self._counters[name] += number
 
@@ -248,6 +255,7 @@ class Diagnostics:
                 "odometry_restarts": counters["odometry_restarts"],
                 "windows_speculated": counters["speculated"],
                 "speculations_refuted": counters["speculation_refuted"],
+                "tracking_shed": counters["tracking_shed"],
                 "odometry_failures": sum(
                     self._rejections[reason] for reason in (ODOMETRY_FAILED, ODOMETRY_MISSING)
                 ),

@@ -36,7 +36,7 @@ from sensor_msgs.msg import PointCloud2
 
 from pcpnet_ros.errors import PcpnetError
 from pcpnet_ros.memory import release_freed_memory
-from pcpnet_ros.predictor import Prediction
+from pcpnet_ros.predictor import ModelInputs, Prediction
 from pcpnet_ros.prior import RenderedAhead
 from pcpnet_ros.range_image import SCRATCH_POINTS
 from pcpnet_ros.ros import diagnostics
@@ -279,7 +279,9 @@ class PredictorNode(Node):
         coupled = bool(self.outputs.label_steps(toggles, settings.semantic_steps, True))
         # a window at a guessed pose renders on one thread: KISS-ICP registers on the other core
         threads = 1 if item.speculation is not None else None
-        inputs = self.predictor.inputs(window, threads, self._ahead)
+        track = self._tracks_movers(window, arrival)
+        inputs = self.predictor.inputs(window, threads, self._ahead, track)
+        self._time_prior(inputs, track)
         if item.speculation is not None and item.speculation.refuted():
             self.diagnostics.count("speculation_refuted")  # refuted during the prior: no network
             return
@@ -305,6 +307,33 @@ class PredictorNode(Node):
         self.diagnostics.record_window(prediction, published, arrival, prior)
         if label_steps and not coupled and self._labelling is not None:
             self._labelling.put(_ToLabel(window, prediction, arrival, label_steps))
+
+    def _tracks_movers(self, window: Window, arrival: float) -> bool:
+        """Whether a window's moving-world prior tracks its movers: not when its t+1 would then
+        be published after its moment (the time since its scan arrived and the recent medians
+        of tracking, rendering and the network add up to more than a scan period). A node that
+        cannot keep up sheds the tracker before it sheds windows: such a window's prior is the
+        rigid world, the one the default's network was trained around."""
+        if self.predictor.prior_name != "moving_world":
+            return True
+        timings = self.diagnostics.timings
+        expected_ms = sum(
+            timings.median(name) for name in ("tracking_ms", "rendering_ms", "inference_ms")
+        )
+        elapsed_ms = (time.perf_counter() - arrival) * 1e3
+        return elapsed_ms + expected_ms <= window.scan_period_ns / 1e6
+
+    def _time_prior(self, inputs: ModelInputs, tracked: bool) -> None:
+        """Time a moving-world prior's tracker and the rest of its rendering, or count the
+        tracker shed."""
+        if self.predictor.prior_name != "moving_world" or inputs.standing:
+            return
+        timings = self.diagnostics.timings
+        if tracked:
+            timings.add("tracking_ms", inputs.tracking_seconds * 1e3)
+        else:
+            self.diagnostics.count("tracking_shed")
+        timings.add("rendering_ms", (inputs.prior_seconds - inputs.tracking_seconds) * 1e3)
 
     def _label_and_publish(self, item: _ToLabel) -> None:
         """Labelling stage: label the newest published prediction and publish its probability

@@ -227,6 +227,6 @@ def fill_empty_holes(
     if any(neighbours):
         fill = _nearest_of_ranges(ranges, *neighbours)
         np.copyto(fill, newest_range, where=np.isinf(fill))
-        np.copyto(ranges, fill, where=holes)
+        np.putmask(ranges, holes, fill)
     else:
         np.copyto(ranges, newest_range, where=holes)

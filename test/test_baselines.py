@@ -12,6 +12,7 @@ import pytest
 from pcpnet_ros.baselines import (
     BaselineError,
     constant_velocity,
+    fill_empty_holes,
     fill_holes,
     last_motion,
     nearest_neighbour,
@@ -156,6 +157,25 @@ def test_fill_holes_fills_strided_images_in_place():
     expected[:, 2] = -1.0
     np.testing.assert_array_equal(view, expected)
     np.testing.assert_array_equal(images[:, :, 1::2], -1.0)
+
+
+@pytest.mark.parametrize("neighbours", [(1, 3), (0, 0), (2, 1)])
+def test_holes_of_inf_empty_images_are_filled_as_those_of_minus_one_empty_ones(
+    kitti_sample_dir: Path, neighbours: tuple[int, int]
+):
+    """The real sample's first scan moved 1.5 m ahead (holes where it left pixels) filled in
+    both representations: fill_empty_holes (inf = empty, the prior's buffers) gives
+    fill_holes' ranges everywhere, inf where it leaves -1."""
+    scans = KittiSequence(kitti_sample_dir)
+    newest = project(scans.scan(0).points, KITTI_HDL64)
+    motion = np.eye(4)
+    motion[0, 3] = -1.5
+    images = constant_velocity(newest.xyz[newest.range > 0], motion, 2, KITTI_HDL64)
+    assert ((images < 0) & (newest.range > 0)).sum() > 10_000  # holes to fill
+    empty = np.where(images > 0, images, np.float32(np.inf))
+    fill_holes(images, newest.range, neighbours)
+    fill_empty_holes(empty, newest.range, neighbours)
+    np.testing.assert_array_equal(np.where(np.isinf(empty), np.float32(-1.0), empty), images)
 
 
 def test_one_odometry_over_the_stream_gives_every_window_its_poses(

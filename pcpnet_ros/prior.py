@@ -259,13 +259,8 @@ def render_ahead(
     the next scan arrives, and `rigid_prior` (or, without the pixels `left_out` [H, W], the
     movers found in it, `moving_prior`) takes it instead of rendering it again."""
     transforms = _prior_transforms(np.stack([pose, guess]), future_steps, 2)[0]
-    pixels = geometry.height * geometry.width
-    nearest = torch.full((future_steps * pixels,), math.inf)
-    offsets = torch.arange(0, future_steps * pixels, pixels, dtype=torch.int32)[:, None]
-    matrices = torch.from_numpy(transforms.astype(np.float32))
     rendered = range_image if left_out is None else np.where(left_out, EMPTY, range_image)
-    points = _coordinates(_hit_points(rendered, xyz))
-    _scatter_nearest(points, matrices, offsets, nearest, geometry)
+    nearest = _render([_coordinates(_hit_points(rendered, xyz))], transforms[None], geometry)
     return RenderedAhead(xyz, transforms, nearest, left_out)
 
 
@@ -353,6 +348,7 @@ def moving_prior(
         raise PriorError("the moving prior needs the poses and pixel points of the window's scans")
     all_transforms = _prior_transforms(window.poses, future_steps, scans)
     left = {scans - 1: mover_pixels(movers, geometry), scans - 2: mover_pixels(movers, geometry, 1)}
+    newest_static = np.where(left[scans - 1], np.float32(EMPTY), window.ranges[-1])
     clouds, transforms, rendered = [], [], []
     for number, (image, points, transform) in enumerate(
         zip(window.ranges[-scans:], window.xyz[-scans:], all_transforms, strict=True)
@@ -360,13 +356,15 @@ def moving_prior(
         if ahead is not None and ahead.left_out is not None and ahead.matches(points, transform):
             rendered.append(ahead.nearest)
             continue
-        static = np.where(left[number], EMPTY, image) if number in left else image
+        if number == scans - 1:
+            static = newest_static
+        else:
+            static = np.where(left[number], EMPTY, image) if number in left else image
         clouds.append(_coordinates(_hit_points(static, points)))
         transforms.append(transform)
     clouds.append(_moved_on(window.xyz[-1], movers, future_steps))
     transforms.append(all_transforms[-1])
     nearest = _render(clouds, np.stack(transforms), geometry, threads, rendered)
-    newest_static = np.where(left[scans - 1], np.float32(EMPTY), window.ranges[-1])
     return _filled(nearest, newest_static, geometry, threads)
 
 

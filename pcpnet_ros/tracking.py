@@ -39,9 +39,10 @@ TRACKING_VERSION = 4
 ICP_POINTS = 400
 """The ICP of an object runs on at most about this many of its points per scan (evenly strided)."""
 
-LIFT = 1e4
-"""Metres between two objects' points in the third coordinate of the ICP's shared KD-tree: far
-beyond every query's bound, so no object's nearest point is another's."""
+LIFT = 1e3
+"""Metres each object's points are shifted along x from the one before in the ICP's shared
+KD-tree: far beyond the objects' reach and every query's bound, so no object's nearest point is
+another's (a 2D tree: cheaper to query than one with a third coordinate apart)."""
 
 TRIMS = (1.0, 0.6, 0.4, 0.3, 0.3, 0.3)
 """The ICP's iterations: the distance (m) beyond which a pair of points is left out of each."""
@@ -204,7 +205,7 @@ def _translations(
     translation [3] carrying older onto newer by a trimmed translation-only ICP from their
     centroids' difference; None when it does not fit, or when standing still fits nearly as
     well (a static object seen from a new place: its visible part slides, its centroid with it).
-    Every pair at once: one KD-tree over all objects' newer points, lifted apart by LIFT."""
+    Every pair at once: one KD-tree over all objects' newer points, shifted apart by LIFT."""
     if not pairs:
         return []
     # [N, 2] ground-plane points, row-major (what the KD-tree takes)
@@ -218,7 +219,7 @@ def _translations(
     older_of = np.repeat(np.arange(count), [len(older) for older in olders])
     newer_of = np.repeat(np.arange(count), [len(newer) for newer in newers])
     flat_older, flat_newer = np.concatenate(olders), np.concatenate(newers)
-    tree = cKDTree(np.column_stack([flat_newer, newer_of * LIFT]))
+    tree = cKDTree(flat_newer + np.column_stack([newer_of * LIFT, np.zeros(len(flat_newer))]))
     lift = older_of * LIFT
     centres = zip(olders, newers, strict=True)
     steps = np.array([new.mean(axis=0) - old.mean(axis=0) for old, new in centres], np.float64)
@@ -226,7 +227,8 @@ def _translations(
     def nearest(step: npt.NDArray[np.float64], bound: float) -> tuple[Any, Any]:
         """Distances and indices of the older points moved by their object's step."""
         moved = flat_older + step[older_of]
-        return tree.query(np.column_stack([moved, lift]), distance_upper_bound=bound)
+        moved[:, 0] += lift
+        return tree.query(moved, distance_upper_bound=bound)
 
     fits = np.ones(count, dtype=bool)
     for trim in TRIMS:

@@ -64,7 +64,10 @@ def test_node_section_prints_latency_minus_model(node_section: str):
     for threads in (1, 2):  # one thread, and the node's two, interleaved
         assert f"poses) on {threads} thread(s): median" in output
     assert _figure(output, "odometry + prior (2 threads), voxel 1.5 m:") > 0
-    assert _figure(output, "predicted before its registration: projection") > 0
+    # a smooth real drive: KISS-ICP's guesses hold, so its windows are predicted at a guess
+    held = re.search(r"predicted before its registration \((\d+) of 12 windows", output)
+    assert held and int(held.group(1)) > 0, output
+    assert _figure(output, "guess held): projection") > 0
     assert _figure(output, "its older scan rendered ahead,") > 0
 
 

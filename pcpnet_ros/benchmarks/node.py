@@ -197,13 +197,15 @@ def ego_motion_timings(
     over the stream on every POINT_STRIDE-th point, starting over at each of `plays` plays of
     `scans`), per voxel size, the projection's, and the `prior`'s on the windows those
     poses give, on one thread and on the node's PRIOR_RENDER_THREADS (interleaved), and at the
-    guessed pose with the older scan rendered ahead (as the node predicts before the
-    registration): the rest of the ego-motion budget, odometry plus prior per scan, or predicted
-    before its registration projection plus that prior, KISS-ICP beside them."""
+    guessed pose with the older scan rendered ahead on the windows the node predicts before
+    their registration (the scan before's guess held: `speculation.guess_holds`): the rest of
+    the ego-motion budget, odometry plus prior per scan, or predicted before its registration
+    projection plus that prior, KISS-ICP beside them."""
     from pcpnet_ros.odometry import StreamOdometry
     from pcpnet_ros.odometry_process import POINT_STRIDE
     from pcpnet_ros.prior import prior_images
     from pcpnet_ros.range_image import KITTI_HDL64
+    from pcpnet_ros.ros.speculation import guess_holds
     from pcpnet_ros.ros.startup import PRIOR_RENDER_THREADS
     from pcpnet_ros.scan import Scan
     from pcpnet_ros.window import ScanWindow, project_scan
@@ -224,11 +226,13 @@ def ego_motion_timings(
         for _ in range(plays):
             odometry.reset()
             window.reset()
+            held = False  # the guess of the scan before held: the node speculates on this one
             for number, points in enumerate(scans):
                 guess = odometry.guess()
                 start = time.perf_counter()
                 pose = odometry.register(points[::POINT_STRIDE])
                 times.append((time.perf_counter() - start) * 1e3)
+                speculated, held = held, guess is not None and guess_holds(guess, pose)
                 if voxel_size != voxel_sizes[0]:
                     continue
                 scan = Scan(int(number * 1e8), "velodyne", points)
@@ -241,7 +245,7 @@ def ego_motion_timings(
                     start = time.perf_counter()
                     prior_images(prior, past, 5, KITTI_HDL64, threads=threads)
                     prior_times[threads].append((time.perf_counter() - start) * 1e3)
-                if past is not None and guess is not None:
+                if past is not None and guess is not None and speculated:
                     ahead_times.append(_prior_ahead(past, guess, prior))
         medians.append(float(np.median(times)))
         rows.append(
@@ -260,11 +264,19 @@ def ego_motion_timings(
         f"{median + node_prior:6.1f} ms median per scan (budget 30 ms)"
         for voxel_size, median in zip(voxel_sizes, medians, strict=True)
     ]
-    projection, ahead = float(np.median(projection_times)), float(np.median(ahead_times))
+    projection = float(np.median(projection_times))
+    windows = len(prior_times[PRIOR_RENDER_THREADS])
+    if not ahead_times:
+        return [
+            *rows,
+            f"  predicted before its registration: none of {windows} windows (no guess held)",
+        ]
+    ahead = float(np.median(ahead_times))
     rows.append(
-        f"  predicted before its registration: projection {projection:.1f} + prior on 1 thread, "
-        f"its older scan rendered ahead, {ahead:.1f} = {projection + ahead:6.1f} ms median per "
-        "scan, KISS-ICP beside them (budget 30 ms)"
+        f"  predicted before its registration ({len(ahead_times)} of {windows} windows: the "
+        f"scan before's guess held): projection {projection:.1f} + prior on 1 thread, its older "
+        f"scan rendered ahead, {ahead:.1f} = {projection + ahead:6.1f} ms median per scan, "
+        "KISS-ICP beside them (budget 30 ms)"
     )
     return rows
 

@@ -41,6 +41,7 @@ setup(
     install_requires=[
         "numpy>=1.24",
         "scipy>=1.10",
+        "pykdtree>=1.3",
         "torch>=2.4",
         "rosbags>=0.11",
         "kiss-icp>=1.2",

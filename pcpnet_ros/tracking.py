@@ -15,19 +15,42 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 import torch
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from pcpnet_ros.range_image import SensorGeometry
 from pcpnet_ros.window import Window
 
+if TYPE_CHECKING:
+    from pykdtree.kdtree import KDTree as _KDTree
+
 __all__ = ["TRACKING_VERSION", "Mover", "TrackingConfig", "find_movers"]
+
+
+def _single_threaded_kd_tree() -> type[_KDTree]:
+    """pykdtree's KDTree (faster queries than scipy's cKDTree, the same nearest points), its
+    own OpenMP runtime started on one thread: the tracker runs beside KISS-ICP and the network,
+    where a second thread would only take their core. OMP_NUM_THREADS is read once, when that
+    runtime loads; torch's, loaded before, keeps its own setting."""
+    saved = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = "1"
+    try:
+        from pykdtree.kdtree import KDTree
+    finally:
+        if saved is None:
+            del os.environ["OMP_NUM_THREADS"]
+        else:
+            os.environ["OMP_NUM_THREADS"] = saved
+    return KDTree
+
+
+KDTree = _single_threaded_kd_tree()
 
 Points = npt.NDArray[np.float32]
 """Points as rows of coordinates [3, N] (x, y, z): numpy works on a contiguous row many times
@@ -219,7 +242,7 @@ def _translations(
     older_of = np.repeat(np.arange(count), [len(older) for older in olders])
     newer_of = np.repeat(np.arange(count), [len(newer) for newer in newers])
     flat_older, flat_newer = np.concatenate(olders), np.concatenate(newers)
-    tree = cKDTree(flat_newer + np.column_stack([newer_of * LIFT, np.zeros(len(flat_newer))]))
+    tree = KDTree(flat_newer + np.column_stack([newer_of * LIFT, np.zeros(len(flat_newer))]))
     lift = older_of * LIFT
     centres = zip(olders, newers, strict=True)
     steps = np.array([new.mean(axis=0) - old.mean(axis=0) for old, new in centres], np.float64)

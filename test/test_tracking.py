@@ -7,6 +7,9 @@ moving world."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -131,6 +134,25 @@ def test_a_window_of_empty_scans_has_no_movers_and_the_rigid_prior(empty_scans: 
         prior_images("moving_world", blind, FUTURE, KITTI_HDL64),
         rigid_prior(blind, FUTURE, KITTI_HDL64),
     )
+
+
+@pytest.mark.parametrize("threads", [None, "3"])
+def test_the_trackers_kd_tree_leaves_the_openmp_setting_as_it_found_it(threads: str | None):
+    # pykdtree's OpenMP runtime starts on one thread; the process's setting, and torch's threads
+    # asked for after the import, stay what they are without it
+    environment = {key: value for key, value in os.environ.items() if key != "OMP_NUM_THREADS"}
+    if threads is not None:
+        environment["OMP_NUM_THREADS"] = threads
+
+    def printed(script: str) -> list[str]:
+        command = [sys.executable, "-c", script]
+        run = subprocess.run(command, env=environment, capture_output=True, text=True, check=True)
+        return run.stdout.split()
+
+    probe = "print(os.environ.get('OMP_NUM_THREADS'), torch.get_num_threads())"
+    with_tracker = printed("import os, pcpnet_ros.tracking, torch; " + probe)
+    assert with_tracker == printed("import os, torch; " + probe)
+    assert with_tracker[0] == str(threads)
 
 
 def test_a_window_without_poses_has_no_movers():

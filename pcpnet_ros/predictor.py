@@ -20,7 +20,6 @@ from pcpnet_ros.prior import (
     RenderedAhead,
     aligned_past,
     mover_pixels,
-    moving_prior,
     prior_images,
     render_ahead,
     step_motion,
@@ -265,18 +264,15 @@ class Predictor:
         if not self.prior_steps:
             return None, 0.0
         threads = self.render_threads if threads is None else threads
-        if self.prior_name != "moving_world":
-            images = prior_images(
-                self.prior_name, window, self.prior_steps, self.geometry, threads, ahead
-            )
-            return images, 0.0
-        start = time.perf_counter()
-        movers = find_movers(window, self.geometry) if track else []
-        tracking = time.perf_counter() - start if track else 0.0
-        if window.xyz is not None:  # what render_ahead leaves out of this scan
-            self._movers_found = (window.xyz[-1], mover_pixels(movers, self.geometry))
-        images = moving_prior(
-            window, self.prior_steps, self.geometry, movers, threads=threads, ahead=ahead
+        movers, tracking = None, 0.0
+        if self.prior_name == "moving_world":
+            start = time.perf_counter()
+            movers = find_movers(window, self.geometry) if track else []
+            tracking = time.perf_counter() - start if track else 0.0
+            if window.xyz is not None:  # what render_ahead leaves out of this scan
+                self._movers_found = (window.xyz[-1], mover_pixels(movers, self.geometry))
+        images = prior_images(
+            self.prior_name, window, self.prior_steps, self.geometry, threads, ahead, movers
         )
         return images, tracking
 

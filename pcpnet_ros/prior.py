@@ -402,12 +402,14 @@ def prior_images(
     geometry: SensorGeometry,
     threads: int = 1,
     ahead: RenderedAhead | None = None,
+    movers: Sequence[Mover] | None = None,
 ) -> npt.NDArray[np.float32]:
-    """The prior `name` (of PRIORS) of a window with poses and pixel points [F, H, W]; the one
-    entry the node, `evaluate` and `train` render a conditioned model's prior through."""
+    """The prior `name` (of PRIORS) of a window with poses and pixel points [F, H, W], the
+    moving world's `movers` found in it unless given; the one entry the node, `evaluate` and
+    `train` render a conditioned model's prior through."""
     if name == "rigid_world":
         return rigid_prior(window, future_steps, geometry, threads=threads, ahead=ahead)
     if name == "moving_world":
-        movers = find_movers(window, geometry)
-        return moving_prior(window, future_steps, geometry, movers, threads=threads, ahead=ahead)
+        found = find_movers(window, geometry) if movers is None else movers
+        return moving_prior(window, future_steps, geometry, found, threads=threads, ahead=ahead)
     raise PriorError(f"unknown prior {name!r}: choose from {', '.join(PRIORS)}")

@@ -140,8 +140,8 @@ def main(argv: list[str] | None = None) -> int:
                         "(it predicts a change to any prior it is given); this one has none"
                     )
                 print(f"[model] trained around {model.config.prior}, runs around {args.prior}")
-                config = replace(model.config, prior=args.prior)
-                model, checkpoint = load_model(args.checkpoint, config)
+                model = PCPNet(replace(model.config, prior=args.prior)).eval()
+                model.load_state_dict(checkpoint.state_dict)  # the prior is no layer's shape
             weights = checkpoint.provenance()
         config = model.config
         parameters = sum(p.numel() for p in model.parameters())

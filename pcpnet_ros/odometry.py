@@ -283,8 +283,8 @@ def check_registrable(
 ) -> None:
     """OdometryError unless the points [N, 3] hold MIN_POINTS between min_range and max_range:
     what a registration needs, checked before one starts."""
-    distance = np.sqrt(np.einsum("ij,ij->i", xyz, xyz))
-    kept = np.count_nonzero((distance > min_range) & (distance < max_range))
+    squared = (xyz * xyz) @ np.ones(3, dtype=xyz.dtype)  # squared ranges, cheaper than einsum
+    kept = np.count_nonzero((squared > min_range * min_range) & (squared < max_range * max_range))
     if kept < MIN_POINTS:
         raise OdometryError(
             f"a scan has {kept} points between {min_range:g} and {max_range:g} m "

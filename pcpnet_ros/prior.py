@@ -377,7 +377,7 @@ def _moved_on(
     for number, mover in enumerate(movers, start=1):
         owner[mover.newest] = number
     pixels = np.flatnonzero(owner)
-    points = xyz.reshape(-1, 3)[pixels].astype(np.float32, copy=False)
+    points = xyz.reshape(-1, 3).take(pixels, axis=0).astype(np.float32, copy=False)
     steps = np.stack([np.zeros(3), *(mover.step for mover in movers)]).astype(np.float32)
     step = steps[owner.reshape(-1)[pixels]]  # [N, 3]
     k = np.arange(1, future_steps + 1, dtype=np.float32)[:, None, None]

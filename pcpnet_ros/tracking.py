@@ -283,7 +283,7 @@ def _points(
     [H, W] with pixel points [H, W, 3], and their flat pixel indices."""
     pixels = _subsampled(*image.shape, stride)
     pixels = pixels[image.reshape(-1).take(pixels) > 0]
-    points = xyz.reshape(-1, 3)[pixels].astype(np.float32, copy=False)
+    points = xyz.reshape(-1, 3).take(pixels, axis=0).astype(np.float32, copy=False)
     return np.ascontiguousarray(points.T), pixels
 
 
@@ -426,6 +426,6 @@ class _MoverCells:
         block = near.repeat(stride, axis=0).repeat(stride, axis=1)[:height, :width] & hit
         pixels = np.flatnonzero(block)
         objects = np.zeros(height * width, dtype=self.core.dtype)
-        points = xyz.reshape(-1, 3)[pixels].astype(np.float32, copy=False).T
+        points = xyz.reshape(-1, 3).take(pixels, axis=0).astype(np.float32, copy=False).T
         objects[pixels] = self.labels(_moved(points, pose))
         return objects.reshape(height, width)

@@ -50,7 +50,7 @@ def _single_threaded_kd_tree() -> type[_KDTree]:
     return KDTree
 
 
-KDTree = _single_threaded_kd_tree()
+_KD_TREE = _single_threaded_kd_tree()
 
 Points = npt.NDArray[np.float32]
 """Points as rows of coordinates [3, N] (x, y, z): numpy works on a contiguous row many times
@@ -242,7 +242,7 @@ def _translations(
     older_of = np.repeat(np.arange(count), [len(older) for older in olders])
     newer_of = np.repeat(np.arange(count), [len(newer) for newer in newers])
     flat_older, flat_newer = np.concatenate(olders), np.concatenate(newers)
-    tree = KDTree(flat_newer + np.column_stack([newer_of * LIFT, np.zeros(len(flat_newer))]))
+    tree = _KD_TREE(flat_newer + np.column_stack([newer_of * LIFT, np.zeros(len(flat_newer))]))
     lift = older_of * LIFT
     centres = zip(olders, newers, strict=True)
     steps = np.array([new.mean(axis=0) - old.mean(axis=0) for old, new in centres], np.float64)

@@ -206,14 +206,10 @@ def fill_holes(
 ) -> None:
     """Fill, in place, the holes of moved range images [F, H, W]: pixels left empty where the
     newest range image [H, W] has a point take the nearest range among their neighbours up to
-    `neighbours` (rows, columns) away, else the newest image's; the rigid world's last step.
-    It works on the flat indices of the holes alone, without masked copies."""
-    holes = np.flatnonzero((images < 0) & (newest_range > 0))
-    fill = newest_range.reshape(-1)[holes % newest_range.size]
-    if any(neighbours):
-        nearest = _nearest_or_inf(images, *neighbours).reshape(-1)[holes]
-        fill = np.where(np.isfinite(nearest), nearest, fill)
-    np.put(images, holes, fill)
+    `neighbours` (rows, columns) away, else the newest image's; the rigid world's last step."""
+    holes = (images < 0) & (newest_range > 0)
+    searched = np.where(images > 0, images, np.float32(np.inf)) if any(neighbours) else images
+    _fill(images, holes, searched, newest_range, neighbours)
 
 
 def fill_empty_holes(
@@ -222,11 +218,23 @@ def fill_empty_holes(
     neighbours: tuple[int, int] = NEIGHBOURS,
 ) -> None:
     """`fill_holes` of range images [F, H, W] that are inf where empty (the prior's render
-    buffers, spared a conversion), in place; masked copies, no index arrays."""
-    holes = np.isinf(ranges) & (newest_range > 0)
+    buffers, spared a conversion), in place."""
+    _fill(ranges, np.isinf(ranges) & (newest_range > 0), ranges, newest_range, neighbours)
+
+
+def _fill(
+    images: npt.NDArray[np.float32],
+    holes: npt.NDArray[np.bool_],
+    searched: npt.NDArray[np.float32],
+    newest_range: npt.NDArray[np.float32],
+    neighbours: tuple[int, int],
+) -> None:
+    """Fill the `holes` of `images` in place with the nearest range of `searched` (the images,
+    inf where empty) among their neighbours, else the newest image's; masked copies, no index
+    arrays."""
     if any(neighbours):
-        fill = _nearest_of_ranges(ranges, *neighbours)
+        fill = _nearest_of_ranges(searched, *neighbours)
         np.copyto(fill, newest_range, where=np.isinf(fill))
-        np.putmask(ranges, holes, fill)
+        np.putmask(images, holes, fill)
     else:
-        np.copyto(ranges, newest_range, where=holes)
+        np.copyto(images, newest_range, where=holes)

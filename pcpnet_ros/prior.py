@@ -232,16 +232,21 @@ class RenderedAhead:
     nearest: torch.Tensor
     left_out: npt.NDArray[np.bool_] | None = None
     """[H, W]: the pixels not rendered (the movers the window before found in the scan, for
-    `moving_prior`), None: every hit pixel rendered (for `rigid_prior`)."""
+    `moving_prior`; a prior that draws them renders them beside the buffer), None: every hit
+    pixel rendered (for `rigid_prior`)."""
 
     def matches(self, xyz: npt.NDArray[np.float32], transforms: npt.NDArray[np.float64]) -> bool:
         """Whether this is the rendering of those pixel points through those transforms."""
         return xyz is self.xyz and np.array_equal(transforms, self.transforms)
 
-    @property
-    def complete(self) -> bool:
-        """Whether every hit pixel of the scan was rendered."""
-        return self.left_out is None or not self.left_out.any()
+    def lacking(self, image: npt.NDArray[np.float32]) -> npt.NDArray[np.float32] | None:
+        """Of a range image [H, W] of the scan, the part this buffer lacks (its pixels
+        `left_out`, EMPTY elsewhere), for a prior to render beside it; None where it lacks no
+        hit pixel."""
+        if self.left_out is None:
+            return None
+        lacking = np.where(self.left_out, image, np.float32(EMPTY))
+        return lacking if (lacking > 0).any() else None
 
 
 def render_ahead(
@@ -257,7 +262,7 @@ def render_ahead(
     prior of the window after it will, that window's newest scan at `guess` [4, 4]: its newest
     PRIOR_SCANS being this scan and the next, the scan's share of that prior is known before
     the next scan arrives, and `rigid_prior` (or, without the pixels `left_out` [H, W], the
-    movers found in it, `moving_prior`) takes it instead of rendering it again."""
+    movers found in it, `moving_prior`) takes it instead of rendering all of it again."""
     transforms = _prior_transforms(np.stack([pose, guess]), future_steps, 2)[0]
     rendered = range_image if left_out is None else np.where(left_out, EMPTY, range_image)
     nearest = _render([_coordinates(_hit_points(rendered, xyz))], transforms[None], geometry)
@@ -273,8 +278,9 @@ def rigid_prior(
     ahead: RenderedAhead | None = None,
 ) -> npt.NDArray[np.float32]:
     """The prior range images [F, H, W] (EMPTY where empty) of a window with poses and pixel
-    points, its scans rendered on `threads` threads, a scan `ahead` matches taken from it;
-    PriorError when it has none (a stream without ego-motion)."""
+    points, its scans rendered on `threads` threads, a scan `ahead` matches taken from it (the
+    pixels it left out rendered beside it); PriorError when it has none (a stream without
+    ego-motion)."""
     if window.poses is None or window.xyz is None:
         raise PriorError(
             "the rigid-world prior needs the poses of the window's scans (ego-motion: odometry "
@@ -287,11 +293,15 @@ def rigid_prior(
     for image, points, transform in zip(
         window.ranges[-scans:], window.xyz[-scans:], all_transforms, strict=True
     ):
-        if ahead is not None and ahead.complete and ahead.matches(points, transform):
+        drawn = image
+        if ahead is not None and ahead.matches(points, transform):
             rendered.append(ahead.nearest)
-        else:
-            clouds.append(_coordinates(_hit_points(image, points)))
-            transforms.append(transform)
+            lacking = ahead.lacking(image)  # the movers left out of it, if any
+            if lacking is None:
+                continue
+            drawn = lacking
+        clouds.append(_coordinates(_hit_points(drawn, points)))
+        transforms.append(transform)
     stacked = np.stack(transforms) if transforms else np.empty((0, future_steps, 4, 4))
     nearest = _render(clouds, stacked, geometry, threads, rendered)
     return _filled(nearest, window.ranges[-1], geometry, threads)
@@ -341,7 +351,8 @@ def moving_prior(
     (`tracking.find_movers`) moved on: each mover's newest points carried k steps by its last
     step's translation, its older copy dropped, and the pixels it leaves not filled from where
     it was. A scan rendered `ahead` without the movers found in it before (`left_out`) is
-    taken as it is: a mover found only now keeps its older copy there."""
+    taken with those of them that are none now rendered beside it: a mover found only now
+    keeps its older copy there."""
     if not movers:
         return rigid_prior(window, future_steps, geometry, scans, threads, ahead)
     if window.poses is None or window.xyz is None:
@@ -353,13 +364,16 @@ def moving_prior(
     for number, (image, points, transform) in enumerate(
         zip(window.ranges[-scans:], window.xyz[-scans:], all_transforms, strict=True)
     ):
-        if ahead is not None and ahead.left_out is not None and ahead.matches(points, transform):
-            rendered.append(ahead.nearest)
-            continue
         if number == scans - 1:
             static = newest_static
         else:
             static = np.where(left[number], EMPTY, image) if number in left else image
+        if ahead is not None and ahead.left_out is not None and ahead.matches(points, transform):
+            rendered.append(ahead.nearest)
+            lacking = ahead.lacking(static)  # movers the window before found, none now
+            if lacking is None:
+                continue
+            static = lacking
         clouds.append(_coordinates(_hit_points(static, points)))
         transforms.append(transform)
     clouds.append(_moved_on(window.xyz[-1], movers, future_steps))

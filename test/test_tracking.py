@@ -190,7 +190,7 @@ def test_without_movers_the_moving_prior_is_the_rigid_prior():
 def test_the_older_scan_rendered_ahead_without_its_movers_gives_the_prior_rendered_at_once():
     """The node renders the older scan ahead without the movers the window before found in it
     (here the same pixels as the mover's older copy): the moving prior taking it equals the one
-    rendered at once; the rigid prior, which needs every point, renders that scan itself."""
+    rendered at once; the rigid prior, which needs every point, renders those pixels beside it."""
     window, _ = street_window(12.0)
     assert window.poses is not None and window.xyz is not None
     movers = find_movers(window, KITTI_HDL64)
@@ -198,13 +198,37 @@ def test_the_older_scan_rendered_ahead_without_its_movers_gives_the_prior_render
         window.ranges[-2], window.xyz[-2], window.poses[-2], window.poses[-1], FUTURE,
         KITTI_HDL64, left_out=mover_pixels(movers, KITTI_HDL64, scans_back=1),
     )  # fmt: skip
-    assert not ahead.complete
+    assert ahead.lacking(window.ranges[-2]) is not None
     assert np.array_equal(
         moving_prior(window, FUTURE, KITTI_HDL64, movers, ahead=ahead),
         moving_prior(window, FUTURE, KITTI_HDL64, movers),
     )
     assert np.array_equal(
         rigid_prior(window, FUTURE, KITTI_HDL64, ahead=ahead),
+        rigid_prior(window, FUTURE, KITTI_HDL64),
+    )
+
+
+def test_pixels_left_out_ahead_that_are_no_movers_now_are_rendered_beside_the_buffer():
+    """The window before found more movers in the older scan than this window does (here the
+    far half of the scan besides the car's older copy; or none at all, the tracker shed): the
+    buffer rendered ahead and those pixels rendered beside it give the prior rendered at once,
+    bit for bit."""
+    window, _ = street_window(12.0)
+    assert window.poses is not None and window.xyz is not None
+    movers = find_movers(window, KITTI_HDL64)
+    left_out = mover_pixels(movers, KITTI_HDL64, scans_back=1) | (window.ranges[-2] > 20.0)
+    ahead = render_ahead(
+        window.ranges[-2], window.xyz[-2], window.poses[-2], window.poses[-1], FUTURE,
+        KITTI_HDL64, left_out=left_out,
+    )  # fmt: skip
+    assert (window.ranges[-2] > 20.0).sum() > 1000
+    assert np.array_equal(
+        moving_prior(window, FUTURE, KITTI_HDL64, movers, ahead=ahead),
+        moving_prior(window, FUTURE, KITTI_HDL64, movers),
+    )
+    assert np.array_equal(
+        moving_prior(window, FUTURE, KITTI_HDL64, [], ahead=ahead),
         rigid_prior(window, FUTURE, KITTI_HDL64),
     )
 

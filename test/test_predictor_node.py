@@ -5,6 +5,7 @@ from __future__ import annotations
 import gc
 import threading
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import psutil
@@ -220,6 +221,51 @@ def test_a_slow_model_skips_to_the_newest_window_and_never_repeats_one(
             assert stamps == pytest.approx([first, last], abs=1e-6), (
                 "not the first window, then the newest, each once"
             )
+
+
+def test_a_window_s_later_steps_never_hold_up_the_next_window_s_first(
+    visible_model, kitti_sample_xyz
+):
+    """The message builder held inside the first window's t+2 (its messages wait for the test:
+    the one test double; the node, its workers and DDS are real): the next window's t+1 is
+    published all the same while the held window counts as work pending; released, every step
+    of both windows comes out, each once, in order on every topic."""
+    with ros_graph(visible_model, {"ego_motion": "none"}) as graph:
+        graph.subscribe_outputs()
+        node, past = graph.predictor, graph.predictor.window.past_steps
+        holding, release = threading.Event(), threading.Event()
+        build = node.outputs.build
+
+        def held_build(step: int, *args: Any) -> Any:
+            if step == 1 and not holding.is_set():
+                holding.set()
+                assert release.wait(60.0)
+            return build(step, *args)
+
+        node.outputs.build = held_build  # type: ignore[method-assign]
+        try:
+            for number in range(past + 1):
+                received = node.statistics()["scans_received"]
+                graph.publish(kitti_sample_xyz[number], STAMP0 + 0.1 * number)
+                assert wait_for(lambda r=received: node.statistics()["scans_received"] > r, 10.0)
+                if number == past - 1:
+                    assert holding.wait(30.0), "the first window's t+2 was never built"
+            assert wait_for(lambda: graph.count("/pcpnet/future_cloud_t1") == 2, 30.0)
+            assert graph.count("/pcpnet/future_cloud_t2") == 0
+            assert node.statistics()["work_pending"] > 0
+            assert node.statistics()["windows_predicted"] == 0  # counted once all steps are out
+        finally:
+            release.set()
+        assert wait_for(lambda: node.statistics()["windows_predicted"] == 2, 30.0)
+        assert wait_for(lambda: node.statistics()["work_pending"] == 0, 10.0)
+        newest = [STAMP0 + 0.1 * (past - 1), STAMP0 + 0.1 * past]
+        for k in range(1, 6):
+            assert wait_for(lambda k=k: graph.count(f"/pcpnet/future_cloud_t{k}") == 2, 10.0)
+            stamps = [
+                m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
+                for m in graph.messages(f"/pcpnet/future_cloud_t{k}")
+            ]
+            assert stamps == pytest.approx([t + 0.1 * k for t in newest], abs=1e-6)
 
 
 def test_a_duplicated_scan_is_dropped_not_a_reset(visible_model, kitti_sample_xyz):

@@ -1,7 +1,8 @@
 """The predictor's outputs: publishers and QoS, which outputs a window needs, their messages
 (clouds with optional label fields, range images, probability and label images written into the
 message each topic published last time), and a window published step after step (step k + 1's
-messages built while step k's are published)."""
+messages built while step k's are published; or step 1 at once and the others by the message
+builder while the caller goes on)."""
 
 from __future__ import annotations
 
@@ -130,6 +131,8 @@ class Outputs:
         )
         self.future_steps = future_steps
         self._builder = concurrent.futures.ThreadPoolExecutor(1, "pcpnet-outputs")
+        self._publishing = 0  # windows whose later steps the builder has yet to publish
+        self._publishing_lock = threading.Lock()
         # one stage at a time writes and publishes semantic images (their messages are reused)
         self._semantic_lock = threading.Lock()
 
@@ -156,32 +159,68 @@ class Outputs:
         k + 1 built while step k is published, `step_published(k)` told once step k is out),
         stamped as `settings` say; the count per kind, None once `cancelled()` (checked between
         steps)."""
-        toggles = Toggles.of(settings)
-        future = settings.stamp_mode == "future"
-
-        def build(step: int) -> concurrent.futures.Future[list[tuple[Output, Any]]]:
-            stamp_ns = window.future_stamp_ns(step + 1) if future else window.stamp_ns
-            outputs = self.chosen(step, toggles, prediction.semantics, kinds)
-            return self._builder.submit(
-                self.build, step, stamp_ns, window.frame_id, prediction, outputs, toggles
-            )
-
-        published: collections.Counter[str] = collections.Counter()
+        steps = _Steps(self, window, prediction, kinds, settings, step_published)
         semantic = SEMANTICS in kinds or LABELS in kinds
         with self._semantic_lock if semantic else contextlib.nullcontext():
-            pending = build(0)
+            pending = self._builder.submit(steps.build, 0)
             for step in range(self.future_steps):
                 built = pending.result()
                 if step + 1 < self.future_steps:
-                    pending = build(step + 1)  # built while this step is published
+                    pending = self._builder.submit(steps.build, step + 1)  # while this goes out
                 if cancelled():
                     return None
-                for output, message in built:
-                    output.publisher.publish(message)
-                    published[output.kind] += 1
-                if built and step_published is not None:
-                    step_published(step + 1)
-        return published
+                steps.publish(step, built)
+        return steps.published
+
+    def publish_first(
+        self,
+        window: Window,
+        prediction: Prediction,
+        kinds: tuple[str, ...],
+        settings: PredictorSettings,
+        cancelled: Callable[[], bool],
+        step_published: Callable[[int], None],
+        finished: Callable[[collections.Counter[str]], None],
+        failed: Callable[[Exception], None],
+    ) -> None:
+        """`publish_window` of outputs without semantic images, step 1 here and now and the
+        other steps by the message builder, in order, while the caller goes on (a busy node's
+        next window need not wait for this one's t+F to predict its t+1); `finished` gets the
+        count per kind once the last step is out (`failed` an error; neither once
+        `cancelled()`, checked between steps). Counted in `pending` until then."""
+        if SEMANTICS in kinds or LABELS in kinds:
+            raise ValueError("semantic images are published by publish_window")
+        steps = _Steps(self, window, prediction, kinds, settings, step_published)
+
+        def publish(step: int) -> bool:
+            """Build and publish one step; False once cancelled."""
+            built = steps.build(step)
+            if cancelled():
+                return False
+            steps.publish(step, built)
+            return True
+
+        def publish_the_rest() -> None:
+            try:
+                if all(publish(step) for step in range(1, self.future_steps)):
+                    finished(steps.published)
+            except Exception as error:  # a failed window must not stop the builder
+                failed(error)
+            finally:
+                with self._publishing_lock:
+                    self._publishing -= 1
+
+        if not publish(0):
+            return
+        with self._publishing_lock:
+            self._publishing += 1
+        self._builder.submit(publish_the_rest)
+
+    @property
+    def pending(self) -> int:
+        """Windows whose later steps `publish_first` handed to the builder, not yet out."""
+        with self._publishing_lock:
+            return self._publishing
 
     def close(self) -> None:
         """Stop the message builder (a step being built is finished first)."""
@@ -283,6 +322,43 @@ class Outputs:
             np.take(self._palette, classes, axis=0, out=pixels)
         self._images[topic] = message
         return message
+
+
+class _Steps:
+    """One window's outputs among `kinds`, built and published a step at a time, stamped as
+    `settings` say, counted per kind (`published`), `step_published(k)` told as step k is out."""
+
+    def __init__(
+        self,
+        outputs: Outputs,
+        window: Window,
+        prediction: Prediction,
+        kinds: tuple[str, ...],
+        settings: PredictorSettings,
+        step_published: Callable[[int], None] | None,
+    ) -> None:
+        self._outputs, self._window, self._prediction = outputs, window, prediction
+        self._kinds, self._toggles = kinds, Toggles.of(settings)
+        self._future = settings.stamp_mode == "future"
+        self._step_published = step_published
+        self.published: collections.Counter[str] = collections.Counter()
+
+    def build(self, step: int) -> list[tuple[Output, Any]]:
+        """Step `step`'s messages (0-based) of the outputs someone receives."""
+        window, prediction = self._window, self._prediction
+        stamp_ns = window.future_stamp_ns(step + 1) if self._future else window.stamp_ns
+        chosen = self._outputs.chosen(step, self._toggles, prediction.semantics, self._kinds)
+        return self._outputs.build(
+            step, stamp_ns, window.frame_id, prediction, chosen, self._toggles
+        )
+
+    def publish(self, step: int, built: list[tuple[Output, Any]]) -> None:
+        """Publish step `step`'s messages."""
+        for output, message in built:
+            output.publisher.publish(message)
+            self.published[output.kind] += 1
+        if built and self._step_published is not None:
+            self._step_published(step + 1)
 
 
 def _cloud(step: int, step_header: Any, prediction: Prediction, cloud_labels: bool) -> PointCloud2:

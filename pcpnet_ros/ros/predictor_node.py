@@ -13,6 +13,8 @@ publishes diagnostics. Bad input is counted and warned about, never raised into 
 
 from __future__ import annotations
 
+import collections
+import functools
 import sys
 import time
 from dataclasses import dataclass
@@ -265,8 +267,10 @@ class PredictorNode(Node):
 
     def _predict_and_publish(self, item: _ToPredict) -> None:
         """Worker: predict one window (never one handled already), publish its clouds and range
-        images and hand it to the labelling stage; clouds with label fields (cloud_labels,
-        received by someone) wait for their labels instead, all outputs labelled here. A window
+        images (step 1 here, the others by the message builder while the worker goes on to the
+        next window) and hand it to the labelling stage once out; clouds with label fields
+        (cloud_labels, received by someone) wait for their labels instead, all outputs labelled
+        and published here. A window
         predicted from a guessed pose is published only once its registration confirms it (a
         refuted one comes again, its pose registered)."""
         window, arrival = item.window, item.arrival
@@ -290,22 +294,47 @@ class PredictorNode(Node):
             self.diagnostics.count("speculation_refuted")
             return
         self._last_window_number = window.number
-        if coupled:
+        step_published = functools.partial(self.diagnostics.record_step, window, arrival=arrival)
+        if coupled:  # clouds with labels: every output labelled here, published in turn
             prediction = self.predictor.label_window(prediction, window, label_steps)
-        kinds = (CLOUD, RANGE, SEMANTICS, LABELS) if coupled else (CLOUD, RANGE)
-        published = self.outputs.publish_window(
+            kinds = (CLOUD, RANGE, SEMANTICS, LABELS)
+            published = self.outputs.publish_window(
+                window, prediction, kinds, settings, self._cancelled, step_published
+            )
+            if published is not None:
+                self._window_published(window, prediction, arrival, [], published)
+            return
+        finished = functools.partial(
+            self._window_published, window, prediction, arrival, label_steps
+        )
+        self.outputs.publish_first(
             window,
             prediction,
-            kinds,
+            (CLOUD, RANGE),
             settings,
-            lambda: self._worker.cancelled,
-            lambda step: self.diagnostics.record_step(window, step, arrival),
+            self._cancelled,
+            step_published,
+            finished,
+            self._on_failure,
         )
-        if published is None:
-            return
+
+    def _cancelled(self) -> bool:
+        """Whether the node is stopping: a window being published stops between steps."""
+        return self._worker.cancelled
+
+    def _window_published(
+        self,
+        window: Window,
+        prediction: Prediction,
+        arrival: float,
+        label_steps: list[int],
+        published: collections.Counter[str],
+    ) -> None:
+        """A window's last step is out: count and time it, and hand it to the labelling stage
+        when `label_steps` are to be labelled there."""
         prior = bool(self.predictor.prior_steps)
         self.diagnostics.record_window(prediction, published, arrival, prior)
-        if label_steps and not coupled and self._labelling is not None:
+        if label_steps and self._labelling is not None:
             self._labelling.put(_ToLabel(window, prediction, arrival, label_steps))
 
     def _tracks_movers(self, window: Window, arrival: float) -> bool:
@@ -353,7 +382,7 @@ class PredictorNode(Node):
         trained = not self.runtime.metadata.is_placeholder
         skipped = 0 if self._labelling is None else self._labelling.replaced
         # read in the order work flows, so that an item handed on between two reads is seen
-        pending = self.intake.pending + self._worker.pending
+        pending = self.intake.pending + self._worker.pending + self.outputs.pending
         pending += 0 if self._labelling is None else self._labelling.pending
         return self.diagnostics.statistics(
             period_ns,

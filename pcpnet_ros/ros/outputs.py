@@ -1,8 +1,8 @@
 """The predictor's outputs: publishers and QoS, which outputs a window needs, their messages
 (clouds with optional label fields, range images, probability and label images written into the
 message each topic published last time), and a window published step after step (step k + 1's
-messages built while step k's are published; or step 1 at once and the others by the message
-builder while the caller goes on)."""
+messages built while step k's are published; or step 1 at once and the others later, by the
+message builder while the caller goes on)."""
 
 from __future__ import annotations
 
@@ -39,6 +39,7 @@ __all__ = [
     "ODOMETRY_QOS",
     "RANGE",
     "SEMANTICS",
+    "LaterSteps",
     "Output",
     "Outputs",
     "Toggles",
@@ -83,6 +84,15 @@ class Toggles:
             settings.publish_labels,
             settings.cloud_labels,
         )
+
+
+@dataclass(frozen=True)
+class LaterSteps:
+    """Where `Outputs.publish_window` reports a window whose steps after the first the message
+    builder published: `finished` gets the count per kind, `failed` an error."""
+
+    finished: Callable[[collections.Counter[str]], None]
+    failed: Callable[[Exception], None]
 
 
 class Outputs:
@@ -154,13 +164,22 @@ class Outputs:
         settings: PredictorSettings,
         cancelled: Callable[[], bool],
         step_published: Callable[[int], None] | None = None,
+        later: LaterSteps | None = None,
     ) -> collections.Counter[str] | None:
         """Build and publish the outputs among `kinds` someone receives, step after step (step
         k + 1 built while step k is published, `step_published(k)` told once step k is out),
         stamped as `settings` say; the count per kind, None once `cancelled()` (checked between
-        steps)."""
+        steps). With `later` (no semantic images among `kinds`), step 1 goes out here and the
+        others by the message builder, in order, while the caller goes on (a busy node's next
+        window need not wait for this one's t+F): None, and `later` is told the count once the
+        last step is out (counted in `pending` until then)."""
         steps = _Steps(self, window, prediction, kinds, settings, step_published)
         semantic = SEMANTICS in kinds or LABELS in kinds
+        if later is not None:
+            if semantic:
+                raise ValueError("semantic images are published step after step, not later")
+            self._publish_later(steps, cancelled, later)
+            return None
         with self._semantic_lock if semantic else contextlib.nullcontext():
             pending = self._builder.submit(steps.build, 0)
             for step in range(self.future_steps):
@@ -172,25 +191,10 @@ class Outputs:
                 steps.publish(step, built)
         return steps.published
 
-    def publish_first(
-        self,
-        window: Window,
-        prediction: Prediction,
-        kinds: tuple[str, ...],
-        settings: PredictorSettings,
-        cancelled: Callable[[], bool],
-        step_published: Callable[[int], None],
-        finished: Callable[[collections.Counter[str]], None],
-        failed: Callable[[Exception], None],
+    def _publish_later(
+        self, steps: _Steps, cancelled: Callable[[], bool], later: LaterSteps
     ) -> None:
-        """`publish_window` of outputs without semantic images, step 1 here and now and the
-        other steps by the message builder, in order, while the caller goes on (a busy node's
-        next window need not wait for this one's t+F to predict its t+1); `finished` gets the
-        count per kind once the last step is out (`failed` an error; neither once
-        `cancelled()`, checked between steps). Counted in `pending` until then."""
-        if SEMANTICS in kinds or LABELS in kinds:
-            raise ValueError("semantic images are published by publish_window")
-        steps = _Steps(self, window, prediction, kinds, settings, step_published)
+        """Step 1 of `steps` here, the others by the message builder (`publish_window`)."""
 
         def publish(step: int) -> bool:
             """Build and publish one step; False once cancelled."""
@@ -203,9 +207,9 @@ class Outputs:
         def publish_the_rest() -> None:
             try:
                 if all(publish(step) for step in range(1, self.future_steps)):
-                    finished(steps.published)
+                    later.finished(steps.published)
             except Exception as error:  # a failed window must not stop the builder
-                failed(error)
+                later.failed(error)
             finally:
                 with self._publishing_lock:
                     self._publishing -= 1
@@ -218,7 +222,7 @@ class Outputs:
 
     @property
     def pending(self) -> int:
-        """Windows whose later steps `publish_first` handed to the builder, not yet out."""
+        """Windows whose later steps the message builder has yet to publish."""
         with self._publishing_lock:
             return self._publishing
 

@@ -44,7 +44,15 @@ from pcpnet_ros.range_image import SCRATCH_POINTS
 from pcpnet_ros.ros import diagnostics
 from pcpnet_ros.ros.diagnostics import Diagnostics
 from pcpnet_ros.ros.log_throttle import ReasonThrottle
-from pcpnet_ros.ros.outputs import CLOUD, LABELS, RANGE, SEMANTICS, Outputs, Toggles
+from pcpnet_ros.ros.outputs import (
+    CLOUD,
+    LABELS,
+    RANGE,
+    SEMANTICS,
+    LaterSteps,
+    Outputs,
+    Toggles,
+)
 from pcpnet_ros.ros.parameters import (
     declare_class_names,
     declare_settings,
@@ -307,15 +315,9 @@ class PredictorNode(Node):
         finished = functools.partial(
             self._window_published, window, prediction, arrival, label_steps
         )
-        self.outputs.publish_first(
-            window,
-            prediction,
-            (CLOUD, RANGE),
-            settings,
-            self._cancelled,
-            step_published,
-            finished,
-            self._on_failure,
+        later = LaterSteps(finished, self._on_failure)
+        self.outputs.publish_window(
+            window, prediction, (CLOUD, RANGE), settings, self._cancelled, step_published, later
         )
 
     def _cancelled(self) -> bool:

@@ -278,9 +278,8 @@ class PredictorNode(Node):
         images (step 1 here, the others by the message builder while the worker goes on to the
         next window) and hand it to the labelling stage once out; clouds with label fields
         (cloud_labels, received by someone) wait for their labels instead, all outputs labelled
-        and published here. A window
-        predicted from a guessed pose is published only once its registration confirms it (a
-        refuted one comes again, its pose registered)."""
+        and published here. A window predicted from a guessed pose is published only once its
+        registration confirms it (a refuted one comes again, its pose registered)."""
         window, arrival = item.window, item.arrival
         if window.number <= self._last_window_number:
             return

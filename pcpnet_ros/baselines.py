@@ -208,8 +208,8 @@ def fill_holes(
     newest range image [H, W] has a point take the nearest range among their neighbours up to
     `neighbours` (rows, columns) away, else the newest image's; the rigid world's last step."""
     holes = (images < 0) & (newest_range > 0)
-    searched = np.where(images > 0, images, np.float32(np.inf)) if any(neighbours) else images
-    _fill(images, holes, searched, newest_range, neighbours)
+    nearest = _nearest_or_inf(images, *neighbours) if any(neighbours) else None
+    _fill(images, holes, nearest, newest_range)
 
 
 def fill_empty_holes(
@@ -219,22 +219,22 @@ def fill_empty_holes(
 ) -> None:
     """`fill_holes` of range images [F, H, W] that are inf where empty (the prior's render
     buffers, spared a conversion), in place."""
-    _fill(ranges, np.isinf(ranges) & (newest_range > 0), ranges, newest_range, neighbours)
+    holes = np.isinf(ranges) & (newest_range > 0)
+    nearest = _nearest_of_ranges(ranges, *neighbours) if any(neighbours) else None
+    _fill(ranges, holes, nearest, newest_range)
 
 
 def _fill(
     images: npt.NDArray[np.float32],
     holes: npt.NDArray[np.bool_],
-    searched: npt.NDArray[np.float32],
+    nearest: npt.NDArray[np.float32] | None,
     newest_range: npt.NDArray[np.float32],
-    neighbours: tuple[int, int],
 ) -> None:
-    """Fill the `holes` of `images` in place with the nearest range of `searched` (the images,
-    inf where empty) among their neighbours, else the newest image's; masked copies, no index
-    arrays."""
-    if any(neighbours):
-        fill = _nearest_of_ranges(searched, *neighbours)
-        np.copyto(fill, newest_range, where=np.isinf(fill))
-        np.putmask(images, holes, fill)
-    else:
+    """Fill the `holes` of `images` in place with the `nearest` range among their neighbours
+    (inf where none; a new array, overwritten here), else (or without any) the newest image's;
+    masked copies, no index arrays."""
+    if nearest is None:
         np.copyto(images, newest_range, where=holes)
+        return
+    np.copyto(nearest, newest_range, where=np.isinf(nearest))
+    np.putmask(images, holes, nearest)
